@@ -1,0 +1,538 @@
+"""The camera-radar spatiotemporal BEV backbone of CRISP (paper Sec. 3.3), Eq. (1), (2), (5)-(15).
+
+Grid convention (the one used everywhere in this repo)
+-------------------------------------------------------
+- Ego frame: x forward, y left, z up (nuScenes). pc_range = [x_min, y_min, z_min, x_max, y_max, z_max].
+- A BEV tensor is (B, C, H, W): row h runs along y, column w along x. Cell centres:
+      x = x_min + (w + 0.5) * (x_max - x_min) / W,   y = y_min + (h + 0.5) * (y_max - y_min) / H.
+- Flattened query index = h * W + w, so a query tensor is (B, N = H * W, C).
+- Normalised BEV coordinates in [0, 1] are ((w + 0.5) / W, (h + 0.5) / H), ordered (x, y), which is
+  what `ms_deform_attn` and `F.grid_sample(align_corners=False)` expect.
+
+One encoder layer (Sec. 3.3): radar-enhanced TSA (Eq. 5-10) -> multimodal feature rendering
+(SCA Eq. 1/11, RCA Eq. 12, MIG Eq. 13-14) -> FFN + LN (Eq. 15). With `modality="camera"` and
+`rendering="latent"` the layer is BEVFormer's (TSA -> SCA -> FFN) with ViDAR's latent rendering in
+one middle layer: the ViDAR baseline.
+"""
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+# --------------------------------------------------------------------------- grid helpers
+
+def bev_cell_centres(pc_range, H, W, device=None):
+    """Metric cell centres (H, W, 2) as (x, y), following the grid convention above."""
+    x_min, y_min, _, x_max, y_max, _ = pc_range
+    xs = x_min + (torch.arange(W, device=device, dtype=torch.float32) + 0.5) * (x_max - x_min) / W
+    ys = y_min + (torch.arange(H, device=device, dtype=torch.float32) + 0.5) * (y_max - y_min) / H
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([xx, yy], dim=-1)
+
+
+def bev_ref_points(H, W, device=None):
+    """Normalised 2-D reference points (H * W, 2) in [0, 1], ordered (x, y), index h * W + w."""
+    xs = (torch.arange(W, device=device, dtype=torch.float32) + 0.5) / W
+    ys = (torch.arange(H, device=device, dtype=torch.float32) + 0.5) / H
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([xx, yy], dim=-1).reshape(H * W, 2)
+
+
+def check_shape(name, t, shape):
+    """Raise ValueError naming the expected shape; None in `shape` matches any size."""
+    if not torch.is_tensor(t) or t.dim() != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, t.shape)):
+        got = tuple(t.shape) if torch.is_tensor(t) else type(t).__name__
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {got}")
+
+
+# --------------------------------------------------------------------------- deformable attention core
+
+def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
+    """Multi-scale deformable attention, same signature and numerics as mmcv's
+    `multi_scale_deformable_attn_pytorch`, so the CUDA kernel can be swapped in.
+
+        out_q = sum_l sum_p  A_{q,l,p} * bilinear(V_l, loc_{q,l,p})
+
+    value:               (B, S, heads, d), S = sum_l H_l * W_l, levels concatenated in order
+    spatial_shapes:      (L, 2) long, rows (H_l, W_l)
+    sampling_locations:  (B, Nq, heads, L, P, 2), (x, y) normalised to [0, 1]
+    attention_weights:   (B, Nq, heads, L, P)
+    returns              (B, Nq, heads * d)
+
+    Bilinear sampling uses grid = 2 * loc - 1, zeros padding, align_corners=False (pixel centres at
+    (i + 0.5) / size), exactly as the reference. Unlike the reference, levels are accumulated one by
+    one instead of stacking (B*heads, d, Nq, L*P) samples for every level, which halves peak memory.
+    """
+    B, S, heads, d = value.shape
+    _, Nq, _, L, P, _ = sampling_locations.shape
+    if spatial_shapes.shape != (L, 2):
+        raise ValueError(f"spatial_shapes: expected shape ({L}, 2), got {tuple(spatial_shapes.shape)}")
+    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
+    if sum(sizes) != S:
+        raise ValueError(f"value: expected S = sum(H_l * W_l) = {sum(sizes)}, got {S}")
+    grids = 2 * sampling_locations - 1                                      # (B, Nq, heads, L, P, 2)
+    # (B, Nq, heads, L, P) -> (B * heads, 1, Nq, L, P): one weight row per sampled point
+    weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L, P)
+    out = value.new_zeros(B * heads, d, Nq)
+    for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
+        # (B, H_l*W_l, heads, d) -> (B*heads, d, H_l, W_l)
+        value_l = value_l.flatten(2).transpose(1, 2).reshape(B * heads, d, H_l, W_l)
+        # (B, Nq, heads, P, 2) -> (B*heads, Nq, P, 2)
+        grid_l = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)
+        sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)                        # (B*heads, d, Nq, P)
+        out = out + (sampled * weights[:, :, :, lvl]).sum(-1)
+    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()          # (B, Nq, heads*d)
+
+
+def _direction_grid_bias(heads, levels, points):
+    """BEVFormer/Deformable-DETR offset init: head k looks along angle 2*pi*k/heads, point i at i+1."""
+    theta = torch.arange(heads, dtype=torch.float32) * (2.0 * math.pi / heads)
+    grid = torch.stack([theta.cos(), theta.sin()], -1)
+    grid = grid / grid.abs().max(-1, keepdim=True)[0]                       # (heads, 2)
+    grid = grid.view(heads, 1, 1, 2).repeat(1, levels, points, 1)
+    grid = grid * torch.arange(1, points + 1, dtype=torch.float32).view(1, 1, points, 1)
+    return grid.flatten()                                                   # (heads*levels*points*2,)
+
+
+class DeformAttn(nn.Module):
+    """Deformable attention (Deformable-DETR) over a flattened multi-level value map.
+
+    Offsets and softmax weights are predicted from the query; `n_anchors` > 1 splits the P points
+    of every head across several reference points per query (BEVFormer's SCA: 4 pillar heights,
+    2 points each). Offsets are in units of each level's cells (divided by (W_l, H_l)).
+    No output projection: callers own theirs (W_cam, W_rad, Linear_o).
+    """
+
+    def __init__(self, dim, heads, levels=1, points=4, n_anchors=1, query_dim=None):
+        super().__init__()
+        if dim % heads or points % n_anchors:
+            raise ValueError(f"need dim % heads == 0 and points % n_anchors == 0, got {dim}, {heads}, "
+                             f"{points}, {n_anchors}")
+        self.heads, self.levels, self.points, self.n_anchors = heads, levels, points, n_anchors
+        query_dim = query_dim or dim
+        self.sampling_offsets = nn.Linear(query_dim, heads * levels * points * 2)
+        self.attention_weights = nn.Linear(query_dim, heads * levels * points)
+        self.value_proj = nn.Linear(dim, dim)
+        nn.init.zeros_(self.sampling_offsets.weight)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(_direction_grid_bias(heads, levels, points))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+
+    def forward(self, query, value, spatial_shapes, ref, value_mask=None):
+        """query (B, Nq, Cq); value (B, S, C); spatial_shapes (L, 2); ref (B, Nq, n_anchors, 2) in
+        [0, 1] as (x, y); value_mask (B, S) True where the value is padding. Returns (B, Nq, C)."""
+        B, Nq, _ = query.shape
+        h, L, P, A = self.heads, self.levels, self.points, self.n_anchors
+        v = self.value_proj(value)
+        if value_mask is not None:
+            v = v.masked_fill(value_mask[..., None], 0.0)
+        v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
+        off = self.sampling_offsets(query).view(B, Nq, h, L, A, P // A, 2)
+        attn = self.attention_weights(query).view(B, Nq, h, L * P).softmax(-1).view(B, Nq, h, L, P)
+        norm = spatial_shapes.flip(-1).to(query.dtype)                      # (L, 2) as (W_l, H_l)
+        # ref (B, Nq, A, 2) -> (B, Nq, 1, 1, A, 1, 2) broadcast over heads, levels, points per anchor
+        loc = ref[:, :, None, None, :, None, :] + off / norm[None, None, None, :, None, None, :]
+        loc = loc.view(B, Nq, h, L, P, 2)
+        return ms_deform_attn(v, spatial_shapes, loc, attn)
+
+
+def flatten_levels(feats):
+    """List of (B', C, H_l, W_l) -> value (B', S, C) and spatial_shapes (L, 2) long."""
+    shapes = torch.tensor([f.shape[-2:] for f in feats], dtype=torch.long, device=feats[0].device)
+    value = torch.cat([f.flatten(2).transpose(1, 2) for f in feats], dim=1)  # (B', S, C)
+    return value, shapes
+
+
+# --------------------------------------------------------------------------- ego alignment (Eq. 2)
+
+def ego_align(prev_bev, cur_to_prev, pc_range):
+    """B_{t-1}^ego of Eq. (2): warp the previous BEV map into the current ego frame.
+
+    prev_bev (B, C, H, W) in the previous ego frame; cur_to_prev (B, 4, 4) maps a point of the
+    current ego frame into the previous one. For every current cell centre p (on z = 0) we read
+    prev_bev at cur_to_prev @ p with bilinear sampling; cells with no history read zeros.
+    Full SE(2) motion (yaw + translation) around the ego origin, for any grid size.
+    """
+    check_shape("prev_bev", prev_bev, (None, None, None, None))
+    B, C, H, W = prev_bev.shape
+    check_shape("cur_to_prev", cur_to_prev, (B, 4, 4))
+    x_min, y_min, _, x_max, y_max, _ = pc_range
+    xy = bev_cell_centres(pc_range, H, W, prev_bev.device).to(prev_bev.dtype)  # (H, W, 2)
+    R = cur_to_prev[:, :2, :2].to(prev_bev.dtype)                           # (B, 2, 2)
+    t = cur_to_prev[:, :2, 3].to(prev_bev.dtype)                            # (B, 2)
+    xy_prev = torch.einsum("bij,hwj->bhwi", R, xy) + t[:, None, None, :]    # (B, H, W, 2)
+    lo = xy.new_tensor([x_min, y_min])
+    span = xy.new_tensor([x_max - x_min, y_max - y_min])
+    grid = 2 * (xy_prev - lo) / span - 1                                    # grid[..., 0] = x -> width
+    return F.grid_sample(prev_bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+# --------------------------------------------------------------------------- temporal self-attention
+
+class TemporalSelfAttention(nn.Module):
+    """Standard TSA (Eq. 2) and radar-enhanced TSA (Eq. 5-10).
+
+    Eq. (5)  r = Linear_r(F_rad),  g_q = sigmoid(Linear_q(Q^(l-1)))
+    Eq. (6)  Q^ = Q^(l-1) + g_q * r                       (radar_prime; off: Q^ = Q^(l-1))
+    Eq. (7)  Q_p = Q^ + P_bev
+    Eq. (2)  Z = [B_{t-1}^ego, Q^]; offsets, weights = f_tsa(concat(B_{t-1}^ego, Q_p)); one
+             deformable attention per queue entry -> O_hist, O_cur
+    Eq. (8)  g_temp = sigmoid(phi_temp(Q_p)), phi_temp a two-layer MLP   (temporal_gate)
+    Eq. (9)  O_temp = g_temp * O_cur + (1 - g_temp) * O_hist   (off: the fixed average of Eq. 2)
+    Eq. (10) Q_tsa = LN(Q^ + Dropout(Linear_o(O_temp)))
+    """
+
+    def __init__(self, dim, heads=8, points=4, dropout=0.1, radar_prime=True, temporal_gate=True):
+        super().__init__()
+        self.heads, self.points = heads, points
+        self.radar_prime, self.temporal_gate = radar_prime, temporal_gate
+        if radar_prime:
+            self.radar_proj = nn.Linear(dim, dim)                            # Linear_r
+            self.radar_gate = nn.Linear(dim, dim)                            # Linear_q
+        if temporal_gate:
+            self.temporal_gate_mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True),
+                                                   nn.Linear(dim, dim))      # phi_temp
+        # f_tsa: offsets and weights for both queue entries from concat(history, query + pos) (2C)
+        self.sampling_offsets = nn.Linear(2 * dim, 2 * heads * points * 2)
+        self.attention_weights = nn.Linear(2 * dim, 2 * heads * points)
+        self.value_proj = nn.Linear(dim, dim)
+        self.output_proj = nn.Linear(dim, dim)                              # Linear_o
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(dim)
+        nn.init.zeros_(self.sampling_offsets.weight)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(_direction_grid_bias(heads, 1, points).repeat(2))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+
+    def forward(self, query, bev_pos, hist, radar, bev_hw, ref_2d):
+        """query (B, N, C) = Q^(l-1); bev_pos (1|B, N, C) = P_bev; hist (B, N, C) = B_{t-1}^ego or
+        None (then the current query stands in, as in BEVFormer); radar (B, N, C) = F_rad or None;
+        bev_hw (H, W); ref_2d (N, 2) in [0, 1]. Returns Q_tsa (B, N, C)."""
+        B, N, C = query.shape
+        h, P = self.heads, self.points
+        if self.radar_prime:
+            if radar is None:
+                raise ValueError("radar_prime=True needs the radar BEV feature F_rad (B, N, C)")
+            r = self.radar_proj(radar)                                       # Eq. (5)
+            g_q = torch.sigmoid(self.radar_gate(query))                      # Eq. (5)
+            query = query + g_q * r                                          # Eq. (6): Q^
+        q_pos = query + bev_pos                                              # Eq. (7): Q_p
+        hist = query if hist is None else hist
+        z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
+        # (B, N, 2*heads*P*2) -> (B, N, queue=2, heads, 1 level, P, 2)
+        off = self.sampling_offsets(z).view(B, N, 2, h, 1, P, 2)
+        attn = self.attention_weights(z).view(B, N, 2, h, 1, P).softmax(-1)  # softmax per entry
+        H, W = bev_hw
+        loc = ref_2d.view(1, N, 1, 1, 1, 1, 2) + off / off.new_tensor([W, H])
+        shapes = torch.tensor([[H, W]], device=query.device)
+        # the two queue entries run as one batch of 2B: (2, B, N, C) -> (2B, N, heads, d)
+        v = self.value_proj(torch.stack([hist, query])).view(2 * B, N, h, C // h)
+        loc = loc.permute(2, 0, 1, 3, 4, 5, 6).reshape(2 * B, N, h, 1, P, 2)
+        attn = attn.permute(2, 0, 1, 3, 4, 5).reshape(2 * B, N, h, 1, P)
+        o_hist, o_cur = ms_deform_attn(v, shapes, loc, attn).view(2, B, N, C)
+        if self.temporal_gate:
+            g_temp = torch.sigmoid(self.temporal_gate_mlp(q_pos))             # Eq. (8)
+        else:
+            g_temp = 0.5                                                     # Eq. (2) fixed average
+        o_temp = g_temp * o_cur + (1 - g_temp) * o_hist                      # Eq. (9)
+        return self.norm(query + self.dropout(self.output_proj(o_temp)))     # Eq. (10)
+
+
+# --------------------------------------------------------------------------- spatial cross-attention
+
+def pillar_points(pc_range, H, W, n_heights, device=None):
+    """3-D reference points (N, n_heights, 3): each BEV cell centre at n_heights heights evenly inside
+    [z_min, z_max] (z_k = z_min + (k + 0.5) * (z_max - z_min) / n_heights)."""
+    z_min, z_max = pc_range[2], pc_range[5]
+    xy = bev_cell_centres(pc_range, H, W, device).view(H * W, 1, 2).expand(-1, n_heights, -1)
+    z = z_min + (torch.arange(n_heights, device=device, dtype=torch.float32) + 0.5) * (z_max - z_min) / n_heights
+    return torch.cat([xy, z.view(1, n_heights, 1).expand(H * W, -1, -1)], -1)
+
+
+def project_to_cameras(points, lidar2img, img_hw, eps=1e-5):
+    """points (N, Z, 3) in the ego frame; lidar2img (B, N_cam, 4, 4); img_hw (H_img, W_img).
+    Returns normalised pixel coordinates uv (B, N_cam, N, Z, 2) in [0, 1] (u along the width) and
+    valid (B, N_cam, N, Z): depth > eps and strictly inside the image."""
+    pts = torch.cat([points, torch.ones_like(points[..., :1])], -1)          # (N, Z, 4)
+    cam = torch.einsum("bcij,nzj->bcnzi", lidar2img.to(pts.dtype), pts)      # (B, N_cam, N, Z, 4)
+    depth = cam[..., 2]
+    uv = cam[..., :2] / depth.clamp(min=eps)[..., None]
+    uv = uv / uv.new_tensor([img_hw[1], img_hw[0]])
+    valid = (depth > eps) & (uv > 0).all(-1) & (uv < 1).all(-1)
+    return uv, valid
+
+
+class SpatialCrossAttention(nn.Module):
+    """SCA, Eq. (1) and the camera branch of Eq. (11).
+
+    Eq. (1)   SCA(Q_p, F) = 1/|V_hit| * sum_{i in V_hit} DA(Q_p, P_p^i, F^i)
+    Eq. (11)  O_cam = SCA(Q_pre, F_cam),  dQ_cam = W_cam O_cam
+
+    Rebatching as in BEVFormer: for every (sample, camera) only the queries that hit that camera are
+    gathered (padded to the largest hit count), attended, and scattered back; the sum is divided by
+    the hit count clamped to >= 1, so a query that no camera sees gets exactly zero, never NaN.
+    """
+
+    def __init__(self, dim, heads=8, levels=4, points=8, n_heights=4, dropout=0.1):
+        super().__init__()
+        self.attn = DeformAttn(dim, heads, levels, points, n_anchors=n_heights)
+        self.output_proj = nn.Linear(dim, dim)                              # W_cam
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, query, img_feats, uv, valid):
+        """query (B, N, C); img_feats list of (B, N_cam, C, H_l, W_l); uv (B, N_cam, N, Z, 2) and
+        valid (B, N_cam, N, Z) from `project_to_cameras`. Returns dQ_cam (B, N, C)."""
+        B, N, C = query.shape
+        n_cam = valid.shape[1]
+        hit = valid.any(-1)                                                  # (B, N_cam, N): V_hit
+        max_len = max(int(hit.sum(-1).max()), 1)
+        # indices of hit queries first (stable sort keeps query order), padded to max_len
+        idx = torch.argsort((~hit).to(torch.int8), dim=-1, stable=True)[..., :max_len]  # (B, N_cam, M)
+        keep = torch.gather(hit, 2, idx)                                     # (B, N_cam, M) not padding
+        q = torch.gather(query[:, None].expand(-1, n_cam, -1, -1), 2,
+                         idx[..., None].expand(-1, -1, -1, C))              # (B, N_cam, M, C)
+        ref = torch.gather(uv, 2, idx[..., None, None].expand(-1, -1, -1, *uv.shape[-2:]))
+        value, shapes = flatten_levels([f.flatten(0, 1) for f in img_feats])  # (B*N_cam, S, C)
+        out = self.attn(q.flatten(0, 1), value, shapes, ref.flatten(0, 1))   # (B*N_cam, M, C)
+        out = out.view(B, n_cam, max_len, C) * keep[..., None]
+        # scatter back: (B, N_cam*M) indices into N query slots, summed over cameras
+        acc = query.new_zeros(B, N, C).scatter_add_(
+            1, idx.flatten(1)[..., None].expand(-1, -1, C), out.flatten(1, 2))
+        count = hit.sum(1).clamp(min=1).to(query.dtype)                     # (B, N): |V_hit|
+        return self.dropout(self.output_proj(acc / count[..., None]))        # dQ_cam
+
+
+class RadarCrossAttention(nn.Module):
+    """RCA, Eq. (12): O_rad = RCA(Q_pre, F_rad), dQ_rad = W_rad O_rad. BEV-to-BEV deformable
+    attention over the radar BEV map with 2-D reference points (no projection or visibility)."""
+
+    def __init__(self, dim, heads=8, points=4, dropout=0.1):
+        super().__init__()
+        self.attn = DeformAttn(dim, heads, 1, points)
+        self.output_proj = nn.Linear(dim, dim)                              # W_rad
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, query, radar, bev_hw, ref_2d):
+        """query (B, N, C); radar (B, N, C) = F_rad flattened; returns dQ_rad (B, N, C)."""
+        shapes = torch.tensor([list(bev_hw)], device=query.device)
+        ref = ref_2d[None, :, None, :].expand(query.shape[0], -1, -1, -1)    # (B, N, 1, 2)
+        return self.dropout(self.output_proj(self.attn(query, radar, shapes, ref)))
+
+
+# --------------------------------------------------------------------------- modality innovation gate
+
+class ModalityInnovationGate(nn.Module):
+    """MIG, Eq. (13)-(14), and the two alternatives of the rendering ablation table.
+
+    innovation (Eq. 13-14):  g_m = sigmoid(phi_m(Q_pre)), one gate per channel group, broadcast
+                             inside the group; Q_rend = Q_pre + g_cam * dQ_cam + g_rad * dQ_rad.
+                             The gates are independent sigmoids, not a softmax.
+    scalar:                  one adaptive scalar weight per modality (softmax over two learned
+                             scalars): Q_rend = Q_pre + a_cam dQ_cam + a_rad dQ_rad.
+    full:                    our reading of "gates on the whole modality features": the gates act
+                             on each modality's updated feature instead of its innovation,
+                             Q_rend = g_cam * (Q_pre + dQ_cam) + g_rad * (Q_pre + dQ_rad).
+    """
+
+    def __init__(self, dim, groups=8, fusion="innovation", modalities=("cam", "rad")):
+        super().__init__()
+        if fusion not in ("innovation", "scalar", "full"):
+            raise ValueError(f"fusion: expected 'innovation', 'scalar' or 'full', got {fusion!r}")
+        if dim % groups:
+            raise ValueError(f"MIG groups must divide dim, got dim={dim}, groups={groups}")
+        self.fusion, self.groups, self.modalities = fusion, groups, tuple(modalities)
+        if fusion == "scalar":
+            self.scalar_logits = nn.Parameter(torch.zeros(len(self.modalities)))
+        else:
+            # phi_cam, phi_rad: lightweight MLPs predicting one gate per group
+            self.phi = nn.ModuleDict({m: nn.Sequential(nn.Linear(dim, dim // 4), nn.ReLU(inplace=True),
+                                                       nn.Linear(dim // 4, groups))
+                                      for m in self.modalities})
+
+    def gates(self, q_pre):
+        """Per-modality gates (B, N, C), broadcast within each of the `groups` channel groups."""
+        B, N, C = q_pre.shape
+        if self.fusion == "scalar":
+            w = self.scalar_logits.softmax(0)
+            return {m: w[i].expand(B, N, C) for i, m in enumerate(self.modalities)}
+        # Eq. (13): (B, N, groups) -> (B, N, groups, C/groups) -> (B, N, C)
+        return {m: torch.sigmoid(self.phi[m](q_pre))[..., None].expand(B, N, self.groups, C // self.groups)
+                .reshape(B, N, C) for m in self.modalities}
+
+    def forward(self, q_pre, innovations, gates=None):
+        """q_pre (B, N, C); innovations {"cam": dQ_cam, "rad": dQ_rad} (B, N, C) each; `gates`
+        overrides the predicted ones (for tests/analysis). Returns Q_rend (B, N, C)."""
+        gates = self.gates(q_pre) if gates is None else gates
+        if self.fusion == "full":
+            return sum(gates[m] * (q_pre + innovations[m]) for m in self.modalities)
+        return q_pre + sum(gates[m] * innovations[m] for m in self.modalities)   # Eq. (14)
+
+
+# --------------------------------------------------------------------------- ViDAR latent rendering
+
+class LatentRendering(nn.Module):
+    """ViDAR's latent rendering (the camera-only baseline's operator that CRISP replaces).
+
+    Our reading of ViDAR's description (no code copied): per BEV cell, Z_r height-bin logits
+    sigma = Linear(C, Z_r); a 2-D ray from the BEV centre to each cell sampled at one-cell steps
+    (bilinear grid_sample); per height bin the first-hit probability at sample j is
+    P_j = p_j * prod_{i nearer the centre} (1 - p_i), p = sigmoid(sigma); the ray feature is the
+    P-weighted mean (eps 1e-3) of a 16-channel projection of F over the ray samples; it is
+    back-projected to C channels in Z_r groups, group z scaled by the cell's own P_z. No residual
+    (ViDAR's choice); the layer's FFN follows.
+    """
+
+    def __init__(self, dim, pc_range, bev_hw, n_bins=16, latent=16, eps=1e-3):
+        super().__init__()
+        if dim % n_bins:
+            raise ValueError(f"latent rendering needs dim % n_bins == 0, got {dim}, {n_bins}")
+        self.sigma = nn.Linear(dim, n_bins)
+        self.latent = nn.Linear(dim, latent)
+        self.back = nn.Linear(latent, dim)
+        self.n_bins, self.eps = n_bins, eps
+        H, W = bev_hw
+        # ray samples in normalised grid coords: for cell q at radius r (in cells), sample j sits at
+        # radius r - j (j = 0 is the cell itself), j = 0..K-1; samples past the centre are masked
+        c = bev_ref_points(H, W) * 2 - 1                                     # (N, 2) in [-1, 1]
+        cell = torch.tensor([2.0 / W, 2.0 / H])
+        r_cells = (c / cell).norm(dim=-1)                                    # (N,) radius in cells
+        K = int(math.ceil(float(r_cells.max()))) + 1
+        j = torch.arange(K, dtype=torch.float32)
+        frac = ((r_cells[:, None] - j[None]) / r_cells.clamp(min=1e-6)[:, None])  # (N, K)
+        self.register_buffer("grid", (c[:, None, :] * frac.clamp(min=0)[..., None]), persistent=False)
+        self.register_buffer("mask", (frac >= 0).float(), persistent=False)  # (N, K)
+        self.bev_hw = (H, W)
+
+    def forward(self, query):
+        """query (B, N, C) -> rendered (B, N, C)."""
+        B, N, C = query.shape
+        H, W = self.bev_hw
+        maps = torch.cat([self.sigma(query), self.latent(query)], -1)       # (B, N, Z_r + 16)
+        maps = maps.transpose(1, 2).reshape(B, -1, H, W)
+        grid = self.grid[None].expand(B, -1, -1, -1)                         # (B, N, K, 2)
+        samp = F.grid_sample(maps, grid, mode="bilinear", align_corners=False)  # (B, Z_r+16, N, K)
+        p = torch.sigmoid(samp[:, :self.n_bins]) * self.mask                 # (B, Z_r, N, K)
+        feat = samp[:, self.n_bins:]                                         # (B, 16, N, K)
+        # transmittance: product of (1 - p) over samples nearer the centre (larger j)
+        log_free = torch.log1p(-p.clamp(max=1 - 1e-6))
+        nearer = log_free.flip(-1).cumsum(-1).flip(-1) - log_free            # sum over i > j
+        P = p * nearer.exp()                                                 # (B, Z_r, N, K)
+        w = P.mean(1, keepdim=True)                                          # (B, 1, N, K)
+        ray = (w * feat).sum(-1) / (w.sum(-1) + self.eps)                    # (B, 16, N)
+        out = self.back(ray.transpose(1, 2))                                 # (B, N, C)
+        # group z of the C channels scaled by the cell's own first-hit probability P_z (j = 0)
+        return (out.view(B, N, self.n_bins, C // self.n_bins) * P[..., 0].transpose(1, 2)[..., None]).view(B, N, C)
+
+
+# --------------------------------------------------------------------------- encoder layer and encoder
+
+class FFN(nn.Module):
+    def __init__(self, dim, hidden, dropout=0.1):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(hidden, dim), nn.Dropout(dropout))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class EncoderLayer(nn.Module):
+    """One backbone layer, each with its own parameters.
+
+    multimodal rendering (CRISP):  Q_tsa (Eq. 5-10) -> Q_rend = MIG(Q_pre, dQ_cam, dQ_rad)
+                                   (Eq. 11-14) -> Q^(l) = LN(Q_rend + FFN(Q_rend))   (Eq. 15)
+    latent rendering (ViDAR):      Q_tsa -> LN(Q_pre + dQ_cam) [-> latent rendering] -> LN(. + FFN(.))
+    """
+
+    def __init__(self, dim, heads, pc_range, bev_hw, n_levels, n_heights, tsa_points=4, sca_points=8,
+                 rca_points=4, ffn_dim=None, dropout=0.1, use_radar=True, radar_prime=True,
+                 temporal_gate=True, rendering="multimodal", fusion="innovation", mig_groups=8,
+                 latent_render=False, latent_bins=16):
+        super().__init__()
+        if rendering not in ("multimodal", "latent"):
+            raise ValueError(f"rendering: expected 'multimodal' or 'latent', got {rendering!r}")
+        self.rendering, self.use_radar = rendering, use_radar
+        self.tsa = TemporalSelfAttention(dim, heads, tsa_points, dropout, radar_prime and use_radar,
+                                         temporal_gate)
+        self.sca = SpatialCrossAttention(dim, heads, n_levels, sca_points, n_heights, dropout)
+        if rendering == "multimodal":
+            mods = ("cam", "rad") if use_radar else ("cam",)
+            if use_radar:
+                self.rca = RadarCrossAttention(dim, heads, rca_points, dropout)
+            self.mig = ModalityInnovationGate(dim, mig_groups, fusion, mods)
+        else:
+            # ablation row 2 (radar-enhanced TSA, latent rendering): radar enters through TSA only
+            self.cross_norm = nn.LayerNorm(dim)
+            self.latent = LatentRendering(dim, pc_range, bev_hw, latent_bins) if latent_render else None
+        self.ffn = FFN(dim, ffn_dim or 2 * dim, dropout)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, query, bev_pos, hist, radar, img_feats, uv, valid, bev_hw, ref_2d):
+        q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d)        # Eq. (5)-(10)
+        dq_cam = self.sca(q_pre, img_feats, uv, valid)                       # Eq. (1), (11)
+        if self.rendering == "multimodal":
+            innov = {"cam": dq_cam}
+            if self.use_radar:
+                innov["rad"] = self.rca(q_pre, radar, bev_hw, ref_2d)        # Eq. (12)
+            q = self.mig(q_pre, innov)                                       # Eq. (13)-(14)
+        else:
+            q = self.cross_norm(q_pre + dq_cam)                              # BEVFormer residual + LN
+            if self.latent is not None:
+                q = self.latent(q)
+        return self.norm(q + self.ffn(q))                                    # Eq. (15)
+
+
+class BEVEncoder(nn.Module):
+    """L encoder layers over one frame: Q^(0) -> Q^(L) = B_t^fused.
+
+    The initial query is a learned BEV embedding plus BEVFormer's ego-state MLP; P_bev is a learned
+    row/column embedding. History enters as `hist` = ego_align(B_{t-1}^fused).
+    """
+
+    def __init__(self, dim, heads, layers, pc_range, bev_hw, n_levels, n_heights, ego_dim=5,
+                 rendering="multimodal", **layer_kw):
+        super().__init__()
+        H, W = bev_hw
+        self.pc_range, self.bev_hw, self.n_heights = list(pc_range), (H, W), n_heights
+        self.bev_embedding = nn.Embedding(H * W, dim)
+        self.row_embed = nn.Embedding(H, dim // 2)
+        self.col_embed = nn.Embedding(W, dim - dim // 2)
+        self.ego_mlp = nn.Sequential(nn.Linear(ego_dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim),
+                                     nn.ReLU(inplace=True), nn.LayerNorm(dim))
+        latent_layer = layers // 2 if rendering == "latent" else -1          # ViDAR: one middle layer
+        self.layers = nn.ModuleList([
+            EncoderLayer(dim, heads, pc_range, bev_hw, n_levels, n_heights, rendering=rendering,
+                         latent_render=(i == latent_layer), **layer_kw) for i in range(layers)])
+        self.register_buffer("ref_2d", bev_ref_points(H, W), persistent=False)
+        self.register_buffer("ref_3d", pillar_points(pc_range, H, W, n_heights), persistent=False)
+
+    def bev_pos(self):
+        """P_bev (1, N, C): concat(row_embed[h], col_embed[w]) at index h * W + w."""
+        H, W = self.bev_hw
+        pos = torch.cat([self.row_embed.weight[:, None].expand(H, W, -1),
+                         self.col_embed.weight[None].expand(H, W, -1)], -1)  # (H, W, C)
+        return pos.view(1, H * W, -1)
+
+    def forward(self, img_feats, lidar2img, img_hw, ego_state, hist=None, radar=None):
+        """img_feats: list of (B, N_cam, C, H_l, W_l); lidar2img (B, N_cam, 4, 4); ego_state (B, 5);
+        hist (B, C, H, W) already ego-aligned or None; radar (B, C, H, W) = F_rad or None.
+        Returns B_t^fused (B, C, H, W)."""
+        B = lidar2img.shape[0]
+        H, W = self.bev_hw
+        check_shape("lidar2img", lidar2img, (B, img_feats[0].shape[1], 4, 4))
+        query = self.bev_embedding.weight[None] + self.ego_mlp(ego_state)[:, None]   # (B, N, C)
+        bev_pos = self.bev_pos()
+        # (B, C, H, W) -> (B, N, C)
+        hist = None if hist is None else hist.flatten(2).transpose(1, 2)
+        radar = None if radar is None else radar.flatten(2).transpose(1, 2)
+        uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
+        for layer in self.layers:
+            query = layer(query, bev_pos, hist, radar, img_feats, uv, valid, (H, W), self.ref_2d)
+        return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

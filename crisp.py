@@ -1,0 +1,334 @@
+"""CRISP: camera-radar spatiotemporal BEV backbone pretrained by forecasting future LiDAR.
+
+    images ---> image encoder ---------------------------.
+    radar  ---> RadarEncoder (Eq. 3-4) --> F_rad --------+--> BEVEncoder x L (Eq. 1, 2, 5-15) --> B_t^fused
+    B_{t-1}^fused --> ego_align (Eq. 2) --> B_{t-1}^ego -'                                         |
+                                                  FutureDecoder (Eq. 16-17) <----------------------'
+                                                        |--> occupancy logits, tau = 0..T --> losses (Eq. 18)
+
+`CRISPConfig` holds every knob; `CRISPConfig.preset(name)` gives `tiny` (CPU quick start), `paper`
+(the paper's main configuration) and `ablation` (the BEVFormer-small-like ablation setting).
+Count the parameters of a preset with `python crisp.py --preset paper`.
+"""
+import argparse
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from bev import BEVEncoder, ego_align
+from decoder import FutureDecoder, occupancy_to_points
+from losses import pretrain_loss, thin_points
+from radar import RadarEncoder
+
+IMG_MEAN, IMG_STD = 0.5, 0.25   # the synthetic images are normalised as (rgb - 0.5) / 0.25
+
+
+@dataclass
+class CRISPConfig:
+    # grid (see bev.py for the convention)
+    pc_range: list = field(default_factory=lambda: [-25.6, -25.6, -2.0, 25.6, 25.6, 4.0])
+    bev_h: int = 32
+    bev_w: int = 32
+    # BEV backbone
+    dim: int = 64
+    heads: int = 8
+    layers: int = 2
+    n_levels: int = 2                # image feature levels fed to SCA
+    n_heights: int = 4               # pillar reference heights in SCA
+    tsa_points: int = 4
+    sca_points: int = 8              # 2 per pillar height, as BEVFormer
+    rca_points: int = 4
+    ffn_dim: int = 128
+    dropout: float = 0.1
+    # which model: the switches are the rows of the paper's ablation tables
+    modality: str = "camera_radar"   # "camera_radar" | "camera" (no radar anywhere)
+    radar_prime: bool = True         # Eq. (5)-(6)
+    temporal_gate: bool = True       # Eq. (8)-(9); off = fixed average of Eq. (2)
+    rendering: str = "multimodal"    # "multimodal" (MIG, Eq. 11-14) | "latent" (ViDAR)
+    fusion: str = "innovation"       # "innovation" | "scalar" | "full"
+    mig_groups: int = 8
+    latent_bins: int = 16
+    ego_aware: bool = True           # Eq. (3)
+    calibrate: bool = True           # Eq. (4)
+    radar_pfn_dim: int = 32
+    radar_max_points: int = 10
+    # image encoder
+    img_backbone: str = "tiny"       # "tiny" | "resnet50" | "resnet101"
+    img_h: int = 48
+    img_w: int = 96
+    n_cam: int = 4
+    # decoder and loss
+    occ_bins: int = 8                # Z of Eq. (17)
+    dec_layers: int = 1
+    dec_points: int = 4
+    w_tau: list = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])    # tau = 0..n_future
+    lambda_dense: float = 1.0
+    target_thin: float = 1.0         # training targets thinned to one LiDAR point per 1 m voxel (ViDAR)
+    # data / schedule (shared with the data loader)
+    history: int = 1                 # history frames (0.5 s apart); 0 = single frame
+    n_future: int = 3                # supervised future frames
+    n_future_eval: int = 6           # rolled out at evaluation (0.5 s ... 3.0 s)
+    n_sweeps: int = 3                # radar sweeps aggregated per frame
+    history_grad: bool = False       # BEVFormer/ViDAR: history frames run without gradient
+
+    def __post_init__(self):
+        checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
+                  "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101")}
+        for name, allowed in checks.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
+        if len(self.w_tau) != self.n_future + 1:
+            raise ValueError(f"w_tau: expected n_future + 1 = {self.n_future + 1} weights (tau = 0..n_future), "
+                             f"got {len(self.w_tau)}")
+        if len(self.pc_range) != 6:
+            raise ValueError(f"pc_range: expected [x_min, y_min, z_min, x_max, y_max, z_max], got {self.pc_range}")
+
+    @property
+    def use_radar(self):
+        return self.modality == "camera_radar"
+
+    @staticmethod
+    def preset(name, **overrides):
+        """`tiny`, `paper` or `ablation`, then any field overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
+        return replace(CRISPConfig(**PRESETS[name]), **overrides)
+
+    def to_dict(self):
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d):
+        known = {f.name for f in fields(CRISPConfig)}
+        return CRISPConfig(**{k: v for k, v in d.items() if k in known})
+
+
+PAPER = dict(pc_range=[-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], bev_h=200, bev_w=200, dim=256, heads=8,
+             layers=6, n_levels=4, n_heights=4, ffn_dim=512, mig_groups=8, radar_pfn_dim=64,
+             img_backbone="resnet101", img_h=928, img_w=1600, n_cam=6, occ_bins=16, dec_layers=3,
+             w_tau=[1.0] * 4, n_future=3, n_future_eval=6, n_sweeps=6, history=2)
+PRESETS = {
+    "tiny": {},
+    "paper": PAPER,
+    # BEVFormer-small-like ablation setting: 160 x 160, 3 layers, single-scale, images x 0.8
+    "ablation": {**PAPER, "bev_h": 160, "bev_w": 160, "layers": 3, "n_levels": 1, "img_backbone": "resnet101",
+                 "img_h": 736, "img_w": 1280},
+}
+
+
+# --------------------------------------------------------------------------- image encoders
+
+def conv_bn(cin, cout, stride=1):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class TinyImageEncoder(nn.Module):
+    """A small conv net with an FPN-style top-down path: levels at strides 4 and 8 (then 16, ...)."""
+
+    def __init__(self, dim, n_levels=2, width=32):
+        super().__init__()
+        self.stem = nn.Sequential(conv_bn(3, width // 2, 2), conv_bn(width // 2, width, 2), conv_bn(width, width))
+        self.stages = nn.ModuleList([conv_bn(width, width * 2, 2) for _ in range(n_levels - 1)])
+        chans = [width] + [width * 2] * (n_levels - 1)
+        self.lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in chans])
+
+    def forward(self, x):
+        """x (B', 3, H, W) -> list of (B', dim, H / 4 / 2^l, W / 4 / 2^l)."""
+        feats = [self.stem(x)]
+        for stage in self.stages:
+            feats.append(stage(feats[-1]))
+        outs = [lat(f) for lat, f in zip(self.lateral, feats)]
+        for i in range(len(outs) - 2, -1, -1):                               # top-down
+            outs[i] = outs[i] + F.interpolate(outs[i + 1], size=outs[i].shape[-2:], mode="nearest")
+        return outs
+
+
+class Bottleneck(nn.Module):
+    """torchvision's ResNet bottleneck, same parameter names (conv1/bn1/.../downsample.0/1)."""
+    expansion = 4
+
+    def __init__(self, cin, width, stride=1):
+        super().__init__()
+        cout = width * 4
+        self.conv1, self.bn1 = nn.Conv2d(cin, width, 1, bias=False), nn.BatchNorm2d(width)
+        self.conv2, self.bn2 = nn.Conv2d(width, width, 3, stride, 1, bias=False), nn.BatchNorm2d(width)
+        self.conv3, self.bn3 = nn.Conv2d(width, cout, 1, bias=False), nn.BatchNorm2d(cout)
+        self.downsample = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = F.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return F.relu(out + (x if self.downsample is None else self.downsample(x)))
+
+
+class ResNetFPN(nn.Module):
+    """ResNet-50/101 (torchvision parameter names, no deformable conv) + FPN over C3-C5 with one
+    extra stride-2 output level: 4 levels at strides 8, 16, 32, 64 (BEVFormer-base's neck)."""
+
+    def __init__(self, dim, depth=101, n_levels=4):
+        super().__init__()
+        blocks = {50: [3, 4, 6, 3], 101: [3, 4, 23, 3]}[depth]
+        self.conv1, self.bn1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64)
+        cin = 64
+        for i, (n, width) in enumerate(zip(blocks, [64, 128, 256, 512])):
+            layer = []
+            for j in range(n):
+                layer.append(Bottleneck(cin, width, stride=(2 if j == 0 and i > 0 else 1)))
+                cin = width * 4
+            setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
+        self.n_levels = n_levels
+        self.fpn_lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in (512, 1024, 2048)])
+        self.fpn_output = nn.ModuleList([nn.Conv2d(dim, dim, 3, 1, 1) for _ in range(3)])
+        self.fpn_extra = nn.Conv2d(dim, dim, 3, 2, 1)
+
+    def forward(self, x):
+        x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
+        c2 = self.layer1(x)
+        c3 = self.layer2(c2)
+        c4 = self.layer3(c3)
+        c5 = self.layer4(c4)
+        lat = [l(c) for l, c in zip(self.fpn_lateral, (c3, c4, c5))]
+        for i in (1, 0):
+            lat[i] = lat[i] + F.interpolate(lat[i + 1], size=lat[i].shape[-2:], mode="nearest")
+        outs = [o(l) for o, l in zip(self.fpn_output, lat)]
+        outs.append(self.fpn_extra(outs[-1]))
+        return outs[:self.n_levels] if self.n_levels > 1 else [outs[0]]
+
+
+# --------------------------------------------------------------------------- the model
+
+class CRISP(nn.Module):
+    """The full pretraining model: image encoder + radar encoder + BEV backbone + future decoder.
+
+    - `forward(batch)` -> dict of named loss terms of Eq. (18) (key "loss" is the total);
+    - `backbone(batch)` -> B_t^fused (B, C, H, W), never reads LiDAR;
+    - `forecast(batch, n_future)` -> forecast point sets along the batch's query rays;
+    - `backbone_state_dict()` -> the weights kept for downstream finetuning (no decoder).
+    The batch format is documented in data.py.
+    """
+
+    def __init__(self, cfg: CRISPConfig):
+        super().__init__()
+        self.cfg = cfg
+        hw = (cfg.bev_h, cfg.bev_w)
+        if cfg.img_backbone == "tiny":
+            self.img_encoder = TinyImageEncoder(cfg.dim, cfg.n_levels)
+        else:
+            self.img_encoder = ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels)
+        self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, hw, cfg.radar_pfn_dim, cfg.radar_max_points,
+                                          cfg.ego_aware, cfg.calibrate) if cfg.use_radar else None
+        self.encoder = BEVEncoder(
+            cfg.dim, cfg.heads, cfg.layers, cfg.pc_range, hw, cfg.n_levels, cfg.n_heights,
+            rendering=cfg.rendering, tsa_points=cfg.tsa_points, sca_points=cfg.sca_points,
+            rca_points=cfg.rca_points, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, use_radar=cfg.use_radar,
+            radar_prime=cfg.radar_prime, temporal_gate=cfg.temporal_gate, fusion=cfg.fusion,
+            mig_groups=cfg.mig_groups, latent_bins=cfg.latent_bins)
+        self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
+                                     cfg.dec_points, cfg.ffn_dim, cfg.dropout)
+
+    # ---- inputs
+    def _check_batch(self, batch):
+        cfg = self.cfg
+        imgs = batch.get("images")
+        if not torch.is_tensor(imgs) or imgs.dim() != 6 or imgs.shape[2:4] != (cfg.n_cam, 3):
+            got = tuple(imgs.shape) if torch.is_tensor(imgs) else imgs
+            raise ValueError(f"images: expected shape (B, T_in, {cfg.n_cam}, 3, H_img, W_img), got {got}")
+        B, T = imgs.shape[:2]
+        for name, shape in (("lidar2img", (B, T, cfg.n_cam, 4, 4)), ("ego_state", (B, T, 5)),
+                            ("hist_cur_to_prev", (B, T, 4, 4))):
+            t = batch.get(name)
+            if not torch.is_tensor(t) or tuple(t.shape) != shape:
+                raise ValueError(f"{name}: expected shape {shape}, got {None if t is None else tuple(t.shape)}")
+        if cfg.use_radar and (len(batch.get("radar", [])) != B or any(len(r) != T for r in batch["radar"])):
+            raise ValueError(f"radar: expected a list of {B} lists of {T} point tensors (N, 7)")
+        return B, T
+
+    def image_features(self, images):
+        """images (B, N_cam, 3, H, W) -> list of levels (B, N_cam, C, H_l, W_l)."""
+        B, N = images.shape[:2]
+        feats = self.img_encoder(images.flatten(0, 1))                       # (B*N_cam, C, H_l, W_l)
+        return [f.view(B, N, *f.shape[1:]) for f in feats]
+
+    def _frame(self, batch, i, hist):
+        """Run the backbone on input frame i with ego-aligned memory `hist` (B, C, H, W) or None."""
+        images = batch["images"][:, i]
+        radar = None
+        if self.cfg.use_radar:
+            pos = self.encoder.bev_pos().view(1, self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
+            radar = self.radar_encoder([r[i] for r in batch["radar"]], batch["ego_state"][:, i], pos)
+        return self.encoder(self.image_features(images), batch["lidar2img"][:, i], tuple(images.shape[-2:]),
+                            batch["ego_state"][:, i], hist=hist, radar=radar)
+
+    def backbone(self, batch):
+        """B_t^fused (B, C, H, W) of the last input frame. History frames run in order, oldest first,
+        each frame's B^fused becoming the next frame's memory through ego_align (Eq. 2). LiDAR is
+        never read."""
+        B, T = self._check_batch(batch)
+        hist = None
+        for i in range(T):
+            if i > 0:
+                hist = ego_align(bev, batch["hist_cur_to_prev"][:, i], self.cfg.pc_range)   # B_{t-1}^ego
+            last = i == T - 1
+            with torch.set_grad_enabled(torch.is_grad_enabled() and (last or self.cfg.history_grad)):
+                bev = self._frame(batch, i, hist)
+        return bev
+
+    def occupancy(self, batch, n_future):
+        """Occupancy logits (B, Z, H, W) for tau = 0..n_future (Eq. 16-17)."""
+        return self.decoder(self.backbone(batch), batch["fut_cur_to_prev"], n_future)
+
+    def forward(self, batch):
+        """Pretraining loss terms, Eq. (18)."""
+        cfg = self.cfg
+        logits = self.occupancy(batch, cfg.n_future)
+        lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
+        return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,
+                             cfg.w_tau, cfg.lambda_dense)
+
+    @torch.no_grad()
+    def forecast(self, batch, n_future=None, logits=None):
+        """Forecast point sets, ViDAR's protocol: the occupancy of each future frame is read along the
+        query rays of that frame (origins from `lidar_origin`, directions of `lidar_points`).
+        Returns a list (B) of lists (n_future) of (M, 3) points, each in its own future ego frame."""
+        n_future = n_future or self.cfg.n_future_eval
+        logits = logits or self.occupancy(batch, n_future)
+        out = []
+        for b in range(len(batch["lidar_points"])):
+            per = []
+            for tau in range(1, n_future + 1):
+                o = batch["lidar_origin"][b, tau]
+                d = batch["lidar_points"][b][tau] - o
+                per.append(occupancy_to_points(logits[tau][b], o, d, self.cfg.pc_range)[0])
+            out.append(per)
+        return out
+
+    BACKBONE_PREFIXES = ("img_encoder.", "radar_encoder.", "encoder.")
+
+    def backbone_state_dict(self):
+        """The weights kept for downstream use: camera branch, radar encoder, BEV backbone."""
+        return {k: v for k, v in self.state_dict().items() if k.startswith(self.BACKBONE_PREFIXES)}
+
+
+def param_count(module):
+    return sum(p.numel() for p in module.parameters()) if module is not None else 0
+
+
+def main():
+    ap = argparse.ArgumentParser(description="Build a CRISP preset and print its parameter count.")
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    args = ap.parse_args()
+    cfg = CRISPConfig.preset(args.preset)
+    model = CRISP(cfg)
+    print(f"CRISP preset '{args.preset}': {param_count(model) / 1e6:.2f} M parameters")
+    for name in ("img_encoder", "radar_encoder", "encoder", "decoder"):
+        print(f"  {name:14s} {param_count(getattr(model, name)) / 1e6:8.2f} M")
+
+
+if __name__ == "__main__":
+    main()

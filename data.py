@@ -1,0 +1,574 @@
+"""SyntheticScenes: a tiny procedural driving world for CRISP, deterministic from a seed.
+
+World (x along the road, y left, z up, ground z = 0): a straight 4-lane road (lane centres
+y = -5.25, -1.75, 1.75, 5.25, dashed stripes, edge lines at |y| = 7), sidewalk 7 < |y| < 10,
+grass beyond. The ego starts at the origin at frame 0 (oldest input frame) heading +x, with
+constant speed v in [3, 10] m/s and yaw rate w in [-0.04, 0.04] rad/s (exact arc). Static
+structures (buildings/walls in |y| in [10, 20], poles at |y| ~ 7.3; never in `boxes`) and
+agents with constant world velocity, yaw = heading: parked cars at y = +-8.5, cars/trucks
+in lanes (y < 0 with the ego, y > 0 oncoming, 2-12 m/s), pedestrians/cyclists crossing or
+on the sidewalk (1-4 m/s); nothing overlaps anything (or the ego) at any sensor time.
+Everything is an oriented box; one vectorised ray caster (`cast_rays`) renders cameras,
+LiDAR and radar visibility. Images carry no motion cue (no blur, colour independent of
+speed): only radar Doppler and the frame history reveal motion, so forecasting is earned.
+
+Sensors (ego frame at sensing time; world from np.random.default_rng([seed, i]), sensor
+noise from default_rng([seed, i, 1])):
+- cameras: pinholes at (0, 0, cam_height), yaw 2 pi k / N_cam (0 = forward), level, OpenCV
+  axes (z forward, x right, y down), square pixels; Lambertian shading, slight fog.
+- LiDAR: lidar_n_beams x lidar_n_azimuth beams from (0, 0, lidar_height), hits within
+  lidar_max_range (sky gives none), range noise 2 cm.
+- radar: 360 deg at (0, 0, 0.5), n_sweeps sweeps sweep_dt apart back from each input
+  frame; ~0.5-5 (Poisson) returns on the visible side of each object within radar_range,
+  5-15 static ground-clutter returns; noise: range 0.2 m, azimuth 1 deg, Doppler 0.15 m/s,
+  rcs 2 dB; z = 0.5 +- 0.2 m (poor elevation).
+
+Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every tensor and
+makes lists of length B of the rest). T_in = history + 1 input frames (oldest first,
+index -1 = frame t), T_f = n_future, N_cam cameras.
+- images      float32 (T_in, N_cam, 3, H, W): RGB normalised as (rgb - 0.5) / 0.25.
+- lidar2img   float32 (T_in, N_cam, 4, 4): K4 @ ego_to_cam; maps a homogeneous point of
+              that frame's ego frame to (u*d, v*d, d, 1), u, v in pixels, d = depth (m).
+- img_shape   (H, W) python tuple.
+- radar       list of T_in float32 (N, 7): x, y, z (m), rcs (dBsm), vx_comp, vy_comp (m/s),
+              dt (s) in the ego frame of that input frame, n_sweeps sweeps aggregated,
+              dt = time lag of the sweep (>= 0); v_comp = (v_abs . r_hat) r_hat, v_abs the
+              reflector's absolute velocity, r_hat the horizontal line of sight.
+- ego_state   float32 (T_in, 5): (vx, vy, ax, ay, yaw_rate) in the ego's own frame
+              (m/s, m/s^2, rad/s); here (v, 0, 0, v * w, w).
+- hist_cur_to_prev float32 (T_in, 4, 4): entry i >= 1 maps ego frame i -> i-1; entry 0 = I.
+- fut_cur_to_prev  float32 (T_f, 4, 4): index k-1 maps ego frame t+k -> t+k-1.
+- lidar_points list of T_f+1 float32 (M, 3): LiDAR hits (m) of frames t..t+T_f, each in
+              its own ego frame (the ego body is not modelled: no ego points).
+- lidar_origin float32 (T_f+1, 3): LiDAR origin (0, 0, lidar_height) in that ego frame.
+- boxes       float32 (K, 9): x, y, z (centre), l, w, h, yaw, vx, vy of the agents whose
+              centre is inside pc_range (x, y) at frame t, in frame t's ego frame
+              (velocity = world velocity rotated into that frame, m/s).
+- labels      int64 (K,): index into CLASSES.
+- scene_seed  int: seed * 2**32 + i (decode with divmod(scene_seed, 2**32)).
+
+`python data.py --preview out.png` draws the cameras and a BEV of LiDAR and radar.
+"""
+import argparse
+import math
+from dataclasses import dataclass, field
+from typing import Tuple
+
+import numpy as np
+import torch
+
+CLASSES = ("car", "truck", "pedestrian", "cyclist")
+LANES_Y = (-5.25, -1.75, 1.75, 5.25)
+SIZES = np.array([[4.5, 1.9, 1.6], [8.0, 2.5, 3.0], [0.6, 0.6, 1.8], [1.8, 0.6, 1.7]])  # l, w, h
+PALETTE = (  # a few colours per class; an agent draws one (never from its speed)
+    [(0.75, 0.1, 0.1), (0.1, 0.2, 0.7), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.2, 0.55, 0.25)],
+    [(0.9, 0.55, 0.1), (0.95, 0.95, 0.9), (0.3, 0.35, 0.6)],
+    [(0.95, 0.4, 0.6), (0.9, 0.8, 0.2), (0.3, 0.8, 0.85)],
+    [(0.6, 0.2, 0.8), (0.2, 0.85, 0.4)],
+)
+STRUCT_PALETTE = [(0.55, 0.55, 0.55), (0.6, 0.45, 0.3), (0.45, 0.35, 0.28), (0.7, 0.68, 0.62)]
+RCS = np.array([8.0, 15.0, -3.0, 0.0])  # dBsm by class; structures 12, poles 3, clutter -5
+SUN = np.array([0.4, 0.3, 0.866]) / np.linalg.norm([0.4, 0.3, 0.866])  # world frame
+SKY = np.array([0.65, 0.78, 0.95], np.float32)
+EGO_HALF = np.array([2.4, 1.0])  # ego footprint half extents for collision avoidance, m
+F32 = np.float32
+
+
+@dataclass
+class SceneConfig:
+    """Sensor rig and world parameters (metres, seconds, degrees)."""
+    pc_range: Tuple[float, ...] = (-25.6, -25.6, -2.0, 25.6, 25.6, 4.0)  # boxes kept inside x, y
+    history: int = 1             # T_in = history + 1 input frames
+    n_future: int = 6            # T_f future frames
+    frame_dt: float = 0.5
+    n_cam: int = 4               # camera yaws 2 pi k / n_cam, 0 = forward
+    img_hw: Tuple[int, int] = (48, 96)
+    cam_hfov_deg: float = 100.0
+    cam_height: float = 1.6
+    n_sweeps: int = 3            # radar sweeps per input frame, sweep_dt apart (back in time)
+    sweep_dt: float = 1.0 / 13.0
+    radar_range: float = 70.0
+    lidar_elev_deg: Tuple[float, float] = (-25.0, 3.0)  # lowest / highest beam
+    lidar_n_beams: int = 16
+    lidar_n_azimuth: int = 360
+    lidar_height: float = 1.8
+    lidar_max_range: float = 45.0
+    n_agents: Tuple[int, int] = (8, 14)      # inclusive range (fewer if no free spot is found)
+    n_structures: Tuple[int, int] = (6, 14)  # inclusive range
+
+    def __post_init__(self):
+        if len(self.pc_range) != 6 or not all(self.pc_range[k] < self.pc_range[k + 3] for k in range(3)):
+            raise ValueError(f"pc_range must be [x_min, y_min, z_min, x_max, y_max, z_max], got {self.pc_range}")
+        if self.history < 0 or self.n_future < 1 or self.n_cam < 1 or self.n_sweeps < 1:
+            raise ValueError("need history >= 0, n_future >= 1, n_cam >= 1, n_sweeps >= 1")
+        if len(self.img_hw) != 2 or min(self.img_hw) < 1 or not 0 < self.cam_hfov_deg < 180:
+            raise ValueError(f"img_hw must be (H, W) >= 1 and 0 < cam_hfov_deg < 180, got {self.img_hw}")
+        for name in ("n_agents", "n_structures"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi")
+
+
+# ----------------------------------------------------------------------------- geometry
+def wrap_angle(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def ego_pose(v, w, t):
+    """Exact planar pose (x, y, yaw) (..., 3) in the world at times t (s) for constant
+    speed v and yaw rate w, starting at the origin heading +x at t = 0."""
+    t = np.asarray(t, np.float64)
+    a = w * t
+    x = v * t * np.sinc(a / np.pi)                        # v sin(a) / w
+    y = v * t * np.sin(a / 2) * np.sinc(a / (2 * np.pi))  # v (1 - cos a) / w
+    return np.stack([x, y, a], -1)
+
+
+def pose_matrix(pose):
+    """(..., 3) planar poses (x, y, yaw) -> (..., 4, 4) float64 frame_to_world transforms."""
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    m = np.zeros(pose.shape[:-1] + (4, 4))
+    m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1] = c, -s, s, c
+    m[..., 0, 3], m[..., 1, 3], m[..., 2, 2], m[..., 3, 3] = pose[..., 0], pose[..., 1], 1, 1
+    return m
+
+
+def box_corners_xy(center, half, yaw):
+    """Footprint corners (K, 4, 2) of boxes center (K, >=2), half extents (K, >=2), yaw (K,)."""
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    lx = np.array([1, 1, -1, -1]) * half[:, :1]  # (K, 4)
+    ly = np.array([1, -1, -1, 1]) * half[:, 1:2]
+    return np.stack([center[:, :1] + c * lx - s * ly, center[:, 1:2] + s * lx + c * ly], -1)
+
+
+def box_azimuths(origin, center, half, yaw, margin=1e-3):
+    """Azimuth interval [lo, hi] (K,), lo in [-pi, pi), 0 < hi - lo <= 2 pi, that each box
+    footprint covers as seen from origin (3,); the full circle when origin is inside."""
+    rel = box_corners_xy(center, half, yaw) - origin[:2]             # (K, 4, 2)
+    az_c = np.arctan2(center[:, 1] - origin[1], center[:, 0] - origin[0])
+    dev = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - az_c[:, None])  # (K, 4)
+    lo, width = az_c + dev.min(1) - margin, dev.max(1) - dev.min(1) + 2 * margin
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = origin[:2] - center[:, :2]
+    inside = (np.abs(c * d[:, 0] + s * d[:, 1]) <= half[:, 0]) & (np.abs(-s * d[:, 0] + c * d[:, 1]) <= half[:, 1])
+    return np.where(inside, -np.pi, wrap_angle(lo)), np.where(inside, np.pi, wrap_angle(lo) + width)
+
+
+def azimuth_sort(dirs):
+    """Precomputable ray ordering for `cast_rays`: (ray index, azimuth) sorted, twice around."""
+    az = np.arctan2(dirs[:, 1], dirs[:, 0])
+    order = np.argsort(az, kind="stable")
+    return np.concatenate([order, order]), np.concatenate([az[order], az[order] + 2 * np.pi])
+
+
+def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
+    """First hit of rays from one origin against oriented boxes and the ground plane z = 0.
+
+    origin (3,) above the ground, dirs (R, 3) unit directions; boxes: center (K, 3),
+    half extents (K, 3), yaw (K,) about z; all in one frame. Slab test in each box's frame,
+    only for (ray, box) pairs whose azimuths overlap (boxes sorted-interval culling).
+    Returns t (R,) hit distance (inf for none), idx (R,) int64 box index / -1 ground /
+    -2 sky (nothing within max_dist), normal (R, 3) unit outward normal of the hit face.
+    A box that contains the origin is not seen.
+    """
+    R, K = len(dirs), len(center)
+    if dirs.shape != (R, 3) or center.shape != (K, 3) or half.shape != (K, 3) or yaw.shape != (K,):
+        raise ValueError(f"need dirs (R, 3), center/half (K, 3), yaw (K,); got {dirs.shape}, {center.shape}, "
+                         f"{half.shape}, {yaw.shape}")
+    o = np.asarray(origin, F32)
+    t_best = np.full(R, np.inf, F32)
+    idx = np.full(R, -2, np.int64)
+    normal = np.zeros((R, 3), F32)
+    if K:
+        order_ext, az_ext = azimuth_sort(dirs) if sort is None else sort
+        lo, hi = box_azimuths(o, center, half, yaw)
+        start, end = np.searchsorted(az_ext, lo), np.searchsorted(az_ext, hi, side="right")
+        near = np.hypot(center[:, 0] - o[0], center[:, 1] - o[1]) - np.hypot(half[:, 0], half[:, 1])
+        count = np.where(near > max_dist, 0, np.minimum(end - start, R))
+        b = np.repeat(np.arange(K), count)                          # (P,) box of each pair
+        first = np.cumsum(count) - count
+        r = order_ext[start[b] + np.arange(len(b)) - first[b]]      # (P,) ray of each pair
+        c, s = np.cos(yaw).astype(F32), np.sin(yaw).astype(F32)
+        rel = (o - center).astype(F32)                              # (K, 3) origin in box frames
+        o_loc = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)
+        slab_lo, slab_hi = (-half - o_loc).astype(F32), (half - o_loc).astype(F32)
+        d = dirs[r]
+        cb, sb = c[b], s[b]
+        d_loc = np.stack([cb * d[:, 0] + sb * d[:, 1], -sb * d[:, 0] + cb * d[:, 1], d[:, 2]], 1)  # (P, 3)
+        d_loc[np.abs(d_loc) < 1e-9] = 1e-9                          # no 0 * inf = nan
+        t1, t2 = slab_lo[b] / d_loc, slab_hi[b] / d_loc
+        t_near = np.minimum(t1, t2)                                 # (P, 3) entry per slab
+        axis = t_near.argmax(1)
+        tn = np.take_along_axis(t_near, axis[:, None], 1)[:, 0]
+        hit = (tn <= np.maximum(t1, t2).min(1)) & (tn > 1e-4) & (tn <= max_dist)
+        r, b, tn, axis, d_loc = r[hit], b[hit], tn[hit], axis[hit], d_loc[hit]
+        np.minimum.at(t_best, r, tn)
+        win = tn == t_best[r]
+        r, b, axis = r[win], b[win], axis[win]
+        sign = -np.sign(d_loc[win][np.arange(len(r)), axis])        # face looks back at the ray
+        n_loc = np.zeros((len(r), 3), F32)
+        n_loc[np.arange(len(r)), axis] = sign
+        idx[r] = b
+        normal[r] = np.stack([c[b] * n_loc[:, 0] - s[b] * n_loc[:, 1],
+                              s[b] * n_loc[:, 0] + c[b] * n_loc[:, 1], n_loc[:, 2]], 1)
+    down = dirs[:, 2] < -1e-6
+    t_g = np.where(down, -o[2] / np.where(down, dirs[:, 2], -1), np.inf).astype(F32)
+    ground = (t_g < t_best) & (t_g <= max_dist)
+    t_best[ground], idx[ground], normal[ground] = t_g[ground], -1, (0, 0, 1)
+    return t_best, idx, normal
+
+
+def _pairwise_overlap(cen, yaw, half):
+    """Do rectangles overlap at any time? cen (N, T, 2), yaw (N, T), half extents (N, 2)
+    -> (N, N) bool. Circle test first, separating-axis test on the close pairs only."""
+    d = cen[:, None] - cen[None]                                          # (N, N, T, 2)
+    rad = np.hypot(half[:, 0], half[:, 1])
+    i, j, t = np.nonzero((d ** 2).sum(-1) < (rad[:, None, None] + rad[None, :, None]) ** 2)
+    dd = d[i, j, t]                                                       # (P, 2)
+    unit = lambda k, q: np.stack([np.cos(yaw[k, t] + q * np.pi / 2), np.sin(yaw[k, t] + q * np.pi / 2)], -1)
+    ui, uj = (unit(i, 0), unit(i, 1)), (unit(j, 0), unit(j, 1))          # box axes (P, 2) each
+    separated = np.zeros(len(i), bool)
+    for u in ui + uj:
+        r_i = half[i, 0] * np.abs((ui[0] * u).sum(-1)) + half[i, 1] * np.abs((ui[1] * u).sum(-1))
+        r_j = half[j, 0] * np.abs((uj[0] * u).sum(-1)) + half[j, 1] * np.abs((uj[1] * u).sum(-1))
+        separated |= np.abs((dd * u).sum(-1)) > r_i + r_j
+    clash = np.zeros(cen.shape[:1] * 2, bool)
+    clash[i[~separated], j[~separated]] = True
+    return clash
+
+
+# ----------------------------------------------------------------------------- world
+@dataclass
+class World:
+    """One scene in the world frame at time 0 (= frame 0). Objects: structures first
+    (label -1), then agents (label = CLASSES index)."""
+    v: float
+    w: float
+    label: np.ndarray = field(repr=False)   # (K,) int64
+    pos0: np.ndarray = field(repr=False)    # (K, 2) footprint centre at t = 0
+    vel: np.ndarray = field(repr=False)     # (K, 2) world velocity, m/s
+    half: np.ndarray = field(repr=False)    # (K, 3) half extents (l, w, h) / 2
+    yaw: np.ndarray = field(repr=False)     # (K,)
+    color: np.ndarray = field(repr=False)   # (K, 3) rgb in [0, 1]
+    rcs: np.ndarray = field(repr=False)     # (K,) mean rcs, dBsm
+
+    def boxes_at(self, t):
+        """Box centres (K, 3) and yaws (K,) in the world at time t."""
+        xy = self.pos0 + self.vel * t
+        return np.concatenate([xy, self.half[:, 2:]], 1), self.yaw
+
+    def boxes_in_ego(self, t):
+        """center (K, 3), yaw (K,), velocity (K, 2) in the ego frame at time t."""
+        ex, ey, eyaw = ego_pose(self.v, self.w, t)
+        cen, yaw = self.boxes_at(t)
+        c, s = math.cos(eyaw), math.sin(eyaw)
+        rot = np.array([[c, s], [-s, c]])                                # world -> ego
+        xy = (cen[:, :2] - (ex, ey)) @ rot.T
+        return np.concatenate([xy, cen[:, 2:]], 1), wrap_angle(yaw - eyaw), self.vel @ rot.T
+
+
+def _structure_candidates(rng, n):
+    """n structures: 25% thin poles at |y| ~ 7.3, else buildings/walls inside |y| in [10, 20],
+    over x in [-30, 80]. -> pos (n, 2), size (n, 3) l/w/h, yaw (n,), color (n, 3), rcs (n,)."""
+    pole = rng.random(n) < 0.25
+    size = np.stack([rng.uniform(3, 10, n), rng.uniform(3, 8, n), rng.uniform(3, 8, n)], 1)
+    size[pole] = np.stack([np.full(n, 0.3), np.full(n, 0.3), rng.uniform(4, 6, n)], 1)[pole]
+    y = np.where(pole, rng.uniform(7.2, 7.4, n), 10 + size[:, 1] / 2 + rng.random(n) * (10 - size[:, 1]))
+    pos = np.stack([rng.uniform(-30, 80, n), rng.choice([-1.0, 1.0], n) * y], 1)
+    yaw = np.where(pole, 0.0, rng.uniform(-0.15, 0.15, n))
+    color = np.array(STRUCT_PALETTE)[rng.integers(len(STRUCT_PALETTE), size=n)] * rng.uniform(0.85, 1.1, (n, 1))
+    return pos, size, yaw, color, np.where(pole, 3.0, 12.0)
+
+
+def _agent_candidates(rng, n):
+    """n agents at t = 0 over x in [-25, 60]: 30% parked cars, 50% lane traffic, 20%
+    pedestrians / cyclists. -> label (n,), pos (n, 2), vel (n, 2), size (n, 3), yaw (n,),
+    color (n, 3). Every draw has size n, whatever the mix, so scenes stay reproducible."""
+    kind = rng.choice(3, n, p=[0.3, 0.5, 0.2])
+    parked, traffic, vru = kind == 0, kind == 1, kind == 2
+    side = rng.choice([-1.0, 1.0], n)
+    label, y, vel = np.zeros(n, np.int64), 8.5 * side, np.zeros((n, 2))  # parked: kerb at y = +-8.5
+    # lane traffic: lanes y < 0 drive +x (with the ego), y > 0 oncoming; 20% trucks
+    lane = np.array(LANES_Y)[rng.integers(4, size=n)]
+    y[traffic] = (lane + rng.normal(0, 0.15, n))[traffic]
+    vel[traffic, 0] = (-np.sign(lane) * rng.uniform(2, 12, n))[traffic]
+    label[traffic] = (rng.random(n) < 0.2)[traffic]
+    # pedestrians (60%) / cyclists: 60% cross the road (+-y), the others walk the sidewalk (+-x)
+    label[vru] = np.where(rng.random(n) < 0.6, 2, 3)[vru]
+    speed = rng.uniform(1, 4, n) * rng.choice([-1.0, 1.0], n)
+    cross = vru & (rng.random(n) < 0.6)
+    walk = vru & ~cross
+    y[cross], vel[cross, 1] = rng.uniform(-9, 9, n)[cross], speed[cross]
+    y[walk], vel[walk, 0] = (side * rng.uniform(7.3, 9.7, n))[walk], speed[walk]
+    yaw = np.where(parked, np.pi * (rng.random(n) < 0.5), np.arctan2(vel[:, 1], vel[:, 0]))
+    n_col = np.array([len(p) for p in PALETTE])
+    pal = np.array([p + p[:1] * (n_col.max() - len(p)) for p in PALETTE])  # (4, max colours, 3), padded
+    color = pal[label, (rng.random(n) * n_col[label]).astype(int)] * rng.uniform(0.85, 1.1, (n, 1))
+    size = SIZES[label] * rng.uniform(0.9, 1.1, (n, 3))
+    return label, np.stack([rng.uniform(-25, 60, n), y], 1), vel, size, yaw, color
+
+
+def make_world(cfg, rng):
+    """Sample ego motion, structures and agents; drop candidates that would overlap the ego,
+    a structure or an earlier agent at any sensor time (greedy rejection)."""
+    v, w = rng.uniform(3, 10), rng.uniform(-0.04, 0.04)
+    n_s = rng.integers(cfg.n_structures[0], cfg.n_structures[1] + 1)
+    n_a = rng.integers(cfg.n_agents[0], cfg.n_agents[1] + 1)
+    ns, na = 3 * cfg.n_structures[1], 4 * cfg.n_agents[1]            # candidates to pick from
+    s_pos, s_size, s_yaw, s_col, s_rcs = _structure_candidates(rng, ns)
+    a_label, a_pos, a_vel, a_size, a_yaw, a_col = _agent_candidates(rng, na)
+    label, pos0 = np.concatenate([np.full(ns, -1), a_label]), np.concatenate([s_pos, a_pos])
+    vel, size = np.concatenate([np.zeros((ns, 2)), a_vel]), np.concatenate([s_size, a_size])
+    yaw = np.concatenate([s_yaw, a_yaw])
+    times = np.arange(-(cfg.n_sweeps - 1) * cfg.sweep_dt, (cfg.history + cfg.n_future) * cfg.frame_dt + 0.2, 0.2)
+    ego = ego_pose(v, w, times)                                       # (T, 3)
+    cen = np.concatenate([ego[None, :, :2], pos0[:, None] + vel[:, None] * times[:, None]])  # (1 + N, T, 2)
+    yaws = np.concatenate([ego[None, :, 2], np.repeat(yaw[:, None], len(times), 1)])        # (1 + N, T)
+    half = np.concatenate([EGO_HALF[None], size[:, :2] / 2]) + 0.3    # 0.3 m clearance each
+    clash = _pairwise_overlap(cen, yaws, half)
+    keep, quota = [0], {0: n_s, 1: n_a}                               # index 0 = the ego
+    for j in range(1, len(cen)):
+        group = int(j > ns)
+        if quota[group] and not clash[j, keep].any():
+            keep.append(j)
+            quota[group] -= 1
+    k = np.array(keep[1:], dtype=np.int64) - 1
+    return World(v=float(v), w=float(w), label=label[k], pos0=pos0[k], vel=vel[k], half=size[k] / 2, yaw=yaw[k],
+                 color=np.concatenate([s_col, a_col])[k], rcs=np.concatenate([s_rcs, RCS[a_label]])[k])
+
+
+# ----------------------------------------------------------------------------- dataset
+class SyntheticScenes(torch.utils.data.Dataset):
+    """`length` procedural scenes; scene i of seed s is built from np.random.default_rng([s, i])."""
+
+    def __init__(self, cfg: SceneConfig, seed: int, length: int):
+        if not 0 <= seed < 2 ** 31 or length < 0:
+            raise ValueError(f"need 0 <= seed < 2**31 and length >= 0, got seed={seed}, length={length}")
+        self.cfg, self.seed, self.length = cfg, int(seed), int(length)
+        H, W = cfg.img_hw
+        f = (W / 2) / math.tan(math.radians(cfg.cam_hfov_deg) / 2)
+        k4 = np.eye(4)
+        k4[:3, :3] = [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]           # intrinsics, padded
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)       # pixel centres (H, W)
+        d_cam = np.stack([(u - W / 2) / f, (v - H / 2) / f, np.ones_like(u)], -1)
+        d_cam /= np.linalg.norm(d_cam, axis=-1, keepdims=True)            # (H, W, 3) camera frame
+        l2i, dirs = [], []
+        for k in range(cfg.n_cam):
+            yaw = 2 * math.pi * k / cfg.n_cam
+            # columns: camera x (right), y (down), z (forward) in the ego frame
+            rot = np.array([[math.sin(yaw), 0, math.cos(yaw)], [-math.cos(yaw), 0, math.sin(yaw)], [0, -1, 0]])
+            e2c = np.eye(4)
+            e2c[:3, :3], e2c[:3, 3] = rot.T, -rot.T @ (0, 0, cfg.cam_height)
+            l2i.append(k4 @ e2c)
+            dirs.append(d_cam @ rot.T)
+        self.lidar2img = np.stack(l2i).astype(F32)                       # (N_cam, 4, 4)
+        self.cam_dirs = np.stack(dirs).reshape(-1, 3).astype(F32)        # (N_cam * H * W, 3)
+        self.cam_sort = azimuth_sort(self.cam_dirs)
+        el = np.radians(np.linspace(*cfg.lidar_elev_deg, cfg.lidar_n_beams))[:, None]
+        az = 2 * np.pi * np.arange(cfg.lidar_n_azimuth) / cfg.lidar_n_azimuth
+        self.lidar_dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
+                                    np.sin(el) * np.ones_like(az)], -1).reshape(-1, 3).astype(F32)  # (beams * az, 3)
+        self.lidar_sort = azimuth_sort(self.lidar_dirs)
+
+    def __len__(self):
+        return self.length
+
+    def world(self, i):
+        """The World of scene i (what __getitem__ renders; for tests and figures)."""
+        if not 0 <= i < self.length:
+            raise IndexError(f"scene index {i} out of range [0, {self.length})")
+        return make_world(self.cfg, np.random.default_rng([self.seed, i]))
+
+    def _camera(self, wd, t):
+        """Ray-cast all cameras at time t -> (N_cam, 3, H, W) normalised images."""
+        cfg = self.cfg
+        cen, yaw, _ = wd.boxes_in_ego(t)
+        origin = np.array([0, 0, cfg.cam_height], F32)
+        dist, idx, nrm = cast_rays(origin, self.cam_dirs, cen, wd.half, yaw, sort=self.cam_sort)
+        ex, ey, eyaw = ego_pose(wd.v, wd.w, t)
+        c, s = math.cos(eyaw), math.sin(eyaw)
+        sun = np.array([c * SUN[0] + s * SUN[1], -s * SUN[0] + c * SUN[1], SUN[2]], F32)  # in the ego frame
+        rgb = np.empty((len(idx), 3), F32)
+        box = idx >= 0
+        rgb[box] = wd.color[idx[box]] * (0.35 + 0.65 * np.clip(nrm[box] @ sun, 0, 1))[:, None]
+        g = idx == -1
+        p = origin + self.cam_dirs[g] * dist[g, None]                  # ground hits, ego frame
+        rgb[g] = ground_color(ex + c * p[:, 0] - s * p[:, 1], ey + s * p[:, 0] + c * p[:, 1]) * (0.35 + 0.65 * sun[2])
+        sky = idx == -2
+        rgb[sky] = SKY * (1 - 0.25 * np.clip(self.cam_dirs[sky, 2:], 0, 1))
+        fog = (1 - np.exp(-np.where(sky, 0, dist) / 150.0))[:, None]    # slight distance fog
+        rgb = rgb * (1 - fog) + SKY * fog
+        H, W = cfg.img_hw
+        img = rgb.reshape(cfg.n_cam, H, W, 3).transpose(0, 3, 1, 2)    # (N_cam, 3, H, W)
+        return ((img - 0.5) / 0.25).astype(F32)
+
+    def _lidar(self, wd, t, rng):
+        """LiDAR scan at time t -> (M, 3) hits in the ego frame."""
+        cfg = self.cfg
+        cen, yaw, _ = wd.boxes_in_ego(t)
+        origin = np.array([0, 0, cfg.lidar_height], F32)
+        dist, idx, _ = cast_rays(origin, self.lidar_dirs, cen, wd.half, yaw, cfg.lidar_max_range, self.lidar_sort)
+        hit = idx > -2
+        r = dist[hit] + rng.normal(0, 0.02, hit.sum()).astype(F32)
+        return origin + self.lidar_dirs[hit] * r[:, None]
+
+    def _radar_sweep(self, wd, tau, rng):
+        """One 360-degree radar sweep at time tau -> (N, 6) x, y, z, rcs, vx, vy in ego(tau)."""
+        cfg = self.cfg
+        cen, yaw, vel = wd.boxes_in_ego(tau)
+        o = np.array([0, 0, 0.5], F32)
+        rng_c = np.hypot(cen[:, 0], cen[:, 1])
+        size = 2 * wd.half[:, :2].max(1)
+        lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size / np.maximum(rng_c, 5), 0.5, 5), 0)
+        n = rng.poisson(lam)                                           # returns per object (K,)
+        lo, hi = box_azimuths(o, cen, wd.half, yaw)
+        owner = np.repeat(np.arange(len(n)), n)
+        az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
+        dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
+        dist, idx, _ = cast_rays(o, dirs, cen, wd.half, yaw, cfg.radar_range)
+        seen = idx == owner                                            # visible side, not occluded
+        n_c = rng.integers(5, 16)                                      # + static ground clutter
+        r = np.concatenate([dist[seen], rng.uniform(5, cfg.radar_range, n_c)])
+        az_t = np.concatenate([az[seen], rng.uniform(-np.pi, np.pi, n_c)])
+        v_abs = np.concatenate([vel[owner[seen]], np.zeros((n_c, 2))])
+        rcs = np.concatenate([wd.rcs[owner[seen]], np.full(n_c, -5.0)])
+        m = len(r)
+        los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
+        v_r = (v_abs * los).sum(1) + rng.normal(0, 0.15, m)            # Doppler of the true line of sight
+        r_m, az_m = r + rng.normal(0, 0.2, m), az_t + rng.normal(0, math.radians(1), m)
+        los_m = np.stack([np.cos(az_m), np.sin(az_m)], 1)              # reported line of sight
+        xy = r_m[:, None] * los_m
+        z = 0.5 + rng.normal(0, 0.2, m)                                # poor elevation
+        return np.concatenate([xy, z[:, None], (rcs + rng.normal(0, 2, m))[:, None], v_r[:, None] * los_m], 1)
+
+    def __getitem__(self, i):
+        cfg, wd = self.cfg, self.world(i)
+        rng = np.random.default_rng([self.seed, i, 1])                 # sensor noise stream
+        T_in, T_f = cfg.history + 1, cfg.n_future
+        times = cfg.frame_dt * np.arange(T_in + T_f)                   # frame 0 .. t + T_f
+        m = pose_matrix(ego_pose(wd.v, wd.w, times))                   # (F, 4, 4) ego_to_world
+        cur_to_prev = np.linalg.inv(m[:-1]) @ m[1:]                    # (F-1, 4, 4) frame j+1 -> j
+        images = np.stack([self._camera(wd, times[j]) for j in range(T_in)])
+        lidar = [self._lidar(wd, times[j], rng) for j in range(T_in - 1, T_in + T_f)]
+        radar = []
+        for j in range(T_in):
+            sweeps = []
+            for s in range(cfg.n_sweeps):
+                tau = times[j] - s * cfg.sweep_dt
+                pts = self._radar_sweep(wd, tau, rng)
+                # ego(tau) -> world -> ego(t_j): positions and velocities
+                a = np.linalg.inv(m[j]) @ pose_matrix(ego_pose(wd.v, wd.w, tau))
+                pts[:, :3] = pts[:, :3] @ a[:3, :3].T + a[:3, 3]
+                pts[:, 4:6] = pts[:, 4:6] @ a[:2, :2].T
+                sweeps.append(np.concatenate([pts, np.full((len(pts), 1), s * cfg.sweep_dt)], 1))
+            radar.append(torch.from_numpy(np.concatenate(sweeps).astype(F32)))
+        cen, yaw, vel = wd.boxes_in_ego(times[T_in - 1])
+        x0, y0, _, x1, y1, _ = cfg.pc_range
+        keep = (wd.label >= 0) & (cen[:, 0] >= x0) & (cen[:, 0] <= x1) & (cen[:, 1] >= y0) & (cen[:, 1] <= y1)
+        boxes = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]  # (K, 9)
+        v, w = wd.v, wd.w
+        return {
+            "images": torch.from_numpy(images),
+            "lidar2img": torch.from_numpy(np.repeat(self.lidar2img[None], T_in, 0)),
+            "img_shape": tuple(cfg.img_hw),
+            "radar": radar,
+            "ego_state": torch.tensor([[v, 0.0, 0.0, v * w, w]] * T_in, dtype=torch.float32),
+            "hist_cur_to_prev": torch.from_numpy(np.concatenate([np.eye(4)[None], cur_to_prev[:T_in - 1]]).astype(F32)),
+            "fut_cur_to_prev": torch.from_numpy(cur_to_prev[T_in - 1:].astype(F32)),
+            "lidar_points": [torch.from_numpy(p.astype(F32)) for p in lidar],
+            "lidar_origin": torch.tensor([[0.0, 0.0, cfg.lidar_height]] * (T_f + 1), dtype=torch.float32),
+            "boxes": torch.from_numpy(boxes.astype(F32)),
+            "labels": torch.from_numpy(wd.label[keep].astype(np.int64)),
+            "scene_seed": self.seed * 2 ** 32 + i,
+        }
+
+
+def ground_color(x, y):
+    """Ground albedo (N, 3) at world positions x, y (N,): asphalt, dashed lane stripes,
+    solid edge lines, a tiled sidewalk and grass."""
+    ay = np.abs(y)
+    col = np.where((ay < 7)[:, None], F32(0.22), np.where((ay < 10)[:, None], F32(0.55), (0.25, 0.42, 0.2)))
+    tile = ((np.floor(x / 2) + np.floor(y / 2)) % 2 == 0) & (ay >= 7) & (ay < 10)
+    col = col * np.where(tile, 0.9, 1.0)[:, None]
+    dashed = (np.min(np.abs(y[:, None] - np.array([-3.5, 0.0, 3.5])), 1) < 0.15) & (x % 9 < 3)
+    stripe = dashed | (np.abs(ay - 6.85) < 0.15)
+    return np.where(stripe[:, None], F32(0.95), col).astype(F32)
+
+
+def collate(samples):
+    """List of samples -> batch: tensors stacked (leading B), per-sample lists kept as lists."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    shapes = {s["img_shape"] for s in samples}
+    if len(shapes) != 1:
+        raise ValueError(f"all samples need the same img_shape, got {shapes}")
+    batch = {k: torch.stack([s[k] for s in samples]) for k in
+             ("images", "lidar2img", "ego_state", "hist_cur_to_prev", "fut_cur_to_prev", "lidar_origin")}
+    for k in ("radar", "lidar_points", "boxes", "labels"):
+        batch[k] = [s[k] for s in samples]
+    batch["img_shape"] = shapes.pop()
+    batch["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples], dtype=torch.int64)
+    return batch
+
+
+def preview(path, seed=0, index=0):
+    """Save a figure: the cameras of frame t, and a BEV of LiDAR t, LiDAR t+3 (mapped into
+    frame t), radar (colour = dt, arrows = v_comp) and the GT boxes with velocities."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cfg = SceneConfig()
+    s = SyntheticScenes(cfg, seed, index + 1)[index]
+    fig = plt.figure(figsize=(3 * cfg.n_cam, 11))
+    for k in range(cfg.n_cam):
+        ax = fig.add_subplot(3, cfg.n_cam, k + 1)
+        ax.imshow(np.clip(s["images"][-1, k].permute(1, 2, 0).numpy() * 0.25 + 0.5, 0, 1))
+        ax.set_title(f"cam {k} (yaw {360 * k / cfg.n_cam:.0f} deg)")
+        ax.axis("off")
+    ax = fig.add_subplot(3, 1, (2, 3))
+    p0 = s["lidar_points"][0].numpy()
+    k3 = min(3, cfg.n_future)
+    a = np.eye(4)
+    for k in range(k3):
+        a = a @ s["fut_cur_to_prev"][k].double().numpy()              # frame t+k3 -> frame t
+    p3 = s["lidar_points"][k3].numpy() @ a[:3, :3].T + a[:3, 3]
+    ax.scatter(p0[:, 0], p0[:, 1], s=0.3, c="0.5", label="LiDAR t")
+    ax.scatter(p3[:, 0], p3[:, 1], s=0.3, c="tab:orange", label=f"LiDAR t+{k3} in frame t")
+    rd = s["radar"][-1].numpy()
+    ax.scatter(rd[:, 0], rd[:, 1], s=12, c=rd[:, 6], cmap="viridis", label="radar frame t (colour = dt)")
+    bx = s["boxes"].numpy()
+    for vec, col in ((rd[:, [0, 1, 4, 5]], "tab:blue"), (bx[:, [0, 1, 7, 8]], "tab:red")):  # 0.5 s of motion
+        ax.quiver(*vec.T, color=col, angles="xy", scale_units="xy", scale=2, width=0.003)
+    for b, lab in zip(bx, s["labels"].numpy()):
+        c = box_corners_xy(b[None, :2], b[None, 3:5] / 2, b[None, 6])[0]
+        ax.plot(*np.vstack([c, c[:1]]).T, c="tab:green", lw=1)
+        ax.text(b[0], b[1], CLASSES[lab][:3], fontsize=7)
+    ax.set_xlim(cfg.pc_range[0] - 10, cfg.pc_range[3] + 10)
+    ax.set_ylim(cfg.pc_range[1] - 5, cfg.pc_range[4] + 5)
+    ax.set_aspect("equal")
+    for h in ax.legend(loc="upper right", fontsize=8).legend_handles:
+        h.set_sizes([30])
+    ax.set_title(f"BEV in frame t (scene_seed {s['scene_seed']}); arrows: 0.5 s of v_comp (blue), box velocity (red)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preview", metavar="PNG", help="write a sanity-check figure")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--index", type=int, default=0)
+    ap.add_argument("--bench", type=int, default=20, help="time this many samples (0: skip)")
+    args = ap.parse_args()
+    if args.preview:
+        preview(args.preview, args.seed, args.index)
+    if args.bench > 0:
+        import time
+        ds = SyntheticScenes(SceneConfig(), args.seed, args.bench)
+        ds[0]                                                        # warm-up
+        t0 = time.perf_counter()
+        out = [ds[i] for i in range(len(ds))]
+        ms = 1000 * (time.perf_counter() - t0) / len(ds)
+        n_l, n_r = (np.mean([[len(p) for p in s[k]] for s in out]) for k in ("lidar_points", "radar"))
+        print(f"{ms:.1f} ms/sample; per frame {n_l:.0f} LiDAR / {n_r:.0f} radar points; "
+              f"{np.mean([len(s['boxes']) for s in out]):.1f} boxes")

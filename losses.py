@@ -1,0 +1,250 @@
+"""CRISP pretraining loss (Eq. (18)) and point-cloud forecasting metrics.
+
+Eq. (18):  L = sum_{tau=0}^{T_fut} w_tau (L_occ^(tau) + lambda_dense * L_dense^(tau)),
+where tau = 0 is the auxiliary current-frame prediction and tau = 1..T_fut the future ones.
+  L_occ   = sparse_ray_loss (ViDAR's sparse LiDAR occupancy classification loss),
+  L_dense = dense_occupancy_loss on occupancy_targets (dense voxel occupancy reconstruction).
+Metrics (point cloud forecasting): chamfer_distance, ray_aee, crop_to_range.
+
+Volumes are occupancy logits (Z, H, W) per sample over pc_range (see decoder.py); LiDAR points
+and origins are in the ego frame of their own frame, metres.
+"""
+import math
+
+import torch
+import torch.nn.functional as F
+
+from decoder import _occ_shape, _range, ray_depths, sample_volume, voxel_index, voxel_size
+
+_CHUNK_SAMPLES = 1 << 22  # ray samples traversed at once in occupancy_targets
+
+
+def _check_points(points, name="points"):
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got {tuple(points.shape)}")
+
+
+def _check_origin(origin):
+    if origin.shape != (3,):
+        raise ValueError(f"origin must be (3,), got {tuple(origin.shape)}")
+
+
+def sparse_ray_loss(logits, origin, points, pc_range, step=None, n_samples=None):
+    """ViDAR's sparse LiDAR occupancy classification loss for one volume -> scalar.
+
+    logits (Z, H, W); origin (3,) the LiDAR origin; points (M, 3) the LiDAR endpoints.
+    Every ray origin -> point is a (1 + K)-way classification whose candidates are the logit at
+    the LiDAR endpoint and the logits at the fixed ray samples t_k of ray_depths along the same
+    ray (samples outside the volume are -inf, i.e. no candidate); the target is the endpoint.
+    This is the ViDAR formulation: occupancy is scored relative to the rest of the sensor line,
+    so the observed surface must beat every competing location on its ray -- exactly what the
+    argmax of occupancy_to_points reads back at evaluation, so training and decoding agree.
+    Rays whose endpoint lies outside the volume have no target and are dropped; the loss is the
+    mean over the remaining rays. If none remain it is logits.sum() * 0: a zero still attached
+    to the graph, so backward() and distributed gradient reduction need no special case.
+    Memory: M * K samples are kept for backward (M ~ 30k, K = 290 at the paper's grid).
+    """
+    _check_points(points)
+    _check_origin(origin)
+    pts = points.to(logits.dtype)
+    o = origin.to(logits.dtype)
+    end = sample_volume(logits, pts, pc_range)                       # (M,)
+    keep = torch.isfinite(end)
+    if not bool(keep.any()):
+        return logits.sum() * 0
+    pts, end = pts[keep], end[keep]
+    t = ray_depths(pc_range, logits.shape, step, n_samples, logits.device, logits.dtype)  # (K,)
+    u = F.normalize(pts - o, dim=-1)                                 # (M', 3)
+    along = sample_volume(logits, o + u[:, None] * t[:, None], pc_range)  # (M', K)
+    cand = torch.cat([end[:, None], along], dim=1)                   # (M', 1 + K), target 0
+    return -cand.log_softmax(dim=1)[:, 0].mean()
+
+
+@torch.no_grad()
+def occupancy_targets(origin, points, pc_range, occ_shape):
+    """Per-voxel occupancy targets from LiDAR rays by ray traversal -> (Z, H, W) int8.
+
+    1 = a LiDAR endpoint falls in the voxel; 0 = free space, a ray passes through the voxel
+    before reaching its endpoint voxel; -1 = unobserved. Occupied wins over free.
+    Traversal is vectorised: every ray is sampled at t = j * s (s = half the smallest voxel edge)
+    from the origin up to its endpoint (or the volume's farthest corner) and the samples are
+    scattered into voxel indices; samples inside the endpoint voxel are then overwritten by the
+    occupied label, so free space stops before the endpoint voxel. A ray clipping a voxel corner
+    by less than s can miss that voxel (it stays unobserved; no voxel is wrongly labelled free).
+    """
+    _check_points(points)
+    _check_origin(origin)
+    Z, H, W = _occ_shape(occ_shape)
+    dtype = points.dtype if points.is_floating_point() else torch.float32
+    pts, o = points.to(dtype), origin.to(dtype)
+    end_idx, end_in = voxel_index(pts, pc_range, occ_shape)         # (M,)
+    diff = pts - o
+    length = diff.norm(dim=-1)                                       # (M,)
+    u = diff / length.clamp_min(1e-9)[:, None]
+    r = _range(pc_range)
+    corners = torch.cartesian_prod(*[pts.new_tensor([r[i], r[i + 3]]) for i in range(3)])  # (8, 3)
+    reach = length.clamp_max((corners - o).norm(dim=-1).max())       # no sample beyond the volume
+    s = 0.5 * min(voxel_size(pc_range, occ_shape))
+    n_steps = int(math.ceil(float(reach.max()) / s)) if len(pts) else 0
+    t = torch.arange(n_steps, dtype=dtype, device=pts.device) * s    # (J,)
+    free = torch.zeros(Z * H * W, dtype=torch.bool, device=pts.device)
+    chunk = max(1, _CHUNK_SAMPLES // max(n_steps, 1))
+    for a in range(0, len(pts), chunk):
+        sl = slice(a, a + chunk)
+        idx, inside = voxel_index(o + u[sl, None] * t[:, None], pc_range, occ_shape)  # (n, J)
+        ok = inside & (t < reach[sl, None])
+        free[idx[ok]] = True
+    targets = torch.full((Z * H * W,), -1, dtype=torch.int8, device=pts.device)
+    targets[free] = 0
+    targets[end_idx[end_in]] = 1
+    return targets.view(Z, H, W)
+
+
+def dense_occupancy_loss(logits, targets):
+    """Dense voxel occupancy reconstruction loss for one volume -> scalar.
+
+    logits (Z, H, W); targets (Z, H, W) from occupancy_targets (1 occupied, 0 free, -1 ignored).
+    Binary cross-entropy with logits over the observed voxels, class-balanced: the mean over
+    occupied voxels and the mean over free voxels are averaged (a class that is absent is left
+    out), because free voxels outnumber occupied ones by orders of magnitude and a plain mean
+    would be minimised by predicting "empty" everywhere. No observed voxel -> logits.sum() * 0.
+
+    Reading of the paper: CRISP calls L_dense a "dense voxel occupancy reconstruction loss"; we
+    take it literally as per-voxel occupancy classification against LiDAR ray-traversal targets.
+    ViDAR's released code instead renders depths on query rays with a straight-through (hard
+    Gumbel) argmax and applies a Chamfer loss to the LiDAR points. The voxel reading follows the
+    paper's words, is cheap (one BCE over the grid) and gives dense supervision of free space,
+    which the sparse ray loss only constrains relatively along each ray.
+    """
+    if targets.shape != logits.shape:
+        raise ValueError(f"targets must match logits (Z, H, W) = {tuple(logits.shape)}, got {tuple(targets.shape)}")
+    occ, free = targets == 1, targets == 0
+    bce = F.binary_cross_entropy_with_logits(logits, occ.to(logits.dtype), reduction="none")
+    terms = [bce[m].mean() for m in (occ, free) if bool(m.any())]
+    return torch.stack(terms).mean() if terms else logits.sum() * 0
+
+
+def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, lambda_dense,
+                  step=None, n_samples=None):
+    """CRISP pretraining loss, Eq. (18) -> dict of scalars.
+
+    logits_per_step: list over tau = 0..T of (B, Z, H, W) occupancy logits (tau = 0: current frame);
+    lidar_points: list (B) of list (T+1) of (M, 3) LiDAR points, each in its frame's ego frame;
+    lidar_origin: (B, T+1, 3); w_tau: T+1 frame weights; lambda_dense: weight of L_dense.
+    Returns {"occ_0", "dense_0", ..., "occ_T", "dense_T", "loss"}; per-step terms are batch means.
+    """
+    n = len(logits_per_step)
+    if n == 0:
+        raise ValueError("logits_per_step must be a non-empty list over tau = 0..T of (B, Z, H, W)")
+    shape = tuple(logits_per_step[0].shape)
+    if len(shape) != 4 or any(tuple(x.shape) != shape for x in logits_per_step):
+        raise ValueError(f"every logits_per_step entry must be the same (B, Z, H, W), got "
+                         f"{[tuple(x.shape) for x in logits_per_step]}")
+    B = shape[0]
+    if len(w_tau) != n:
+        raise ValueError(f"w_tau must have T+1 = {n} entries (one per logits step), got {len(w_tau)}")
+    if tuple(lidar_origin.shape) != (B, n, 3):
+        raise ValueError(f"lidar_origin must be (B, T+1, 3) = ({B}, {n}, 3), got {tuple(lidar_origin.shape)}")
+    if len(lidar_points) != B or any(len(p) != n for p in lidar_points):
+        raise ValueError(f"lidar_points must be a list of B = {B} lists of T+1 = {n} (M, 3) tensors")
+    out = {}
+    for tau, logits in enumerate(logits_per_step):
+        occ, dense = [], []
+        for b in range(B):
+            pts, o = lidar_points[b][tau], lidar_origin[b, tau]
+            occ.append(sparse_ray_loss(logits[b], o, pts, pc_range, step, n_samples))
+            targets = occupancy_targets(o, pts, pc_range, shape[1:])
+            dense.append(dense_occupancy_loss(logits[b], targets))
+        out[f"occ_{tau}"] = torch.stack(occ).mean()
+        out[f"dense_{tau}"] = torch.stack(dense).mean()
+    # Eq. (18): L = sum_{tau=0}^{T_fut} w_tau (L_occ^(tau) + lambda_dense * L_dense^(tau))
+    out["loss"] = sum(float(w) * (out[f"occ_{tau}"] + lambda_dense * out[f"dense_{tau}"])
+                      for tau, w in enumerate(w_tau))
+    return out
+
+
+def thin_points(points, voxel):
+    """Keep one point per cubic `voxel` (metres), the one nearest the sensor -> (M', 3).
+
+    ViDAR thins its LiDAR targets to one point per 1 m voxel, so that dense near-range ground does
+    not dominate the loss. Deterministic and independent of the point order; voxel <= 0 keeps all.
+    """
+    _check_points(points)
+    if voxel <= 0 or len(points) == 0:
+        return points
+    key = torch.floor(points / voxel).long()
+    key = key - key.min(0).values                                           # (M, 3) >= 0
+    span = key.max(0).values + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]          # one int64 per voxel
+    _, voxel_id = torch.unique(flat, return_inverse=True)
+    order = torch.argsort(points.norm(dim=1), stable=True)                 # nearest first
+    pos = torch.arange(len(points), device=points.device)
+    first = torch.full((int(voxel_id.max()) + 1,), len(points), dtype=torch.long, device=points.device)
+    first.scatter_reduce_(0, voxel_id[order], pos, reduce="amin")          # first position per voxel
+    return points[order[first]]
+
+
+def chamfer_distance(pred, gt, chunk=2048):
+    """Chamfer distance 0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2), squared metres.
+
+    pred (N, 3), gt (M, 3), both non-empty. Both sets are processed in chunks with running
+    minima, so the peak extra memory is one chunk x chunk matrix of floats (16 MB at 2048 in
+    float32) whatever N and M are. Squared distances come from one matmul of augmented points
+    [p, |p|^2, 1] . [-2g, 1, |g|^2]; both sets are first shifted to a common centre to limit the
+    cancellation of that expansion. Differentiable; call under torch.no_grad() for evaluation.
+    """
+    _check_points(pred, "pred")
+    _check_points(gt, "gt")
+    if len(pred) == 0 or len(gt) == 0:
+        raise ValueError(f"pred and gt must be non-empty, got {len(pred)} and {len(gt)} points")
+    dtype = torch.promote_types(torch.promote_types(pred.dtype, gt.dtype), torch.float32)
+    p, g = pred.to(dtype), gt.to(dtype)
+    c = 0.5 * (p.mean(0) + g.mean(0))
+    p, g = p - c, g - c
+    one_p, one_g = p.new_ones(len(p), 1), g.new_ones(len(g), 1)
+    pa = torch.cat([p, (p * p).sum(1, keepdim=True), one_p], 1)      # (N, 5)
+    ga = torch.cat([-2 * g, one_g, (g * g).sum(1, keepdim=True)], 1)  # (M, 5)
+    min_p = p.new_full((len(p),), float("inf"))
+    min_g = g.new_full((len(g),), float("inf"))
+    for i in range(0, len(p), chunk):
+        for j in range(0, len(g), chunk):
+            d = (pa[i:i + chunk] @ ga[j:j + chunk].T).clamp_min(0)   # (ci, cj) squared distances
+            min_p[i:i + chunk] = torch.minimum(min_p[i:i + chunk], d.min(1).values)
+            min_g[j:j + chunk] = torch.minimum(min_g[j:j + chunk], d.min(0).values)
+    return 0.5 * (min_p.mean() + min_g.mean())
+
+
+def crop_to_range(points, pc_range):
+    """Points (N, >=3) inside [x_min, x_max] x [y_min, y_max] x [z_min, z_max] (bounds included)."""
+    if points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, 3+), got {tuple(points.shape)}")
+    r = _range(pc_range)
+    xyz = points[:, :3]
+    keep = ((xyz >= xyz.new_tensor(r[:3])) & (xyz <= xyz.new_tensor(r[3:]))).all(1)
+    return points[keep]
+
+
+@torch.no_grad()
+def ray_aee(pred_points, gt_points, origin, chunk=1 << 24):
+    """4D-Occ's ray-matched depth error -> dict(aee=metres, abs_rel=unitless).
+
+    pred_points (N, 3), gt_points (M, 3), origin (3,), one frame. Each GT point is matched to the
+    predicted point with the nearest viewing angle from origin (max cosine of unit directions);
+    the matched predicted depth is placed on the GT ray and the error is the Euclidean distance
+    from that point to the GT point (= |d_pred - d_gt|); aee = mean error, abs_rel =
+    mean(error / d_gt). chunk bounds the entries of the cosine matrix held at once.
+    """
+    _check_points(pred_points, "pred_points")
+    _check_points(gt_points, "gt_points")
+    _check_origin(origin)
+    if len(pred_points) == 0 or len(gt_points) == 0:
+        raise ValueError(f"pred_points and gt_points must be non-empty, got {len(pred_points)} and {len(gt_points)}")
+    dtype = torch.promote_types(torch.promote_types(pred_points.dtype, gt_points.dtype), torch.float32)
+    o = origin.to(dtype)
+    dp, dg = pred_points.to(dtype) - o, gt_points.to(dtype) - o
+    depth_p, depth_g = dp.norm(dim=1), dg.norm(dim=1)                # (N,), (M,)
+    up, ug = dp / depth_p.clamp_min(1e-9)[:, None], dg / depth_g.clamp_min(1e-9)[:, None]
+    rows = max(1, chunk // len(up))
+    match = torch.cat([(ug[a:a + rows] @ up.T).argmax(1) for a in range(0, len(ug), rows)])  # (M,)
+    err = (o + ug * depth_p[match][:, None] - gt_points.to(dtype)).norm(dim=1)
+    return dict(aee=err.mean(), abs_rel=(err / depth_g.clamp_min(1e-9)).mean())

@@ -1,0 +1,374 @@
+"""Pretrain CRISP by forecasting future LiDAR, and evaluate the forecasts.
+
+    python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~5 min
+    python train.py --tiny --component_ablation     # the paper's component ablation in miniature
+    python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
+    python train.py --tiny --bev_h 40 --bev_w 40 --temporal_gate false   # any config field is a flag
+    torchrun --nproc_per_node=8 train.py --paper --data nuscenes --dataroot /data/nuscenes
+
+Every field of CRISPConfig (crisp.py) and TrainConfig (below) is a command-line flag; unknown flags
+are an error. The resolved config is printed and stored in every checkpoint.
+"""
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, fields, replace
+
+import numpy as np
+import torch
+
+from crisp import CRISP, CRISPConfig, param_count
+from data import SceneConfig, SyntheticScenes, collate
+from decoder import occupancy_to_points, points_to_occupancy
+from losses import chamfer_distance, crop_to_range, ray_aee
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 300
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup: int = 20
+    grad_clip: float = 10.0
+    grad_accum: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    out_dir: str = "out/tiny"
+    compile: bool = False
+    log_every: int = 25
+    train_scenes: int = 240          # synthetic: size of the training pool (seed = --seed)
+    val_scenes: int = 24             # held-out scenes (seed = --val_seed, disjoint from training)
+    val_seed: int = 1000
+    camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
+    component_ablation: bool = False
+    eval_only: bool = False
+    init: str = ""
+    ckpt_every: int = 0              # 0 = only at the end
+
+
+# --------------------------------------------------------------------------- command line
+
+def _parse_value(kind, text):
+    if kind is bool:
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+    if kind is list:
+        return [float(v) for v in text.split(",")]
+    return kind(text)
+
+
+def _field_type(f, default):
+    return type(default) if not isinstance(default, list) else list
+
+
+def parse_args(argv=None):
+    """Presets first, then every CRISPConfig / TrainConfig field as `--name value`."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_mutually_exclusive_group()
+    for name in ("tiny", "ablation", "paper"):
+        g.add_argument(f"--{name}", action="store_true", help=f"the '{name}' preset of crisp.py")
+    model_defaults, train_defaults = CRISPConfig(), TrainConfig()
+    for group, defaults in (("model", model_defaults), ("train", train_defaults)):
+        for f in fields(defaults):
+            default = getattr(defaults, f.name)
+            kind = _field_type(f, default)
+            ap.add_argument(f"--{f.name}", dest=f"{group}.{f.name}", default=None, metavar=kind.__name__.upper(),
+                            type=lambda s, k=kind: _parse_value(k, s), help=f"(default {default})")
+    args = ap.parse_args(argv)
+    preset = "paper" if args.paper else "ablation" if args.ablation else "tiny"
+    over = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("model.") and v is not None}
+    if "n_future" in over and "w_tau" not in over:
+        over["w_tau"] = [1.0] * (over["n_future"] + 1)
+    tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
+    return preset, over, replace(TrainConfig(), **tover)
+
+
+# --------------------------------------------------------------------------- data
+
+def scene_config(cfg: CRISPConfig):
+    return SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history,
+                       n_future=max(cfg.n_future, cfg.n_future_eval), n_cam=cfg.n_cam,
+                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps)
+
+
+def to_device(batch, device):
+    def move(x):
+        if torch.is_tensor(x):
+            return x.to(device, non_blocking=True)
+        if isinstance(x, list):
+            return [move(v) for v in x]
+        return x
+    return {k: move(v) for k, v in batch.items()}
+
+
+def make_pool(cfg, seed, n, log=print):
+    """Render `n` synthetic scenes once (shared by every model trained in this run)."""
+    t0 = time.time()
+    ds = SyntheticScenes(scene_config(cfg), seed=seed, length=n)
+    pool = [ds[i] for i in range(n)]
+    log(f"rendered {n} synthetic scenes (seed {seed}) in {time.time() - t0:.1f} s")
+    return pool
+
+
+def batch_indices(n_pool, batch_size, seed, step):
+    """The global batch of a step is a pure function of (seed, step): runs resume exactly."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    return torch.randint(n_pool, (batch_size,), generator=g).tolist()
+
+
+# --------------------------------------------------------------------------- training
+
+def lr_at(step, tc):
+    """Linear warm-up, then cosine decay to 10% of the peak."""
+    if step < tc.warmup:
+        return tc.lr * (step + 1) / tc.warmup
+    p = (step - tc.warmup) / max(1, tc.steps - tc.warmup)
+    return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+def save_checkpoint(path, model, opt, step, cfg, tc):
+    """Atomic: write a temporary file, then rename, so a crash leaves the previous checkpoint."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+             "config": cfg.to_dict(), "train_config": asdict(tc),
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
+                     "python": list(random.getstate()[1])}}
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path, device="cpu"):
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model = CRISP(CRISPConfig.from_dict(ckpt["config"])).to(device)
+    model.load_state_dict(ckpt["model"])
+    return model, ckpt
+
+
+def train(cfg, tc, pool, name, out_path, log=print):
+    """Train one model on the pool for tc.steps steps; returns the model and the training time."""
+    torch.manual_seed(tc.seed)
+    device = torch.device(tc.device)
+    model = CRISP(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    step_fn = torch.compile(model) if tc.compile else model
+    log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size}")
+    model.train()
+    t0 = time.time()
+    for step in range(tc.steps):
+        lr = lr_at(step, tc)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        idx = batch_indices(len(pool), tc.batch_size, tc.seed, step)
+        terms = {}
+        for micro in range(tc.grad_accum):
+            part = idx[micro::tc.grad_accum]
+            out = step_fn(to_device(collate([pool[i] for i in part]), device))
+            (out["loss"] / tc.grad_accum).backward()
+            for k, v in out.items():
+                terms[k] = terms.get(k, 0.0) + float(v) / tc.grad_accum
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if step % tc.log_every == 0 or step == tc.steps - 1:
+            el = time.time() - t0
+            ms = 1000 * el / (step + 1)
+            named = " ".join(f"{k} {v:.3f}" for k, v in terms.items() if k != "loss")
+            log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | {named} | lr {lr:.2e} | "
+                f"{ms:.0f} ms/step | eta {ms * (tc.steps - step - 1) / 1000:.0f} s")
+        if tc.ckpt_every and (step + 1) % tc.ckpt_every == 0:
+            save_checkpoint(out_path, model, opt, step + 1, cfg, tc)
+    train_s = time.time() - t0
+    save_checkpoint(out_path, model, opt, tc.steps, cfg, tc)
+    log(f"[{name}] trained in {train_s:.1f} s -> {out_path}")
+    return model, train_s
+
+
+# --------------------------------------------------------------------------- evaluation
+
+def fut_to_cur(batch, tau):
+    """(B, 4, 4): frame t+tau -> frame t, composing fut_cur_to_prev[0] @ ... @ fut_cur_to_prev[tau-1]."""
+    T = torch.eye(4).expand(batch["fut_cur_to_prev"].shape[0], 4, 4)
+    for k in range(tau):
+        T = T @ batch["fut_cur_to_prev"][:, k]
+    return T
+
+
+def static_forecast(batch, n_future, cfg):
+    """Static-world baseline: voxelise the current LiDAR into the model's occupancy grid, move it by
+    the known future ego motion and render it along the same query rays with occupancy_to_points."""
+    occ_shape = (cfg.occ_bins, cfg.bev_h, cfg.bev_w)
+    out = []
+    for b, pts in enumerate(batch["lidar_points"]):
+        per = []
+        for tau in range(1, n_future + 1):
+            cur_to_fut = torch.linalg.inv(fut_to_cur(batch, tau)[b])
+            moved = pts[0] @ cur_to_fut[:3, :3].T + cur_to_fut[:3, 3]
+            vol = points_to_occupancy(moved, cfg.pc_range, occ_shape)
+            o = batch["lidar_origin"][b, tau]
+            per.append(occupancy_to_points(vol, o, pts[tau] - o, cfg.pc_range)[0])
+        out.append(per)
+    return out
+
+
+def score(forecasts, batch, pc_range):
+    """Per-horizon CD (m^2) and AEE (m) of forecasts (list B of list T of (M, 3)), per sample."""
+    n_future = len(forecasts[0])
+    cd, aee = [[] for _ in range(n_future)], [[] for _ in range(n_future)]
+    for b, per in enumerate(forecasts):
+        for tau in range(1, n_future + 1):
+            gt = batch["lidar_points"][b][tau]
+            o = batch["lidar_origin"][b, tau]
+            inside = crop_to_range(gt, pc_range)
+            cd[tau - 1].append(float(chamfer_distance(crop_to_range(per[tau - 1], pc_range), inside)))
+            aee[tau - 1].append(float(ray_aee(per[tau - 1], inside, o)["aee"]))
+    return cd, aee
+
+
+@torch.no_grad()
+def evaluate(models, val_pool, cfg, batch_size=4, log=print):
+    """CD / AEE per horizon for each named model plus the static baseline, on the held-out pool."""
+    n_future = cfg.n_future_eval
+    sums = {name: ([[] for _ in range(n_future)], [[] for _ in range(n_future)]) for name in [*models, "static"]}
+    example = {}
+    for m in models.values():
+        m.eval()
+    for s in range(0, len(val_pool), batch_size):
+        batch = collate(val_pool[s:s + batch_size])
+        runs = {name: m.forecast(to_device(batch, next(m.parameters()).device), n_future)
+                for name, m in models.items()}
+        runs["static"] = static_forecast(batch, n_future, cfg)
+        for name, fc in runs.items():
+            fc = [[p.cpu() for p in per] for per in fc]
+            cd, aee = score(fc, batch, cfg.pc_range)
+            for tau in range(n_future):
+                sums[name][0][tau] += cd[tau]
+                sums[name][1][tau] += aee[tau]
+            if s == 0:
+                example[name] = fc[0]
+        if s == 0:
+            example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
+    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee]}
+           for name, (cd, aee) in sums.items()}
+    return res, example
+
+
+def print_table(res, horizons, log=print, title=""):
+    head = f"{'method':<30s}" + "".join(f"  CD@{h:.1f}s" for h in horizons) + "".join(f" AEE@{h:.1f}s" for h in horizons)
+    log(title)
+    log(head)
+    log("-" * len(head))
+    for name, r in res.items():
+        log(f"{name:<30s}" + "".join(f"  {v:6.3f}" for v in r["cd"]) + "".join(f"  {v:7.3f}" for v in r["aee"]))
+
+
+def save_figure(example, horizons, path, pc_range, log=print):
+    """BEV scatter of ground truth and each method at three horizons, one held-out scene."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log("matplotlib not installed: skipped the figure (pip install matplotlib)")
+        return
+    names = list(example)
+    names = ["ground truth"] + [n for n in names if n != "ground truth"]
+    picks = [i for i in (1, 3, 5) if i < len(horizons)]
+    fig, axes = plt.subplots(len(picks), len(names), figsize=(3.2 * len(names), 3.2 * len(picks)), squeeze=False)
+    for r, i in enumerate(picks):
+        for c, name in enumerate(names):
+            ax = axes[r][c]
+            p = crop_to_range(example[name][i], pc_range).numpy()
+            ax.scatter(p[:, 0], p[:, 1], c=p[:, 2], s=0.6, cmap="viridis", vmin=pc_range[2], vmax=1.5)
+            ax.set_xlim(pc_range[0], pc_range[3])
+            ax.set_ylim(pc_range[1], pc_range[4])
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(name)
+            if c == 0:
+                ax.set_ylabel(f"t + {horizons[i]:.1f} s")
+    fig.suptitle("Forecast LiDAR, bird's-eye view (x forward = right, colour = height)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    log(f"figure -> {path}")
+
+
+# --------------------------------------------------------------------------- entry points
+
+ABLATION_ROWS = {   # the component ablation of the paper, cumulative rows (Table "ablation_main")
+    "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
+    "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
+    "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
+    "+ enhanced radar encoder": dict(),
+}
+CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
+
+
+def main(argv=None):
+    preset, over, tc = parse_args(argv)
+    os.makedirs(tc.out_dir, exist_ok=True)
+    log_file = open(os.path.join(tc.out_dir, "log.txt"), "a")
+
+    def log(msg):
+        print(msg, flush=True)
+        log_file.write(msg + "\n")
+
+    t_start = time.time()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    if tc.eval_only:
+        if not tc.init:
+            raise SystemExit("--eval_only needs --init CKPT")
+        model, ckpt = load_model(tc.init, tc.device)
+        cfg = model.cfg
+        models = {"CRISP" if cfg.use_radar else "camera-only": model}
+        cam_path = os.path.join(os.path.dirname(tc.init), "ckpt_camera.pt")
+        if cfg.use_radar and os.path.exists(cam_path):
+            models["camera-only"] = load_model(cam_path, tc.device)[0]
+        train_s = None
+    else:
+        cfg = CRISPConfig.preset(preset, **over)
+    log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
+    log(f"train config: {json.dumps(asdict(tc))}")
+    horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
+    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log)
+
+    if not tc.eval_only:
+        pool = make_pool(cfg, tc.seed, tc.train_scenes, log)
+        rows = ABLATION_ROWS if tc.component_ablation else (
+            {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
+        models, train_s = {}, 0.0
+        for name, row in rows.items():
+            fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
+                "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else \
+                f"ckpt_row{list(rows).index(name) + 1}.pt"
+            models[name], s = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
+            train_s += s
+
+    t_eval = time.time()
+    res, example = evaluate(models, val_pool, cfg, log=log)
+    log(f"evaluated {len(val_pool)} held-out scenes (seed {tc.val_seed}) in {time.time() - t_eval:.1f} s")
+    print_table(res, horizons, log, title="Forecasting on held-out scenes (CD m^2, AEE m; lower is better)")
+    out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
+           "train_seconds": train_s, "total_seconds": time.time() - t_start,
+           "val_seed": tc.val_seed, "val_scenes": len(val_pool)}
+    name = "ablation.json" if tc.component_ablation else "results.json"
+    with open(os.path.join(tc.out_dir, name), "w") as f:
+        json.dump(out, f, indent=1)
+    if not tc.component_ablation:
+        save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
+    log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, name)}")
+
+
+if __name__ == "__main__":
+    main()
