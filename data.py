@@ -93,7 +93,7 @@ class SceneConfig:
     lidar_n_azimuth: int = 360
     lidar_height: float = 1.8
     lidar_max_range: float = 45.0
-    n_agents: Tuple[int, int] = (8, 14)      # inclusive range (fewer if no free spot is found)
+    n_agents: Tuple[int, int] = (16, 26)     # inclusive range (fewer if no free spot is found)
     n_structures: Tuple[int, int] = (6, 14)  # inclusive range
 
     def __post_init__(self):
@@ -281,10 +281,10 @@ def _structure_candidates(rng, n):
 
 
 def _agent_candidates(rng, n):
-    """n agents at t = 0 over x in [-25, 60]: 30% parked cars, 50% lane traffic, 20%
+    """n agents at t = 0 over x in [-25, 60]: 20% parked cars, 60% lane traffic, 20%
     pedestrians / cyclists. -> label (n,), pos (n, 2), vel (n, 2), size (n, 3), yaw (n,),
     color (n, 3). Every draw has size n, whatever the mix, so scenes stay reproducible."""
-    kind = rng.choice(3, n, p=[0.3, 0.5, 0.2])
+    kind = rng.choice(3, n, p=[0.2, 0.6, 0.2])
     parked, traffic, vru = kind == 0, kind == 1, kind == 2
     side = rng.choice([-1.0, 1.0], n)
     label, y, vel = np.zeros(n, np.int64), 8.5 * side, np.zeros((n, 2))  # parked: kerb at y = +-8.5

@@ -1,0 +1,1039 @@
+"""Tests for the CRISP reference implementation: `python -m pytest -q` (about a minute on 2 CPU cores).
+
+Every test checks a property the paper's equations or the data conventions imply, or agreement
+with an independent reference written here (naive loops, brute force, hand-computed values)."""
+import functools
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings, strategies as st
+
+from bev import (ModalityInnovationGate, SpatialCrossAttention, TemporalSelfAttention, bev_ref_points,
+                 ego_align, flatten_levels, ms_deform_attn, pillar_points, project_to_cameras)
+from crisp import CRISP, CRISPConfig, param_count
+from data import CLASSES, SceneConfig, SyntheticScenes, cast_rays, collate
+from decoder import occupancy_to_points, points_to_occupancy, ray_depths, sample_volume
+from losses import (chamfer_distance, crop_to_range, dense_occupancy_loss, occupancy_targets,
+                    pretrain_loss, ray_aee, sparse_ray_loss)
+from radar import RadarEncoder, pillarize
+
+
+# ============================================================================================
+# model: deformable attention, ego alignment, SCA, MIG, TSA, radar encoder, CRISP
+# ============================================================================================
+# ---- ms_deform_attn: against a naive per-point bilinear reference (float64) ----
+def naive_bilinear(img, x, y):
+    """img (d, H, W); (x, y) normalised in [0, 1] with pixel centres at (i + 0.5) / size; zeros outside."""
+    d, H, W = img.shape
+    px, py = x * W - 0.5, y * H - 0.5
+    x0, y0 = math.floor(px), math.floor(py)
+    out = torch.zeros(d, dtype=img.dtype)
+    for xi, yi in itertools.product((x0, x0 + 1), (y0, y0 + 1)):
+        if 0 <= xi < W and 0 <= yi < H:
+            out += img[:, yi, xi] * (1 - abs(px - xi)) * (1 - abs(py - yi))
+    return out
+
+
+def naive_ms_deform_attn(value, shapes, loc, attn):
+    B, S, heads, d = value.shape
+    _, Nq, _, L, P, _ = loc.shape
+    starts = [0] + list(itertools.accumulate(int(h) * int(w) for h, w in shapes.tolist()))
+    out = torch.zeros(B, Nq, heads, d, dtype=value.dtype)
+    for b, q, h, l, p in itertools.product(range(B), range(Nq), range(heads), range(L), range(P)):
+        H, W = shapes[l].tolist()
+        img = value[b, starts[l]:starts[l + 1], h].T.reshape(d, H, W)
+        out[b, q, h] += attn[b, q, h, l, p] * naive_bilinear(img, float(loc[b, q, h, l, p, 0]),
+                                                             float(loc[b, q, h, l, p, 1]))
+    return out.reshape(B, Nq, heads * d)
+
+
+def random_msda(seed, dtype=torch.float64, B=2, Nq=5, heads=2, d=3, P=3, shapes=((4, 6), (3, 2))):
+    g = torch.Generator().manual_seed(seed)
+    shapes = torch.tensor(shapes)
+    S = int((shapes[:, 0] * shapes[:, 1]).sum())
+    value = torch.randn(B, S, heads, d, generator=g, dtype=dtype)
+    loc = torch.rand(B, Nq, heads, len(shapes), P, 2, generator=g, dtype=dtype) * 1.4 - 0.2  # some outside
+    attn = torch.rand(B, Nq, heads, len(shapes), P, generator=g, dtype=dtype)
+    return value, shapes, loc, attn
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ms_deform_attn_matches_naive_reference(seed):
+    value, shapes, loc, attn = random_msda(seed)
+    torch.testing.assert_close(ms_deform_attn(value, shapes, loc, attn),
+                               naive_ms_deform_attn(value, shapes, loc, attn), rtol=1e-10, atol=1e-10)
+
+
+def test_ms_deform_attn_gradcheck():
+    value, shapes, loc, attn = random_msda(3, B=1, Nq=2, heads=2, d=2, P=2, shapes=((3, 4), (2, 2)))
+    # keep sampling points away from pixel-centre kinks where bilinear is not differentiable
+    loc = (loc * 0.9 + 0.013).requires_grad_()
+    assert torch.autograd.gradcheck(ms_deform_attn, (value.requires_grad_(), shapes, loc, attn.requires_grad_()))
+
+
+def test_ms_deform_attn_rejects_bad_shapes():
+    value, shapes, loc, attn = random_msda(0)
+    with pytest.raises(ValueError, match="sum"):
+        ms_deform_attn(value[:, :-1], shapes, loc, attn)
+
+
+# ---- ego_align (Eq. 2): the grid convention of bev.py ----
+def se2(yaw, tx, ty, B=1):
+    T = torch.eye(4).repeat(B, 1, 1)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 0, 3], T[:, 1, 3] = tx, ty
+    return T
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(4, 12), st.integers(4, 12))
+def test_ego_align_identity(H, W):
+    prev = torch.randn(2, 3, H, W)
+    pc = [-W, -H, -3, W, H, 3]                      # 2 m cells
+    torch.testing.assert_close(ego_align(prev, se2(0, 0, 0, 2), pc), prev)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(6, 14), st.integers(6, 14), st.integers(-3, 3), st.integers(-3, 3), st.data())
+def test_ego_align_translation_moves_cells(H, W, kx, ky, data):
+    cell = 2.0
+    pc = [-W * cell / 2, -H * cell / 2, -3, W * cell / 2, H * cell / 2, 3]
+    h0 = data.draw(st.integers(max(0, ky), min(H, H + ky) - 1))
+    w0 = data.draw(st.integers(max(0, kx), min(W, W + kx) - 1))
+    prev = torch.zeros(1, 1, H, W)
+    prev[0, 0, h0, w0] = 1
+    # the ego moved by (kx, ky) cells: a point of the current frame sits (kx, ky) cells further on
+    # in the previous frame, so the world stays put and the one-hot moves back by (kx, ky) cells
+    out = ego_align(prev, se2(0, kx * cell, ky * cell), pc)
+    expect = torch.zeros_like(prev)
+    expect[0, 0, h0 - ky, w0 - kx] = 1
+    torch.testing.assert_close(out, expect, atol=1e-6, rtol=0)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(3, 12))
+def test_ego_align_90_degree_yaw_is_rot90(n):
+    prev = torch.randn(1, 2, n, n)
+    pc = [-n, -n, -3, n, n, 3]
+    # cur_to_prev rotates by +90 deg: current (x, y) reads previous (-y, x)
+    out = ego_align(prev, se2(math.pi / 2, 0, 0), pc)
+    torch.testing.assert_close(out, torch.rot90(prev, 1, dims=(2, 3)), atol=1e-5, rtol=0)
+
+
+def test_ego_align_no_history_is_zero():
+    prev = torch.ones(1, 1, 8, 8)
+    out = ego_align(prev, se2(0, 100.0, 0), [-8, -8, -3, 8, 8, 3])
+    assert out.abs().max() == 0
+
+
+# ---- SCA (Eq. 1, 11) ----
+def front_camera(f=50.0, cx=48.0, cy=24.0, yaw=0.0, height=1.6):
+    """lidar2img of a pinhole camera at (0, 0, height) looking along `yaw` (OpenCV axes)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])        # ego -> cam rotation
+    E = torch.eye(4)
+    E[:3, :3] = R
+    E[:3, 3] = -R @ torch.tensor([0.0, 0.0, height])
+    K = torch.eye(4)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = f, f, cx, cy
+    return K @ E
+
+
+def test_projection_lands_at_hand_computed_pixel():
+    l2i = front_camera()[None, None]                                        # (1, 1, 4, 4)
+    pts = torch.tensor([[[10.0, 0.0, 1.6]], [[10.0, 2.0, 0.0]], [[-5.0, 0.0, 1.0]]])  # (3, 1, 3)
+    uv, valid = project_to_cameras(pts, l2i, (48, 96))
+    # point 2: 2 m left (u decreases by f * 2 / 10), 1.6 m below the camera (v increases by f * 1.6 / 10)
+    expect = torch.tensor([[48.0 / 96, 24.0 / 48], [(48 - 50 * 0.2) / 96, (24 + 50 * 0.16) / 48]])
+    torch.testing.assert_close(uv[0, 0, :2, 0], expect)
+    assert valid[0, 0, :2, 0].all() and not valid[0, 0, 2, 0]              # behind the camera
+
+
+def sca_inputs(seed=0, C=16, H=6, W=6):
+    g = torch.Generator().manual_seed(seed)
+    pc = [-12, -12, -2, 12, 12, 4]
+    ref = pillar_points(pc, H, W, 4)
+    cams = torch.stack([front_camera(), front_camera(yaw=math.pi)])         # front, back
+    # a third camera that sees nothing: its image plane is 1000 m above the ego
+    blind = front_camera(height=-1000.0) @ torch.diag(torch.tensor([1.0, 1.0, 1.0, 1.0]))
+    l2i = torch.cat([cams, blind[None]])[None]                              # (1, 3, 4, 4)
+    uv, valid = project_to_cameras(ref, l2i, (48, 96))
+    feats = [torch.randn(1, 3, C, 12, 24, generator=g), torch.randn(1, 3, C, 6, 12, generator=g)]
+    q = torch.randn(1, H * W, C, generator=g)
+    return q, feats, uv, valid, l2i
+
+
+def test_sca_blind_camera_contributes_nothing_and_no_nan():
+    torch.manual_seed(0)
+    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
+    q, feats, uv, valid, _ = sca_inputs()
+    assert not valid[0, 2].any() and valid[0, :2].any()
+    out = sca(q, feats, uv, valid)
+    feats2 = [f.clone() for f in feats]
+    for f in feats2:
+        f[:, 2] = torch.randn_like(f[:, 2]) * 100                           # change what camera 3 shows
+    torch.testing.assert_close(sca(q, feats2, uv, valid), out)
+    # dropping the blind camera altogether gives the same result
+    torch.testing.assert_close(sca(q, [f[:, :2] for f in feats], uv[:, :2], valid[:, :2]), out)
+    assert torch.isfinite(out).all()
+
+
+def test_sca_query_seen_by_no_camera_gets_zero_innovation():
+    torch.manual_seed(0)
+    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
+    q, feats, uv, valid, _ = sca_inputs()
+    valid = valid.clone()
+    valid[:, :, 0] = False                                                  # query 0 hits no view
+    out = sca(q, feats, uv, valid)
+    torch.testing.assert_close(out[0, 0], sca.output_proj.bias)             # W_cam @ 0 + b
+    assert torch.isfinite(out).all()
+
+
+def test_sca_rebatching_equals_dense_mean_over_hit_views():
+    """Rebatching is an optimisation: the result equals attending every query to every camera and
+    averaging over the hit views."""
+    torch.manual_seed(0)
+    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
+    q, feats, uv, valid, _ = sca_inputs(1)
+    out = sca(q, feats, uv, valid)
+    hit = valid.any(-1)[0]                                                  # (N_cam, N)
+    acc = torch.zeros_like(q)
+    for c in range(3):
+        value, shapes = flatten_levels([f[:, c] for f in feats])
+        acc += sca.attn(q, value, shapes, uv[:, c]) * hit[c][None, :, None]
+    dense = sca.output_proj(acc / hit.sum(0).clamp(min=1)[None, :, None])
+    torch.testing.assert_close(out, dense, atol=1e-5, rtol=1e-5)
+
+
+# ---- MIG (Eq. 13-14) and the temporal gate (Eq. 8-9) ----
+def test_mig_gates_shut_returns_input_exactly():
+    mig = ModalityInnovationGate(16, groups=4)
+    q = torch.randn(2, 9, 16)
+    innov = {"cam": torch.randn(2, 9, 16), "rad": torch.randn(2, 9, 16)}
+    shut = {m: torch.zeros(2, 9, 16) for m in innov}
+    assert torch.equal(mig(q, innov, gates=shut), q)
+    # forcing phi's output to -inf-like values closes the gates through the real path too
+    for m in mig.phi.values():
+        torch.nn.init.zeros_(m[-1].weight)
+        torch.nn.init.constant_(m[-1].bias, -1e4)
+    assert torch.equal(mig(q, innov), q)
+
+
+def test_mig_gates_are_groupwise_and_independent():
+    mig = ModalityInnovationGate(16, groups=4)
+    g = mig.gates(torch.randn(2, 5, 16))
+    for m in ("cam", "rad"):
+        assert torch.equal(g[m].view(2, 5, 4, 4), g[m].view(2, 5, 4, 4)[..., :1].expand(-1, -1, -1, 4))
+    assert not torch.allclose(g["cam"] + g["rad"], torch.ones_like(g["cam"]))  # not a softmax
+
+
+def test_temporal_gate_at_half_equals_plain_average():
+    torch.manual_seed(0)
+    gated = TemporalSelfAttention(16, heads=2, points=2, dropout=0.0, radar_prime=True, temporal_gate=True)
+    plain = TemporalSelfAttention(16, heads=2, points=2, dropout=0.0, radar_prime=True, temporal_gate=False)
+    plain.load_state_dict({k: v for k, v in gated.state_dict().items() if "temporal_gate_mlp" not in k})
+    torch.nn.init.zeros_(gated.temporal_gate_mlp[-1].weight)
+    torch.nn.init.zeros_(gated.temporal_gate_mlp[-1].bias)                  # sigmoid(0) = 0.5
+    H = W = 4
+    args = (torch.randn(2, 16, 16), torch.randn(1, 16, 16), torch.randn(2, 16, 16), torch.randn(2, 16, 16),
+            (H, W), bev_ref_points(H, W))
+    with torch.no_grad():
+        for p in gated.sampling_offsets.parameters():
+            p.add_(torch.randn_like(p) * 0.1)                               # non-trivial sampling
+        plain.sampling_offsets.load_state_dict(gated.sampling_offsets.state_dict())
+    torch.testing.assert_close(gated(*args), plain(*args))
+
+
+def test_radar_priming_with_closed_gate_is_standard_tsa():
+    torch.manual_seed(0)
+    primed = TemporalSelfAttention(16, heads=2, points=2, dropout=0.0, radar_prime=True, temporal_gate=False)
+    std = TemporalSelfAttention(16, heads=2, points=2, dropout=0.0, radar_prime=False, temporal_gate=False)
+    std.load_state_dict({k: v for k, v in primed.state_dict().items() if not k.startswith("radar_")})
+    torch.nn.init.zeros_(primed.radar_gate.weight)
+    torch.nn.init.constant_(primed.radar_gate.bias, -1e4)                   # g_q = 0 (Eq. 5-6)
+    args = (torch.randn(1, 16, 16), torch.randn(1, 16, 16), torch.randn(1, 16, 16), torch.randn(1, 16, 16),
+            (4, 4), bev_ref_points(4, 4))
+    torch.testing.assert_close(primed(*args), std(*args))
+
+
+# ---- radar encoder (Eq. 3-4) ----
+PC_SMALL = [-8.0, -8.0, -2.0, 8.0, 8.0, 4.0]
+
+
+def radar_points(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 7, generator=g)
+    p[:, :2] = p[:, :2] * 18 - 9                                             # some outside the range
+    p[:, 2] = p[:, 2] * 2
+    return p
+
+
+def test_radar_encoder_zero_points_gives_valid_output():
+    enc = RadarEncoder(16, PC_SMALL, (8, 8), pfn_dim=8)
+    for mode in (enc.train, enc.eval):
+        mode()
+        out = enc([torch.zeros(0, 7), torch.zeros(0, 7)], torch.zeros(2, 5), torch.zeros(1, 16, 8, 8))
+        assert out.shape == (2, 16, 8, 8) and torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_radar_encoder_invariant_to_point_order(train):
+    torch.manual_seed(0)
+    enc = RadarEncoder(16, PC_SMALL, (8, 8), pfn_dim=8, max_points=3).train(train)
+    pts = [radar_points(80, 1), radar_points(30, 2)]                        # overflowing pillars too
+    args = (torch.randn(2, 5), torch.randn(1, 16, 8, 8))
+    out = enc(pts, *args)
+    perm = [p[torch.randperm(len(p))] for p in pts]
+    torch.testing.assert_close(enc(perm, *args), out, atol=1e-5, rtol=1e-5)
+
+
+def test_pillarize_drops_out_of_range_and_rejects_nan():
+    pts = torch.tensor([[0.1, 0.1, 0.0, 1, 0, 0, 0], [100.0, 0, 0, 1, 0, 0, 0], [0.2, 0.3, 0.5, 1, 0, 0, 0.1]])
+    g = pillarize([pts], PC_SMALL, (8, 8))
+    assert g["n_dropped_range"] == 1 and len(g["feats"]) == 2 and len(g["cells"]) == 1
+    # decoration: offsets to the pillar mean sum to zero, offsets to the centre are exact
+    torch.testing.assert_close(g["feats"][:, 7:10].sum(0), torch.zeros(3))
+    torch.testing.assert_close(g["feats"][:, 10:12], g["feats"][:, :2] - 1.0)  # cell (4, 4) centre (1, 1)
+    bad = pts.clone()
+    bad[0, 4] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        pillarize([bad], PC_SMALL, (8, 8))
+    with pytest.raises(ValueError, match=r"\(N, 7\)"):
+        pillarize([pts[:, :5]], PC_SMALL, (8, 8))
+
+
+def test_ego_awareness_shifts_features_by_mlp_of_ego_state():
+    torch.manual_seed(0)
+    enc = RadarEncoder(16, PC_SMALL, (8, 8), pfn_dim=8, calibrate=False).eval()
+    pts = [radar_points(20, 3)]
+    c1, c2 = torch.zeros(1, 5), torch.tensor([[8.0, 0, 0, 0.3, 0.05]])
+    diff = enc(pts, c2) - enc(pts, c1)                                      # Eq. (3): a broadcast bias
+    expect = (enc.ego_mlp(c2) - enc.ego_mlp(c1))[:, :, None, None].expand_as(diff)
+    torch.testing.assert_close(diff, expect, atol=1e-5, rtol=1e-5)
+
+
+# ---- the full model ----
+def small_cfg(**kw):
+    base = dict(bev_h=8, bev_w=8, dim=16, heads=2, layers=2, ffn_dim=32, mig_groups=2, latent_bins=4,
+                occ_bins=4, radar_pfn_dim=8, img_h=16, img_w=32, n_cam=2, n_future=1, w_tau=[1.0, 1.0],
+                n_future_eval=2, dropout=0.0)
+    base.update(kw)
+    return CRISPConfig.preset("tiny", **base)
+
+
+_BATCHES = {}
+
+
+def small_batch(cfg, B=2, seed=5):
+    key = (cfg.img_h, cfg.img_w, cfg.n_cam, cfg.history, B, seed)
+    if key not in _BATCHES:
+        sc = SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history, n_future=cfg.n_future_eval,
+                         n_cam=cfg.n_cam, img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps,
+                         lidar_n_azimuth=90, lidar_n_beams=8)
+        ds = SyntheticScenes(sc, seed, B)
+        _BATCHES[key] = collate([ds[i] for i in range(B)])
+    return _BATCHES[key]
+
+
+SWITCHES = [dict(modality=m, rendering=r, fusion=f, radar_prime=rp, temporal_gate=tg, ego_aware=ea, calibrate=ca)
+            for m, r, f, rp, tg, ea, ca in itertools.product(
+                ("camera_radar", "camera"), ("multimodal", "latent"), ("innovation", "scalar", "full"),
+                (True, False), (True, False), (True, False), (True, False))
+            if (m == "camera_radar" or (rp, ea, ca) == (False, False, False)) and (r == "multimodal" or f == "innovation")]
+
+
+def test_every_switch_combination_runs_forward_and_backward():
+    batch = small_batch(small_cfg())
+    for sw in SWITCHES:
+        torch.manual_seed(0)
+        model = CRISP(small_cfg(**sw))
+        out = model(batch)
+        assert torch.isfinite(out["loss"]), sw
+        out["loss"].backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads), sw
+
+
+def test_backbone_never_reads_lidar():
+    cfg = small_cfg()
+    batch = {k: v for k, v in small_batch(cfg).items() if not k.startswith("lidar_")}
+    bev = CRISP(cfg).eval().backbone(batch)
+    assert bev.shape == (2, cfg.dim, cfg.bev_h, cfg.bev_w) and torch.isfinite(bev).all()
+
+
+def test_history_changes_the_output_through_ego_align():
+    cfg = small_cfg(history=1)
+    batch = small_batch(cfg)
+    model = CRISP(cfg).eval()
+    one_frame = dict(batch, **{k: batch[k][:, 1:] for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev")},
+                     radar=[r[1:] for r in batch["radar"]])
+    with torch.no_grad():
+        assert not torch.allclose(model.backbone(batch), model.backbone(one_frame))
+
+
+def test_loss_falls_when_overfitting_one_batch():
+    torch.manual_seed(0)
+    cfg = small_cfg()
+    batch = small_batch(cfg)
+    model = CRISP(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        out = model(batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["loss"]))
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_forecast_returns_points_on_query_rays():
+    cfg = small_cfg()
+    batch = small_batch(cfg)
+    fc = CRISP(cfg).eval().forecast(batch, 2)
+    assert len(fc) == 2 and len(fc[0]) == 2
+    for b in range(2):
+        for tau in (1, 2):
+            gt, o = batch["lidar_points"][b][tau], batch["lidar_origin"][b, tau]
+            p = fc[b][tau - 1]
+            assert p.shape == gt.shape
+            cos = F.cosine_similarity(p - o, gt - o, dim=-1)
+            assert (cos > 1 - 1e-5).all()
+
+
+def test_backbone_state_dict_has_no_decoder_weights():
+    model = CRISP(small_cfg())
+    sd = model.backbone_state_dict()
+    assert sd and not any(k.startswith("decoder.") for k in sd)
+    assert {k for k in model.state_dict() if not k.startswith("decoder.")} == set(sd)
+
+
+def test_wrong_input_shapes_raise_value_error_naming_the_shape():
+    cfg = small_cfg()
+    batch = small_batch(cfg)
+    model = CRISP(cfg)
+    with pytest.raises(ValueError, match=r"images: expected shape \(B, T_in, 2, 3, H_img, W_img\)"):
+        model.backbone(dict(batch, images=batch["images"][:, :, :1]))
+    with pytest.raises(ValueError, match=r"lidar2img: expected shape \(2, 2, 2, 4, 4\)"):
+        model.backbone(dict(batch, lidar2img=batch["lidar2img"][..., :3, :]))
+    bad_radar = [[r[:, :5] for r in rs] for rs in batch["radar"]]
+    with pytest.raises(ValueError, match=r"expected shape \(N, 7\)"):
+        model.backbone(dict(batch, radar=bad_radar))
+    with pytest.raises(ValueError, match=r"fut_cur_to_prev: expected shape"):
+        model.decoder(torch.zeros(2, cfg.dim, 8, 8), batch["fut_cur_to_prev"][:, :0], 1)
+    with pytest.raises(ValueError, match="w_tau"):
+        small_cfg(n_future=2, w_tau=[1.0])
+
+
+def test_paper_preset_builds_with_the_papers_numbers():
+    cfg = CRISPConfig.preset("paper")
+    assert (cfg.dim, cfg.bev_h, cfg.bev_w, cfg.layers, cfg.heads, cfg.n_heights, cfg.n_sweeps, cfg.mig_groups,
+            cfg.occ_bins, cfg.dec_layers, cfg.n_future, cfg.n_future_eval) == (256, 200, 200, 6, 8, 4, 6, 8, 16, 3, 3, 6)
+    model = CRISP(cfg)
+    n = param_count(model)
+    assert 40e6 < n < 200e6, n                                               # ResNet-101 alone is ~42.5 M
+    assert len(model.encoder.layers) == 6 and len(model.decoder.layers) == 3
+
+
+# ============================================================================================
+# losses.py and the ray utilities of decoder.py
+# Tests for losses.py and the ray utilities of decoder.py (pytest).
+# ============================================================================================
+PC = [-10.0, -10.0, -2.0, 10.0, 10.0, 2.0]
+SHAPE = (8, 40, 40)  # (Z, H, W): 0.5 m voxels
+STEP = 0.5
+fast = settings(max_examples=25, deadline=None)
+
+
+def rand_points(n, seed, lo=(-9.0, -9.0, -1.8), hi=(9.0, 9.0, 1.8), dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(lo, dtype=dtype), torch.tensor(hi, dtype=dtype)
+    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=dtype)
+
+
+def voxel_centres(k, h, w):
+    """Ego-frame centres (N, 3) of voxels (k, h, w) of SHAPE over PC."""
+    return torch.stack([-10 + (w + 0.5) * 0.5, -10 + (h + 0.5) * 0.5, -2 + (k + 0.5) * 0.5], -1).double()
+
+
+# ---- chamfer ----
+def brute_chamfer(a, b):
+    d = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist") ** 2
+    return 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
+
+
+@fast
+@given(st.integers(1, 60), st.integers(1, 60), st.integers(1, 70), st.integers(0, 10**6))
+def test_chamfer_matches_brute_force_and_is_symmetric(n, m, chunk, seed):
+    a, b = rand_points(n, seed) * 5, rand_points(m, seed + 1) * 5
+    ref = brute_chamfer(a, b)
+    assert torch.allclose(chamfer_distance(a, b, chunk=chunk), ref, rtol=1e-6, atol=0)
+    assert torch.allclose(chamfer_distance(b, a, chunk=chunk), ref, rtol=1e-6, atol=0)
+
+
+def test_chamfer_chunks_not_dividing():
+    a, b = rand_points(50, 0), rand_points(37, 1)
+    for chunk in (7, 13, 36):  # smaller than N and M, dividing neither
+        assert torch.allclose(chamfer_distance(a, b, chunk=chunk), brute_chamfer(a, b), rtol=1e-6, atol=0)
+
+
+def test_chamfer_identical_hand_example_and_float32():
+    a = rand_points(200, 3)
+    assert chamfer_distance(a, a, chunk=64).abs() < 1e-10
+    pred = torch.tensor([[0.0, 0.0, 0.0]])
+    gt = torch.tensor([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    # pred -> gt: 1; gt -> pred: (1 + 4) / 2; CD = 0.5 * (1 + 2.5)
+    assert chamfer_distance(pred, gt).item() == pytest.approx(1.75, rel=1e-6)
+    # float32 far from the origin: centring keeps the matmul expansion accurate
+    a = rand_points(300, 4) + 1000
+    b = a + 0.05 * torch.randn(300, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    assert chamfer_distance(a.float(), b.float(), chunk=77).item() == pytest.approx(brute_chamfer(a, b).item(), rel=1e-2)
+
+
+def test_chamfer_bad_input():
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        chamfer_distance(torch.zeros(4, 2), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="non-empty"):
+        chamfer_distance(torch.zeros(0, 3), torch.zeros(4, 3))
+
+
+# ---- sample_volume / ray_depths / points_to_occupancy ----
+def test_sample_volume_centres_outside_and_gradient():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(SHAPE, generator=g, dtype=torch.float64, requires_grad=True)
+    k, h, w = [torch.randint(0, s, (100,), generator=g) for s in SHAPE]
+    assert torch.allclose(sample_volume(logits, voxel_centres(k, h, w), PC), logits[k, h, w], atol=1e-12)
+    out = torch.tensor([[10.1, 0, 0], [0, -10.5, 0], [0, 0, 2.01], [30, 30, 30]], dtype=torch.float64)
+    pts = torch.cat([out, voxel_centres(k, h, w)])
+    vals = sample_volume(logits, pts, PC)
+    assert torch.isneginf(vals[:4]).all() and torch.isfinite(vals[4:]).all()
+    vals.logsumexp(0).backward()
+    assert torch.isfinite(logits.grad).all() and logits.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match=r"\(Z, H, W\)"):
+        sample_volume(logits[None], pts, PC)
+
+
+def test_ray_depths_defaults():
+    t = ray_depths(PC, SHAPE)
+    # from the ego origin to the farthest corner of the volume
+    far = math.sqrt(max(PC[0] ** 2, PC[3] ** 2) + max(PC[1] ** 2, PC[4] ** 2) + max(PC[2] ** 2, PC[5] ** 2))
+    assert len(t) == math.ceil(far / 0.5)
+    assert torch.allclose(t[:3], torch.tensor([0.25, 0.75, 1.25]))
+
+
+def test_points_to_occupancy():
+    pts = torch.tensor([[0.1, 0.2, 0.3], [50.0, 0, 0]])
+    vol = points_to_occupancy(pts, PC, SHAPE)
+    assert vol.shape == SHAPE and (vol == 10).sum() == 1 and vol[4, 20, 20] == 10 and (vol == -10).sum() == vol.numel() - 1
+
+
+# ---- occupancy_to_points ----
+def wall_volume():
+    vol = torch.full(SHAPE, -10.0, dtype=torch.float64)
+    vol[:, :, 30] = 10.0  # occupied plane: voxel centres at x = -10 + 30.5 * 0.5 = 5.25
+    return vol
+
+
+@fast
+@given(st.floats(-5, 3), st.floats(-3, 3), st.floats(-1.5, 1.5))
+def test_occupancy_to_points_wall_along_x(ox, oy, oz):
+    o = torch.tensor([ox, oy, oz], dtype=torch.float64)
+    dirs = torch.tensor([[1.0, 0, 0], [2.0, 0, 0]], dtype=torch.float64)  # normalised inside
+    pts, depth = occupancy_to_points(wall_volume(), o, dirs, PC)
+    assert torch.allclose(depth, torch.full((2,), 5.25 - ox, dtype=torch.float64), atol=STEP / 2)
+    assert torch.allclose(pts, o + torch.tensor([1.0, 0, 0], dtype=torch.float64) * depth[:, None])
+
+
+def test_occupancy_to_points_wall_exact_from_voxel_corner():
+    # from x = 0 the samples t_k = 0.25, 0.75, ... hit the wall's voxel centre x = 5.25 exactly
+    _, depth = occupancy_to_points(wall_volume(), torch.zeros(3, dtype=torch.float64),
+                                   torch.tensor([[1.0, 0, 0]], dtype=torch.float64), PC)
+    assert depth.item() == pytest.approx(5.25, abs=1e-9)
+
+
+@fast
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-10, 10)), min_size=1, max_size=20))
+def test_occupancy_to_points_wall_at_angle(angles):
+    az, el = torch.tensor(angles, dtype=torch.float64).deg2rad().T
+    dirs = torch.stack([az.cos() * el.cos(), az.sin() * el.cos(), el.sin()], -1)
+    _, depth = occupancy_to_points(wall_volume(), torch.zeros(3, dtype=torch.float64), dirs, PC)
+    assert torch.allclose(depth, 5.25 / dirs[:, 0], atol=STEP)
+
+
+def test_occupancy_to_points_per_ray_origins_and_bad_shape():
+    origins = torch.tensor([[0.0, 0, 0], [2.0, 1, 0]], dtype=torch.float64)
+    _, depth = occupancy_to_points(wall_volume(), origins, torch.tensor([[1.0, 0, 0]] * 2).double(), PC)
+    assert torch.allclose(depth, torch.tensor([5.25, 3.25], dtype=torch.float64), atol=STEP / 2)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        occupancy_to_points(wall_volume(), origins, torch.zeros(2, 2), PC)
+
+
+# ---- sparse ray loss ----
+def test_sparse_ray_loss_uniform_value_and_peaked_is_lower():
+    origin = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    pts = rand_points(300, 7)
+    uniform = torch.zeros(SHAPE, dtype=torch.float64)
+    # uniform logits 0 inside: per ray -log(1 / (1 + #samples inside)), samples along origin -> point
+    t = ray_depths(PC, SHAPE, dtype=torch.float64)
+    u = torch.nn.functional.normalize(pts - origin, dim=-1)
+    n_in = torch.isfinite(sample_volume(uniform, origin + u[:, None] * t[:, None], PC)).sum(1)
+    expected = torch.log1p(n_in.double()).mean()
+    assert torch.allclose(sparse_ray_loss(uniform, origin, pts, PC), expected)
+    peaked = points_to_occupancy(pts, PC, SHAPE)
+    assert sparse_ray_loss(peaked, origin, pts, PC) < expected - 1.0
+
+
+def test_sparse_ray_loss_drops_outside_rays_and_gradient_finite():
+    g = torch.Generator().manual_seed(1)
+    logits = torch.randn(SHAPE, generator=g, dtype=torch.float64, requires_grad=True)
+    origin = torch.zeros(3, dtype=torch.float64)
+    pts = rand_points(200, 8)
+    loss = sparse_ray_loss(logits, origin, pts, PC)
+    outside = torch.tensor([[15.0, 0, 0], [0, 0, 5.0]], dtype=torch.float64)
+    assert torch.allclose(sparse_ray_loss(logits, origin, torch.cat([pts, outside]), PC), loss, rtol=0, atol=1e-12)
+    loss.backward()  # most candidates along each ray are -inf (outside): no NaN allowed
+    assert torch.isfinite(loss) and torch.isfinite(logits.grad).all() and logits.grad.abs().sum() > 0
+    logits.grad = None
+    zero = sparse_ray_loss(logits, origin, outside, PC)
+    zero.backward()
+    assert zero.item() == 0 and zero.requires_grad and (logits.grad == 0).all()
+
+
+# ---- dense voxel occupancy ----
+def test_occupancy_targets_single_ray_along_x():
+    origin = torch.tensor([0.25, 0.25, 0.25])  # centre of voxel (k=4, h=20, w=20)
+    pts = torch.tensor([[5.25, 0.25, 0.25]])   # centre of voxel (4, 20, 30)
+    tgt = occupancy_targets(origin, pts, PC, SHAPE)
+    expected = torch.full(SHAPE, -1, dtype=torch.int8)
+    expected[4, 20, 20:30] = 0
+    expected[4, 20, 30] = 1
+    assert tgt.dtype == torch.int8 and torch.equal(tgt, expected)
+    # a second, longer ray through the first endpoint: occupied wins over free
+    tgt = occupancy_targets(origin, torch.tensor([[5.25, 0.25, 0.25], [7.25, 0.25, 0.25]]), PC, SHAPE)
+    expected[4, 20, 31:34] = 0
+    expected[4, 20, 34] = 1
+    assert torch.equal(tgt, expected)
+    # rays of different lengths: the short ray (+x) must stop at its endpoint, not the longest one
+    tgt = occupancy_targets(origin, torch.tensor([[5.25, 0.25, 0.25], [0.25, 7.25, 0.25]]), PC, SHAPE)
+    expected = torch.full(SHAPE, -1, dtype=torch.int8)
+    expected[4, 20, 20:30] = 0
+    expected[4, 20:34, 20] = 0
+    expected[4, 20, 30] = expected[4, 34, 20] = 1
+    assert torch.equal(tgt, expected)
+
+
+def test_occupancy_targets_endpoint_outside_still_marks_free():
+    tgt = occupancy_targets(torch.tensor([0.25, 0.25, 0.25]), torch.tensor([[30.25, 0.25, 0.25]]), PC, SHAPE)
+    assert (tgt == 1).sum() == 0 and (tgt[4, 20, 20:] == 0).all() and (tgt == 0).sum() == 20
+
+
+@fast
+@given(st.integers(1, 200), st.integers(0, 10**6))
+def test_occupancy_targets_occupied_are_endpoint_voxels(n, seed):
+    origin = torch.tensor([0.1, 0.2, 0.3])
+    pts = torch.cat([rand_points(n, seed, dtype=torch.float32), torch.tensor([[12.0, 0.0, 0.0]])])
+    tgt = occupancy_targets(origin, pts, PC, SHAPE)
+    assert torch.equal(tgt == 1, points_to_occupancy(pts, PC, SHAPE) > 0)
+    assert tgt[4, 20, 20] >= 0 and (tgt[4, 20, 20:] >= 0).all()  # origin voxel and the +x ray to 12 m are observed
+
+
+@fast
+@given(st.floats(-5, 5), st.floats(-5, 5), st.integers(0, 10**6))
+def test_dense_occupancy_loss_is_class_balanced(a, b, seed):
+    g = torch.Generator().manual_seed(seed)
+    targets = torch.randint(-1, 2, SHAPE, generator=g, dtype=torch.int8)
+    targets.view(-1)[:2] = torch.tensor([0, 1], dtype=torch.int8)   # both classes present
+    logits = torch.where(targets == 1, a, b).double()
+    logits[targets == -1] = 1e3  # ignored voxels must not matter
+    sp = torch.nn.functional.softplus
+    expected = 0.5 * (sp(torch.tensor(-a)) + sp(torch.tensor(b))).double()
+    assert torch.allclose(dense_occupancy_loss(logits, targets), expected)
+
+
+def test_dense_occupancy_loss_unobserved_is_zero_with_graph():
+    logits = torch.randn(SHAPE, requires_grad=True)
+    loss = dense_occupancy_loss(logits, torch.full(SHAPE, -1, dtype=torch.int8))
+    assert loss.item() == 0 and loss.requires_grad
+    with pytest.raises(ValueError, match="targets"):
+        dense_occupancy_loss(logits, torch.zeros(4, 4, 4, dtype=torch.int8))
+
+
+# ---- pretrain_loss ----
+def test_pretrain_loss_total_and_validation():
+    B, T1 = 2, 3
+    g = torch.Generator().manual_seed(2)
+    logits = [torch.randn(B, *SHAPE, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(T1)]
+    pts = [[rand_points(50 + 10 * b + tau, 10 * b + tau) for tau in range(T1)] for b in range(B)]
+    origin = torch.randn(B, T1, 3, generator=g, dtype=torch.float64) * 0.5
+    w, lam = [1.0, 0.5, 2.0], 0.7
+    out = pretrain_loss(logits, pts, origin, PC, w, lam)
+    assert set(out) == {"loss"} | {f"{k}_{t}" for k in ("occ", "dense") for t in range(T1)}
+    total = sum(w[t] * (out[f"occ_{t}"] + lam * out[f"dense_{t}"]) for t in range(T1))
+    assert torch.allclose(out["loss"], total)
+    occ_1 = torch.stack([sparse_ray_loss(logits[1][b], origin[b, 1], pts[b][1], PC) for b in range(B)]).mean()
+    assert torch.allclose(out["occ_1"], occ_1)
+    dense_2 = torch.stack([dense_occupancy_loss(logits[2][b], occupancy_targets(origin[b, 2], pts[b][2], PC, SHAPE))
+                           for b in range(B)]).mean()
+    assert torch.allclose(out["dense_2"], dense_2)
+    out["loss"].backward()
+    assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in logits)
+    with pytest.raises(ValueError, match="w_tau"):
+        pretrain_loss(logits, pts, origin, PC, [1.0, 1.0], lam)
+    with pytest.raises(ValueError, match="lidar_origin"):
+        pretrain_loss(logits, pts, origin[:, :2], PC, w, lam)
+    with pytest.raises(ValueError, match="lidar_points"):
+        pretrain_loss(logits, pts[:1], origin, PC, w, lam)
+
+
+# ---- ray_aee / crop ----
+def grid_rays(seed):
+    """GT points on well-separated rays (5 deg apart) from an origin, and their depths."""
+    az, el = torch.meshgrid(torch.arange(-60, 61, 5.0), torch.arange(-10, 11, 5.0), indexing="ij")
+    az, el = az.flatten().deg2rad().double(), el.flatten().deg2rad().double()
+    u = torch.stack([az.cos() * el.cos(), az.sin() * el.cos(), el.sin()], -1)
+    g = torch.Generator().manual_seed(seed)
+    return u, 2 + 38 * torch.rand(len(u), generator=g, dtype=torch.float64)
+
+
+def test_ray_aee_zero_and_on_gt_rays():
+    origin = torch.tensor([0.5, -0.3, 1.8], dtype=torch.float64)
+    u, d_gt = grid_rays(0)
+    gt = origin + u * d_gt[:, None]
+    res = ray_aee(gt, gt, origin)
+    assert res["aee"].abs() < 1e-9 and res["abs_rel"].abs() < 1e-9
+    _, d_pred = grid_rays(1)
+    perm = torch.randperm(len(u), generator=torch.Generator().manual_seed(3))
+    pred = (origin + u * d_pred[:, None])[perm]
+    res = ray_aee(pred, gt, origin, chunk=1000)  # a few GT rows per chunk
+    err = (d_pred - d_gt).abs()
+    assert torch.allclose(res["aee"], err.mean()) and torch.allclose(res["abs_rel"], (err / d_gt).mean())
+    # predictions 1 deg off their GT ray: matched by angle, their depth is placed on the GT ray
+    tilt = torch.tensor([[1.0, 0, 0], [0, math.cos(0.0175), -math.sin(0.0175)], [0, math.sin(0.0175), math.cos(0.0175)]])
+    pred = (origin + (u @ tilt.double().T) * d_pred[:, None])[perm]
+    res = ray_aee(pred, gt, origin)
+    assert torch.allclose(res["aee"], err.mean()) and torch.allclose(res["abs_rel"], (err / d_gt).mean())
+
+
+def test_crop_to_range():
+    pts = torch.tensor([[0.0, 0, 0, 7], [10, -10, 2, 8], [10.01, 0, 0, 9], [0, 0, -2.5, 1]])
+    assert torch.equal(crop_to_range(pts, PC), pts[:2])
+
+
+# ============================================================================================
+# data.py: SyntheticScenes
+# Tests for data.py (SyntheticScenes). Geometry is checked with calculations written here
+# (Euler-integrated ego poses, brute-force slab test, point-in-box), not with data.py's.
+# ============================================================================================
+CFG = SceneConfig()
+SEED = 7
+
+
+@functools.lru_cache(maxsize=None)
+def dataset(seed=SEED):
+    return SyntheticScenes(CFG, seed, 8)
+
+
+@functools.lru_cache(maxsize=None)
+def sample(i, seed=SEED):
+    return dataset(seed)[i]
+
+
+@functools.lru_cache(maxsize=None)
+def euler_pose(v, w, t, steps=20000):
+    """Ego pose (x, y, yaw) at time t by midpoint integration of the unicycle model."""
+    dt = t / steps
+    x = y = yaw = 0.0
+    for _ in range(steps):
+        mid = yaw + 0.5 * w * dt
+        x, y, yaw = x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, yaw + w * dt
+    return x, y, yaw
+
+
+def to_world(pose, pts):
+    """(M, 3) points in an ego frame with world pose (x, y, yaw) -> world."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1], pts[:, 2]], 1)
+
+
+def to_ego(pose, pts):
+    """Inverse of to_world."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = pts[:, 0] - x, pts[:, 1] - y
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, pts[:, 2]], 1)
+
+
+def brute_cast(o, d, cen, half, yaw):
+    """Every ray (R, 3) from o against every box, in the box's frame, and the ground:
+    (distance (R,), index (R,): box k / -1 ground / -2 nothing)."""
+    best, ref = np.full(len(d), np.inf), np.full(len(d), -2)
+    for k in range(len(cen)):
+        c, s = math.cos(yaw[k]), math.sin(yaw[k])
+        rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+        ol, dl = rot @ (o - cen[k]), d @ rot.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-half[k] - ol) / dl, (half[k] - ol) / dl
+        tn, tf = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+        h = (tn <= tf) & (tn > 0) & (tn < best)
+        best[h], ref[h] = tn[h], k
+    tg = np.where(d[:, 2] < 0, -o[2] / np.minimum(d[:, 2], -1e-12), np.inf)
+    g = tg < best
+    best[g], ref[g] = tg[g], -1
+    return best, ref
+
+
+def in_some_box(pts, cen, half, yaw, tol):
+    """(M,) bool: point inside (or within tol of) some box. cen (K, 3), half (K, 3), yaw (K,)."""
+    d = pts[:, None, :] - cen[None]                                    # (M, K, 3)
+    c, s = np.cos(yaw), np.sin(yaw)
+    loc = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
+    return (np.abs(loc) <= half + tol).all(-1).any(-1)
+
+
+def footprint_dist(xy, cen, half, yaw):
+    """(M, K) distance in BEV from points (M, 2) to box footprints (0 inside)."""
+    d = xy[:, None, :] - cen[None, :, :2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx, ly = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    return np.hypot(np.maximum(np.abs(lx) - half[:, 0], 0), np.maximum(np.abs(ly) - half[:, 1], 0))
+
+
+def assert_same(a, b):
+    if isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    else:
+        assert a == b
+
+
+def test_determinism():
+    a, b = sample(1), SyntheticScenes(CFG, SEED, 8)[1]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert_same(a[k], b[k])
+    other = SyntheticScenes(CFG, SEED + 1, 8)[1]
+    assert not torch.equal(a["images"], other["images"])
+    assert not torch.equal(a["ego_state"], other["ego_state"])
+    assert not torch.equal(a["images"], sample(2)["images"])
+
+
+def test_shapes_dtypes_and_collate():
+    T_in, T_f, N, (H, W) = CFG.history + 1, CFG.n_future, CFG.n_cam, CFG.img_hw
+    s = sample(0)
+    expect = {"images": (T_in, N, 3, H, W), "lidar2img": (T_in, N, 4, 4), "ego_state": (T_in, 5),
+              "hist_cur_to_prev": (T_in, 4, 4), "fut_cur_to_prev": (T_f, 4, 4), "lidar_origin": (T_f + 1, 3)}
+    for k, shape in expect.items():
+        assert s[k].shape == shape and s[k].dtype == torch.float32, k
+        assert torch.isfinite(s[k]).all(), k
+    assert abs(s["images"].mean()) < 1 and 0.3 < s["images"].std() < 3       # roughly normalised
+    assert s["img_shape"] == (H, W) and s["scene_seed"] == SEED * 2 ** 32
+    assert len(s["radar"]) == T_in and len(s["lidar_points"]) == T_f + 1
+    for r in s["radar"]:
+        assert r.dtype == torch.float32 and r.ndim == 2 and r.shape[1] == 7 and len(r) > 20
+    for p in s["lidar_points"]:
+        assert p.dtype == torch.float32 and p.ndim == 2 and p.shape[1] == 3 and len(p) > 1000
+    K = len(s["boxes"])
+    assert K > 0 and s["boxes"].shape == (K, 9) and s["boxes"].dtype == torch.float32
+    assert s["labels"].shape == (K,) and s["labels"].dtype == torch.int64
+    assert ((s["labels"] >= 0) & (s["labels"] < len(CLASSES))).all()
+    x0, y0, _, x1, y1, _ = CFG.pc_range
+    bx = s["boxes"]
+    assert ((bx[:, 0] >= x0) & (bx[:, 0] <= x1) & (bx[:, 1] >= y0) & (bx[:, 1] <= y1)).all()
+    assert torch.equal(s["hist_cur_to_prev"][0], torch.eye(4))
+    batch = collate([sample(0), sample(1)])
+    for k, shape in expect.items():
+        assert batch[k].shape == (2,) + shape, k
+    assert batch["img_shape"] == (H, W)
+    assert batch["scene_seed"].dtype == torch.int64 and batch["scene_seed"].tolist() == [SEED * 2 ** 32, SEED * 2 ** 32 + 1]
+    for k in ("radar", "lidar_points", "boxes", "labels"):
+        assert isinstance(batch[k], list) and len(batch[k]) == 2
+    assert len(batch["radar"][1]) == T_in and batch["radar"][1][0].shape[1] == 7
+    with pytest.raises(ValueError):
+        collate([])
+
+
+def test_bad_config():
+    with pytest.raises(ValueError):
+        SceneConfig(pc_range=(0, 0, 0, 1, 1))
+    with pytest.raises(ValueError):
+        SceneConfig(n_future=0)
+
+
+def test_cast_rays_matches_brute_force():
+    rng = np.random.default_rng(0)
+    K = 15
+    cen = np.c_[rng.uniform(-20, 20, (K, 2)), rng.uniform(0.5, 3, K)]
+    half = np.c_[rng.uniform(0.2, 5, (K, 2)), cen[:, 2]]
+    yaw = rng.uniform(-np.pi, np.pi, K)
+    o = np.array([0.3, -0.2, 1.2])
+    d = rng.normal(size=(4000, 3)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, idx, nrm = cast_rays(o, d, cen, half, yaw)
+    best, ref = brute_cast(o, d, cen, half, yaw)
+    assert (idx == ref).all() and (idx >= 0).sum() > 100 and (idx == -2).sum() > 100
+    fin = np.isfinite(best)
+    np.testing.assert_allclose(t[fin], best[fin], rtol=1e-4, atol=1e-3)
+    hits = o + d * t[:, None]
+    assert (np.abs(hits[idx == -1, 2]) < 1e-3).all()
+    np.testing.assert_allclose(np.linalg.norm(nrm[idx > -2], axis=1), 1, atol=1e-5)
+    assert ((nrm * d).sum(1)[idx > -2] < 0).all()                          # faces look back at the ray
+
+
+def test_transforms_match_integrated_poses():
+    for i in range(2):
+        s, wd = sample(i), dataset().world(i)
+        times = CFG.frame_dt * np.arange(CFG.history + 1 + CFG.n_future)
+        mats = []
+        for t in times:
+            x, y, yaw = euler_pose(wd.v, wd.w, t, steps=2000)
+            m = np.eye(4)
+            m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+            m[:2, 3] = x, y
+            mats.append(m)
+        rel = [np.linalg.inv(mats[j - 1]) @ mats[j] for j in range(1, len(mats))]   # frame j -> j-1
+        T_in = CFG.history + 1
+        np.testing.assert_allclose(s["hist_cur_to_prev"][1:].numpy(), np.stack(rel[:T_in - 1]), atol=1e-4)
+        np.testing.assert_allclose(s["fut_cur_to_prev"].numpy(), np.stack(rel[T_in - 1:]), atol=1e-4)
+        v, w = wd.v, wd.w
+        np.testing.assert_allclose(s["ego_state"][-1].numpy(), [v, 0, 0, v * w, w], rtol=1e-5, atol=1e-6)
+        # boxes at frame t, mapped back into the world, are the world's agents at time t
+        pose = euler_pose(v, w, times[T_in - 1])
+        b = s["boxes"].double().numpy()
+        cen, yaw = wd.boxes_at(times[T_in - 1])
+        k = np.argmin(np.linalg.norm(to_world(pose, b[:, :3])[:, None] - cen[None], axis=-1), 1)
+        np.testing.assert_allclose(to_world(pose, b[:, :3]), cen[k], atol=1e-3)
+        np.testing.assert_allclose(b[:, 3:6], 2 * wd.half[k], atol=1e-4)
+        np.testing.assert_allclose(np.cos(b[:, 6] + pose[2] - yaw[k]), 1, atol=1e-5)
+        vw = to_world((0, 0, pose[2]), np.c_[b[:, 7:9], np.zeros(len(b))])[:, :2]
+        np.testing.assert_allclose(vw, wd.vel[k], atol=1e-3)
+        assert (s["labels"].numpy() == wd.label[k]).all()
+
+
+@pytest.mark.parametrize("i", [0, 3])
+def test_lidar_points_on_ground_or_boxes_in_all_frames(i):
+    """Frame t+k points mapped into frame t with the product of fut_cur_to_prev and then into
+    the world with an independently integrated pose must lie on the ground or on a box at
+    time t+k: this fails if the transforms (or the scan) are wrong."""
+    s, wd = sample(i), dataset().world(i)
+    t_cur = CFG.history * CFG.frame_dt
+    pose_t = euler_pose(wd.v, wd.w, t_cur)
+    a = np.eye(4)
+    on_box_total = 0
+    for k, pts in enumerate(s["lidar_points"]):
+        if k:
+            a = a @ s["fut_cur_to_prev"][k - 1].double().numpy()          # frame t+k -> frame t
+        p = pts.double().numpy() @ a[:3, :3].T + a[:3, 3]
+        pw = to_world(pose_t, p)
+        cen, yaw = wd.boxes_at(t_cur + k * CFG.frame_dt)
+        ground = np.abs(pw[:, 2]) < 0.1
+        on_box = in_some_box(pw, cen, wd.half, yaw, tol=0.1)
+        assert (ground | on_box).all(), f"frame t+{k}: {(~(ground | on_box)).sum()} stray points"
+        rel = pts.double().numpy() - s["lidar_origin"][k].double().numpy()
+        r = np.linalg.norm(rel, axis=1)
+        assert r.max() <= CFG.lidar_max_range + 0.1
+        beams = np.radians(np.linspace(*CFG.lidar_elev_deg, CFG.lidar_n_beams))
+        elev = np.arcsin(rel[:, 2] / r)                                # rays leave from lidar_origin
+        assert np.abs(elev[:, None] - beams).min(1).max() < 1e-3
+        on_box_total += (on_box & ~ground).sum()
+    assert on_box_total > 500
+
+
+def test_box_centre_projects_into_facing_camera():
+    H, W = CFG.img_hw
+    l2i = sample(0)["lidar2img"][-1].double().numpy()
+    for p, (u_ok, v_ok) in {(10.0, 0.0, CFG.cam_height): (lambda u: abs(u - W / 2) < 1e-3, lambda v: abs(v - H / 2) < 1e-3),
+                            (10.0, 2.0, CFG.cam_height): (lambda u: u < W / 2, lambda v: abs(v - H / 2) < 1e-3),
+                            (10.0, 0.0, 0.0): (lambda u: abs(u - W / 2) < 1e-3, lambda v: v > H / 2)}.items():
+        u, v, d, _ = l2i[0] @ np.r_[p, 1.0]                             # cam 0 looks along +x, y left, z up
+        assert abs(d - 10) < 1e-4 and u_ok(u / d) and v_ok(v / d), p
+    n = 0
+    for i in range(4):
+        for b in sample(i)["boxes"].double().numpy():
+            if math.hypot(b[0], b[1]) < 3:
+                continue
+            cam = round(math.atan2(b[1], b[0]) / (2 * math.pi / CFG.n_cam)) % CFG.n_cam
+            u, v, d, _ = l2i[cam] @ np.r_[b[:3], 1.0]
+            assert d > 0 and 0 <= u / d < W and 0 <= v / d < H
+            n += 1
+    assert n >= 10
+
+
+def test_images_agree_with_lidar2img_and_world():
+    """Back-project every pixel of frame t through inv(lidar2img), cast it here against the
+    world: boxes must show their own colour (up to shading), empty rays must be sky."""
+    H, W = CFG.img_hw
+    s, wd = sample(1), dataset().world(1)
+    t = CFG.history * CFG.frame_dt
+    pose = euler_pose(wd.v, wd.w, t)
+    cen_w, yaw_w = wd.boxes_at(t)
+    n_box = 0
+    for cam in range(CFG.n_cam):
+        inv = np.linalg.inv(s["lidar2img"][-1, cam].double().numpy())
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        far = np.stack([u.ravel(), v.ravel(), np.ones(H * W), np.ones(H * W)], 1) @ inv.T   # depth 1
+        o = inv[:3, 3] / inv[3, 3]                                      # depth 0: camera centre
+        o_w = to_world(pose, o[None])[0]
+        d = to_world(pose, far[:, :3])[:, :] - o_w
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        dist, ref = brute_cast(o_w, d, cen_w, wd.half, yaw_w)
+        rgb = s["images"][-1, cam].permute(1, 2, 0).reshape(-1, 3).double().numpy() * 0.25 + 0.5
+        sky = ref == -2
+        assert sky.sum() > 100 and ((rgb[sky, 2] - rgb[sky, 0]) > 0.2).mean() > 0.98
+        box = (ref >= 0) & (dist < 20)
+        col = wd.color[ref[box]]
+        cos = (rgb[box] * col).sum(1) / np.linalg.norm(rgb[box], axis=1) / np.linalg.norm(col, axis=1)
+        assert (cos > 0.97).mean() > 0.9, (cam, (cos > 0.97).mean())
+        n_box += box.sum()
+    assert n_box > 200
+
+
+def test_radar_doppler_and_dt():
+    """Every sweep of frame t: returns near a parked car have |v_comp| ~ 0, returns near a
+    moving agent have radial speed = v_abs . r_hat (r_hat from the sweep-time sensor
+    position, both computed here from the world and integrated poses)."""
+    sig, t = 0.15, CFG.history * CFG.frame_dt
+    n_parked, n_moving = np.zeros(2, int), np.zeros(2, int)  # (candidates, matching)
+    for i in range(6):
+        s, wd = sample(i), dataset().world(i)
+        for r in s["radar"]:
+            dts = np.unique(r[:, 6].numpy())
+            assert dts.min() >= 0 and dts.max() <= (CFG.n_sweeps - 1) * CFG.sweep_dt + 1e-6
+            assert len(dts) == CFG.n_sweeps
+        pose_t = euler_pose(wd.v, wd.w, t)
+        for dt in np.unique(s["radar"][-1][:, 6].numpy()):
+            r = s["radar"][-1].double().numpy()
+            r = r[r[:, 6] == dt]
+            tau = t - float(dt)
+            sensor = to_ego(pose_t, to_world(euler_pose(wd.v, wd.w, tau), np.array([[0.0, 0.0, 0.5]])))[0]
+            cen_w, yaw_w = wd.boxes_at(tau)
+            cen = to_ego(pose_t, cen_w)
+            yaw = yaw_w - pose_t[2]
+            vel = to_ego((0, 0, pose_t[2]), np.c_[wd.vel, np.zeros(len(wd.vel))])[:, :2]
+            dist = footprint_dist(r[:, :2], cen, wd.half, yaw)         # (N, K)
+            order = np.sort(dist, 1)
+            near = dist.argmin(1)
+            rel = r[:, :2] - sensor[:2]
+            clean = (order[:, 0] < 0.6) & (order[:, 1] > 1.5) & (np.hypot(rel[:, 0], rel[:, 1]) < 25)
+            los = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+            v_r = (r[:, 4:6] * los).sum(1)
+            # v_comp is radial: parallel to the line of sight
+            np.testing.assert_allclose((r[:, 4:6] * los[:, ::-1] * [1, -1]).sum(1), 0, atol=2e-3)
+            speed = np.hypot(vel[near, 0], vel[near, 1])
+            parked = clean & (wd.label[near] == 0) & (speed == 0)
+            moving = clean & (wd.label[near] >= 0) & (speed > 1) & (np.abs((vel[near] * los).sum(1)) > 1)
+            ok = np.hypot(r[:, 4], r[:, 5]) < 5 * sig
+            ok[moving] = np.abs(v_r - (vel[near] * los).sum(1))[moving] < 5 * sig + speed[moving] * math.sin(math.radians(4))
+            n_parked += np.array([parked.sum(), (parked & ok).sum()])
+            n_moving += np.array([moving.sum(), (moving & ok).sum()])
+    # a stray ground-clutter return (zero velocity) may sit next to an agent: allow a few
+    assert n_parked[1] >= 10 and n_parked[1] >= 0.9 * n_parked[0], n_parked
+    assert n_moving[1] >= 10 and n_moving[1] >= 0.9 * n_moving[0], n_moving
