@@ -213,7 +213,7 @@ class CRISP(nn.Module):
     The batch format is documented in data.py.
     """
 
-    def __init__(self, cfg: CRISPConfig):
+    def __init__(self, cfg: CRISPConfig, with_decoder=True):
         super().__init__()
         self.cfg = cfg
         hw = (cfg.bev_h, cfg.bev_w)
@@ -229,8 +229,9 @@ class CRISP(nn.Module):
             rca_points=cfg.rca_points, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, use_radar=cfg.use_radar,
             radar_prime=cfg.radar_prime, temporal_gate=cfg.temporal_gate, fusion=cfg.fusion,
             mig_groups=cfg.mig_groups, latent_bins=cfg.latent_bins)
+        # the decoder exists only for pretraining; downstream models build CRISP(cfg, with_decoder=False)
         self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
-                                     cfg.dec_points, cfg.ffn_dim, cfg.dropout)
+                                     cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None
 
     # ---- inputs
     def _check_batch(self, batch):

@@ -184,14 +184,33 @@ def thin_points(points, voxel):
     return points[order[first]]
 
 
+def _nearest_sq_dist(a, b, chunk):
+    """For every row of a (N, 3): min_j |a_i - b_j|^2 -> (N,), chunked over both sets.
+
+    Squared distances come from one matmul of augmented points [a, |a|^2, 1] . [-2b, 1, |b|^2];
+    reducing along rows only (never columns) keeps the CPU reduction fast.
+    """
+    ba = torch.cat([-2 * b, b.new_ones(len(b), 1), (b * b).sum(1, keepdim=True)], 1)   # (M, 5)
+    out = []
+    for i in range(0, len(a), chunk):
+        x = a[i:i + chunk]
+        xa = torch.cat([x, (x * x).sum(1, keepdim=True), x.new_ones(len(x), 1)], 1)    # (c, 5)
+        best = None
+        for j in range(0, len(b), chunk):
+            d = (xa @ ba[j:j + chunk].T).min(1).values                                 # (c,)
+            best = d if best is None else torch.minimum(best, d)
+        out.append(best.clamp_min(0))
+    return torch.cat(out)
+
+
 def chamfer_distance(pred, gt, chunk=2048):
     """Chamfer distance 0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2), squared metres.
 
-    pred (N, 3), gt (M, 3), both non-empty. Both sets are processed in chunks with running
-    minima, so the peak extra memory is one chunk x chunk matrix of floats (16 MB at 2048 in
-    float32) whatever N and M are. Squared distances come from one matmul of augmented points
-    [p, |p|^2, 1] . [-2g, 1, |g|^2]; both sets are first shifted to a common centre to limit the
-    cancellation of that expansion. Differentiable; call under torch.no_grad() for evaluation.
+    pred (N, 3), gt (M, 3), both non-empty. Each direction is processed in chunk x chunk blocks
+    with running minima, so the peak extra memory is one chunk x chunk matrix of floats (16 MB at
+    2048 in float32) whatever N and M are: 100k x 100k points never build an N x M matrix. Both
+    sets are first shifted to a common centre to limit the cancellation of the |p|^2 - 2 p.g + |g|^2
+    expansion. Differentiable; call under torch.no_grad() for evaluation.
     """
     _check_points(pred, "pred")
     _check_points(gt, "gt")
@@ -201,27 +220,21 @@ def chamfer_distance(pred, gt, chunk=2048):
     p, g = pred.to(dtype), gt.to(dtype)
     c = 0.5 * (p.mean(0) + g.mean(0))
     p, g = p - c, g - c
-    one_p, one_g = p.new_ones(len(p), 1), g.new_ones(len(g), 1)
-    pa = torch.cat([p, (p * p).sum(1, keepdim=True), one_p], 1)      # (N, 5)
-    ga = torch.cat([-2 * g, one_g, (g * g).sum(1, keepdim=True)], 1)  # (M, 5)
-    min_p = p.new_full((len(p),), float("inf"))
-    min_g = g.new_full((len(g),), float("inf"))
-    for i in range(0, len(p), chunk):
-        for j in range(0, len(g), chunk):
-            d = (pa[i:i + chunk] @ ga[j:j + chunk].T).clamp_min(0)   # (ci, cj) squared distances
-            min_p[i:i + chunk] = torch.minimum(min_p[i:i + chunk], d.min(1).values)
-            min_g[j:j + chunk] = torch.minimum(min_g[j:j + chunk], d.min(0).values)
-    return 0.5 * (min_p.mean() + min_g.mean())
+    return 0.5 * (_nearest_sq_dist(p, g, chunk).mean() + _nearest_sq_dist(g, p, chunk).mean())
 
 
-def crop_to_range(points, pc_range):
-    """Points (N, >=3) inside [x_min, x_max] x [y_min, y_max] x [z_min, z_max] (bounds included)."""
+def in_range(points, pc_range):
+    """Mask (N,) of points (N, >=3) inside [x_min, x_max] x [y_min, y_max] x [z_min, z_max] (bounds included)."""
     if points.dim() != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, 3+), got {tuple(points.shape)}")
     r = _range(pc_range)
     xyz = points[:, :3]
-    keep = ((xyz >= xyz.new_tensor(r[:3])) & (xyz <= xyz.new_tensor(r[3:]))).all(1)
-    return points[keep]
+    return ((xyz >= xyz.new_tensor(r[:3])) & (xyz <= xyz.new_tensor(r[3:]))).all(1)
+
+
+def crop_to_range(points, pc_range):
+    """Points (N, >=3) inside pc_range (bounds included)."""
+    return points[in_range(points, pc_range)]
 
 
 @torch.no_grad()
@@ -244,7 +257,10 @@ def ray_aee(pred_points, gt_points, origin, chunk=1 << 24):
     dp, dg = pred_points.to(dtype) - o, gt_points.to(dtype) - o
     depth_p, depth_g = dp.norm(dim=1), dg.norm(dim=1)                # (N,), (M,)
     up, ug = dp / depth_p.clamp_min(1e-9)[:, None], dg / depth_g.clamp_min(1e-9)[:, None]
-    rows = max(1, chunk // len(up))
-    match = torch.cat([(ug[a:a + rows] @ up.T).argmax(1) for a in range(0, len(ug), rows)])  # (M,)
+    if len(up) == len(ug) and bool(((up * ug).sum(1) > 1 - 1e-6).all()):
+        match = torch.arange(len(ug), device=ug.device)   # forecasts on the GT rays: same index
+    else:
+        rows = max(1, chunk // len(up))
+        match = torch.cat([(ug[a:a + rows] @ up.T).argmax(1) for a in range(0, len(ug), rows)])  # (M,)
     err = (o + ug * depth_p[match][:, None] - gt_points.to(dtype)).norm(dim=1)
     return dict(aee=err.mean(), abs_rel=(err / depth_g.clamp_min(1e-9)).mean())

@@ -85,10 +85,13 @@ class PillarFeatureNet(nn.Module):
 
     def forward(self, feats, pillar, n_pillars):
         x = self.linear(feats)                                               # (P, C)
-        # batch statistics need >= 2 points; fewer (or eval mode) uses the running statistics
-        train_stats = self.training and len(x) > 1
-        x = F.relu(F.batch_norm(x, self.norm.running_mean, self.norm.running_var, self.norm.weight,
-                                self.norm.bias, train_stats, self.norm.momentum, self.norm.eps))
+        if self.training and len(x) < 2 and isinstance(self.norm, nn.BatchNorm1d):
+            # batch statistics need >= 2 points: with fewer, normalise with the running statistics
+            x = F.batch_norm(x, self.norm.running_mean, self.norm.running_var, self.norm.weight,
+                             self.norm.bias, False, 0.0, self.norm.eps)
+        else:
+            x = self.norm(x)        # may be swapped for a cross-rank BatchNorm under DDP (train.py)
+        x = F.relu(x)
         # max over the points of each pillar; ReLU output >= 0 so a zero init is the identity
         return x.new_zeros(n_pillars, x.shape[1]).scatter_reduce(
             0, pillar[:, None].expand(-1, x.shape[1]), x, reduce="amax", include_self=True)

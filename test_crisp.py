@@ -1037,3 +1037,70 @@ def test_radar_doppler_and_dt():
     # a stray ground-clutter return (zero velocity) may sit next to an agent: allow a few
     assert n_parked[1] >= 10 and n_parked[1] >= 0.9 * n_parked[0], n_parked
     assert n_moving[1] >= 10 and n_moving[1] >= 0.9 * n_moving[0], n_moving
+
+
+# ============================================================================================
+# train.py: command line, determinism, resume, DDP
+# ============================================================================================
+import os
+import subprocess
+import sys
+
+import train as train_mod
+
+SMALL_FLAGS = ["--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32",
+               "--mig_groups", "2", "--latent_bins", "4", "--occ_bins", "4", "--radar_pfn_dim", "8", "--img_h", "16",
+               "--img_w", "32", "--n_cam", "2", "--n_future", "1", "--n_future_eval", "2", "--train_scenes", "3",
+               "--steps", "4", "--batch_size", "2", "--camera_baseline", "false", "--log_every", "1",
+               "--evaluate", "false", "--warmup", "2"]
+
+
+def run_history(out_dir, *extra):
+    train_mod.main(["--tiny", *SMALL_FLAGS, "--out_dir", str(out_dir), *extra])
+    return torch.load(os.path.join(out_dir, "ckpt.pt"), weights_only=True)
+
+
+def test_cli_overrides_presets_and_rejects_unknown_flags():
+    preset, over, tc = train_mod.parse_args(["--ablation", "--bev_h", "40", "--temporal_gate", "false",
+                                             "--n_future", "2", "--steps", "7"])
+    cfg = CRISPConfig.preset(preset, **over)
+    assert (preset, cfg.bev_h, cfg.temporal_gate, cfg.w_tau, tc.steps) == ("ablation", 40, False, [1.0] * 3, 7)
+    assert cfg.layers == 3 and cfg.n_levels == 1                             # the ablation preset
+    with pytest.raises(SystemExit):
+        train_mod.parse_args(["--tiny", "--no_such_flag", "1"])
+    with pytest.raises(SystemExit):
+        train_mod.parse_args(["--tiny", "--temporal_gate", "maybe"])
+
+
+def test_same_seed_same_losses_and_resume_matches_uninterrupted_run(tmp_path):
+    full = run_history(tmp_path / "full")
+    again = run_history(tmp_path / "again")
+    assert [h["loss"] for h in full["history"]] == [h["loss"] for h in again["history"]]
+    assert len(full["history"]) == 4 and full["step"] == 4
+    run_history(tmp_path / "cut", "--stop_at", "2")
+    cut = torch.load(tmp_path / "cut" / "ckpt.pt", weights_only=True)
+    assert cut["step"] == 2 and len(cut["history"]) == 2
+    resumed = run_history(tmp_path / "cut", "--resume", "true")
+    assert resumed["history"] == full["history"]
+    for k, v in full["model"].items():
+        assert torch.equal(v, resumed["model"][k]), k
+    assert not os.path.exists(tmp_path / "cut" / "ckpt.pt.tmp")               # atomic save cleaned up
+
+
+def test_torchrun_two_ranks_match_one_process(tmp_path):
+    """2 gloo ranks x 1 sample == 1 process x 2 samples: same global-batch losses (BatchNorm included).
+    Dropout is off: its masks come from each rank's own random stream."""
+    one = run_history(tmp_path / "one", "--steps", "2", "--dropout", "0")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "train.py", "--tiny", *SMALL_FLAGS, "--steps", "2", "--dropout", "0", "--out_dir", str(tmp_path / "two")]
+    proc = subprocess.run(cmd, cwd=os.path.dirname(os.path.abspath(__file__)), env=env, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = torch.load(tmp_path / "two" / "ckpt.pt", weights_only=True)
+    for h1, h2 in zip(one["history"], two["history"]):
+        for k in h1:
+            assert h1[k] == pytest.approx(h2[k], rel=1e-4, abs=1e-5), k
+    for k, v in one["model"].items():
+        if v.is_floating_point():
+            torch.testing.assert_close(two["model"][k], v, rtol=1e-3, atol=1e-4, msg=k)

@@ -10,6 +10,7 @@ Every field of CRISPConfig (crisp.py) and TrainConfig (below) is a command-line 
 are an error. The resolved config is printed and stored in every checkpoint.
 """
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -20,16 +21,20 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
+import torch.distributed as dist
+import torch.distributed.nn as dist_nn
+import torch.nn as nn
+import torch.nn.functional as F
 
 from crisp import CRISP, CRISPConfig, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from decoder import occupancy_to_points, points_to_occupancy
-from losses import chamfer_distance, crop_to_range, ray_aee
+from losses import chamfer_distance, crop_to_range, in_range, ray_aee
 
 
 @dataclass
 class TrainConfig:
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 4
     lr: float = 1e-3
     weight_decay: float = 0.01
@@ -49,6 +54,10 @@ class TrainConfig:
     eval_only: bool = False
     init: str = ""
     ckpt_every: int = 0              # 0 = only at the end
+    resume: bool = False             # continue from the checkpoint in out_dir
+    stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
+    bf16: bool = True                # bf16 autocast (CUDA only)
+    evaluate: bool = True            # evaluate on the held-out scenes after training
 
 
 # --------------------------------------------------------------------------- command line
@@ -124,6 +133,61 @@ def batch_indices(n_pool, batch_size, seed, step):
     return torch.randint(n_pool, (batch_size,), generator=g).tolist()
 
 
+# --------------------------------------------------------------------------- distributed
+
+def dist_info():
+    """(rank, world_size, local_rank) from torchrun's environment variables; (0, 1, 0) otherwise."""
+    if "RANK" not in os.environ:
+        return 0, 1, 0
+    return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), int(os.environ.get("LOCAL_RANK", 0))
+
+
+class CrossRankBatchNorm(nn.Module):
+    """BatchNorm whose batch statistics are summed over all ranks (autograd-aware all_reduce), so
+    that N processes compute exactly what one process computes on the global batch. Works with
+    gloo on CPU, where torch's SyncBatchNorm does not; on CUDA train.py uses torch's."""
+
+    def __init__(self, bn):
+        super().__init__()
+        self.eps, self.momentum = bn.eps, bn.momentum
+        self.weight, self.bias = bn.weight, bn.bias
+        self.register_buffer("running_mean", bn.running_mean)
+        self.register_buffer("running_var", bn.running_var)
+        self.register_buffer("num_batches_tracked", bn.num_batches_tracked)
+
+    def forward(self, x):
+        shape = (1, -1) + (1,) * (x.dim() - 2)
+        if not self.training:
+            return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+        dims = [0] + list(range(2, x.dim()))
+        # (sum, sum of squares, count) per channel, summed over ranks: (2C + 1,)
+        stats = torch.cat([x.sum(dims), (x * x).sum(dims), x.new_tensor([x.numel() / x.shape[1]])])
+        stats = dist_nn.all_reduce(stats)
+        C = x.shape[1]
+        n = stats[-1].clamp(min=1)
+        mean = stats[:C] / n
+        var = (stats[C:2 * C] / n - mean * mean).clamp(min=0)
+        with torch.no_grad():
+            unbiased = var * n / (n - 1).clamp(min=1)
+            self.running_mean.lerp_(mean, self.momentum)
+            self.running_var.lerp_(unbiased, self.momentum)
+            self.num_batches_tracked += 1
+        return (x - mean.view(shape)) / torch.sqrt(var.view(shape) + self.eps) * self.weight.view(shape) \
+            + self.bias.view(shape)
+
+
+def sync_batchnorm(module, device):
+    """Make every BatchNorm compute global-batch statistics across ranks."""
+    if device.type == "cuda":
+        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
+    for name, child in module.named_children():
+        if isinstance(child, nn.modules.batchnorm._BatchNorm):
+            setattr(module, name, CrossRankBatchNorm(child))
+        else:
+            sync_batchnorm(child, device)
+    return module
+
+
 # --------------------------------------------------------------------------- training
 
 def lr_at(step, tc):
@@ -134,16 +198,23 @@ def lr_at(step, tc):
     return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
-def save_checkpoint(path, model, opt, step, cfg, tc):
-    """Atomic: write a temporary file, then rename, so a crash leaves the previous checkpoint."""
+def save_checkpoint(path, model, opt, step, cfg, tc, history=()):
+    """Atomic: write a temporary file, then rename, so a crash while saving leaves the previous
+    checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-             "config": cfg.to_dict(), "train_config": asdict(tc),
-             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
-                     "python": list(random.getstate()[1])}}
+             "config": cfg.to_dict(), "train_config": asdict(tc), "history": list(history),
+             "rng": {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].copy()),
+                     "python": torch.tensor(random.getstate()[1], dtype=torch.int64)}}
     tmp = path + ".tmp"
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def restore_rng(rng):
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(("MT19937", rng["numpy"].numpy().astype(np.uint32), 624, 0, 0.0))
+    random.setstate((3, tuple(int(v) for v in rng["python"].tolist()), None))
 
 
 def load_model(path, device="cpu"):
@@ -154,42 +225,79 @@ def load_model(path, device="cpu"):
 
 
 def train(cfg, tc, pool, name, out_path, log=print):
-    """Train one model on the pool for tc.steps steps; returns the model and the training time."""
+    """Train one model on `pool` (anything indexable that yields samples) for tc.steps steps.
+
+    The global batch of step s is batch_indices(len(pool), batch_size, seed, s); under torchrun
+    each rank takes every world_size-th sample of it and DDP averages the gradients, so N ranks
+    compute what one process computes (BatchNorm statistics included). With tc.resume the run
+    continues from `out_path` (model, optimizer, step, RNG states; the data position is the step).
+    Returns (model, train_seconds, history), history = per-step dicts of the loss terms.
+    """
+    rank, world, local_rank = dist_info()
+    device = torch.device(f"cuda:{local_rank}" if tc.device == "cuda" and world > 1 else tc.device)
+    if tc.batch_size % (world * tc.grad_accum):
+        raise ValueError(f"batch_size {tc.batch_size} must be divisible by world_size * grad_accum = "
+                         f"{world} * {tc.grad_accum}")
     torch.manual_seed(tc.seed)
-    device = torch.device(tc.device)
     model = CRISP(cfg).to(device)
+    if world > 1:
+        model = sync_batchnorm(model, device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    step_fn = torch.compile(model) if tc.compile else model
-    log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size}")
+    start, history = 0, []
+    if tc.resume and os.path.exists(out_path):
+        ckpt = torch.load(out_path, map_location=device, weights_only=True)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start, history = ckpt["step"], list(ckpt["history"])
+        restore_rng(ckpt["rng"])
+        log(f"[{name}] resumed from {out_path} at step {start}")
+    ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) \
+        if world > 1 else model
+    step_fn = torch.compile(ddp) if tc.compile else ddp
+    if start == 0:
+        log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size}"
+            f"{f' on {world} ranks' if world > 1 else ''}")
     model.train()
+    amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and tc.bf16)
     t0 = time.time()
-    for step in range(tc.steps):
+    stop = min(tc.steps, tc.stop_at) if tc.stop_at else tc.steps
+    for step in range(start, stop):
         lr = lr_at(step, tc)
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = batch_indices(len(pool), tc.batch_size, tc.seed, step)
+        idx = batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]   # this rank's share
         terms = {}
         for micro in range(tc.grad_accum):
             part = idx[micro::tc.grad_accum]
-            out = step_fn(to_device(collate([pool[i] for i in part]), device))
-            (out["loss"] / tc.grad_accum).backward()
+            batch = to_device(collate([pool[i] for i in part]), device)
+            sync = micro == tc.grad_accum - 1 or world == 1
+            with amp, (ddp.no_sync() if not sync else contextlib.nullcontext()):
+                out = step_fn(batch)
+                (out["loss"] / tc.grad_accum).backward()
             for k, v in out.items():
-                terms[k] = terms.get(k, 0.0) + float(v) / tc.grad_accum
+                terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
         opt.step()
         opt.zero_grad(set_to_none=True)
+        if world > 1:                                  # log the global-batch mean
+            vals = torch.stack(list(terms.values()))
+            dist.all_reduce(vals)
+            terms = dict(zip(terms, (vals / world).unbind()))
+        terms = {k: float(v) for k, v in terms.items()}
+        history.append(terms)
         if step % tc.log_every == 0 or step == tc.steps - 1:
             el = time.time() - t0
-            ms = 1000 * el / (step + 1)
+            ms = 1000 * el / (step - start + 1)
             named = " ".join(f"{k} {v:.3f}" for k, v in terms.items() if k != "loss")
             log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | {named} | lr {lr:.2e} | "
                 f"{ms:.0f} ms/step | eta {ms * (tc.steps - step - 1) / 1000:.0f} s")
-        if tc.ckpt_every and (step + 1) % tc.ckpt_every == 0:
-            save_checkpoint(out_path, model, opt, step + 1, cfg, tc)
+        if tc.ckpt_every and (step + 1) % tc.ckpt_every == 0 and rank == 0:
+            save_checkpoint(out_path, model, opt, step + 1, cfg, tc, history)
     train_s = time.time() - t0
-    save_checkpoint(out_path, model, opt, tc.steps, cfg, tc)
-    log(f"[{name}] trained in {train_s:.1f} s -> {out_path}")
-    return model, train_s
+    if rank == 0 and stop > start:
+        save_checkpoint(out_path, model, opt, stop, cfg, tc, history)
+        log(f"[{name}] trained {stop - start} steps in {train_s:.1f} s -> {out_path}")
+    return model, train_s, history
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -227,9 +335,11 @@ def score(forecasts, batch, pc_range):
         for tau in range(1, n_future + 1):
             gt = batch["lidar_points"][b][tau]
             o = batch["lidar_origin"][b, tau]
-            inside = crop_to_range(gt, pc_range)
-            cd[tau - 1].append(float(chamfer_distance(crop_to_range(per[tau - 1], pc_range), inside)))
-            aee[tau - 1].append(float(ray_aee(per[tau - 1], inside, o)["aee"]))
+            pred = per[tau - 1]
+            # CD: both sets cropped to the range; AEE: the GT rays whose point lies inside it
+            cd[tau - 1].append(float(chamfer_distance(crop_to_range(pred, pc_range), crop_to_range(gt, pc_range))))
+            keep = in_range(gt, pc_range)
+            aee[tau - 1].append(float(ray_aee(pred[keep], gt[keep], o)["aee"]))
     return cd, aee
 
 
@@ -317,23 +427,28 @@ CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
 
 def main(argv=None):
     preset, over, tc = parse_args(argv)
+    rank, world, local_rank = dist_info()
+    if world > 1:
+        dist.init_process_group("nccl" if tc.device == "cuda" else "gloo")
+        if tc.device == "cuda":
+            torch.cuda.set_device(local_rank)
     os.makedirs(tc.out_dir, exist_ok=True)
-    log_file = open(os.path.join(tc.out_dir, "log.txt"), "a")
+    log_file = open(os.path.join(tc.out_dir, "log.txt"), "a") if rank == 0 else None
 
-    def log(msg):
-        print(msg, flush=True)
-        log_file.write(msg + "\n")
+    def log(msg):                                       # rank 0 logs and saves
+        if rank == 0:
+            print(msg, flush=True)
+            log_file.write(msg + "\n")
 
     t_start = time.time()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     if tc.eval_only:
         if not tc.init:
             raise SystemExit("--eval_only needs --init CKPT")
-        model, ckpt = load_model(tc.init, tc.device)
+        model, _ = load_model(tc.init, tc.device)
         cfg = model.cfg
         models = {"CRISP" if cfg.use_radar else "camera-only": model}
         cam_path = os.path.join(os.path.dirname(tc.init), "ckpt_camera.pt")
-        if cfg.use_radar and os.path.exists(cam_path):
+        if cfg.use_radar and os.path.exists(cam_path) and os.path.abspath(cam_path) != os.path.abspath(tc.init):
             models["camera-only"] = load_model(cam_path, tc.device)[0]
         train_s = None
     else:
@@ -341,33 +456,38 @@ def main(argv=None):
     log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
     log(f"train config: {json.dumps(asdict(tc))}")
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
-    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log)
 
     if not tc.eval_only:
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log)
         rows = ABLATION_ROWS if tc.component_ablation else (
             {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
         models, train_s = {}, 0.0
-        for name, row in rows.items():
+        for i, (name, row) in enumerate(rows.items()):
             fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
-                "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else \
-                f"ckpt_row{list(rows).index(name) + 1}.pt"
-            models[name], s = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
+                "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else f"ckpt_row{i + 1}.pt"
+            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
             train_s += s
+        if tc.stop_at and tc.stop_at < tc.steps:
+            log(f"stopped at step {tc.stop_at} (--stop_at); continue with --resume true")
+            models = {}
 
-    t_eval = time.time()
-    res, example = evaluate(models, val_pool, cfg, log=log)
-    log(f"evaluated {len(val_pool)} held-out scenes (seed {tc.val_seed}) in {time.time() - t_eval:.1f} s")
-    print_table(res, horizons, log, title="Forecasting on held-out scenes (CD m^2, AEE m; lower is better)")
-    out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
-           "train_seconds": train_s, "total_seconds": time.time() - t_start,
-           "val_seed": tc.val_seed, "val_scenes": len(val_pool)}
-    name = "ablation.json" if tc.component_ablation else "results.json"
-    with open(os.path.join(tc.out_dir, name), "w") as f:
-        json.dump(out, f, indent=1)
-    if not tc.component_ablation:
-        save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
-    log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, name)}")
+    if rank == 0 and models and tc.evaluate:
+        val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log)
+        t_eval = time.time()
+        res, example = evaluate(models, val_pool, cfg, log=log)
+        log(f"evaluated {len(val_pool)} held-out scenes (seed {tc.val_seed}) in {time.time() - t_eval:.1f} s")
+        print_table(res, horizons, log, title="Forecasting on held-out scenes (CD m^2, AEE m; lower is better)")
+        out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
+               "train_seconds": train_s, "total_seconds": time.time() - t_start,
+               "val_seed": tc.val_seed, "val_scenes": len(val_pool)}
+        name = "ablation.json" if tc.component_ablation else "results.json"
+        with open(os.path.join(tc.out_dir, name), "w") as f:
+            json.dump(out, f, indent=1)
+        if not tc.component_ablation:
+            save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
+        log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, name)}")
+    if world > 1:
+        dist.destroy_process_group()
 
 
 if __name__ == "__main__":
