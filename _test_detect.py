@@ -94,6 +94,7 @@ def test_decode_hand_made_heatmap_two_peaks():
     pred["heatmap"][0, 0, 6, 1] = 1.0                                   # peak B (class 0)
     pred.update({k: torch.zeros(B, d, H, W) for k, d in REG_DIMS.items()})
     pred["rot"][:, 1] = 1.0                                             # yaw 0
+    pred = {k: v.contiguous(memory_format=torch.channels_last) for k, v in pred.items()}   # as convs may return
     out = decode(pred, pc, score_thresh=0.3, top_k=10)[0]
     assert out["labels"].tolist() == [2, 0]
     assert torch.allclose(out["scores"], torch.sigmoid(torch.tensor([2.0, 1.0])))

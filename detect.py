@@ -163,7 +163,7 @@ def gaussian_focal_loss(logits, target, alpha=2.0, beta=4.0):
 def gather_at(maps, ind):
     """maps (B, d, H, W), ind (B, M) flat cell indices -> (B, M, d)."""
     B, d = maps.shape[:2]
-    flat = maps.view(B, d, -1)                                             # (B, d, H*W)
+    flat = maps.reshape(B, d, -1)                                          # (B, d, H*W); any memory layout
     return flat.gather(2, ind[:, None].expand(B, d, ind.shape[1])).transpose(1, 2)
 
 
@@ -198,7 +198,7 @@ def decode(pred, pc_range, score_thresh=0.1, top_k=100):
     B, C, H, W = hm.shape
     dx, dy = _cell_size(pc_range, (H, W))
     peaks = hm * (F.max_pool2d(hm, 3, 1, 1) == hm)
-    scores, idx = peaks.view(B, C * H * W).topk(min(top_k, C * H * W), dim=1)          # (B, k)
+    scores, idx = peaks.reshape(B, C * H * W).topk(min(top_k, C * H * W), dim=1)          # (B, k)
     cls, cell = idx // (H * W), idx % (H * W)
     reg = {k: gather_at(pred[k], cell) for k in REG_DIMS}                              # (B, k, d)
     ch, cw = (cell // W).float(), (cell % W).float()

@@ -58,6 +58,10 @@ class TrainConfig:
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
     bf16: bool = True                # bf16 autocast (CUDA only)
     evaluate: bool = True            # evaluate on the held-out scenes after training
+    data: str = "synthetic"          # "synthetic" | "nuscenes"
+    dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
+    version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
+    val_scene_list: str = ""         # nuScenes: file of held-out scene names ("" = every 10th scene by name)
 
 
 # --------------------------------------------------------------------------- command line
@@ -89,8 +93,9 @@ def parse_args(argv=None):
         for f in fields(defaults):
             default = getattr(defaults, f.name)
             kind = _field_type(f, default)
+            flag = dict(nargs="?", const=True) if kind is bool else {}        # `--resume` == `--resume true`
             ap.add_argument(f"--{f.name}", dest=f"{group}.{f.name}", default=None, metavar=kind.__name__.upper(),
-                            type=lambda s, k=kind: _parse_value(k, s), help=f"(default {default})")
+                            type=lambda s, k=kind: _parse_value(k, s), help=f"(default {default})", **flag)
     args = ap.parse_args(argv)
     preset = "paper" if args.paper else "ablation" if args.ablation else "tiny"
     over = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("model.") and v is not None}
@@ -118,13 +123,55 @@ def to_device(batch, device):
     return {k: move(v) for k, v in batch.items()}
 
 
-def make_pool(cfg, seed, n, log=print):
-    """Render `n` synthetic scenes once (shared by every model trained in this run)."""
+def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
+    """Render `n` synthetic scenes once (shared by every model trained in this run); with --data nuscenes
+    the keyframes of the split instead, read lazily (val: at most n, evenly spaced)."""
+    if tc is not None and tc.data == "nuscenes":
+        return nuscenes_pool(cfg, tc, split, n, log)
+    if tc is not None and tc.data != "synthetic":
+        raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")
     t0 = time.time()
     ds = SyntheticScenes(scene_config(cfg), seed=seed, length=n)
     pool = [ds[i] for i in range(n)]
     log(f"rendered {n} synthetic scenes (seed {seed}) in {time.time() - t0:.1f} s")
     return pool
+
+
+_NUSCENES = {}
+
+
+def nuscenes_pool(cfg, tc, split, n, log=print):
+    """The keyframes of one split of a nuScenes download, read lazily. Held-out scenes: the official
+    val split when the devkit is installed (its scene lists only), else the names listed in
+    --val_scene_list, else every 10th scene by name."""
+    from nuscenes_data import CAMERAS, NuScenesScenes
+    if not tc.dataroot or cfg.n_cam != len(CAMERAS):
+        raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
+    t0 = time.time()
+    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps)
+    if key not in _NUSCENES:                             # train and val share one reader
+        _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
+                                        n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
+                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range)
+    ds = _NUSCENES[key]
+    names = sorted(set(ds.index_scene))
+    if tc.val_scene_list:
+        val = set(open(tc.val_scene_list).read().split())
+    else:
+        try:
+            from nuscenes.utils import splits          # optional: the official split lists
+            val = set(splits.mini_val if "mini" in tc.version else splits.val)
+        except ImportError:
+            val = set(names[::10])
+    idx = [i for i, s in enumerate(ds.index_scene) if (s in val) == (split == "val")]
+    if split == "val" and n < len(idx):
+        idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
+    if not idx:
+        raise ValueError(f"nuScenes {tc.version}: the {split} split has no keyframes with {cfg.history} history "
+                         f"and {max(cfg.n_future, cfg.n_future_eval)} future frames")
+    log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
+        f"({time.time() - t0:.1f} s to index)")
+    return torch.utils.data.Subset(ds, idx)
 
 
 def batch_indices(n_pool, batch_size, seed, step):
@@ -352,7 +399,7 @@ def evaluate(models, val_pool, cfg, batch_size=4, log=print):
     for m in models.values():
         m.eval()
     for s in range(0, len(val_pool), batch_size):
-        batch = collate(val_pool[s:s + batch_size])
+        batch = collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))])
         runs = {name: m.forecast(to_device(batch, next(m.parameters()).device), n_future)
                 for name, m in models.items()}
         runs["static"] = static_forecast(batch, n_future, cfg)
@@ -397,7 +444,9 @@ def save_figure(example, horizons, path, pc_range, log=print):
         for c, name in enumerate(names):
             ax = axes[r][c]
             p = crop_to_range(example[name][i], pc_range).numpy()
-            ax.scatter(p[:, 0], p[:, 1], c=p[:, 2], s=0.6, cmap="viridis", vmin=pc_range[2], vmax=1.5)
+            ground = p[:, 2] < 0.3                                           # ground returns in grey
+            ax.scatter(p[ground, 0], p[ground, 1], c="0.8", s=0.3)
+            ax.scatter(p[~ground, 0], p[~ground, 1], c=p[~ground, 2], s=1.5, cmap="plasma", vmin=0.3, vmax=3.0)
             ax.set_xlim(pc_range[0], pc_range[3])
             ax.set_ylim(pc_range[1], pc_range[4])
             ax.set_aspect("equal")
@@ -407,7 +456,8 @@ def save_figure(example, horizons, path, pc_range, log=print):
                 ax.set_title(name)
             if c == 0:
                 ax.set_ylabel(f"t + {horizons[i]:.1f} s")
-    fig.suptitle("Forecast LiDAR, bird's-eye view (x forward = right, colour = height)")
+    fig.suptitle("Forecast LiDAR of one held-out scene, bird's-eye view (x forward = right; ground grey, "
+                 "objects coloured by height)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -458,7 +508,7 @@ def main(argv=None):
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
 
     if not tc.eval_only:
-        pool = make_pool(cfg, tc.seed, tc.train_scenes, log)
+        pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
         rows = ABLATION_ROWS if tc.component_ablation else (
             {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
         models, train_s = {}, 0.0
@@ -472,7 +522,7 @@ def main(argv=None):
             models = {}
 
     if rank == 0 and models and tc.evaluate:
-        val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log)
+        val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
         t_eval = time.time()
         res, example = evaluate(models, val_pool, cfg, log=log)
         log(f"evaluated {len(val_pool)} held-out scenes (seed {tc.val_seed}) in {time.time() - t_eval:.1f} s")

@@ -1,0 +1,715 @@
+"""Benchmarks of CRISP's hot paths, each measured side by side with a baseline in the same run.
+
+    python bench.py --quick                 # < 2 min on 2 CPU cores; reduced shapes where stated
+    python bench.py                         # the paper's shapes (slow on a CPU: see the notes)
+    python bench.py --device cuda           # the same on a GPU
+    python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, paper
+
+Sections (one JSON file, --out, default bench.json; a readable table on stdout):
+1. ms_deform_attn: ours (bev.ms_deform_attn) against mmcv's pure-PyTorch algorithm (a per-level
+   grid_sample loop whose samples are stacked over levels, then weighted and summed; written here
+   as `ms_deform_attn_baseline`), at the paper's TSA shapes (200 x 200 queries, 2-entry queue run
+   as batch 2, 8 heads, 4 points, 1 level) and SCA shapes (the rebatched hit queries of 6
+   nuScenes-like cameras, 4 FPN levels of a 928 x 1600 image, 8 heads, 8 points). Forward (no
+   autograd) and forward + backward; peak memory; max |difference| of the output and of the
+   gradients. `proposed` is a candidate replacement for bev.ms_deform_attn (same numerics), see
+   `ms_deform_attn_proposed`.
+2. SCA with rebatching (bev.SpatialCrossAttention: only the hit queries of each camera) against
+   the same SCA computed for all queries and all cameras (`sca_dense`), with the same weights.
+3. One training step (forward, backward, grad clipping, AdamW step) of the `tiny` and `ablation`
+   presets on SyntheticScenes samples (train.py's make_pool / collate / to_device): ms/step,
+   samples/s, FLOPs per step (torch.utils.flop_counter over forward + backward) and that rate as a
+   fraction of the float32 matrix-multiply rate measured in the same run.
+4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and the peak
+   memory of one training step (GPU only: a paper step does not fit the CPU budget).
+
+Measurement conventions
+- time: wall clock (CUDA: synchronised) of one call; the first call is a warm-up (and the
+  memory measurement), the reported `*_ms` is the minimum over the timed calls, `*_ms_median`
+  their median. The minimum is the robust statistic on a shared machine.
+- peak memory (`*_peak_mb`): the memory a call needs on top of what was in use before it.
+  CUDA: torch.cuda.max_memory_allocated after reset_peak_memory_stats, minus memory_allocated
+  before. CPU: torch's CPU allocations are invisible to tracemalloc, so we use the resident set:
+  free heap pages go back to the OS (glibc malloc_trim), the kernel's high-water mark is reset
+  (`echo 5 > /proc/self/clear_refs`), and peak = VmHWM after the call - VmRSS before it.
+  That is resident memory (allocator slack included), in MiB.
+- FLOPs: torch.utils.flop_counter.FlopCounterMode, which counts matmul / conv / attention ops
+  (2 FLOPs per multiply-add); grid_sample, softmax and elementwise ops are not counted.
+- matmul peak: the best rate of an n x n float32 matmul (n = 2048 on CPU, 8192 on CUDA).
+"""
+import argparse
+import ctypes
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import replace
+
+import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+from bev import SpatialCrossAttention, _direction_grid_bias, flatten_levels, ms_deform_attn, pillar_points, \
+    project_to_cameras
+from crisp import CRISP, CRISPConfig, ResNetFPN, param_count
+from data import collate
+from train import make_pool, to_device
+
+# nuScenes-like camera rig (the geometry of SCA): 1600 x 900 images padded to 928 x 1600,
+# focal ~1266 px, yaws of CAM_FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT, BACK.
+NUSC_IMG_HW = (928, 1600)
+NUSC_FOCAL = 1266.0
+NUSC_YAWS_DEG = (0.0, 55.0, -55.0, 110.0, -110.0, 180.0)
+NUSC_CAM_HEIGHT = 1.6          # metres above the ego origin (the repo's ego frame: ground at z = 0)
+FPN_STRIDES = (8, 16, 32, 64)  # ResNetFPN levels of the paper preset
+
+# Reduced shapes of --quick (what 2 CPU cores can do in ~2 minutes); full mode uses the paper's.
+QUICK = dict(
+    tsa_queries=8000,           # of the 40000 TSA queries (every 5th BEV cell); value map stays 200 x 200
+    sca_queries=1000,           # hit queries per camera (of max_len ~ 8k, an evenly strided subset)
+    sca_bev=(32, 32),           # BEV grid of the rebatching comparison (paper: 200 x 200, same pc_range)
+    ablation=dict(img_h=184, img_w=320, bev_h=50, bev_w=50),   # paper-like model, reduced shapes
+    paper_forward=dict(img_h=232, img_w=400, bev_h=50, bev_w=50),
+    repeats=2, train_repeats=1, tiny_repeats=3,
+)
+FULL = dict(tsa_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
+            repeats=3, train_repeats=2, tiny_repeats=5)
+
+
+# --------------------------------------------------------------------------- measurement
+
+_libc = None
+
+
+def _trim_heap():
+    """Give free malloc pages back to the OS so that VmRSS counts memory in use (glibc only)."""
+    global _libc
+    try:
+        _libc = _libc or ctypes.CDLL("libc.so.6")
+        _libc.malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _proc_kb(field):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    return None
+
+
+def _reset_hwm():
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+class Device:
+    """Timing and peak-memory hooks for one device (cpu or cuda)."""
+
+    def __init__(self, name):
+        self.dev = torch.device(name)
+        self.cuda = self.dev.type == "cuda"
+        if self.cuda and not torch.cuda.is_available():
+            raise SystemExit("--device cuda: no CUDA device visible to torch")
+        self.cpu_peak_ok = not self.cuda and _reset_hwm() and _proc_kb("VmHWM") is not None
+
+    def sync(self):
+        if self.cuda:
+            torch.cuda.synchronize(self.dev)
+
+    def peak_method(self):
+        if self.cuda:
+            return "torch.cuda.max_memory_allocated - memory_allocated before the call (MiB)"
+        if self.cpu_peak_ok:
+            return "CPU resident set: VmHWM after - VmRSS before the call, HWM reset via /proc/self/clear_refs (MiB)"
+        return "unavailable (no /proc/self/clear_refs)"
+
+    def measured(self, fn):
+        """Run fn once; returns (result, seconds, peak MiB above the memory in use before, total peak MiB)."""
+        self.sync()
+        if self.cuda:
+            torch.cuda.reset_peak_memory_stats(self.dev)
+            base = torch.cuda.memory_allocated(self.dev)
+        elif self.cpu_peak_ok:
+            _trim_heap()
+            _reset_hwm()
+            base = _proc_kb("VmRSS") * 1024
+        t0 = time.perf_counter()
+        out = fn()
+        self.sync()
+        dt = time.perf_counter() - t0
+        if self.cuda:
+            peak = torch.cuda.max_memory_allocated(self.dev)
+        elif self.cpu_peak_ok:
+            peak = _proc_kb("VmHWM") * 1024
+        else:
+            return out, dt, None, None
+        return out, dt, (peak - base) / 2 ** 20, peak / 2 ** 20
+
+    def timed(self, fn):
+        self.sync()
+        t0 = time.perf_counter()
+        fn()
+        self.sync()
+        return time.perf_counter() - t0
+
+
+def bench_fn(device, fn, repeats, first_timed=False):
+    """Memory call (its result is returned for correctness checks; a warm-up unless first_timed),
+    then `repeats` timed calls."""
+    out, first_s, peak, total = device.measured(fn)
+    times = ([first_s] if first_timed else []) + [device.timed(fn) for _ in range(repeats)]
+    return out, {"ms": 1e3 * min(times), "ms_median": 1e3 * statistics.median(times),
+                 "first_call_ms": 1e3 * first_s, "peak_mb": peak, "peak_total_mb": total, "runs": len(times)}
+
+
+def matmul_rate(device, n):
+    """Achieved float32 matmul FLOP/s (best of a few n x n x n products)."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=g).to(device.dev)
+    b = torch.randn(n, n, generator=g).to(device.dev)
+    for _ in range(2):
+        a @ b
+    times = [device.timed(lambda: a @ b) for _ in range(5)]
+    return {"n": n, "flops_per_s": 2 * n ** 3 / min(times), "ms": 1e3 * min(times),
+            "tf32": bool(device.cuda and torch.backends.cuda.matmul.allow_tf32)}
+
+
+def count_flops(fn):
+    """(result, total FLOPs, FLOPs per top-level module) of one call of fn under FlopCounterMode."""
+    with FlopCounterMode(display=False) as fc:
+        out = fn()
+    per = {}
+    for name, ops in fc.get_flop_counts().items():
+        parts = name.split(".")
+        if len(parts) == 2:                      # e.g. "CRISP.img_encoder"
+            per[parts[1]] = int(sum(ops.values()))
+    return out, int(fc.get_total_flops()), per
+
+
+# --------------------------------------------------------------------------- ms_deform_attn implementations
+
+def ms_deform_attn_baseline(value, spatial_shapes, sampling_locations, attention_weights):
+    """mmcv's pure-PyTorch multi-scale deformable attention, written from its description.
+
+    value (B, S, heads, d); spatial_shapes (L, 2) rows (H_l, W_l); sampling_locations
+    (B, Nq, heads, L, P, 2) as (x, y) in [0, 1]; attention_weights (B, Nq, heads, L, P).
+    Per level: value -> (B*heads, d, H_l, W_l), grid = 2 * loc - 1, bilinear grid_sample with zero
+    padding and align_corners=False -> (B*heads, d, Nq, P); stack over levels (B*heads, d, Nq, L*P),
+    weight, sum the last dim. Returns (B, Nq, heads * d).
+    """
+    B, S, heads, d = value.shape
+    _, Nq, _, L, P, _ = sampling_locations.shape
+    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
+    grids = 2 * sampling_locations - 1
+    samples = []
+    for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
+        # (B, H_l*W_l, heads, d) -> (B*heads, d, H_l, W_l)
+        value_l = value_l.flatten(2).transpose(1, 2).reshape(B * heads, d, H_l, W_l)
+        grid_l = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)           # (B*heads, Nq, P, 2)
+        samples.append(F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
+                                     align_corners=False))                   # (B*heads, d, Nq, P)
+    weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L * P)
+    out = (torch.stack(samples, dim=-2).flatten(-2) * weights).sum(-1)      # (B*heads, d, Nq)
+    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()
+
+
+def ms_deform_attn_proposed(value, spatial_shapes, sampling_locations, attention_weights):
+    """Candidate replacement for bev.ms_deform_attn: same signature and numerics, two layout changes.
+
+    1. value is transposed once to (B*heads, S, d), so that each level is a *view*
+       (B*heads, d, H_l, W_l) with channels-last strides: grid_sample then reads the d channels of a
+       sampled pixel from one cache line instead of d planes H_l*W_l apart.
+    2. grids are laid out (B*heads, L, P, Nq, 2), so the samples come out (B*heads, d, P, Nq) and the
+       weighted sum over P reduces a non-innermost dimension (vectorised over Nq) instead of a
+       size-P innermost one. Levels are accumulated one by one (no (.., L*P) stack).
+    """
+    B, S, heads, d = value.shape
+    _, Nq, _, L, P, _ = sampling_locations.shape
+    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
+    # (B, Nq, heads, L, P, 2) -> (B*heads, L, P, Nq, 2)
+    grids = (2 * sampling_locations - 1).permute(0, 2, 3, 4, 1, 5).reshape(B * heads, L, P, Nq, 2)
+    # (B, Nq, heads, L, P) -> (B*heads, 1, L, P, Nq)
+    weights = attention_weights.permute(0, 2, 3, 4, 1).reshape(B * heads, 1, L, P, Nq)
+    value = value.transpose(1, 2).reshape(B * heads, S, d)                   # (B*heads, S, d), one copy
+    out = 0
+    for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
+        value_l = value_l.unflatten(1, (H_l, W_l)).permute(0, 3, 1, 2)       # (B*heads, d, H_l, W_l) view
+        sampled = F.grid_sample(value_l, grids[:, lvl], mode="bilinear", padding_mode="zeros",
+                                align_corners=False)                        # (B*heads, d, P, Nq)
+        out = out + (sampled * weights[:, :, lvl]).sum(2)                   # (B*heads, d, Nq)
+    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()          # (B, Nq, heads*d)
+
+
+MSDA_IMPLS = {"baseline": ms_deform_attn_baseline, "ours": ms_deform_attn, "proposed": ms_deform_attn_proposed}
+
+
+# --------------------------------------------------------------------------- geometry and inputs
+
+def nuscenes_lidar2img(img_hw=NUSC_IMG_HW, focal=NUSC_FOCAL, yaws_deg=NUSC_YAWS_DEG, height=NUSC_CAM_HEIGHT):
+    """(1, N_cam, 4, 4) ego -> image transforms of a nuScenes-like rig: pinholes at (0, 0, height),
+    level, OpenCV axes (z forward, x right, y down), principal point at the image centre. The focal
+    scales with the image width (1266 px at 1600)."""
+    H, W = img_hw
+    f = focal * W / 1600.0
+    K = torch.tensor([[f, 0, W / 2, 0], [0, f, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
+    mats = []
+    for yaw in yaws_deg:
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        R = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]], dtype=torch.float64)  # rows: right, down, fwd
+        E = torch.eye(4, dtype=torch.float64)
+        E[:3, :3] = R
+        E[:3, 3] = -R @ torch.tensor([0.0, 0.0, height], dtype=torch.float64)
+        mats.append(K @ E)
+    return torch.stack(mats).float()[None]
+
+
+def sca_geometry(cfg, bev_hw=None):
+    """uv (1, N_cam, N, Z, 2), valid (1, N_cam, N, Z) of the preset's pillar points in the
+    nuScenes-like rig, and the hit statistics that set SCA's rebatched shapes."""
+    H, W = bev_hw or (cfg.bev_h, cfg.bev_w)
+    pts = pillar_points(cfg.pc_range, H, W, cfg.n_heights)                  # (N, Z, 3)
+    uv, valid = project_to_cameras(pts, nuscenes_lidar2img(), NUSC_IMG_HW)
+    hits = valid.any(-1)[0].sum(-1)                                         # (N_cam,)
+    stats = {"bev_hw": [H, W], "hits_per_camera": hits.tolist(), "max_len": int(hits.max()),
+             "max_len_fraction": float(hits.max()) / (H * W),
+             "queries_seen_by_no_camera": int((~valid.any(-1)[0].any(0)).sum())}
+    return uv, valid, stats
+
+
+def fpn_shapes(img_hw=NUSC_IMG_HW, strides=FPN_STRIDES):
+    """(H_l, W_l) of the FPN levels (convolution arithmetic: ceil at every stride-2 step)."""
+    return [[math.ceil(img_hw[0] / s), math.ceil(img_hw[1] / s)] for s in strides]
+
+
+def tsa_inputs(n_queries, gen):
+    """The paper's TSA call: queue of 2 run as batch 2 (bs 1), 200 x 200 queries, value = 200 x 200
+    map, 8 heads x 32 channels, 1 level, 4 points. Sampling offsets follow the layer's init (a
+    direction per head, i+1 cells for point i) plus N(0, 1) cells, weights a softmax over points.
+    n_queries < 40000 takes an evenly strided subset of the queries (value map unchanged)."""
+    B, H, W, heads, d, P = 2, 200, 200, 8, 32, 4
+    ys, xs = torch.meshgrid((torch.arange(H) + 0.5) / H, (torch.arange(W) + 0.5) / W, indexing="ij")
+    ref = torch.stack([xs, ys], -1).reshape(H * W, 2)                       # (N, 2) as (x, y)
+    if n_queries and n_queries < H * W:
+        ref = ref[::math.ceil(H * W / n_queries)][:n_queries]
+    nq = len(ref)
+    bias = _direction_grid_bias(heads, 1, P).view(heads, 1, P, 2)           # cells
+    off = bias + torch.randn(B, nq, heads, 1, P, 2, generator=gen)          # (B, Nq, heads, 1, P, 2)
+    loc = ref.view(1, nq, 1, 1, 1, 2) + off / torch.tensor([W, H])
+    attn = torch.randn(B, nq, heads, 1, P, generator=gen).softmax(-1)
+    value = torch.randn(B, H * W, heads, d, generator=gen)
+    shapes = {"B": B, "Nq": nq, "heads": heads, "d": d, "levels": [[H, W]], "points": P, "S": H * W}
+    return (value, torch.tensor([[H, W]]), loc, attn), shapes
+
+
+def sca_inputs(uv, valid, n_queries, gen, n_heights=4):
+    """The paper's SCA call after BEVFormer's rebatching: (bs 1 x 6 cameras) batches of max_len hit
+    queries, value = 4 FPN levels of a 928 x 1600 image, 8 heads x 32, 8 points (2 per pillar
+    height). Reference points are the real projections of each hit query's pillar; offsets follow
+    DeformAttn's init plus N(0, 1) cells; weights a softmax over levels x points. n_queries < max_len
+    takes an evenly strided subset of each camera's hit list."""
+    heads, d, P = 8, 32, 8
+    levels = fpn_shapes()
+    L = len(levels)
+    hit = valid.any(-1)[0]                                                  # (N_cam, N)
+    n_cam = hit.shape[0]
+    max_len = int(hit.sum(-1).max())
+    idx = torch.argsort((~hit).to(torch.int8), dim=-1, stable=True)[:, :max_len]   # hit queries first
+    if n_queries and n_queries < max_len:
+        idx = idx[:, ::math.ceil(max_len / n_queries)][:, :n_queries]
+    nq = idx.shape[1]
+    ref = torch.gather(uv[0], 1, idx[..., None, None].expand(-1, -1, *uv.shape[-2:]))  # (N_cam, M, Z, 2)
+    A = n_heights
+    bias = _direction_grid_bias(heads, L, P).view(heads, L, A, P // A, 2)
+    off = bias + torch.randn(n_cam, nq, heads, L, A, P // A, 2, generator=gen)
+    norm = torch.tensor(levels, dtype=torch.float32).flip(-1)               # (L, 2) as (W_l, H_l)
+    loc = ref[:, :, None, None, :, None, :] + off / norm[None, None, None, :, None, None, :]
+    loc = loc.reshape(n_cam, nq, heads, L, P, 2)
+    attn = torch.randn(n_cam, nq, heads, L * P, generator=gen).softmax(-1).view(n_cam, nq, heads, L, P)
+    S = sum(h * w for h, w in levels)
+    value = torch.randn(n_cam, S, heads, d, generator=gen)
+    shapes = {"B": n_cam, "Nq": nq, "max_len": max_len, "heads": heads, "d": d, "levels": levels,
+              "points": P, "S": S}
+    return (value, torch.tensor(levels), loc, attn), shapes
+
+
+# --------------------------------------------------------------------------- section 1: ms_deform_attn
+
+def _max_abs(a, b):
+    return float((a.double() - b.double()).abs().max())
+
+
+def bench_msda_case(device, name, inputs, shapes, repeats, gen, log):
+    """Forward and forward+backward of the three implementations on one set of inputs."""
+    value, spatial, loc, attn = (t.to(device.dev) for t in inputs)
+    out_shape = (value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
+    cot = torch.randn(out_shape, generator=gen).to(device.dev)             # fixed cotangent for backward
+    res = {}
+    ref = {}
+    for mode in ("fwd", "fwd_bwd"):
+        row = {"shapes": shapes}
+        for impl, fn in MSDA_IMPLS.items():
+            if mode == "fwd":
+                def call(fn=fn):
+                    with torch.no_grad():
+                        return (fn(value, spatial, loc, attn),)
+            else:
+                def call(fn=fn):
+                    leaves = [t.detach().requires_grad_() for t in (value, loc, attn)]
+                    out = fn(leaves[0], spatial, leaves[1], leaves[2])
+                    out.backward(cot)
+                    return (out.detach(),) + tuple(t.grad for t in leaves)
+            outs, m = bench_fn(device, call, repeats)
+            row[f"{impl}_ms"] = m["ms"]
+            row[f"{impl}_ms_median"] = m["ms_median"]
+            row[f"{impl}_peak_mb"] = m["peak_mb"]
+            if impl == "baseline":
+                ref = outs
+            else:
+                diff = {"out": _max_abs(outs[0], ref[0])}
+                if mode == "fwd_bwd":
+                    diff.update({f"grad_{k}": _max_abs(o, r) for k, o, r in
+                                 zip(("value", "loc", "attn"), outs[1:], ref[1:])})
+                row["max_abs_diff" if impl == "ours" else "proposed_max_abs_diff"] = diff["out"]
+                if mode == "fwd_bwd":
+                    row[f"{impl}_max_abs_diff_grads"] = {k: v for k, v in diff.items() if k != "out"}
+            del outs
+            log(f"  ms_deform_attn {name:4s} {mode:8s} {impl:9s} {m['ms']:9.1f} ms")
+        if mode == "fwd_bwd":
+            # the gradient w.r.t. loc scales with the map size; report the largest gradient too
+            row["max_abs_grad"] = {k: float(g.abs().max()) for k, g in zip(("value", "loc", "attn"), ref[1:])}
+        row["speedup_ours"] = row["baseline_ms"] / row["ours_ms"]
+        row["speedup_proposed"] = row["baseline_ms"] / row["proposed_ms"]
+        res[f"{name}_{mode}"] = row
+        ref = {}
+    return res
+
+
+# --------------------------------------------------------------------------- section 2: SCA rebatching
+
+def sca_dense(sca, query, img_feats, uv, valid):
+    """The same SCA as bev.SpatialCrossAttention.forward, computed for all queries and all cameras
+    (no rebatching): every camera attends with every query, non-hits are masked afterwards."""
+    B, N, C = query.shape
+    n_cam = valid.shape[1]
+    hit = valid.any(-1)                                                     # (B, N_cam, N)
+    value, shapes = flatten_levels([f.flatten(0, 1) for f in img_feats])    # (B*N_cam, S, C)
+    q = query[:, None].expand(-1, n_cam, -1, -1).flatten(0, 1)              # (B*N_cam, N, C)
+    out = sca.attn(q, value, shapes, uv.flatten(0, 1))                      # (B*N_cam, N, C)
+    out = (out.view(B, n_cam, N, C) * hit[..., None]).sum(1)                # (B, N, C)
+    count = hit.sum(1).clamp(min=1).to(query.dtype)
+    return sca.dropout(sca.output_proj(out / count[..., None]))
+
+
+def bench_sca(device, bev_hw, repeats, gen, log):
+    cfg = CRISPConfig.preset("paper")
+    uv, valid, geo = sca_geometry(cfg, bev_hw)
+    H, W = geo["bev_hw"]
+    C = cfg.dim
+    torch.manual_seed(0)
+    sca = SpatialCrossAttention(C, cfg.heads, cfg.n_levels, cfg.sca_points, cfg.n_heights, cfg.dropout)
+    with torch.no_grad():   # non-trivial offsets / weights so the sampling is not the init pattern
+        sca.attn.sampling_offsets.weight.normal_(0, 0.02)
+        sca.attn.attention_weights.weight.normal_(0, 0.02)
+    sca = sca.to(device.dev).eval()                                         # eval: dropout off, outputs comparable
+    levels = fpn_shapes()
+    query = torch.randn(1, H * W, C, generator=gen).to(device.dev)
+    feats = [torch.randn(1, valid.shape[1], C, h, w, generator=gen).to(device.dev) for h, w in levels]
+    uv, valid = uv.to(device.dev), valid.to(device.dev)
+    cot = torch.randn(1, H * W, C, generator=gen).to(device.dev)
+    impls = {"rebatched": lambda q, f: sca(q, f, uv, valid), "dense": lambda q, f: sca_dense(sca, q, f, uv, valid)}
+    res = {"geometry": geo, "shapes": {"queries": H * W, "cameras": valid.shape[1], "levels": levels,
+                                        "dim": C, "heads": cfg.heads, "points": cfg.sca_points,
+                                        "max_len": geo["max_len"]}}
+    for mode in ("fwd", "fwd_bwd"):
+        row, ref = {}, None
+        for impl, fn in impls.items():
+            if mode == "fwd":
+                def call(fn=fn):
+                    with torch.no_grad():
+                        return fn(query, feats)
+            else:
+                def call(fn=fn):
+                    sca.zero_grad(set_to_none=True)
+                    q = query.detach().requires_grad_()
+                    out = fn(q, feats)
+                    out.backward(cot)
+                    return torch.cat([q.grad.flatten(), sca.attn.value_proj.weight.grad.flatten()])
+            out, m = bench_fn(device, call, repeats)
+            row[f"{impl}_ms"], row[f"{impl}_ms_median"], row[f"{impl}_peak_mb"] = m["ms"], m["ms_median"], m["peak_mb"]
+            if ref is None:
+                ref = out
+            else:
+                row["max_abs_diff" if mode == "fwd" else "max_abs_diff_grads"] = _max_abs(out, ref)
+            log(f"  SCA {mode:8s} {impl:9s} {m['ms']:9.1f} ms  peak {m['peak_mb'] or 0:8.1f} MiB")
+        row["speedup"] = row["dense_ms"] / row["rebatched_ms"]
+        res[mode] = row
+    return res
+
+
+# --------------------------------------------------------------------------- sections 3-4: training step, paper
+
+def training_step(model, opt, batch, grad_clip=10.0):
+    """One step as train.py runs it (grad_accum 1): forward, backward, clip, AdamW, zero_grad."""
+    out = model(batch)
+    out["loss"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    return float(out["loss"])
+
+
+def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
+    cfg = CRISPConfig.preset(preset, **overrides)
+    t0 = time.perf_counter()
+    pool = make_pool(cfg, 0, batch_size, log=lambda *_: None)
+    render_s = time.perf_counter() - t0
+    torch.manual_seed(0)
+    model = CRISP(cfg).to(device.dev).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
+    batch = to_device(collate(pool), device.dev)
+
+    def fwd_bwd():
+        out = model(batch)
+        out["loss"].backward()
+        return out
+
+    # call 1: FLOPs of forward + backward (also the warm-up: first-call allocations, AdamW state)
+    t1 = time.perf_counter()
+    _, flops, per_module = count_flops(fwd_bwd)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    device.sync()
+    counted_s = time.perf_counter() - t1
+    _, m = bench_fn(device, lambda: training_step(model, opt, batch), max(repeats, 1) - 1, first_timed=True)
+    s = m["ms"] / 1e3
+    res = {"ms": m["ms"], "ms_median": m["ms_median"], "runs": m["runs"], "batch_size": batch_size,
+           "samples_per_s": batch_size / s, "flops": flops, "flops_by_module": per_module,
+           "achieved_flops_per_s": flops / s, "fraction_of_matmul_peak": flops / s / matmul["flops_per_s"],
+           "peak_mb": m["peak_mb"], "peak_total_mb": m["peak_total_mb"],
+           "params": param_count(model), "overrides": overrides,
+           "shapes": {"bev": [cfg.bev_h, cfg.bev_w], "img": [cfg.img_h, cfg.img_w], "n_cam": cfg.n_cam,
+                      "T_in": cfg.history + 1, "layers": cfg.layers, "dim": cfg.dim,
+                      "img_backbone": cfg.img_backbone},
+           "render_s": render_s, "flop_count_call_s": counted_s}
+    log(f"  train {preset:9s} {m['ms']:9.1f} ms/step  {flops / 1e9:10.1f} GFLOP")
+    return res
+
+
+def image_encoder_flops_meta(cfg, n_images):
+    """Forward FLOPs of the preset's image encoder at full resolution, on the meta device (no data)."""
+    with torch.device("meta"):
+        enc = ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels)
+        x = torch.empty(n_images, 3, cfg.img_h, cfg.img_w)
+        _, flops, _ = count_flops(lambda: enc(x))
+    return flops
+
+
+def bench_paper(device, forward_overrides, log):
+    cfg = CRISPConfig.preset("paper")
+    with torch.device("meta"):                                              # counting needs no memory
+        meta_model = CRISP(cfg)
+    params = {name: param_count(getattr(meta_model, name)) for name in ("img_encoder", "radar_encoder",
+                                                                        "encoder", "decoder")}
+    params = {"image_encoder": params["img_encoder"], "radar_encoder": params["radar_encoder"],
+              "backbone": params["encoder"], "decoder": params["decoder"], "total": param_count(meta_model)}
+    del meta_model
+    n_images = (cfg.history + 1) * cfg.n_cam
+    res = {"paper_params": params,
+           "image_encoder_forward_flops_full_res": image_encoder_flops_meta(cfg, n_images),
+           "image_encoder_forward_flops_note": f"ResNet-101-FPN on {n_images} images ({cfg.history + 1} frames x "
+                                               f"{cfg.n_cam} cameras) at {cfg.img_h} x {cfg.img_w}, meta device"}
+    log(f"  paper params {params['total'] / 1e6:.2f} M; image encoder forward at full res "
+        f"{res['image_encoder_forward_flops_full_res'] / 1e12:.2f} TFLOP")
+
+    # one forward at batch 1 (the pretraining forward, losses included), real tensors
+    fcfg = CRISPConfig.preset("paper", **forward_overrides)
+    pool = make_pool(fcfg, 0, 1, log=lambda *_: None)
+    batch = collate(pool)
+    # the nuScenes-like rig instead of SyntheticScenes' 100-degree cameras: SCA's hit counts as in the paper
+    batch["lidar2img"] = nuscenes_lidar2img((fcfg.img_h, fcfg.img_w))[:, None].expand(
+        1, fcfg.history + 1, -1, -1, -1).contiguous()
+    batch = to_device(batch, device.dev)
+    torch.manual_seed(0)
+    model = CRISP(fcfg).to(device.dev).eval()
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        _, flops, per_module = count_flops(lambda: model(batch))
+    device.sync()
+    res["forward_batch1"] = {"flops": flops, "flops_by_module": per_module, "overrides": forward_overrides,
+                             "seconds": time.perf_counter() - t0,
+                             "shapes": {"bev": [fcfg.bev_h, fcfg.bev_w], "img": [fcfg.img_h, fcfg.img_w],
+                                        "T_in": fcfg.history + 1, "n_cam": fcfg.n_cam}}
+    log(f"  paper forward (batch 1{', reduced: ' + str(forward_overrides) if forward_overrides else ''}) "
+        f"{flops / 1e12:.3f} TFLOP")
+    del model
+    if device.cuda and not forward_overrides:
+        torch.manual_seed(0)
+        model = CRISP(cfg).to(device.dev).train()
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        try:
+            _, m = bench_fn(device, lambda: training_step(model, opt, batch), 1)
+            res["train_step_peak_memory"] = {"peak_total_mb": m["peak_total_mb"], "peak_mb": m["peak_mb"],
+                                             "ms": m["ms"], "batch_size": 1}
+        except torch.cuda.OutOfMemoryError as e:
+            res["train_step_peak_memory"] = f"out of memory on {torch.cuda.get_device_name(device.dev)}: {e}"[:300]
+        del model, opt
+    elif device.cuda:
+        res["train_step_peak_memory"] = "skipped (--quick)"
+    else:
+        res["train_step_peak_memory"] = "skipped (CPU): one paper step (ResNet-101 on 18 images at 928 x 1600, " \
+                                        "200 x 200 BEV) takes many minutes on this CPU"
+    return res
+
+
+# --------------------------------------------------------------------------- report
+
+def fmt_ms(v):
+    return f"{v:10.1f}" if v is not None else f"{'-':>10s}"
+
+
+def fmt_mb(v):
+    return f"{v:9.0f}" if v is not None else f"{'-':>9s}"
+
+
+def print_report(r):
+    env = r["env"]
+    print()
+    print(f"CRISP bench  device={env['device']}  torch={env['torch']}  threads={env['threads']}  "
+          f"mode={'quick' if env['quick'] else 'full'}  load avg {env['loadavg_start']} -> {env['loadavg_end']}")
+    print(f"peak memory: {env['peak_memory_method']}")
+    if "matmul" in r:
+        mm = r["matmul"]
+        print(f"matmul {mm['n']}^3 float32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s")
+    if "ms_deform_attn" in r:
+        print("\n1. ms_deform_attn (ms = min over runs; peak = extra MiB; diff = max |x - baseline|, float32)")
+        print(f"{'case':<14s}{'baseline':>10s}{'ours':>10s}{'proposed':>10s}{'ours x':>8s}{'prop x':>8s}"
+              f"{'pk base':>9s}{'pk ours':>9s}{'pk prop':>9s}{'diff ours':>11s}{'diff prop':>11s}")
+        for case, row in r["ms_deform_attn"].items():
+            print(f"{case:<14s}{fmt_ms(row['baseline_ms'])}{fmt_ms(row['ours_ms'])}{fmt_ms(row['proposed_ms'])}"
+                  f"{row['speedup_ours']:8.2f}{row['speedup_proposed']:8.2f}{fmt_mb(row['baseline_peak_mb'])}"
+                  f"{fmt_mb(row['ours_peak_mb'])}{fmt_mb(row['proposed_peak_mb'])}"
+                  f"{row['max_abs_diff']:11.1e}{row['proposed_max_abs_diff']:11.1e}")
+        for case, row in r["ms_deform_attn"].items():
+            if case.endswith("fwd_bwd"):
+                s = row["shapes"]
+                g = row["ours_max_abs_diff_grads"], row["proposed_max_abs_diff_grads"]
+                print(f"  {case}: shapes B={s['B']} Nq={s['Nq']} heads={s['heads']} d={s['d']} "
+                      f"levels={s['levels']} P={s['points']}" + (f" (max_len {s['max_len']})" if "max_len" in s else ""))
+                print(f"    grad diff ours {max(g[0].values()):.1e}, proposed {max(g[1].values()):.1e} "
+                      f"(largest |grad|: {max(row['max_abs_grad'].values()):.1e})")
+    if "sca_rebatching" in r:
+        s = r["sca_rebatching"]
+        geo = s["geometry"]
+        print(f"\n2. SCA rebatched vs all queries x all cameras: BEV {geo['bev_hw'][0]} x {geo['bev_hw'][1]}, "
+              f"6 cameras, hits/camera {geo['hits_per_camera']} (max_len {geo['max_len']} = "
+              f"{100 * geo['max_len_fraction']:.1f}% of the queries)")
+        print(f"{'mode':<10s}{'dense ms':>10s}{'rebatch ms':>11s}{'speedup':>9s}{'pk dense':>10s}{'pk rebatch':>11s}"
+              f"{'max diff':>10s}")
+        for mode in ("fwd", "fwd_bwd"):
+            row = s[mode]
+            d = row.get("max_abs_diff", row.get("max_abs_diff_grads"))
+            print(f"{mode:<10s}{fmt_ms(row['dense_ms'])}{row['rebatched_ms']:11.1f}{row['speedup']:9.2f}"
+                  f"{fmt_mb(row['dense_peak_mb'])} {fmt_mb(row['rebatched_peak_mb'])} {d:9.1e}")
+    if "train_step" in r:
+        print("\n3. training step (forward + backward + clip + AdamW)")
+        print(f"{'preset':<10s}{'ms/step':>10s}{'samples/s':>11s}{'GFLOP/step':>12s}{'GFLOP/s':>10s}"
+              f"{'of matmul':>10s}{'peak MiB':>10s}  shapes")
+        for preset, row in r["train_step"].items():
+            sh = row["shapes"]
+            print(f"{preset:<10s}{row['ms']:10.1f}{row['samples_per_s']:11.3f}{row['flops'] / 1e9:12.1f}"
+                  f"{row['achieved_flops_per_s'] / 1e9:10.1f}{100 * row['fraction_of_matmul_peak']:9.1f}%"
+                  f"{fmt_mb(row['peak_total_mb'])}   batch {row['batch_size']}, BEV {sh['bev'][0]}x{sh['bev'][1]}, "
+                  f"img {sh['img'][0]}x{sh['img'][1]} x {sh['n_cam']} cams x {sh['T_in']} frames"
+                  + (" (reduced)" if row["overrides"] else ""))
+    if "paper" in r:
+        p = r["paper"]
+        pp = r["paper_params"]
+        print("\n4. paper preset")
+        print("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in pp.items()))
+        print(f"  image encoder forward FLOPs at full resolution: {p['image_encoder_forward_flops_full_res'] / 1e12:.3f} "
+              f"TFLOP ({p['image_encoder_forward_flops_note']})")
+        fb = p["forward_batch1"]
+        sh = fb["shapes"]
+        print(f"  forward FLOPs at batch 1: {fb['flops'] / 1e12:.3f} TFLOP  (BEV {sh['bev'][0]}x{sh['bev'][1]}, "
+              f"img {sh['img'][0]}x{sh['img'][1]}, {sh['T_in']} frames{'; REDUCED shapes' if fb['overrides'] else ''})  "
+              + ", ".join(f"{k} {v / 1e9:.1f} G" for k, v in fb["flops_by_module"].items()))
+        tm = p["train_step_peak_memory"]
+        print(f"  training step peak memory: " + (f"{tm['peak_total_mb']:.0f} MiB" if isinstance(tm, dict) else tm))
+    print(f"\ntotal {r['env']['total_s']:.1f} s -> {r['env']['out']}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="reduced shapes where stated (< 2 min on 2 CPU cores)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    ap.add_argument("--out", default="bench.json")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    ap.add_argument("--only", default="matmul,msda,sca,train,paper",
+                    help="comma-separated subset of: matmul, msda, sca, train, paper")
+    args = ap.parse_args(argv)
+    sections = set(args.only.split(","))
+    unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
+    if unknown:
+        raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = Device(args.device)
+    P = QUICK if args.quick else FULL
+    t_start = time.perf_counter()
+    log = lambda msg: print(msg, flush=True)
+    env = {"device": torch.cuda.get_device_name(device.dev) if device.cuda else f"cpu ({platform.processor() or platform.machine()})",
+           "torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+           "quick": args.quick, "loadavg_start": [round(v, 2) for v in os.getloadavg()],
+           "peak_memory_method": device.peak_method(),
+           "timing": "ms = min over timed calls after one warm-up call; ms_median also given",
+           "flops": "torch.utils.flop_counter.FlopCounterMode (matmul/conv/attention ops only, 2 per MAC)",
+           "reduced_shapes": {k: v for k, v in P.items() if k not in ("repeats", "train_repeats", "tiny_repeats")}
+           if args.quick else None}
+    r = {"env": env}
+    gen = torch.Generator().manual_seed(0)
+    # the matmul rate is needed by the training-step fractions
+    if "matmul" in sections or "train" in sections:
+        r["matmul"] = matmul_rate(device, 8192 if device.cuda else 2048)
+        log(f"matmul: {r['matmul']['flops_per_s'] / 1e9:.1f} GFLOP/s")
+    if "msda" in sections:
+        cfg = CRISPConfig.preset("paper")
+        uv, valid, geo = sca_geometry(cfg)
+        r["ms_deform_attn"] = {}
+        tsa, tsa_shapes = tsa_inputs(P["tsa_queries"], gen)
+        r["ms_deform_attn"].update(bench_msda_case(device, "tsa", tsa, tsa_shapes, P["repeats"], gen, log))
+        del tsa
+        sca, sca_shapes = sca_inputs(uv, valid, P["sca_queries"], gen)
+        sca_shapes["hits_per_camera"] = geo["hits_per_camera"]
+        r["ms_deform_attn"].update(bench_msda_case(device, "sca", sca, sca_shapes, P["repeats"], gen, log))
+        del sca
+    if "sca" in sections:
+        r["sca_rebatching"] = bench_sca(device, P["sca_bev"], P["repeats"], gen, log)
+    if "train" in sections:
+        r["train_step"] = {
+            "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),
+            "ablation": bench_train(device, "ablation", P["ablation"], 1, P["train_repeats"], r["matmul"], log)}
+    if "paper" in sections:
+        paper = bench_paper(device, P["paper_forward"], log)
+        r["paper_params"] = paper.pop("paper_params")
+        r["paper"] = paper
+    env["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
+    env["total_s"] = time.perf_counter() - t_start
+    env["out"] = args.out
+    with open(args.out, "w") as f:
+        json.dump(r, f, indent=1)
+    print_report(r)
+    return r
+
+
+if __name__ == "__main__":
+    main()
