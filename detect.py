@@ -521,19 +521,21 @@ def evaluate_detector(model, val_pool, cfg, log=print, batch_size=4, score_thres
 
 
 def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 0.5, 1.0), backbone_lr_mult=1.0):
-    """Scratch vs CRISP-pretrained initialisation at each label fraction, tc.steps steps each; prints the
-    table and returns dict(fractions, steps, rows {f: {scratch: summary, pretrained: summary}})."""
+    """Scratch vs CRISP-pretrained initialisation at each label fraction, tc.steps steps each (same seed,
+    same batches, same head initialisation). backbone_lr_mult applies to the pretrained runs only (a
+    randomly initialised backbone has nothing to preserve; scratch always uses 1). Prints the table and
+    returns dict(task, init, steps, backbone_lr_mult, fractions, rows {f: {scratch: ..., pretrained: ...}})."""
     rows = {}
     for f in fractions:
         rows[f] = {}
-        for init_name, init in (("scratch", ""), ("pretrained", ckpt)):
-            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, backbone_lr_mult)
+        for init_name, init, mult in (("scratch", "", 1.0), ("pretrained", ckpt, backbone_lr_mult)):
+            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult)
             m = r["metrics"]
             rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "NDS")}
             rows[f][init_name]["labelled_scenes"] = r["labelled_scenes"]
     head = f"{'labels':>14s} | {'scratch mAP':>11s} {'mAVE':>6s} {'NDS':>6s} | {'CRISP mAP':>11s} {'mAVE':>6s} {'NDS':>6s}"
-    log(f"Label efficiency: {tc.steps} finetuning steps x batch {tc.batch_size} each, "
-        f"{len(val_pool)} held-out scenes, backbone lr x {backbone_lr_mult:g}")
+    log(f"Label efficiency: {tc.steps} finetuning steps x batch {tc.batch_size} each, {len(val_pool)} held-out "
+        f"scenes; CRISP = init from {ckpt}, backbone lr x {backbone_lr_mult:g}")
     log(head)
     log("-" * len(head))
     for f, r in rows.items():
