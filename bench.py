@@ -24,9 +24,10 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
    memory of one training step (GPU only: a paper step does not fit the CPU budget).
 
 Measurement conventions
-- time: wall clock (CUDA: synchronised) of one call; the first call is a warm-up (and the
-  memory measurement), the reported `*_ms` is the minimum over the timed calls, `*_ms_median`
-  their median. The minimum is the robust statistic on a shared machine.
+- time: wall clock (CUDA: synchronised) of one call; `*_ms` is the minimum over the timed calls,
+  `*_ms_median` their median (the minimum is the robust statistic on a shared machine). Full mode:
+  the first call is a warm-up (and the memory measurement), then 3 timed calls; --quick: 2 calls,
+  both timed. Training steps are timed after one FLOP-counting step, which is their warm-up.
 - peak memory (`*_peak_mb`): the memory a call needs on top of what was in use before it.
   CUDA: torch.cuda.max_memory_allocated after reset_peak_memory_stats, minus memory_allocated
   before. CPU: torch's CPU allocations are invisible to tracemalloc, so we use the resident set:
@@ -52,6 +53,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
+import bev
 from bev import SpatialCrossAttention, _direction_grid_bias, flatten_levels, ms_deform_attn, pillar_points, \
     project_to_cameras
 from crisp import CRISP, CRISPConfig, ResNetFPN, param_count
@@ -71,12 +73,13 @@ QUICK = dict(
     tsa_queries=8000,           # of the 40000 TSA queries (every 5th BEV cell); value map stays 200 x 200
     sca_queries=1000,           # hit queries per camera (of max_len ~ 8k, an evenly strided subset)
     sca_bev=(32, 32),           # BEV grid of the rebatching comparison (paper: 200 x 200, same pc_range)
-    ablation=dict(img_h=184, img_w=320, bev_h=50, bev_w=50),   # paper-like model, reduced shapes
+    ablation=dict(img_h=128, img_w=224, bev_h=50, bev_w=50),   # paper-like model, reduced shapes
     paper_forward=dict(img_h=232, img_w=400, bev_h=50, bev_w=50),
-    repeats=2, train_repeats=1, tiny_repeats=3,
+    repeats=1, first_timed=True,            # kernels: the first call is timed too, then 1 more call
+    train_repeats=1, tiny_repeats=3,        # training steps timed after the FLOP-counting (warm-up) step
 )
 FULL = dict(tsa_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
-            repeats=3, train_repeats=2, tiny_repeats=5)
+            repeats=3, first_timed=False, train_repeats=2, tiny_repeats=5)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -347,7 +350,7 @@ def _max_abs(a, b):
     return float((a.double() - b.double()).abs().max())
 
 
-def bench_msda_case(device, name, inputs, shapes, repeats, gen, log):
+def bench_msda_case(device, name, inputs, shapes, repeats, first_timed, gen, log):
     """Forward and forward+backward of the three implementations on one set of inputs."""
     value, spatial, loc, attn = (t.to(device.dev) for t in inputs)
     out_shape = (value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
@@ -367,7 +370,7 @@ def bench_msda_case(device, name, inputs, shapes, repeats, gen, log):
                     out = fn(leaves[0], spatial, leaves[1], leaves[2])
                     out.backward(cot)
                     return (out.detach(),) + tuple(t.grad for t in leaves)
-            outs, m = bench_fn(device, call, repeats)
+            outs, m = bench_fn(device, call, repeats, first_timed)
             row[f"{impl}_ms"] = m["ms"]
             row[f"{impl}_ms_median"] = m["ms_median"]
             row[f"{impl}_peak_mb"] = m["peak_mb"]
@@ -409,7 +412,7 @@ def sca_dense(sca, query, img_feats, uv, valid):
     return sca.dropout(sca.output_proj(out / count[..., None]))
 
 
-def bench_sca(device, bev_hw, repeats, gen, log):
+def bench_sca(device, bev_hw, repeats, first_timed, gen, log):
     cfg = CRISPConfig.preset("paper")
     uv, valid, geo = sca_geometry(cfg, bev_hw)
     H, W = geo["bev_hw"]
@@ -443,7 +446,7 @@ def bench_sca(device, bev_hw, repeats, gen, log):
                     out = fn(q, feats)
                     out.backward(cot)
                     return torch.cat([q.grad.flatten(), sca.attn.value_proj.weight.grad.flatten()])
-            out, m = bench_fn(device, call, repeats)
+            out, m = bench_fn(device, call, repeats, first_timed)
             row[f"{impl}_ms"], row[f"{impl}_ms_median"], row[f"{impl}_peak_mb"] = m["ms"], m["ms_median"], m["peak_mb"]
             if ref is None:
                 ref = out
@@ -464,7 +467,7 @@ def training_step(model, opt, batch, grad_clip=10.0):
     torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
     opt.zero_grad(set_to_none=True)
-    return float(out["loss"])
+    return float(out["loss"].detach())
 
 
 def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
@@ -585,8 +588,12 @@ def print_report(r):
     env = r["env"]
     print()
     print(f"CRISP bench  device={env['device']}  torch={env['torch']}  threads={env['threads']}  "
-          f"mode={'quick' if env['quick'] else 'full'}  load avg {env['loadavg_start']} -> {env['loadavg_end']}")
+          f"mode={'quick' if env['quick'] else 'full'}  load avg {env['loadavg_start']} -> {env['loadavg_end']}  "
+          f"models use ms_deform_attn={env['model_ms_deform_attn']}")
     print(f"peak memory: {env['peak_memory_method']}")
+    print(f"timing: {env['timing']}")
+    if env["reduced_shapes"]:
+        print(f"QUICK MODE, reduced shapes: {json.dumps(env['reduced_shapes'])}")
     if "matmul" in r:
         mm = r["matmul"]
         print(f"matmul {mm['n']}^3 float32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s")
@@ -656,6 +663,9 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     ap.add_argument("--only", default="matmul,msda,sca,train,paper",
                     help="comma-separated subset of: matmul, msda, sca, train, paper")
+    ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
+                    help="ms_deform_attn used inside the models of sections 2-4 (patched into bev.py's module "
+                         "namespace; section 1 always measures all three)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
     unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
@@ -665,15 +675,20 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     device = Device(args.device)
     P = QUICK if args.quick else FULL
+    if args.msda != "ours":
+        bev.ms_deform_attn = MSDA_IMPLS[args.msda]           # DeformAttn / TSA look it up at call time
     t_start = time.perf_counter()
     log = lambda msg: print(msg, flush=True)
     env = {"device": torch.cuda.get_device_name(device.dev) if device.cuda else f"cpu ({platform.processor() or platform.machine()})",
            "torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
-           "quick": args.quick, "loadavg_start": [round(v, 2) for v in os.getloadavg()],
+           "quick": args.quick, "model_ms_deform_attn": args.msda, "loadavg_start": [round(v, 2) for v in os.getloadavg()],
            "peak_memory_method": device.peak_method(),
-           "timing": "ms = min over timed calls after one warm-up call; ms_median also given",
+           "timing": ("ms = min over timed calls; " + ("quick: 2 calls, the first (memory) call included"
+                      if args.quick else "full: one warm-up (memory) call, then 3 timed calls") +
+                      "; training steps: timed after the FLOP-counting step"),
            "flops": "torch.utils.flop_counter.FlopCounterMode (matmul/conv/attention ops only, 2 per MAC)",
-           "reduced_shapes": {k: v for k, v in P.items() if k not in ("repeats", "train_repeats", "tiny_repeats")}
+           "reduced_shapes": {k: v for k, v in P.items() if k in ("tsa_queries", "sca_queries", "sca_bev",
+                                                                     "ablation", "paper_forward")}
            if args.quick else None}
     r = {"env": env}
     gen = torch.Generator().manual_seed(0)
@@ -686,14 +701,16 @@ def main(argv=None):
         uv, valid, geo = sca_geometry(cfg)
         r["ms_deform_attn"] = {}
         tsa, tsa_shapes = tsa_inputs(P["tsa_queries"], gen)
-        r["ms_deform_attn"].update(bench_msda_case(device, "tsa", tsa, tsa_shapes, P["repeats"], gen, log))
+        r["ms_deform_attn"].update(bench_msda_case(device, "tsa", tsa, tsa_shapes, P["repeats"], P["first_timed"],
+                                                   gen, log))
         del tsa
         sca, sca_shapes = sca_inputs(uv, valid, P["sca_queries"], gen)
         sca_shapes["hits_per_camera"] = geo["hits_per_camera"]
-        r["ms_deform_attn"].update(bench_msda_case(device, "sca", sca, sca_shapes, P["repeats"], gen, log))
+        r["ms_deform_attn"].update(bench_msda_case(device, "sca", sca, sca_shapes, P["repeats"], P["first_timed"],
+                                                   gen, log))
         del sca
     if "sca" in sections:
-        r["sca_rebatching"] = bench_sca(device, P["sca_bev"], P["repeats"], gen, log)
+        r["sca_rebatching"] = bench_sca(device, P["sca_bev"], P["repeats"], P["first_timed"], gen, log)
     if "train" in sections:
         r["train_step"] = {
             "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),

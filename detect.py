@@ -13,7 +13,6 @@ sub-cell offset, x = x_min + (w + 0.5 + offset_x) * dx.
 
 Entry points for train.py: `train_detector`, `evaluate_detector`, `label_efficiency`.
 """
-import math
 import time
 
 import numpy as np
@@ -23,6 +22,7 @@ import torch.nn.functional as F
 
 from crisp import CRISP, CRISPConfig, param_count
 from data import CLASSES, collate
+from train import batch_indices, lr_at, to_device   # the same batch order and schedule as pretraining
 
 HM_BIAS = -2.19          # CenterPoint: sigmoid(-2.19) ~ 0.1 initial foreground probability
 REG_DIMS = {"offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
@@ -410,29 +410,6 @@ def evaluate_detections(preds, gts, thresholds=(0.5, 1.0, 2.0, 4.0), class_names
 
 # --------------------------------------------------------------------------- finetuning
 
-def batch_indices(n_pool, batch_size, seed, step):
-    """Identical to train.batch_indices (kept here because train.py imports this module; a test checks
-    that the two agree): the batch of a step is a pure function of (seed, step)."""
-    g = torch.Generator().manual_seed(seed * 1_000_003 + step)
-    return torch.randint(n_pool, (batch_size,), generator=g).tolist()
-
-
-def lr_factor(step, steps, warmup):
-    """train.lr_at / lr: linear warm-up, then cosine decay to 10% of the peak."""
-    if step < warmup:
-        return (step + 1) / warmup
-    p = (step - warmup) / max(1, steps - warmup)
-    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0)))
-
-
-def _to_device(batch, device):
-    def move(x):
-        if torch.is_tensor(x):
-            return x.to(device)
-        return [move(v) for v in x] if isinstance(x, list) else x
-    return {k: move(v) for k, v in batch.items()}
-
-
 def _without_lidar(batch):
     """The detector's inputs: LiDAR and future poses are dropped, so finetuning and evaluation provably
     never see them."""
@@ -440,7 +417,7 @@ def _without_lidar(batch):
 
 
 def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=print, backbone_lr_mult=1.0,
-                   name=None):
+                   name=None, class_names=CLASSES):
     """Finetune CRISPDetector for tc.steps steps (AdamW, tc.lr with train.py's warm-up + cosine schedule,
     tc.weight_decay, tc.grad_clip, tc.batch_size), then evaluate on val_pool.
 
@@ -449,17 +426,18 @@ def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=pri
     batch_indices over the labelled subset, and the model is built after torch.manual_seed(tc.seed), so a
     run is deterministic and scratch / pretrained runs share the head's initialisation.
     init: a pretraining checkpoint ("" = scratch). backbone_lr_mult: lr multiplier of the backbone
-    parameters (the new head always gets 1).
+    parameters (the new head always gets 1). pool / val_pool: anything indexable by int that yields
+    samples (a list of rendered scenes, a dataset). class_names: the label set (data.CLASSES).
+    Single process, fp32 (no DDP / autocast).
     Returns (model, result) with result = dict(task, metrics (evaluate_detections), label_fraction, init,
     labelled_scenes, steps, backbone_lr_mult, train_seconds, load)."""
     if not 0 < label_fraction <= 1:
         raise ValueError(f"label_fraction: expected 0 < f <= 1, got {label_fraction}")
-    n_lab = max(1, round(label_fraction * len(pool)))
-    labelled = pool[:n_lab]
+    n_lab = max(1, round(label_fraction * len(pool)))                  # scenes 0 .. n_lab - 1 are labelled
     name = name or f"detect {'pretrained' if init else 'scratch'} f={label_fraction:g}"
     device = torch.device(tc.device)
     torch.manual_seed(tc.seed)
-    model = CRISPDetector(cfg)
+    model = CRISPDetector(cfg, n_classes=len(class_names))
     load = None
     if init:
         load = model.load_pretrained(init)
@@ -476,13 +454,13 @@ def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=pri
     model.train()
     t0 = time.time()
     for step in range(tc.steps):
-        f = lr_factor(step, tc.steps, tc.warmup)
+        f = lr_at(step, tc) / tc.lr
         for g in opt.param_groups:
             g["lr"] = tc.lr * g["lr_mult"] * f
         idx = batch_indices(n_lab, tc.batch_size, tc.seed, step)
         terms = {}
         for micro in range(tc.grad_accum):
-            batch = _to_device(_without_lidar(collate([labelled[i] for i in idx[micro::tc.grad_accum]])), device)
+            batch = to_device(_without_lidar(collate([pool[i] for i in idx[micro::tc.grad_accum]])), device)
             out = model.loss(batch)
             (out["loss"] / tc.grad_accum).backward()
             for k, v in out.items():
@@ -495,32 +473,35 @@ def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=pri
             log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | hm {terms['hm']:.3f} reg {terms['reg']:.3f} "
                 f"(vel {terms['reg_vel']:.3f}) | lr {tc.lr * f:.2e} | {ms:.0f} ms/step")
     train_s = time.time() - t0
-    metrics = evaluate_detector(model, val_pool, cfg, log, batch_size=tc.batch_size)
+    metrics = evaluate_detector(model, val_pool, cfg, log, batch_size=tc.batch_size, class_names=class_names)
     return model, {"task": "detect", "metrics": metrics, "label_fraction": label_fraction, "init": init or None,
                    "labelled_scenes": n_lab, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
                    "train_seconds": train_s, "load": load}
 
 
 @torch.no_grad()
-def evaluate_detector(model, val_pool, cfg, log=print, batch_size=4, score_thresh=0.05, top_k=100):
-    """Decode the detector on held-out scenes and score with evaluate_detections; logs a summary line."""
+def evaluate_detector(model, val_pool, cfg, log=print, batch_size=4, score_thresh=0.05, top_k=100,
+                      class_names=CLASSES):
+    """Decode the detector on held-out scenes (score >= score_thresh, at most top_k per scene) and score
+    with evaluate_detections; logs a summary line and returns the metrics dict."""
     model.eval()
     device = next(model.parameters()).device
     preds, gts = [], []
     t0 = time.time()
     for s in range(0, len(val_pool), batch_size):
-        batch = _without_lidar(collate(val_pool[s:s + batch_size]))
+        batch = _without_lidar(collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))]))
         preds += [{k: v.cpu() for k, v in p.items()} for p in
-                  model.predict(_to_device(batch, device), score_thresh, top_k)]
+                  model.predict(to_device(batch, device), score_thresh, top_k)]
         gts += [{"boxes": b, "labels": l} for b, l in zip(batch["boxes"], batch["labels"])]
-    m = evaluate_detections(preds, gts)
+    m = evaluate_detections(preds, gts, class_names=class_names)
     log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {m['mAP']:.4f} "
         f"mATE {m['mATE']:.3f} mASE {m['mASE']:.3f} mAOE {m['mAOE']:.3f} mAVE {m['mAVE']:.3f} NDS {m['NDS']:.4f}")
     model.train()
     return m
 
 
-def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 0.5, 1.0), backbone_lr_mult=1.0):
+def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 0.5, 1.0), backbone_lr_mult=1.0,
+                     class_names=CLASSES):
     """Scratch vs CRISP-pretrained initialisation at each label fraction, tc.steps steps each (same seed,
     same batches, same head initialisation). backbone_lr_mult applies to the pretrained runs only (a
     randomly initialised backbone has nothing to preserve; scratch always uses 1). Prints the table and
@@ -529,7 +510,7 @@ def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 
     for f in fractions:
         rows[f] = {}
         for init_name, init, mult in (("scratch", "", 1.0), ("pretrained", ckpt, backbone_lr_mult)):
-            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult)
+            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult, class_names=class_names)
             m = r["metrics"]
             rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "NDS")}
             rows[f][init_name]["labelled_scenes"] = r["labelled_scenes"]

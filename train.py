@@ -3,6 +3,9 @@
     python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~5 min
     python train.py --tiny --component_ablation     # the paper's component ablation in miniature
     python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
+    python train.py --tiny --task detect --init out/tiny/ckpt.pt --label_fraction 0.25   # finetune detection
+    python train.py --tiny --task detect --label_efficiency true --init out/tiny/ckpt.pt --steps 60 --warmup 10 \
+        --val_scenes 48 --out_dir out/tiny_det          # scratch vs CRISP at 1/4, 1/2, all labels, ~6 min
     python train.py --tiny --bev_h 40 --bev_w 40 --temporal_gate false   # any config field is a flag
     torchrun --nproc_per_node=8 train.py --paper --data nuscenes --dataroot /data/nuscenes
 
@@ -58,6 +61,10 @@ class TrainConfig:
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
     bf16: bool = True                # bf16 autocast (CUDA only)
     evaluate: bool = True            # evaluate on the held-out scenes after training
+    task: str = "pretrain"           # "pretrain" (forecast LiDAR) | "detect" (finetune detect.py's CenterPoint head)
+    label_fraction: float = 1.0      # detect: only the first round(f * train_scenes) scenes carry labels
+    label_efficiency: bool = False   # detect: scratch vs --init at 1/4, 1/2 and all labels, --steps steps each
+    backbone_lr_mult: float = 1.0    # detect: lr multiplier of a pretrained backbone (the new head gets 1)
     data: str = "synthetic"          # "synthetic" | "nuscenes"
     dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
     version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
@@ -466,6 +473,35 @@ def save_figure(example, horizons, path, pc_range, log=print):
 
 # --------------------------------------------------------------------------- entry points
 
+def run_detect(cfg, tc, log, t_start):
+    """--task detect: finetune CRISPDetector (detect.py) from scratch or from --init (backbone only, the
+    decoder is dropped; LiDAR is never read), evaluate on the held-out scenes, write results.json."""
+    from detect import label_efficiency, train_detector       # detect.py imports train's helpers
+    if tc.data == "nuscenes":
+        from nuscenes_data import NUSCENES_CLASSES as names
+    else:
+        from data import CLASSES as names
+    pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
+    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
+    if tc.label_efficiency:
+        if not tc.init:
+            raise SystemExit("--label_efficiency needs --init CKPT (a pretraining checkpoint)")
+        out = label_efficiency(cfg, tc, pool, val_pool, tc.init, log, backbone_lr_mult=tc.backbone_lr_mult,
+                               class_names=names)
+    else:
+        model, out = train_detector(cfg, tc, pool, val_pool, tc.init, tc.label_fraction, log,
+                                    tc.backbone_lr_mult, class_names=names)
+        path = os.path.join(tc.out_dir, "ckpt_detect.pt")
+        torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "train_config": asdict(tc),
+                    "task": "detect"}, path)
+        log(f"detector -> {path}")
+    out.update(config=cfg.to_dict(), train_config=asdict(tc), val_seed=tc.val_seed, val_scenes=len(val_pool),
+               total_seconds=time.time() - t_start)
+    with open(os.path.join(tc.out_dir, "results.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, 'results.json')}")
+
+
 ABLATION_ROWS = {   # the component ablation of the paper, cumulative rows (Table "ablation_main")
     "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
     "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
@@ -491,6 +527,16 @@ def main(argv=None):
             log_file.write(msg + "\n")
 
     t_start = time.time()
+    if tc.task not in ("pretrain", "detect"):
+        raise SystemExit(f"--task: expected pretrain or detect, got {tc.task!r}")
+    if tc.task == "detect":
+        if world > 1 or tc.eval_only:
+            raise SystemExit("--task detect runs in one process and trains before it evaluates "
+                             "(no torchrun, no --eval_only)")
+        cfg = CRISPConfig.preset(preset, **over)
+        log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
+        log(f"train config: {json.dumps(asdict(tc))}")
+        return run_detect(cfg, tc, log, t_start)
     if tc.eval_only:
         if not tc.init:
             raise SystemExit("--eval_only needs --init CKPT")
