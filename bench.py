@@ -1,6 +1,7 @@
 """Benchmarks of CRISP's hot paths, each measured side by side with a baseline in the same run.
 
     python bench.py --quick                 # < 2 min on 2 CPU cores; reduced shapes where stated
+                                            # (on a busy CPU it runs 1 thread; --threads N overrides)
     python bench.py                         # the paper's shapes (slow on a CPU: see the notes)
     python bench.py --device cuda           # the same on a GPU
     python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, paper
@@ -9,11 +10,10 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
 1. ms_deform_attn: ours (bev.ms_deform_attn) against mmcv's pure-PyTorch algorithm (a per-level
    grid_sample loop whose samples are stacked over levels, then weighted and summed; written here
    as `ms_deform_attn_baseline`), at the paper's TSA shapes (200 x 200 queries, 2-entry queue run
-   as batch 2, 8 heads, 4 points, 1 level) and SCA shapes (the rebatched hit queries of 6
-   nuScenes-like cameras, 4 FPN levels of a 928 x 1600 image, 8 heads, 8 points). Forward (no
-   autograd) and forward + backward; peak memory; max |difference| of the output and of the
-   gradients. `proposed` is a candidate replacement for bev.ms_deform_attn (same numerics), see
-   `ms_deform_attn_proposed`.
+   as batch 2, 8 heads, 4 points, 1 level), the same at batch 1 (RCA and the decoder's attention)
+   and SCA shapes (the rebatched hit queries of 6 nuScenes-like cameras, 4 FPN levels of a
+   928 x 1600 image, 8 heads, 8 points). Forward (no autograd) and forward + backward; peak
+   memory; max |difference| of the output and of the gradients.
 2. SCA with rebatching (bev.SpatialCrossAttention: only the hit queries of each camera) against
    the same SCA computed for all queries and all cameras (`sca_dense`), with the same weights.
 3. One training step (forward, backward, grad clipping, AdamW step) of the `tiny` and `ablation`
@@ -25,9 +25,11 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
 
 Measurement conventions
 - time: wall clock (CUDA: synchronised) of one call; `*_ms` is the minimum over the timed calls,
-  `*_ms_median` their median (the minimum is the robust statistic on a shared machine). Full mode:
-  the first call is a warm-up (and the memory measurement), then 3 timed calls; --quick: 2 calls,
-  both timed. Training steps are timed after one FLOP-counting step, which is their warm-up.
+  `*_ms_median` their median (the minimum is the robust statistic on a shared machine). The
+  implementations of one case are timed round-robin, so load changes hit them alike. Full mode:
+  the first call of each is a warm-up (and the memory measurement), then >= 3 timed rounds (more,
+  up to 8, for cheap cases); --quick: the first call counts, then >= 1 round. Training steps are
+  timed after one FLOP-counting step, which is their warm-up.
 - peak memory (`*_peak_mb`): the memory a call needs on top of what was in use before it.
   CUDA: torch.cuda.max_memory_allocated after reset_peak_memory_stats, minus memory_allocated
   before. CPU: torch's CPU allocations are invisible to tracemalloc, so we use the resident set:
@@ -45,9 +47,7 @@ import math
 import os
 import platform
 import statistics
-import sys
 import time
-from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
@@ -68,18 +68,19 @@ NUSC_YAWS_DEG = (0.0, 55.0, -55.0, 110.0, -110.0, 180.0)
 NUSC_CAM_HEIGHT = 1.6          # metres above the ego origin (the repo's ego frame: ground at z = 0)
 FPN_STRIDES = (8, 16, 32, 64)  # ResNetFPN levels of the paper preset
 
-# Reduced shapes of --quick (what 2 CPU cores can do in ~2 minutes); full mode uses the paper's.
+# Reduced shapes of --quick (what 2 CPU cores do in under 2 minutes); full mode uses the paper's.
 QUICK = dict(
-    tsa_queries=8000,           # of the 40000 TSA queries (every 5th BEV cell); value map stays 200 x 200
+    bev_queries=8000,           # of the 40000 TSA / RCA queries (every 5th cell); value map stays 200 x 200
     sca_queries=1000,           # hit queries per camera (of max_len ~ 8k, an evenly strided subset)
     sca_bev=(32, 32),           # BEV grid of the rebatching comparison (paper: 200 x 200, same pc_range)
     ablation=dict(img_h=128, img_w=224, bev_h=50, bev_w=50),   # paper-like model, reduced shapes
-    paper_forward=dict(img_h=232, img_w=400, bev_h=50, bev_w=50),
-    repeats=1, first_timed=True,            # kernels: the first call is timed too, then 1 more call
+    paper_forward=dict(img_h=184, img_w=320, bev_h=50, bev_w=50),
+    repeats=1, first_timed=True,            # kernels: the first call is timed too, then >= 1 round
+    min_s=1.0,                              # kernels: more rounds (<= 8) while a case took less than this
     train_repeats=1, tiny_repeats=3,        # training steps timed after the FLOP-counting (warm-up) step
 )
-FULL = dict(tsa_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
-            repeats=3, first_timed=False, train_repeats=2, tiny_repeats=5)
+FULL = dict(bev_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
+            repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -93,8 +94,8 @@ def _trim_heap():
     try:
         _libc = _libc or ctypes.CDLL("libc.so.6")
         _libc.malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
+    except (OSError, AttributeError):   # not glibc: VmRSS then also counts free heap pages
+        _libc = None
 
 
 def _proc_kb(field):
@@ -174,6 +175,27 @@ def bench_fn(device, fn, repeats, first_timed=False):
                  "first_call_ms": 1e3 * first_s, "peak_mb": peak, "peak_total_mb": total, "runs": len(times)}
 
 
+def bench_side_by_side(device, calls, repeats, first_timed=False, min_s=2.0, max_rounds=8):
+    """bench_fn for several implementations of the same thing, timed round-robin (one call of each per
+    round), so that a load change on a shared machine hits all of them alike. At least `repeats`
+    rounds; cheap cases get more, up to max_rounds, while the rounds so far took less than min_s.
+    Returns ({name: result of its memory call}, {name: metrics})."""
+    outs, metrics, times = {}, {}, {}
+    for name, fn in calls.items():
+        outs[name], first_s, peak, total = device.measured(fn)
+        metrics[name] = {"first_call_ms": 1e3 * first_s, "peak_mb": peak, "peak_total_mb": total}
+        times[name] = [first_s] if first_timed else []
+    rounds, spent = 0, 0.0
+    while rounds < repeats or (spent < min_s and rounds < max_rounds):
+        for name, fn in calls.items():
+            times[name].append(device.timed(fn))
+            spent += times[name][-1]
+        rounds += 1
+    for name, t in times.items():
+        metrics[name].update({"ms": 1e3 * min(t), "ms_median": 1e3 * statistics.median(t), "runs": len(t)})
+    return outs, metrics
+
+
 def matmul_rate(device, n):
     """Achieved float32 matmul FLOP/s (best of a few n x n x n products)."""
     g = torch.Generator().manual_seed(0)
@@ -182,8 +204,10 @@ def matmul_rate(device, n):
     for _ in range(2):
         a @ b
     times = [device.timed(lambda: a @ b) for _ in range(5)]
+    # on CUDA, matmuls run in TF32 only if allowed (default off) while cuDNN convs do by default
     return {"n": n, "flops_per_s": 2 * n ** 3 / min(times), "ms": 1e3 * min(times),
-            "tf32": bool(device.cuda and torch.backends.cuda.matmul.allow_tf32)}
+            "tf32": bool(device.cuda and torch.backends.cuda.matmul.allow_tf32),
+            "cudnn_conv_tf32": bool(device.cuda and torch.backends.cudnn.allow_tf32)}
 
 
 def count_flops(fn):
@@ -225,34 +249,7 @@ def ms_deform_attn_baseline(value, spatial_shapes, sampling_locations, attention
     return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()
 
 
-def ms_deform_attn_proposed(value, spatial_shapes, sampling_locations, attention_weights):
-    """Candidate replacement for bev.ms_deform_attn: same signature and numerics, two layout changes.
-
-    1. value is transposed once to (B*heads, S, d), so that each level is a *view*
-       (B*heads, d, H_l, W_l) with channels-last strides: grid_sample then reads the d channels of a
-       sampled pixel from one cache line instead of d planes H_l*W_l apart.
-    2. grids are laid out (B*heads, L, P, Nq, 2), so the samples come out (B*heads, d, P, Nq) and the
-       weighted sum over P reduces a non-innermost dimension (vectorised over Nq) instead of a
-       size-P innermost one. Levels are accumulated one by one (no (.., L*P) stack).
-    """
-    B, S, heads, d = value.shape
-    _, Nq, _, L, P, _ = sampling_locations.shape
-    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
-    # (B, Nq, heads, L, P, 2) -> (B*heads, L, P, Nq, 2)
-    grids = (2 * sampling_locations - 1).permute(0, 2, 3, 4, 1, 5).reshape(B * heads, L, P, Nq, 2)
-    # (B, Nq, heads, L, P) -> (B*heads, 1, L, P, Nq)
-    weights = attention_weights.permute(0, 2, 3, 4, 1).reshape(B * heads, 1, L, P, Nq)
-    value = value.transpose(1, 2).reshape(B * heads, S, d)                   # (B*heads, S, d), one copy
-    out = 0
-    for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
-        value_l = value_l.unflatten(1, (H_l, W_l)).permute(0, 3, 1, 2)       # (B*heads, d, H_l, W_l) view
-        sampled = F.grid_sample(value_l, grids[:, lvl], mode="bilinear", padding_mode="zeros",
-                                align_corners=False)                        # (B*heads, d, P, Nq)
-        out = out + (sampled * weights[:, :, lvl]).sum(2)                   # (B*heads, d, Nq)
-    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()          # (B, Nq, heads*d)
-
-
-MSDA_IMPLS = {"baseline": ms_deform_attn_baseline, "ours": ms_deform_attn, "proposed": ms_deform_attn_proposed}
+MSDA_IMPLS = {"baseline": ms_deform_attn_baseline, "ours": ms_deform_attn}
 
 
 # --------------------------------------------------------------------------- geometry and inputs
@@ -277,7 +274,8 @@ def nuscenes_lidar2img(img_hw=NUSC_IMG_HW, focal=NUSC_FOCAL, yaws_deg=NUSC_YAWS_
 
 def sca_geometry(cfg, bev_hw=None):
     """uv (1, N_cam, N, Z, 2), valid (1, N_cam, N, Z) of the preset's pillar points in the
-    nuScenes-like rig, and the hit statistics that set SCA's rebatched shapes."""
+    nuScenes-like rig, and the hit statistics that set SCA's rebatched shapes (approximate: one
+    focal for all six cameras, cameras at the ego origin)."""
     H, W = bev_hw or (cfg.bev_h, cfg.bev_w)
     pts = pillar_points(cfg.pc_range, H, W, cfg.n_heights)                  # (N, Z, 3)
     uv, valid = project_to_cameras(pts, nuscenes_lidar2img(), NUSC_IMG_HW)
@@ -293,12 +291,13 @@ def fpn_shapes(img_hw=NUSC_IMG_HW, strides=FPN_STRIDES):
     return [[math.ceil(img_hw[0] / s), math.ceil(img_hw[1] / s)] for s in strides]
 
 
-def tsa_inputs(n_queries, gen):
-    """The paper's TSA call: queue of 2 run as batch 2 (bs 1), 200 x 200 queries, value = 200 x 200
-    map, 8 heads x 32 channels, 1 level, 4 points. Sampling offsets follow the layer's init (a
-    direction per head, i+1 cells for point i) plus N(0, 1) cells, weights a softmax over points.
-    n_queries < 40000 takes an evenly strided subset of the queries (value map unchanged)."""
-    B, H, W, heads, d, P = 2, 200, 200, 8, 32, 4
+def bev_inputs(n_queries, gen, B=2):
+    """A BEV-to-BEV call on the paper's 200 x 200 grid, 8 heads x 32 channels, 1 level, 4 points.
+    B = 2: TSA (the 2-entry queue runs as batch 2 at bs 1); B = 1: RCA and the decoder's self- and
+    cross-attention (bs 1). Sampling offsets follow the layers' init (a direction per head, i+1
+    cells for point i) plus N(0, 1) cells, weights a softmax over points. n_queries < 40000 takes an
+    evenly strided subset of the queries (the value map stays 200 x 200)."""
+    H, W, heads, d, P = 200, 200, 8, 32, 4
     ys, xs = torch.meshgrid((torch.arange(H) + 0.5) / H, (torch.arange(W) + 0.5) / W, indexing="ij")
     ref = torch.stack([xs, ys], -1).reshape(H * W, 2)                       # (N, 2) as (x, y)
     if n_queries and n_queries < H * W:
@@ -350,49 +349,46 @@ def _max_abs(a, b):
     return float((a.double() - b.double()).abs().max())
 
 
-def bench_msda_case(device, name, inputs, shapes, repeats, first_timed, gen, log):
+def bench_msda_case(device, name, inputs, shapes, P, gen, log):
     """Forward and forward+backward of the three implementations on one set of inputs."""
     value, spatial, loc, attn = (t.to(device.dev) for t in inputs)
     out_shape = (value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
     cot = torch.randn(out_shape, generator=gen).to(device.dev)             # fixed cotangent for backward
+
+    def fwd(fn):
+        def call():
+            with torch.no_grad():
+                return (fn(value, spatial, loc, attn),)
+        return call
+
+    def fwd_bwd(fn):
+        def call():
+            leaves = [t.detach().requires_grad_() for t in (value, loc, attn)]
+            out = fn(leaves[0], spatial, leaves[1], leaves[2])
+            out.backward(cot)
+            return (out.detach(),) + tuple(t.grad for t in leaves)
+        return call
+
     res = {}
-    ref = {}
-    for mode in ("fwd", "fwd_bwd"):
+    for mode, wrap in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+        outs, met = bench_side_by_side(device, {k: wrap(fn) for k, fn in MSDA_IMPLS.items()}, P["repeats"],
+                                       P["first_timed"], P["min_s"])
+        ref = outs["baseline"]
         row = {"shapes": shapes}
-        for impl, fn in MSDA_IMPLS.items():
-            if mode == "fwd":
-                def call(fn=fn):
-                    with torch.no_grad():
-                        return (fn(value, spatial, loc, attn),)
-            else:
-                def call(fn=fn):
-                    leaves = [t.detach().requires_grad_() for t in (value, loc, attn)]
-                    out = fn(leaves[0], spatial, leaves[1], leaves[2])
-                    out.backward(cot)
-                    return (out.detach(),) + tuple(t.grad for t in leaves)
-            outs, m = bench_fn(device, call, repeats, first_timed)
-            row[f"{impl}_ms"] = m["ms"]
-            row[f"{impl}_ms_median"] = m["ms_median"]
-            row[f"{impl}_peak_mb"] = m["peak_mb"]
-            if impl == "baseline":
-                ref = outs
-            else:
-                diff = {"out": _max_abs(outs[0], ref[0])}
-                if mode == "fwd_bwd":
-                    diff.update({f"grad_{k}": _max_abs(o, r) for k, o, r in
-                                 zip(("value", "loc", "attn"), outs[1:], ref[1:])})
-                row["max_abs_diff" if impl == "ours" else "proposed_max_abs_diff"] = diff["out"]
-                if mode == "fwd_bwd":
-                    row[f"{impl}_max_abs_diff_grads"] = {k: v for k, v in diff.items() if k != "out"}
-            del outs
+        for impl, m in met.items():
+            row[f"{impl}_ms"], row[f"{impl}_ms_median"], row[f"{impl}_peak_mb"] = m["ms"], m["ms_median"], m["peak_mb"]
             log(f"  ms_deform_attn {name:4s} {mode:8s} {impl:9s} {m['ms']:9.1f} ms")
+        o = outs["ours"]
+        row["max_abs_diff"] = _max_abs(o[0], ref[0])
+        if mode == "fwd_bwd":
+            row["ours_max_abs_diff_grads"] = {k: _max_abs(a, b) for k, a, b in
+                                              zip(("value", "loc", "attn"), o[1:], ref[1:])}
         if mode == "fwd_bwd":
             # the gradient w.r.t. loc scales with the map size; report the largest gradient too
             row["max_abs_grad"] = {k: float(g.abs().max()) for k, g in zip(("value", "loc", "attn"), ref[1:])}
         row["speedup_ours"] = row["baseline_ms"] / row["ours_ms"]
-        row["speedup_proposed"] = row["baseline_ms"] / row["proposed_ms"]
         res[f"{name}_{mode}"] = row
-        ref = {}
+        del outs, ref
     return res
 
 
@@ -412,9 +408,11 @@ def sca_dense(sca, query, img_feats, uv, valid):
     return sca.dropout(sca.output_proj(out / count[..., None]))
 
 
-def bench_sca(device, bev_hw, repeats, first_timed, gen, log):
+def bench_sca(device, P, gen, log):
+    """Section 2 at the paper preset's SCA (dim 256, 8 heads, 4 levels, 8 points, 4 pillar heights) on
+    the nuScenes-like rig, BEV grid P["sca_bev"] (None: the paper's 200 x 200)."""
     cfg = CRISPConfig.preset("paper")
-    uv, valid, geo = sca_geometry(cfg, bev_hw)
+    uv, valid, geo = sca_geometry(cfg, P["sca_bev"])
     H, W = geo["bev_hw"]
     C = cfg.dim
     torch.manual_seed(0)
@@ -428,33 +426,38 @@ def bench_sca(device, bev_hw, repeats, first_timed, gen, log):
     feats = [torch.randn(1, valid.shape[1], C, h, w, generator=gen).to(device.dev) for h, w in levels]
     uv, valid = uv.to(device.dev), valid.to(device.dev)
     cot = torch.randn(1, H * W, C, generator=gen).to(device.dev)
-    impls = {"rebatched": lambda q, f: sca(q, f, uv, valid), "dense": lambda q, f: sca_dense(sca, q, f, uv, valid)}
+    impls = {"rebatched": lambda q, f: sca(q, flatten_levels([x.flatten(0, 1) for x in f]), uv, valid), "dense": lambda q, f: sca_dense(sca, q, f, uv, valid)}
     res = {"geometry": geo, "shapes": {"queries": H * W, "cameras": valid.shape[1], "levels": levels,
                                         "dim": C, "heads": cfg.heads, "points": cfg.sca_points,
                                         "max_len": geo["max_len"]}}
-    for mode in ("fwd", "fwd_bwd"):
-        row, ref = {}, None
-        for impl, fn in impls.items():
-            if mode == "fwd":
-                def call(fn=fn):
-                    with torch.no_grad():
-                        return fn(query, feats)
-            else:
-                def call(fn=fn):
-                    sca.zero_grad(set_to_none=True)
-                    q = query.detach().requires_grad_()
-                    out = fn(q, feats)
-                    out.backward(cot)
-                    return torch.cat([q.grad.flatten(), sca.attn.value_proj.weight.grad.flatten()])
-            out, m = bench_fn(device, call, repeats, first_timed)
+
+    def fwd(fn):
+        def call():
+            with torch.no_grad():
+                return fn(query, feats)
+        return call
+
+    def fwd_bwd(fn):
+        def call():
+            sca.zero_grad(set_to_none=True)
+            q = query.detach().requires_grad_()
+            out = fn(q, [f.detach().requires_grad_() for f in feats])        # image features are trained too
+            out.backward(cot)
+            return torch.cat([q.grad.flatten(), sca.attn.value_proj.weight.grad.flatten()])
+        return call
+
+    for mode, wrap in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+        outs, met = bench_side_by_side(device, {k: wrap(fn) for k, fn in impls.items()}, P["repeats"],
+                                       P["first_timed"], P["min_s"])
+        row = {}
+        for impl, m in met.items():
             row[f"{impl}_ms"], row[f"{impl}_ms_median"], row[f"{impl}_peak_mb"] = m["ms"], m["ms_median"], m["peak_mb"]
-            if ref is None:
-                ref = out
-            else:
-                row["max_abs_diff" if mode == "fwd" else "max_abs_diff_grads"] = _max_abs(out, ref)
             log(f"  SCA {mode:8s} {impl:9s} {m['ms']:9.1f} ms  peak {m['peak_mb'] or 0:8.1f} MiB")
+        # fwd: the outputs; fwd_bwd: d/d query and d/d value_proj.weight, concatenated
+        row["max_abs_diff" if mode == "fwd" else "max_abs_diff_grads"] = _max_abs(outs["dense"], outs["rebatched"])
         row["speedup"] = row["dense_ms"] / row["rebatched_ms"]
         res[mode] = row
+        del outs
     return res
 
 
@@ -471,6 +474,7 @@ def training_step(model, opt, batch, grad_clip=10.0):
 
 
 def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
+    """Section 3 for one preset (plus shape overrides) on `batch_size` SyntheticScenes samples."""
     cfg = CRISPConfig.preset(preset, **overrides)
     t0 = time.perf_counter()
     pool = make_pool(cfg, 0, batch_size, log=lambda *_: None)
@@ -518,6 +522,9 @@ def image_encoder_flops_meta(cfg, n_images):
 
 
 def bench_paper(device, forward_overrides, log):
+    """Section 4: parameters (meta device), image-encoder FLOPs at full resolution (meta device), FLOPs
+    of one pretraining forward at batch 1 (shapes overridden by forward_overrides), and on CUDA at
+    full shapes the peak memory of one training step."""
     cfg = CRISPConfig.preset("paper")
     with torch.device("meta"):                                              # counting needs no memory
         meta_model = CRISP(cfg)
@@ -592,6 +599,8 @@ def print_report(r):
           f"models use ms_deform_attn={env['model_ms_deform_attn']}")
     print(f"peak memory: {env['peak_memory_method']}")
     print(f"timing: {env['timing']}")
+    if env.get("busy_warning"):
+        print(f"WARNING: {env['busy_warning']}")
     if env["reduced_shapes"]:
         print(f"QUICK MODE, reduced shapes: {json.dumps(env['reduced_shapes'])}")
     if "matmul" in r:
@@ -599,20 +608,18 @@ def print_report(r):
         print(f"matmul {mm['n']}^3 float32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s")
     if "ms_deform_attn" in r:
         print("\n1. ms_deform_attn (ms = min over runs; peak = extra MiB; diff = max |x - baseline|, float32)")
-        print(f"{'case':<14s}{'baseline':>10s}{'ours':>10s}{'proposed':>10s}{'ours x':>8s}{'prop x':>8s}"
-              f"{'pk base':>9s}{'pk ours':>9s}{'pk prop':>9s}{'diff ours':>11s}{'diff prop':>11s}")
+        print(f"{'case':<12s}{'baseline':>10s}{'ours':>10s}{'speedup':>9s}{'pk base':>9s}{'pk ours':>9s}{'diff':>10s}")
         for case, row in r["ms_deform_attn"].items():
-            print(f"{case:<14s}{fmt_ms(row['baseline_ms'])}{fmt_ms(row['ours_ms'])}{fmt_ms(row['proposed_ms'])}"
-                  f"{row['speedup_ours']:8.2f}{row['speedup_proposed']:8.2f}{fmt_mb(row['baseline_peak_mb'])}"
-                  f"{fmt_mb(row['ours_peak_mb'])}{fmt_mb(row['proposed_peak_mb'])}"
-                  f"{row['max_abs_diff']:11.1e}{row['proposed_max_abs_diff']:11.1e}")
+            print(f"{case:<12s}{fmt_ms(row['baseline_ms'])}{fmt_ms(row['ours_ms'])}{row['speedup_ours']:9.2f}"
+                  f"{fmt_mb(row['baseline_peak_mb'])}{fmt_mb(row['ours_peak_mb'])}{row['max_abs_diff']:10.1e}")
         for case, row in r["ms_deform_attn"].items():
             if case.endswith("fwd_bwd"):
                 s = row["shapes"]
-                g = row["ours_max_abs_diff_grads"], row["proposed_max_abs_diff_grads"]
+                g = row["ours_max_abs_diff_grads"]
                 print(f"  {case}: shapes B={s['B']} Nq={s['Nq']} heads={s['heads']} d={s['d']} "
-                      f"levels={s['levels']} P={s['points']}" + (f" (max_len {s['max_len']})" if "max_len" in s else ""))
-                print(f"    grad diff ours {max(g[0].values()):.1e}, proposed {max(g[1].values()):.1e} "
+                      f"levels={s['levels']} P={s['points']}"
+                      + (f" (max_len {s['max_len']})" if "max_len" in s else ""))
+                print(f"    grad diff {max(g.values()):.1e} "
                       f"(largest |grad|: {max(row['max_abs_grad'].values()):.1e})")
     if "sca_rebatching" in r:
         s = r["sca_rebatching"]
@@ -635,23 +642,25 @@ def print_report(r):
             sh = row["shapes"]
             print(f"{preset:<10s}{row['ms']:10.1f}{row['samples_per_s']:11.3f}{row['flops'] / 1e9:12.1f}"
                   f"{row['achieved_flops_per_s'] / 1e9:10.1f}{100 * row['fraction_of_matmul_peak']:9.1f}%"
-                  f"{fmt_mb(row['peak_total_mb'])}   batch {row['batch_size']}, BEV {sh['bev'][0]}x{sh['bev'][1]}, "
-                  f"img {sh['img'][0]}x{sh['img'][1]} x {sh['n_cam']} cams x {sh['T_in']} frames"
+                  f"{fmt_mb(row['peak_total_mb'])}   batch {row['batch_size']}, "
+                  f"BEV {sh['bev'][0]}x{sh['bev'][1]}, img {sh['img'][0]}x{sh['img'][1]} x {sh['n_cam']} cams "
+                  f"x {sh['T_in']} frames"
                   + (" (reduced)" if row["overrides"] else ""))
     if "paper" in r:
         p = r["paper"]
         pp = r["paper_params"]
         print("\n4. paper preset")
         print("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in pp.items()))
-        print(f"  image encoder forward FLOPs at full resolution: {p['image_encoder_forward_flops_full_res'] / 1e12:.3f} "
-              f"TFLOP ({p['image_encoder_forward_flops_note']})")
+        print(f"  image encoder forward FLOPs at full resolution: "
+              f"{p['image_encoder_forward_flops_full_res'] / 1e12:.3f} TFLOP ({p['image_encoder_forward_flops_note']})")
         fb = p["forward_batch1"]
         sh = fb["shapes"]
         print(f"  forward FLOPs at batch 1: {fb['flops'] / 1e12:.3f} TFLOP  (BEV {sh['bev'][0]}x{sh['bev'][1]}, "
-              f"img {sh['img'][0]}x{sh['img'][1]}, {sh['T_in']} frames{'; REDUCED shapes' if fb['overrides'] else ''})  "
+              f"img {sh['img'][0]}x{sh['img'][1]}, {sh['T_in']} frames"
+              f"{'; REDUCED shapes' if fb['overrides'] else ''})  "
               + ", ".join(f"{k} {v / 1e9:.1f} G" for k, v in fb["flops_by_module"].items()))
         tm = p["train_step_peak_memory"]
-        print(f"  training step peak memory: " + (f"{tm['peak_total_mb']:.0f} MiB" if isinstance(tm, dict) else tm))
+        print("  training step peak memory: " + (f"{tm['peak_total_mb']:.0f} MiB" if isinstance(tm, dict) else tm))
     print(f"\ntotal {r['env']['total_s']:.1f} s -> {r['env']['out']}")
 
 
@@ -660,7 +669,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="reduced shapes where stated (< 2 min on 2 CPU cores)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     ap.add_argument("--out", default="bench.json")
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's; --quick on a busy CPU: 1, see the busy warning)")
     ap.add_argument("--only", default="matmul,msda,sca,train,paper",
                     help="comma-separated subset of: matmul, msda, sca, train, paper")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
@@ -671,25 +681,40 @@ def main(argv=None):
     unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
     if unknown:
         raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
     device = Device(args.device)
+    load = os.getloadavg()[0]
+    busy = not device.cuda and load > 0.5 * (os.cpu_count() or 1)
+    auto_threads = args.threads is None and args.quick and busy and load >= (os.cpu_count() or 1)
+    if args.threads or auto_threads:
+        # a busy machine (other processes on every core): OpenMP barriers of several threads then wait
+        # for descheduled threads on every op, which made the tiny step 20x slower here; one thread does not
+        torch.set_num_threads(args.threads or 1)
     P = QUICK if args.quick else FULL
     if args.msda != "ours":
         bev.ms_deform_attn = MSDA_IMPLS[args.msda]           # DeformAttn / TSA look it up at call time
     t_start = time.perf_counter()
     log = lambda msg: print(msg, flush=True)
-    env = {"device": torch.cuda.get_device_name(device.dev) if device.cuda else f"cpu ({platform.processor() or platform.machine()})",
+    cpu_name = platform.processor() or platform.machine()
+    env = {"device": torch.cuda.get_device_name(device.dev) if device.cuda else f"cpu ({cpu_name})",
            "torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
-           "quick": args.quick, "model_ms_deform_attn": args.msda, "loadavg_start": [round(v, 2) for v in os.getloadavg()],
-           "peak_memory_method": device.peak_method(),
-           "timing": ("ms = min over timed calls; " + ("quick: 2 calls, the first (memory) call included"
-                      if args.quick else "full: one warm-up (memory) call, then 3 timed calls") +
+           "quick": args.quick, "model_ms_deform_attn": args.msda,
+           "loadavg_start": [round(v, 2) for v in os.getloadavg()], "peak_memory_method": device.peak_method(),
+           "timing": ("ms = min over timed calls, implementations timed round-robin; " +
+                      ("quick: the first (memory) call and >= 1 more round (up to 8 while a case takes < 1 s)"
+                       if args.quick else
+                       "full: one warm-up (memory) call, then >= 3 rounds (up to 8 while a case takes < 5 s)") +
                       "; training steps: timed after the FLOP-counting step"),
            "flops": "torch.utils.flop_counter.FlopCounterMode (matmul/conv/attention ops only, 2 per MAC)",
-           "reduced_shapes": {k: v for k, v in P.items() if k in ("tsa_queries", "sca_queries", "sca_bev",
+           "reduced_shapes": {k: v for k, v in P.items() if k in ("bev_queries", "sca_queries", "sca_bev",
                                                                      "ablation", "paper_forward")}
            if args.quick else None}
+    if busy:
+        env["busy_warning"] = (f"load average {load:.1f} on {os.cpu_count()} CPUs at start: if other work is "
+                               f"running, timings are noisy, and with more threads than free cores OpenMP waits can "
+                               f"slow small ops by 10x or more" +
+                               (" (so --quick uses 1 thread; --threads N overrides)" if auto_threads
+                                else " (try --threads 1)"))
+        log("WARNING: " + env["busy_warning"])
     r = {"env": env}
     gen = torch.Generator().manual_seed(0)
     # the matmul rate is needed by the training-step fractions
@@ -700,17 +725,17 @@ def main(argv=None):
         cfg = CRISPConfig.preset("paper")
         uv, valid, geo = sca_geometry(cfg)
         r["ms_deform_attn"] = {}
-        tsa, tsa_shapes = tsa_inputs(P["tsa_queries"], gen)
-        r["ms_deform_attn"].update(bench_msda_case(device, "tsa", tsa, tsa_shapes, P["repeats"], P["first_timed"],
-                                                   gen, log))
-        del tsa
+        for name, B in (("tsa", 2), ("rca", 1)):
+            case, shapes = bev_inputs(P["bev_queries"], gen, B)
+            shapes["call"] = "TSA (queue of 2 as batch 2)" if B == 2 else "RCA / decoder attention (batch 1)"
+            r["ms_deform_attn"].update(bench_msda_case(device, name, case, shapes, P, gen, log))
+            del case
         sca, sca_shapes = sca_inputs(uv, valid, P["sca_queries"], gen)
         sca_shapes["hits_per_camera"] = geo["hits_per_camera"]
-        r["ms_deform_attn"].update(bench_msda_case(device, "sca", sca, sca_shapes, P["repeats"], P["first_timed"],
-                                                   gen, log))
+        r["ms_deform_attn"].update(bench_msda_case(device, "sca", sca, sca_shapes, P, gen, log))
         del sca
     if "sca" in sections:
-        r["sca_rebatching"] = bench_sca(device, P["sca_bev"], P["repeats"], P["first_timed"], gen, log)
+        r["sca_rebatching"] = bench_sca(device, P, gen, log)
     if "train" in sections:
         r["train_step"] = {
             "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),

@@ -77,10 +77,13 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     grids = 2 * sampling_locations - 1                                      # (B, Nq, heads, L, P, 2)
     # (B, Nq, heads, L, P) -> (B * heads, 1, Nq, L, P): one weight row per sampled point
     weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L, P)
+    # (B, S, heads, d) -> (B*heads, S, d): one copy, so that each level below is a channels-last view
+    # and grid_sample reads a pixel's d channels from one cache line (about 2x faster on CPU)
+    value = value.transpose(1, 2).reshape(B * heads, S, d)
     out = value.new_zeros(B * heads, d, Nq)
     for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
-        # (B, H_l*W_l, heads, d) -> (B*heads, d, H_l, W_l)
-        value_l = value_l.flatten(2).transpose(1, 2).reshape(B * heads, d, H_l, W_l)
+        # (B*heads, H_l*W_l, d) -> (B*heads, d, H_l, W_l), a view with channels-last strides
+        value_l = value_l.unflatten(1, (H_l, W_l)).permute(0, 3, 1, 2)
         # (B, Nq, heads, P, 2) -> (B*heads, Nq, P, 2)
         grid_l = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)
         sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
@@ -286,9 +289,11 @@ class SpatialCrossAttention(nn.Module):
         self.output_proj = nn.Linear(dim, dim)                              # W_cam
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, query, img_feats, uv, valid):
-        """query (B, N, C); img_feats list of (B, N_cam, C, H_l, W_l); uv (B, N_cam, N, Z, 2) and
-        valid (B, N_cam, N, Z) from `project_to_cameras`. Returns dQ_cam (B, N, C)."""
+    def forward(self, query, cam_value, uv, valid):
+        """query (B, N, C); cam_value = `flatten_levels` of the (B * N_cam)-batched image levels, i.e.
+        (value (B*N_cam, S, C), spatial_shapes (L, 2)), flattened once per frame and shared by all
+        layers; uv (B, N_cam, N, Z, 2) and valid (B, N_cam, N, Z) from `project_to_cameras`.
+        Returns dQ_cam (B, N, C)."""
         B, N, C = query.shape
         n_cam = valid.shape[1]
         hit = valid.any(-1)                                                  # (B, N_cam, N): V_hit
@@ -299,7 +304,7 @@ class SpatialCrossAttention(nn.Module):
         q = torch.gather(query[:, None].expand(-1, n_cam, -1, -1), 2,
                          idx[..., None].expand(-1, -1, -1, C))              # (B, N_cam, M, C)
         ref = torch.gather(uv, 2, idx[..., None, None].expand(-1, -1, -1, *uv.shape[-2:]))
-        value, shapes = flatten_levels([f.flatten(0, 1) for f in img_feats])  # (B*N_cam, S, C)
+        value, shapes = cam_value                                            # (B*N_cam, S, C), (L, 2)
         out = self.attn(q.flatten(0, 1), value, shapes, ref.flatten(0, 1))   # (B*N_cam, M, C)
         out = out.view(B, n_cam, max_len, C) * keep[..., None]
         # scatter back: (B, N_cam*M) indices into N query slots, summed over cameras
@@ -474,9 +479,9 @@ class EncoderLayer(nn.Module):
         self.ffn = FFN(dim, ffn_dim or 2 * dim, dropout)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, query, bev_pos, hist, radar, img_feats, uv, valid, bev_hw, ref_2d):
+    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d):
         q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d)        # Eq. (5)-(10)
-        dq_cam = self.sca(q_pre, img_feats, uv, valid)                       # Eq. (1), (11)
+        dq_cam = self.sca(q_pre, cam_value, uv, valid)                       # Eq. (1), (11)
         if self.rendering == "multimodal":
             innov = {"cam": dq_cam}
             if self.use_radar:
@@ -533,6 +538,7 @@ class BEVEncoder(nn.Module):
         hist = None if hist is None else hist.flatten(2).transpose(1, 2)
         radar = None if radar is None else radar.flatten(2).transpose(1, 2)
         uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
+        cam_value = flatten_levels([f.flatten(0, 1) for f in img_feats])    # once per frame, not per layer
         for layer in self.layers:
-            query = layer(query, bev_pos, hist, radar, img_feats, uv, valid, (H, W), self.ref_2d)
+            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d)
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

@@ -178,18 +178,23 @@ def sca_inputs(seed=0, C=16, H=6, W=6):
     return q, feats, uv, valid, l2i
 
 
+def cam_levels(feats):
+    """Image levels (B, N_cam, C, H_l, W_l) -> SCA's flattened value, as BEVEncoder passes it."""
+    return flatten_levels([f.flatten(0, 1) for f in feats])
+
+
 def test_sca_blind_camera_contributes_nothing_and_no_nan():
     torch.manual_seed(0)
     sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
     q, feats, uv, valid, _ = sca_inputs()
     assert not valid[0, 2].any() and valid[0, :2].any()
-    out = sca(q, feats, uv, valid)
+    out = sca(q, cam_levels(feats), uv, valid)
     feats2 = [f.clone() for f in feats]
     for f in feats2:
         f[:, 2] = torch.randn_like(f[:, 2]) * 100                           # change what camera 3 shows
-    torch.testing.assert_close(sca(q, feats2, uv, valid), out)
+    torch.testing.assert_close(sca(q, cam_levels(feats2), uv, valid), out)
     # dropping the blind camera altogether gives the same result
-    torch.testing.assert_close(sca(q, [f[:, :2] for f in feats], uv[:, :2], valid[:, :2]), out)
+    torch.testing.assert_close(sca(q, cam_levels([f[:, :2] for f in feats]), uv[:, :2], valid[:, :2]), out)
     assert torch.isfinite(out).all()
 
 
@@ -199,7 +204,7 @@ def test_sca_query_seen_by_no_camera_gets_zero_innovation():
     q, feats, uv, valid, _ = sca_inputs()
     valid = valid.clone()
     valid[:, :, 0] = False                                                  # query 0 hits no view
-    out = sca(q, feats, uv, valid)
+    out = sca(q, cam_levels(feats), uv, valid)
     torch.testing.assert_close(out[0, 0], sca.output_proj.bias)             # W_cam @ 0 + b
     assert torch.isfinite(out).all()
 
@@ -210,7 +215,7 @@ def test_sca_rebatching_equals_dense_mean_over_hit_views():
     torch.manual_seed(0)
     sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
     q, feats, uv, valid, _ = sca_inputs(1)
-    out = sca(q, feats, uv, valid)
+    out = sca(q, cam_levels(feats), uv, valid)
     hit = valid.any(-1)[0]                                                  # (N_cam, N)
     acc = torch.zeros_like(q)
     for c in range(3):
