@@ -1,0 +1,320 @@
+"""Tests of data.py (SyntheticScenes). Geometry is checked with calculations written here
+(Euler-integrated ego poses, brute-force slab test, point-in-box), not with data.py's."""
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from data import CLASSES, SceneConfig, SyntheticScenes, cast_rays, collate
+
+
+CFG = SceneConfig()
+SEED = 7
+
+
+@functools.lru_cache(maxsize=None)
+def dataset(seed=SEED):
+    return SyntheticScenes(CFG, seed, 8)
+
+
+@functools.lru_cache(maxsize=None)
+def sample(i, seed=SEED):
+    return dataset(seed)[i]
+
+
+@functools.lru_cache(maxsize=None)
+def euler_pose(v, w, t, steps=20000):
+    """Ego pose (x, y, yaw) at time t by midpoint integration of the unicycle model."""
+    dt = t / steps
+    x = y = yaw = 0.0
+    for _ in range(steps):
+        mid = yaw + 0.5 * w * dt
+        x, y, yaw = x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, yaw + w * dt
+    return x, y, yaw
+
+
+def to_world(pose, pts):
+    """(M, 3) points in an ego frame with world pose (x, y, yaw) -> world."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1], pts[:, 2]], 1)
+
+
+def to_ego(pose, pts):
+    """Inverse of to_world."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = pts[:, 0] - x, pts[:, 1] - y
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, pts[:, 2]], 1)
+
+
+def brute_cast(o, d, cen, half, yaw):
+    """Every ray (R, 3) from o against every box, in the box's frame, and the ground:
+    (distance (R,), index (R,): box k / -1 ground / -2 nothing)."""
+    best, ref = np.full(len(d), np.inf), np.full(len(d), -2)
+    for k in range(len(cen)):
+        c, s = math.cos(yaw[k]), math.sin(yaw[k])
+        rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+        ol, dl = rot @ (o - cen[k]), d @ rot.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-half[k] - ol) / dl, (half[k] - ol) / dl
+        tn, tf = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+        h = (tn <= tf) & (tn > 0) & (tn < best)
+        best[h], ref[h] = tn[h], k
+    tg = np.where(d[:, 2] < 0, -o[2] / np.minimum(d[:, 2], -1e-12), np.inf)
+    g = tg < best
+    best[g], ref[g] = tg[g], -1
+    return best, ref
+
+
+def in_some_box(pts, cen, half, yaw, tol):
+    """(M,) bool: point inside (or within tol of) some box. cen (K, 3), half (K, 3), yaw (K,)."""
+    d = pts[:, None, :] - cen[None]                                    # (M, K, 3)
+    c, s = np.cos(yaw), np.sin(yaw)
+    loc = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
+    return (np.abs(loc) <= half + tol).all(-1).any(-1)
+
+
+def footprint_dist(xy, cen, half, yaw):
+    """(M, K) distance in BEV from points (M, 2) to box footprints (0 inside)."""
+    d = xy[:, None, :] - cen[None, :, :2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx, ly = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    return np.hypot(np.maximum(np.abs(lx) - half[:, 0], 0), np.maximum(np.abs(ly) - half[:, 1], 0))
+
+
+def assert_same(a, b):
+    if isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    else:
+        assert a == b
+
+
+def test_determinism():
+    a, b = sample(1), SyntheticScenes(CFG, SEED, 8)[1]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert_same(a[k], b[k])
+    other = SyntheticScenes(CFG, SEED + 1, 8)[1]
+    assert not torch.equal(a["images"], other["images"])
+    assert not torch.equal(a["ego_state"], other["ego_state"])
+    assert not torch.equal(a["images"], sample(2)["images"])
+
+
+def test_shapes_dtypes_and_collate():
+    T_in, T_f, N, (H, W) = CFG.history + 1, CFG.n_future, CFG.n_cam, CFG.img_hw
+    s = sample(0)
+    expect = {"images": (T_in, N, 3, H, W), "lidar2img": (T_in, N, 4, 4), "ego_state": (T_in, 5),
+              "hist_cur_to_prev": (T_in, 4, 4), "fut_cur_to_prev": (T_f, 4, 4), "lidar_origin": (T_f + 1, 3)}
+    for k, shape in expect.items():
+        assert s[k].shape == shape and s[k].dtype == torch.float32, k
+        assert torch.isfinite(s[k]).all(), k
+    assert abs(s["images"].mean()) < 1 and 0.3 < s["images"].std() < 3       # roughly normalised
+    assert s["img_shape"] == (H, W) and s["scene_seed"] == SEED * 2 ** 32
+    assert len(s["radar"]) == T_in and len(s["lidar_points"]) == T_f + 1
+    for r in s["radar"]:
+        assert r.dtype == torch.float32 and r.ndim == 2 and r.shape[1] == 7 and len(r) > 20
+    for p in s["lidar_points"]:
+        assert p.dtype == torch.float32 and p.ndim == 2 and p.shape[1] == 3 and len(p) > 1000
+    K = len(s["boxes"])
+    assert K > 0 and s["boxes"].shape == (K, 9) and s["boxes"].dtype == torch.float32
+    assert s["labels"].shape == (K,) and s["labels"].dtype == torch.int64
+    assert ((s["labels"] >= 0) & (s["labels"] < len(CLASSES))).all()
+    x0, y0, _, x1, y1, _ = CFG.pc_range
+    bx = s["boxes"]
+    assert ((bx[:, 0] >= x0) & (bx[:, 0] <= x1) & (bx[:, 1] >= y0) & (bx[:, 1] <= y1)).all()
+    assert torch.equal(s["hist_cur_to_prev"][0], torch.eye(4))
+    batch = collate([sample(0), sample(1)])
+    for k, shape in expect.items():
+        assert batch[k].shape == (2,) + shape, k
+    assert batch["img_shape"] == (H, W)
+    assert batch["scene_seed"].dtype == torch.int64 and batch["scene_seed"].tolist() == [SEED * 2 ** 32, SEED * 2 ** 32 + 1]
+    for k in ("radar", "lidar_points", "boxes", "labels"):
+        assert isinstance(batch[k], list) and len(batch[k]) == 2
+    assert len(batch["radar"][1]) == T_in and batch["radar"][1][0].shape[1] == 7
+    with pytest.raises(ValueError):
+        collate([])
+
+
+def test_bad_config():
+    with pytest.raises(ValueError):
+        SceneConfig(pc_range=(0, 0, 0, 1, 1))
+    with pytest.raises(ValueError):
+        SceneConfig(n_future=0)
+
+
+def test_cast_rays_matches_brute_force():
+    rng = np.random.default_rng(0)
+    K = 15
+    cen = np.c_[rng.uniform(-20, 20, (K, 2)), rng.uniform(0.5, 3, K)]
+    half = np.c_[rng.uniform(0.2, 5, (K, 2)), cen[:, 2]]
+    yaw = rng.uniform(-np.pi, np.pi, K)
+    o = np.array([0.3, -0.2, 1.2])
+    d = rng.normal(size=(4000, 3)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t, idx, nrm = cast_rays(o, d, cen, half, yaw)
+    best, ref = brute_cast(o, d, cen, half, yaw)
+    assert (idx == ref).all() and (idx >= 0).sum() > 100 and (idx == -2).sum() > 100
+    fin = np.isfinite(best)
+    np.testing.assert_allclose(t[fin], best[fin], rtol=1e-4, atol=1e-3)
+    hits = o + d * t[:, None]
+    assert (np.abs(hits[idx == -1, 2]) < 1e-3).all()
+    np.testing.assert_allclose(np.linalg.norm(nrm[idx > -2], axis=1), 1, atol=1e-5)
+    assert ((nrm * d).sum(1)[idx > -2] < 0).all()                          # faces look back at the ray
+
+
+def test_transforms_match_integrated_poses():
+    for i in range(2):
+        s, wd = sample(i), dataset().world(i)
+        times = CFG.frame_dt * np.arange(CFG.history + 1 + CFG.n_future)
+        mats = []
+        for t in times:
+            x, y, yaw = euler_pose(wd.v, wd.w, t, steps=2000)
+            m = np.eye(4)
+            m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+            m[:2, 3] = x, y
+            mats.append(m)
+        rel = [np.linalg.inv(mats[j - 1]) @ mats[j] for j in range(1, len(mats))]   # frame j -> j-1
+        T_in = CFG.history + 1
+        np.testing.assert_allclose(s["hist_cur_to_prev"][1:].numpy(), np.stack(rel[:T_in - 1]), atol=1e-4)
+        np.testing.assert_allclose(s["fut_cur_to_prev"].numpy(), np.stack(rel[T_in - 1:]), atol=1e-4)
+        v, w = wd.v, wd.w
+        np.testing.assert_allclose(s["ego_state"][-1].numpy(), [v, 0, 0, v * w, w], rtol=1e-5, atol=1e-6)
+        # boxes at frame t, mapped back into the world, are the world's agents at time t
+        pose = euler_pose(v, w, times[T_in - 1])
+        b = s["boxes"].double().numpy()
+        cen, yaw = wd.boxes_at(times[T_in - 1])
+        k = np.argmin(np.linalg.norm(to_world(pose, b[:, :3])[:, None] - cen[None], axis=-1), 1)
+        np.testing.assert_allclose(to_world(pose, b[:, :3]), cen[k], atol=1e-3)
+        np.testing.assert_allclose(b[:, 3:6], 2 * wd.half[k], atol=1e-4)
+        np.testing.assert_allclose(np.cos(b[:, 6] + pose[2] - yaw[k]), 1, atol=1e-5)
+        vw = to_world((0, 0, pose[2]), np.c_[b[:, 7:9], np.zeros(len(b))])[:, :2]
+        np.testing.assert_allclose(vw, wd.vel[k], atol=1e-3)
+        assert (s["labels"].numpy() == wd.label[k]).all()
+
+
+@pytest.mark.parametrize("i", [0, 3])
+def test_lidar_points_on_ground_or_boxes_in_all_frames(i):
+    """Frame t+k points mapped into frame t with the product of fut_cur_to_prev and then into
+    the world with an independently integrated pose must lie on the ground or on a box at
+    time t+k: this fails if the transforms (or the scan) are wrong."""
+    s, wd = sample(i), dataset().world(i)
+    t_cur = CFG.history * CFG.frame_dt
+    pose_t = euler_pose(wd.v, wd.w, t_cur)
+    a = np.eye(4)
+    on_box_total = 0
+    for k, pts in enumerate(s["lidar_points"]):
+        if k:
+            a = a @ s["fut_cur_to_prev"][k - 1].double().numpy()          # frame t+k -> frame t
+        p = pts.double().numpy() @ a[:3, :3].T + a[:3, 3]
+        pw = to_world(pose_t, p)
+        cen, yaw = wd.boxes_at(t_cur + k * CFG.frame_dt)
+        ground = np.abs(pw[:, 2]) < 0.1
+        on_box = in_some_box(pw, cen, wd.half, yaw, tol=0.1)
+        assert (ground | on_box).all(), f"frame t+{k}: {(~(ground | on_box)).sum()} stray points"
+        rel = pts.double().numpy() - s["lidar_origin"][k].double().numpy()
+        r = np.linalg.norm(rel, axis=1)
+        assert r.max() <= CFG.lidar_max_range + 0.1
+        beams = np.radians(np.linspace(*CFG.lidar_elev_deg, CFG.lidar_n_beams))
+        elev = np.arcsin(rel[:, 2] / r)                                # rays leave from lidar_origin
+        assert np.abs(elev[:, None] - beams).min(1).max() < 1e-3
+        on_box_total += (on_box & ~ground).sum()
+    assert on_box_total > 500
+
+
+def test_box_centre_projects_into_facing_camera():
+    H, W = CFG.img_hw
+    l2i = sample(0)["lidar2img"][-1].double().numpy()
+    for p, (u_ok, v_ok) in {(10.0, 0.0, CFG.cam_height): (lambda u: abs(u - W / 2) < 1e-3, lambda v: abs(v - H / 2) < 1e-3),
+                            (10.0, 2.0, CFG.cam_height): (lambda u: u < W / 2, lambda v: abs(v - H / 2) < 1e-3),
+                            (10.0, 0.0, 0.0): (lambda u: abs(u - W / 2) < 1e-3, lambda v: v > H / 2)}.items():
+        u, v, d, _ = l2i[0] @ np.r_[p, 1.0]                             # cam 0 looks along +x, y left, z up
+        assert abs(d - 10) < 1e-4 and u_ok(u / d) and v_ok(v / d), p
+    n = 0
+    for i in range(4):
+        for b in sample(i)["boxes"].double().numpy():
+            if math.hypot(b[0], b[1]) < 3:
+                continue
+            cam = round(math.atan2(b[1], b[0]) / (2 * math.pi / CFG.n_cam)) % CFG.n_cam
+            u, v, d, _ = l2i[cam] @ np.r_[b[:3], 1.0]
+            assert d > 0 and 0 <= u / d < W and 0 <= v / d < H
+            n += 1
+    assert n >= 10
+
+
+def test_images_agree_with_lidar2img_and_world():
+    """Back-project every pixel of frame t through inv(lidar2img), cast it here against the
+    world: boxes must show their own colour (up to shading), empty rays must be sky."""
+    H, W = CFG.img_hw
+    s, wd = sample(1), dataset().world(1)
+    t = CFG.history * CFG.frame_dt
+    pose = euler_pose(wd.v, wd.w, t)
+    cen_w, yaw_w = wd.boxes_at(t)
+    n_box = 0
+    for cam in range(CFG.n_cam):
+        inv = np.linalg.inv(s["lidar2img"][-1, cam].double().numpy())
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        far = np.stack([u.ravel(), v.ravel(), np.ones(H * W), np.ones(H * W)], 1) @ inv.T   # depth 1
+        o = inv[:3, 3] / inv[3, 3]                                      # depth 0: camera centre
+        o_w = to_world(pose, o[None])[0]
+        d = to_world(pose, far[:, :3])[:, :] - o_w
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        dist, ref = brute_cast(o_w, d, cen_w, wd.half, yaw_w)
+        rgb = s["images"][-1, cam].permute(1, 2, 0).reshape(-1, 3).double().numpy() * 0.25 + 0.5
+        sky = ref == -2
+        assert sky.sum() > 100 and ((rgb[sky, 2] - rgb[sky, 0]) > 0.2).mean() > 0.98
+        box = (ref >= 0) & (dist < 20)
+        col = wd.color[ref[box]]
+        cos = (rgb[box] * col).sum(1) / np.linalg.norm(rgb[box], axis=1) / np.linalg.norm(col, axis=1)
+        assert (cos > 0.97).mean() > 0.9, (cam, (cos > 0.97).mean())
+        n_box += box.sum()
+    assert n_box > 200
+
+
+def test_radar_doppler_and_dt():
+    """Every sweep of frame t: returns near a parked car have |v_comp| ~ 0, returns near a
+    moving agent have radial speed = v_abs . r_hat (r_hat from the sweep-time sensor
+    position, both computed here from the world and integrated poses)."""
+    sig, t = 0.15, CFG.history * CFG.frame_dt
+    n_parked, n_moving = np.zeros(2, int), np.zeros(2, int)  # (candidates, matching)
+    for i in range(6):
+        s, wd = sample(i), dataset().world(i)
+        for r in s["radar"]:
+            dts = np.unique(r[:, 6].numpy())
+            assert dts.min() >= 0 and dts.max() <= (CFG.n_sweeps - 1) * CFG.sweep_dt + 1e-6
+            assert len(dts) == CFG.n_sweeps
+        pose_t = euler_pose(wd.v, wd.w, t)
+        for dt in np.unique(s["radar"][-1][:, 6].numpy()):
+            r = s["radar"][-1].double().numpy()
+            r = r[r[:, 6] == dt]
+            tau = t - float(dt)
+            sensor = to_ego(pose_t, to_world(euler_pose(wd.v, wd.w, tau), np.array([[0.0, 0.0, 0.5]])))[0]
+            cen_w, yaw_w = wd.boxes_at(tau)
+            cen = to_ego(pose_t, cen_w)
+            yaw = yaw_w - pose_t[2]
+            vel = to_ego((0, 0, pose_t[2]), np.c_[wd.vel, np.zeros(len(wd.vel))])[:, :2]
+            dist = footprint_dist(r[:, :2], cen, wd.half, yaw)         # (N, K)
+            order = np.sort(dist, 1)
+            near = dist.argmin(1)
+            rel = r[:, :2] - sensor[:2]
+            clean = (order[:, 0] < 0.6) & (order[:, 1] > 1.5) & (np.hypot(rel[:, 0], rel[:, 1]) < 25)
+            los = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+            v_r = (r[:, 4:6] * los).sum(1)
+            # v_comp is radial: parallel to the line of sight
+            np.testing.assert_allclose((r[:, 4:6] * los[:, ::-1] * [1, -1]).sum(1), 0, atol=2e-3)
+            speed = np.hypot(vel[near, 0], vel[near, 1])
+            parked = clean & (wd.label[near] == 0) & (speed == 0)
+            moving = clean & (wd.label[near] >= 0) & (speed > 1) & (np.abs((vel[near] * los).sum(1)) > 1)
+            ok = np.hypot(r[:, 4], r[:, 5]) < 5 * sig
+            ok[moving] = np.abs(v_r - (vel[near] * los).sum(1))[moving] < 5 * sig + speed[moving] * math.sin(math.radians(4))
+            n_parked += np.array([parked.sum(), (parked & ok).sum()])
+            n_moving += np.array([moving.sum(), (moving & ok).sum()])
+    # a stray ground-clutter return (zero velocity) may sit next to an agent: allow a few
+    assert n_parked[1] >= 10 and n_parked[1] >= 0.9 * n_parked[0], n_parked
+    assert n_moving[1] >= 10 and n_moving[1] >= 0.9 * n_moving[0], n_moving

@@ -1,0 +1,290 @@
+"""Tests of losses.py and of the ray utilities of decoder.py, against brute-force references."""
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from decoder import occupancy_to_points, points_to_occupancy, ray_depths, sample_volume
+from losses import (chamfer_distance, crop_to_range, dense_occupancy_loss, occupancy_targets, pretrain_loss,
+                    ray_aee, sparse_ray_loss)
+
+
+PC = [-10.0, -10.0, -2.0, 10.0, 10.0, 2.0]
+SHAPE = (8, 40, 40)  # (Z, H, W): 0.5 m voxels
+STEP = 0.5
+fast = settings(max_examples=25, deadline=None)
+
+
+def rand_points(n, seed, lo=(-9.0, -9.0, -1.8), hi=(9.0, 9.0, 1.8), dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(lo, dtype=dtype), torch.tensor(hi, dtype=dtype)
+    return lo + (hi - lo) * torch.rand(n, 3, generator=g, dtype=dtype)
+
+
+def voxel_centres(k, h, w):
+    """Ego-frame centres (N, 3) of voxels (k, h, w) of SHAPE over PC."""
+    return torch.stack([-10 + (w + 0.5) * 0.5, -10 + (h + 0.5) * 0.5, -2 + (k + 0.5) * 0.5], -1).double()
+
+
+# ---- chamfer ----
+def brute_chamfer(a, b):
+    d = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist") ** 2
+    return 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
+
+
+@fast
+@given(st.integers(1, 60), st.integers(1, 60), st.integers(1, 70), st.integers(0, 10**6))
+def test_chamfer_matches_brute_force_and_is_symmetric(n, m, chunk, seed):
+    a, b = rand_points(n, seed) * 5, rand_points(m, seed + 1) * 5
+    ref = brute_chamfer(a, b)
+    assert torch.allclose(chamfer_distance(a, b, chunk=chunk), ref, rtol=1e-6, atol=0)
+    assert torch.allclose(chamfer_distance(b, a, chunk=chunk), ref, rtol=1e-6, atol=0)
+
+
+def test_chamfer_chunks_not_dividing():
+    a, b = rand_points(50, 0), rand_points(37, 1)
+    for chunk in (7, 13, 36):  # smaller than N and M, dividing neither
+        assert torch.allclose(chamfer_distance(a, b, chunk=chunk), brute_chamfer(a, b), rtol=1e-6, atol=0)
+
+
+def test_chamfer_identical_hand_example_and_float32():
+    a = rand_points(200, 3)
+    assert chamfer_distance(a, a, chunk=64).abs() < 1e-10
+    pred = torch.tensor([[0.0, 0.0, 0.0]])
+    gt = torch.tensor([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    # pred -> gt: 1; gt -> pred: (1 + 4) / 2; CD = 0.5 * (1 + 2.5)
+    assert chamfer_distance(pred, gt).item() == pytest.approx(1.75, rel=1e-6)
+    # float32 far from the origin: centring keeps the matmul expansion accurate
+    a = rand_points(300, 4) + 1000
+    b = a + 0.05 * torch.randn(300, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    assert chamfer_distance(a.float(), b.float(), chunk=77).item() == pytest.approx(brute_chamfer(a, b).item(), rel=1e-2)
+
+
+def test_chamfer_bad_input():
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        chamfer_distance(torch.zeros(4, 2), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="non-empty"):
+        chamfer_distance(torch.zeros(0, 3), torch.zeros(4, 3))
+
+
+# ---- sample_volume / ray_depths / points_to_occupancy ----
+def test_sample_volume_centres_outside_and_gradient():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(SHAPE, generator=g, dtype=torch.float64, requires_grad=True)
+    k, h, w = [torch.randint(0, s, (100,), generator=g) for s in SHAPE]
+    assert torch.allclose(sample_volume(logits, voxel_centres(k, h, w), PC), logits[k, h, w], atol=1e-12)
+    out = torch.tensor([[10.1, 0, 0], [0, -10.5, 0], [0, 0, 2.01], [30, 30, 30]], dtype=torch.float64)
+    pts = torch.cat([out, voxel_centres(k, h, w)])
+    vals = sample_volume(logits, pts, PC)
+    assert torch.isneginf(vals[:4]).all() and torch.isfinite(vals[4:]).all()
+    vals.logsumexp(0).backward()
+    assert torch.isfinite(logits.grad).all() and logits.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match=r"\(Z, H, W\)"):
+        sample_volume(logits[None], pts, PC)
+
+
+def test_ray_depths_defaults():
+    t = ray_depths(PC, SHAPE)
+    # from the ego origin to the farthest corner of the volume
+    far = math.sqrt(max(PC[0] ** 2, PC[3] ** 2) + max(PC[1] ** 2, PC[4] ** 2) + max(PC[2] ** 2, PC[5] ** 2))
+    assert len(t) == math.ceil(far / 0.5)
+    assert torch.allclose(t[:3], torch.tensor([0.25, 0.75, 1.25]))
+
+
+def test_points_to_occupancy():
+    pts = torch.tensor([[0.1, 0.2, 0.3], [50.0, 0, 0]])
+    vol = points_to_occupancy(pts, PC, SHAPE)
+    assert vol.shape == SHAPE and (vol == 10).sum() == 1 and vol[4, 20, 20] == 10 and (vol == -10).sum() == vol.numel() - 1
+
+
+# ---- occupancy_to_points ----
+def wall_volume():
+    vol = torch.full(SHAPE, -10.0, dtype=torch.float64)
+    vol[:, :, 30] = 10.0  # occupied plane: voxel centres at x = -10 + 30.5 * 0.5 = 5.25
+    return vol
+
+
+@fast
+@given(st.floats(-5, 3), st.floats(-3, 3), st.floats(-1.5, 1.5))
+def test_occupancy_to_points_wall_along_x(ox, oy, oz):
+    o = torch.tensor([ox, oy, oz], dtype=torch.float64)
+    dirs = torch.tensor([[1.0, 0, 0], [2.0, 0, 0]], dtype=torch.float64)  # normalised inside
+    pts, depth = occupancy_to_points(wall_volume(), o, dirs, PC)
+    assert torch.allclose(depth, torch.full((2,), 5.25 - ox, dtype=torch.float64), atol=STEP / 2)
+    assert torch.allclose(pts, o + torch.tensor([1.0, 0, 0], dtype=torch.float64) * depth[:, None])
+
+
+def test_occupancy_to_points_wall_exact_from_voxel_corner():
+    # from x = 0 the samples t_k = 0.25, 0.75, ... hit the wall's voxel centre x = 5.25 exactly
+    _, depth = occupancy_to_points(wall_volume(), torch.zeros(3, dtype=torch.float64),
+                                   torch.tensor([[1.0, 0, 0]], dtype=torch.float64), PC)
+    assert depth.item() == pytest.approx(5.25, abs=1e-9)
+
+
+@fast
+@given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-10, 10)), min_size=1, max_size=20))
+def test_occupancy_to_points_wall_at_angle(angles):
+    az, el = torch.tensor(angles, dtype=torch.float64).deg2rad().T
+    dirs = torch.stack([az.cos() * el.cos(), az.sin() * el.cos(), el.sin()], -1)
+    _, depth = occupancy_to_points(wall_volume(), torch.zeros(3, dtype=torch.float64), dirs, PC)
+    assert torch.allclose(depth, 5.25 / dirs[:, 0], atol=STEP)
+
+
+def test_occupancy_to_points_per_ray_origins_and_bad_shape():
+    origins = torch.tensor([[0.0, 0, 0], [2.0, 1, 0]], dtype=torch.float64)
+    _, depth = occupancy_to_points(wall_volume(), origins, torch.tensor([[1.0, 0, 0]] * 2).double(), PC)
+    assert torch.allclose(depth, torch.tensor([5.25, 3.25], dtype=torch.float64), atol=STEP / 2)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        occupancy_to_points(wall_volume(), origins, torch.zeros(2, 2), PC)
+
+
+# ---- sparse ray loss ----
+def test_sparse_ray_loss_uniform_value_and_peaked_is_lower():
+    origin = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    pts = rand_points(300, 7)
+    uniform = torch.zeros(SHAPE, dtype=torch.float64)
+    # uniform logits 0 inside: per ray -log(1 / (1 + #samples inside)), samples along origin -> point
+    t = ray_depths(PC, SHAPE, dtype=torch.float64)
+    u = torch.nn.functional.normalize(pts - origin, dim=-1)
+    n_in = torch.isfinite(sample_volume(uniform, origin + u[:, None] * t[:, None], PC)).sum(1)
+    expected = torch.log1p(n_in.double()).mean()
+    assert torch.allclose(sparse_ray_loss(uniform, origin, pts, PC), expected)
+    peaked = points_to_occupancy(pts, PC, SHAPE)
+    assert sparse_ray_loss(peaked, origin, pts, PC) < expected - 1.0
+
+
+def test_sparse_ray_loss_drops_outside_rays_and_gradient_finite():
+    g = torch.Generator().manual_seed(1)
+    logits = torch.randn(SHAPE, generator=g, dtype=torch.float64, requires_grad=True)
+    origin = torch.zeros(3, dtype=torch.float64)
+    pts = rand_points(200, 8)
+    loss = sparse_ray_loss(logits, origin, pts, PC)
+    outside = torch.tensor([[15.0, 0, 0], [0, 0, 5.0]], dtype=torch.float64)
+    assert torch.allclose(sparse_ray_loss(logits, origin, torch.cat([pts, outside]), PC), loss, rtol=0, atol=1e-12)
+    loss.backward()  # most candidates along each ray are -inf (outside): no NaN allowed
+    assert torch.isfinite(loss) and torch.isfinite(logits.grad).all() and logits.grad.abs().sum() > 0
+    logits.grad = None
+    zero = sparse_ray_loss(logits, origin, outside, PC)
+    zero.backward()
+    assert zero.item() == 0 and zero.requires_grad and (logits.grad == 0).all()
+
+
+# ---- dense voxel occupancy ----
+def test_occupancy_targets_single_ray_along_x():
+    origin = torch.tensor([0.25, 0.25, 0.25])  # centre of voxel (k=4, h=20, w=20)
+    pts = torch.tensor([[5.25, 0.25, 0.25]])   # centre of voxel (4, 20, 30)
+    tgt = occupancy_targets(origin, pts, PC, SHAPE)
+    expected = torch.full(SHAPE, -1, dtype=torch.int8)
+    expected[4, 20, 20:30] = 0
+    expected[4, 20, 30] = 1
+    assert tgt.dtype == torch.int8 and torch.equal(tgt, expected)
+    # a second, longer ray through the first endpoint: occupied wins over free
+    tgt = occupancy_targets(origin, torch.tensor([[5.25, 0.25, 0.25], [7.25, 0.25, 0.25]]), PC, SHAPE)
+    expected[4, 20, 31:34] = 0
+    expected[4, 20, 34] = 1
+    assert torch.equal(tgt, expected)
+    # rays of different lengths: the short ray (+x) must stop at its endpoint, not the longest one
+    tgt = occupancy_targets(origin, torch.tensor([[5.25, 0.25, 0.25], [0.25, 7.25, 0.25]]), PC, SHAPE)
+    expected = torch.full(SHAPE, -1, dtype=torch.int8)
+    expected[4, 20, 20:30] = 0
+    expected[4, 20:34, 20] = 0
+    expected[4, 20, 30] = expected[4, 34, 20] = 1
+    assert torch.equal(tgt, expected)
+
+
+def test_occupancy_targets_endpoint_outside_still_marks_free():
+    tgt = occupancy_targets(torch.tensor([0.25, 0.25, 0.25]), torch.tensor([[30.25, 0.25, 0.25]]), PC, SHAPE)
+    assert (tgt == 1).sum() == 0 and (tgt[4, 20, 20:] == 0).all() and (tgt == 0).sum() == 20
+
+
+@fast
+@given(st.integers(1, 200), st.integers(0, 10**6))
+def test_occupancy_targets_occupied_are_endpoint_voxels(n, seed):
+    origin = torch.tensor([0.1, 0.2, 0.3])
+    pts = torch.cat([rand_points(n, seed, dtype=torch.float32), torch.tensor([[12.0, 0.0, 0.0]])])
+    tgt = occupancy_targets(origin, pts, PC, SHAPE)
+    assert torch.equal(tgt == 1, points_to_occupancy(pts, PC, SHAPE) > 0)
+    assert tgt[4, 20, 20] >= 0 and (tgt[4, 20, 20:] >= 0).all()  # origin voxel and the +x ray to 12 m are observed
+
+
+@fast
+@given(st.floats(-5, 5), st.floats(-5, 5), st.integers(0, 10**6))
+def test_dense_occupancy_loss_is_class_balanced(a, b, seed):
+    g = torch.Generator().manual_seed(seed)
+    targets = torch.randint(-1, 2, SHAPE, generator=g, dtype=torch.int8)
+    targets.view(-1)[:2] = torch.tensor([0, 1], dtype=torch.int8)   # both classes present
+    logits = torch.where(targets == 1, a, b).double()
+    logits[targets == -1] = 1e3  # ignored voxels must not matter
+    sp = torch.nn.functional.softplus
+    expected = 0.5 * (sp(torch.tensor(-a)) + sp(torch.tensor(b))).double()
+    assert torch.allclose(dense_occupancy_loss(logits, targets), expected)
+
+
+def test_dense_occupancy_loss_unobserved_is_zero_with_graph():
+    logits = torch.randn(SHAPE, requires_grad=True)
+    loss = dense_occupancy_loss(logits, torch.full(SHAPE, -1, dtype=torch.int8))
+    assert loss.item() == 0 and loss.requires_grad
+    with pytest.raises(ValueError, match="targets"):
+        dense_occupancy_loss(logits, torch.zeros(4, 4, 4, dtype=torch.int8))
+
+
+# ---- pretrain_loss ----
+def test_pretrain_loss_total_and_validation():
+    B, T1 = 2, 3
+    g = torch.Generator().manual_seed(2)
+    logits = [torch.randn(B, *SHAPE, generator=g, dtype=torch.float64, requires_grad=True) for _ in range(T1)]
+    pts = [[rand_points(50 + 10 * b + tau, 10 * b + tau) for tau in range(T1)] for b in range(B)]
+    origin = torch.randn(B, T1, 3, generator=g, dtype=torch.float64) * 0.5
+    w, lam = [1.0, 0.5, 2.0], 0.7
+    out = pretrain_loss(logits, pts, origin, PC, w, lam)
+    assert set(out) == {"loss"} | {f"{k}_{t}" for k in ("occ", "dense") for t in range(T1)}
+    total = sum(w[t] * (out[f"occ_{t}"] + lam * out[f"dense_{t}"]) for t in range(T1))
+    assert torch.allclose(out["loss"], total)
+    occ_1 = torch.stack([sparse_ray_loss(logits[1][b], origin[b, 1], pts[b][1], PC) for b in range(B)]).mean()
+    assert torch.allclose(out["occ_1"], occ_1)
+    dense_2 = torch.stack([dense_occupancy_loss(logits[2][b], occupancy_targets(origin[b, 2], pts[b][2], PC, SHAPE))
+                           for b in range(B)]).mean()
+    assert torch.allclose(out["dense_2"], dense_2)
+    out["loss"].backward()
+    assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in logits)
+    with pytest.raises(ValueError, match="w_tau"):
+        pretrain_loss(logits, pts, origin, PC, [1.0, 1.0], lam)
+    with pytest.raises(ValueError, match="lidar_origin"):
+        pretrain_loss(logits, pts, origin[:, :2], PC, w, lam)
+    with pytest.raises(ValueError, match="lidar_points"):
+        pretrain_loss(logits, pts[:1], origin, PC, w, lam)
+
+
+# ---- ray_aee / crop ----
+def grid_rays(seed):
+    """GT points on well-separated rays (5 deg apart) from an origin, and their depths."""
+    az, el = torch.meshgrid(torch.arange(-60, 61, 5.0), torch.arange(-10, 11, 5.0), indexing="ij")
+    az, el = az.flatten().deg2rad().double(), el.flatten().deg2rad().double()
+    u = torch.stack([az.cos() * el.cos(), az.sin() * el.cos(), el.sin()], -1)
+    g = torch.Generator().manual_seed(seed)
+    return u, 2 + 38 * torch.rand(len(u), generator=g, dtype=torch.float64)
+
+
+def test_ray_aee_zero_and_on_gt_rays():
+    origin = torch.tensor([0.5, -0.3, 1.8], dtype=torch.float64)
+    u, d_gt = grid_rays(0)
+    gt = origin + u * d_gt[:, None]
+    res = ray_aee(gt, gt, origin)
+    assert res["aee"].abs() < 1e-9 and res["abs_rel"].abs() < 1e-9
+    _, d_pred = grid_rays(1)
+    perm = torch.randperm(len(u), generator=torch.Generator().manual_seed(3))
+    pred = (origin + u * d_pred[:, None])[perm]
+    res = ray_aee(pred, gt, origin, chunk=1000)  # a few GT rows per chunk
+    err = (d_pred - d_gt).abs()
+    assert torch.allclose(res["aee"], err.mean()) and torch.allclose(res["abs_rel"], (err / d_gt).mean())
+    # predictions 1 deg off their GT ray: matched by angle, their depth is placed on the GT ray
+    tilt = torch.tensor([[1.0, 0, 0], [0, math.cos(0.0175), -math.sin(0.0175)], [0, math.sin(0.0175), math.cos(0.0175)]])
+    pred = (origin + (u @ tilt.double().T) * d_pred[:, None])[perm]
+    res = ray_aee(pred, gt, origin)
+    assert torch.allclose(res["aee"], err.mean()) and torch.allclose(res["abs_rel"], (err / d_gt).mean())
+
+
+def test_crop_to_range():
+    pts = torch.tensor([[0.0, 0, 0, 7], [10, -10, 2, 8], [10.01, 0, 0, 9], [0, 0, -2.5, 1]])
+    assert torch.equal(crop_to_range(pts, PC), pts[:2])

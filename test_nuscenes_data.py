@@ -1,0 +1,299 @@
+"""Tests of the nuScenes reader (nuscenes_data.py) on a fixture that nuscenes_data.write_fixture renders
+from SyntheticScenes: the ground truth is the synthetic world (poses, boxes, ray-cast LiDAR), never
+the reader's own transforms."""
+import json
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+import torch
+
+import nuscenes_data as nus
+import train as train_mod
+from data import SceneConfig, SyntheticScenes, collate, ego_pose, pose_matrix, wrap_angle
+
+
+NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = 9, 0, (90, 160), "v1.0-mini"
+NUS_PC = (-25.6, -25.6, -2.0, 25.6, 25.6, 4.0)
+SYNTH_TO_NUS = [nus.NUSCENES_CLASSES.index(c) for c in ("car", "truck", "pedestrian", "bicycle")]
+
+
+@pytest.fixture(scope="module")
+def nus_root(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("nuscenes"))
+    nus.write_fixture(path, NUS_VERSION, n_scenes=2, n_keyframes=NUS_N_KF, seed=NUS_SEED, img_hw=NUS_HW)
+    return path
+
+
+@pytest.fixture(scope="module")
+def nus_synth():
+    return SyntheticScenes(nus.fixture_config(NUS_N_KF, NUS_HW), NUS_SEED, 2)
+
+
+def nus_reader(nus_root, **kw):
+    return nus.NuScenesScenes(nus_root, **{"version": NUS_VERSION, "history": 1, "n_future": 6, "img_hw": NUS_HW,
+                                       "pc_range": NUS_PC, **kw})
+
+
+def nus_world_time(ds, sample_token, us=None):
+    """(scene index, world time in s) of a sample (or of timestamp `us` in its scene); world time 0 is
+    the scene's first keyframe."""
+    sample = ds.db.t["sample"][sample_token]
+    scene = ds.db.t["scene"][sample["scene_token"]]
+    t0 = ds.db.t["sample"][scene["first_sample_token"]]["timestamp"]
+    return int(scene["name"].split("-")[1]) - 1, ((sample["timestamp"] if us is None else us) - t0) * 1e-6
+
+
+def nus_world_pose(wd, t):
+    return pose_matrix(ego_pose(wd.v, wd.w, t))                        # ego(t) -> world, float64
+
+
+def nus_derived(nus_root, tmp_path, edit):
+    """A dataroot sharing root's files (symlinks) whose tables edit(tables, new_root) may change."""
+    new = tmp_path / "root"
+    (new / "probe").mkdir(parents=True)
+    for d in ("samples", "sweeps", "maps"):
+        os.symlink(os.path.join(nus_root, d), new / d)
+    tables = {}
+    for name in nus.TABLES:
+        with open(os.path.join(nus_root, NUS_VERSION, name + ".json")) as f:
+            tables[name] = json.load(f)
+    edit(tables, new)
+    (new / NUS_VERSION).mkdir()
+    for name, recs in tables.items():
+        with open(new / NUS_VERSION / (name + ".json"), "w") as f:
+            json.dump(recs, f)
+    return str(new)
+
+
+def test_fields_and_shapes_equal_synthetic_scenes_and_collate(nus_root):
+    ds = nus_reader(nus_root)
+    assert len(ds) == 2 * (NUS_N_KF - 7)                                   # windows of 8 keyframes per scene
+    ref = SyntheticScenes(SceneConfig(history=1, n_future=6, n_cam=6, img_hw=NUS_HW, n_sweeps=6), 0, 1)[0]
+    got = ds[1]
+    assert got.keys() == ref.keys()
+    for k, r in ref.items():
+        g = got[k]
+        if torch.is_tensor(r):
+            assert g.dtype == r.dtype and g.shape[1:] == r.shape[1:], k
+            assert k == "boxes" or k == "labels" or g.shape == r.shape, k
+            assert torch.isfinite(g.float()).all(), k
+        elif isinstance(r, list):
+            assert len(g) == len(r) and all(a.dtype == b.dtype and a.shape[1:] == b.shape[1:] for a, b in zip(g, r)), k
+            assert all(len(a) > 0 and torch.isfinite(a).all() for a in g), k
+        else:
+            assert type(g) is type(r) and (k == "scene_seed" or g == r), k
+    batch = collate([ds[0], ds[3]])
+    assert batch["images"].shape == (2, 2, 6, 3, *NUS_HW) and batch["lidar_origin"].shape == (2, 7, 3)
+    assert batch["scene_seed"].tolist() == [0, 3] and len(batch["radar"][1]) == 2
+
+
+def test_lidar_points_are_the_synthetic_scan_in_the_ego_frame_without_ego_points(nus_root, nus_synth):
+    ds = nus_reader(nus_root)
+    s, _ = nus_world_time(ds, ds.index[0][0])
+    wd = nus_synth.world(s)
+    cs = ds._calib(ds._key_sd(ds.index[0][0], "LIDAR_TOP"))
+    assert np.allclose(cs["rotation"], [math.cos(-math.pi / 4), 0, 0, math.sin(-math.pi / 4)])  # (w, x, y, z)
+    sample = ds[0]
+    for j, tok in enumerate(ds.index[0][1:]):                          # frames t .. t + T_f
+        truth, _, _ = nus.fixture_lidar(nus_synth, wd, nus_world_time(ds, tok)[1])
+        assert torch.allclose(sample["lidar_points"][j], torch.from_numpy(truth), atol=1e-4)
+        assert torch.allclose(sample["lidar_origin"][j], torch.tensor([0.94, 0.0, 1.84]))
+    raw = nus.read_lidar_bin(ds._path(ds._key_sd(ds.index[0][1], "LIDAR_TOP")))
+    truth = nus.fixture_lidar(nus_synth, wd, nus_world_time(ds, ds.index[0][1])[1])[0]
+    # sensor frame by hand: x to the right (-y_ego), y forward (x_ego - 0.94), z up (z_ego - 1.84)
+    assert np.allclose(raw[:len(truth), :3], np.stack([-truth[:, 1], truth[:, 0] - 0.94, truth[:, 2] - 1.84], 1),
+                       atol=1e-4)
+    assert len(raw) == len(truth) + 40                                 # + the ego-body returns
+    kept = nus_reader(nus_root, ego_box=(0, 0, 0, -1, -1, -1))[0]["lidar_points"][0]     # an empty box removes nothing
+    body = kept[len(truth):]
+    lo, hi = torch.tensor(nus.EGO_BOX[:3]), torch.tensor(nus.EGO_BOX[3:])
+    assert len(body) == 40 and ((body >= lo) & (body <= hi)).all()
+    assert not ((sample["lidar_points"][0] >= lo) & (sample["lidar_points"][0] <= hi)).all(1).any()
+
+
+def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_root, nus_synth, tmp_path):
+    ch, probe, ds0 = "RADAR_FRONT_LEFT", {}, nus_reader(nus_root)
+    key_us = ds0._key_sd(ds0.index[0][1], "LIDAR_TOP")["timestamp"]
+
+    def edit(tables, new):
+        sd = {r["token"]: r for r in tables["sample_data"]}
+        sweep = sd[sd[ds0._key_sd(ds0.index[0][1], ch)["prev"]]["prev"]]   # two sweeps before the keyframe
+        pts = np.zeros(2, nus.RADAR_DTYPE)
+        pts["ambig_state"], pts["invalid_state"][1] = 3, 1              # point 1 fails the default filters
+        pts["x"], pts["y"], pts["z"], pts["rcs"] = (12.0, 5.0), (-3.0, 1.0), (0.25, 0.0), (41.5, -41.5)
+        pts["vx_comp"], pts["vy_comp"] = (2.5, 0.0), (-1.0, 0.0)
+        nus.write_radar_pcd(new / "probe" / "one.pcd", pts)
+        sweep["filename"] = "probe/one.pcd"
+        probe["us"] = sweep["timestamp"]
+
+    ds = nus_reader(nus_derived(nus_root, tmp_path, edit))
+    s, t_key = nus_world_time(ds, ds.index[0][1])
+    t_sweep = nus_world_time(ds, ds.index[0][1], probe["us"])[1]
+    wd = nus_synth.world(s)
+    x, y, z, yaw = nus.RADAR_MOUNT[ch]
+    mount = np.eye(4)
+    mount[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    mount[:3, 3] = x, y, z
+    a = np.linalg.inv(nus_world_pose(wd, t_key)) @ nus_world_pose(wd, t_sweep) @ mount   # sensor -> ego(t_key)
+    radar = ds[0]["radar"]
+    hit = radar[-1][radar[-1][:, 3] == 41.5]
+    assert len(hit) == 1 and not (radar[0][:, 3] == 41.5).any()
+    assert np.allclose(hit[0, :3], a[:3, :3] @ [12.0, -3.0, 0.25] + a[:3, 3], atol=1e-4)
+    assert np.allclose(hit[0, 4:6], a[:2, :2] @ [2.5, -1.0], atol=1e-5)
+    assert math.isclose(hit[0, 6], (key_us - probe["us"]) * 1e-6, abs_tol=1e-6)
+    assert not (radar[-1][:, 3] == -41.5).any()
+    unfiltered = nus_reader(ds.root, radar_filters=False)[0]["radar"][-1]
+    assert (unfiltered[:, 3] == -41.5).sum() == 1 and len(unfiltered) > len(radar[-1])
+
+
+def test_radar_sweeps_and_time_lags(nus_root):
+    ds = nus_reader(nus_root)
+    radar = ds[0]["radar"]
+    expect = sorted({round((-nus.RADAR_OFFSET_US[r] + round(j * 1e6 / 13)) * 1e-6, 6)
+                     for r in nus.RADARS for j in range(6)})           # 5 radars x 6 sweeps, key first
+    for frame in radar:
+        dts = sorted({round(float(d), 6) for d in frame[:, 6].double()})
+        assert np.allclose(dts, expect, atol=1e-6) if len(dts) == len(expect) else set(dts) <= set(expect)
+        assert (frame[:, 6] >= 0).all() and len(dts) >= 25
+    short = nus_reader(nus_root, n_sweeps=1)[0]["radar"][-1]
+    assert torch.allclose(short[:, 6].double().unique(), torch.tensor(sorted(-v * 1e-6 for v in
+                                                                          nus.RADAR_OFFSET_US.values()),
+                                                                   dtype=torch.float64), atol=1e-6)
+
+
+def test_boxes_are_the_synthetic_agents_in_the_ego_frame(nus_root, nus_synth):
+    ds = nus_reader(nus_root)
+    for i in range(len(ds)):
+        s, t = nus_world_time(ds, ds.index[i][1])
+        wd = nus_synth.world(s)
+        cen, yaw, vel = wd.boxes_in_ego(t)
+        keep = (wd.label >= 0) & (np.abs(cen[:, 0]) <= 25.6) & (np.abs(cen[:, 1]) <= 25.6)
+        ref = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]
+        ref_labels = np.array(SYNTH_TO_NUS)[wd.label[keep]]
+        sample = ds[i]
+        got, labels = sample["boxes"].double().numpy(), sample["labels"].numpy()
+        o, r = np.argsort(got[:, 0]), np.argsort(ref[:, 0])
+        assert len(got) == len(ref) > 0 and (labels[o] == ref_labels[r]).all()
+        assert np.allclose(got[o][:, [0, 1, 2, 3, 4, 5, 7, 8]], ref[r][:, [0, 1, 2, 3, 4, 5, 7, 8]], atol=1e-3)
+        assert np.allclose(wrap_angle(got[o][:, 6] - ref[r][:, 6]), 0, atol=1e-5)
+
+
+def test_ego_state_and_relative_ego_motion_match_the_world(nus_root, nus_synth):
+    ds = nus_reader(nus_root)
+    for i in range(len(ds)):
+        sample = ds[i]
+        s, _ = nus_world_time(ds, ds.index[i][0])
+        wd = nus_synth.world(s)
+        times = [nus_world_time(ds, tok)[1] for tok in ds.index[i]]
+        m = np.stack([nus_world_pose(wd, t) for t in times])
+        cur_to_prev = np.linalg.inv(m[:-1]) @ m[1:]
+        assert torch.allclose(sample["hist_cur_to_prev"][0], torch.eye(4))
+        assert np.allclose(sample["hist_cur_to_prev"][1], cur_to_prev[0], atol=1e-4)
+        assert np.allclose(sample["fut_cur_to_prev"], cur_to_prev[1:], atol=1e-4)
+        ref = torch.tensor([wd.v, 0.0, 0.0, wd.v * wd.w, wd.w], dtype=torch.float32)
+        assert torch.allclose(sample["ego_state"], ref.expand(2, 5), atol=2e-3), (sample["ego_state"], ref)
+
+
+def test_images_and_lidar2img_match_the_synthetic_cameras(nus_root, nus_synth):
+    ds = nus_reader(nus_root, img_mean=(0.5,) * 3, img_std=(0.25,) * 3)       # the synthetic normalisation
+    sample = ds[0]
+    for j, tok in enumerate(ds.index[0][:2]):
+        s, t = nus_world_time(ds, tok)
+        wd = nus_synth.world(s)
+        for n, ch in enumerate(nus.CAMERAS):                           # each camera at its own time
+            t_cam = t + nus.CAM_OFFSET_US[ch] * 1e-6
+            truth = torch.from_numpy(nus_synth._camera(wd, t_cam)[nus.CAM_SYNTH[ch]])
+            assert (sample["images"][j, n] - truth).abs().mean() < 0.05    # JPEG error only (~3 / 255)
+            # ego(t) -> world -> ego(t_cam) -> pixels, from the world's poses
+            ref = nus_synth.lidar2img[nus.CAM_SYNTH[ch]] @ np.linalg.inv(nus_world_pose(wd, t_cam)) @ nus_world_pose(wd, t)
+            assert np.allclose(sample["lidar2img"][j, n], ref, rtol=1e-4, atol=1e-3), (j, ch)
+    half = nus_reader(nus_root, img_hw=(45, 80))[0]
+    assert half["images"].shape[-2:] == (45, 80) and half["img_shape"] == (45, 80)
+    assert torch.allclose(half["lidar2img"], torch.diag(torch.tensor([0.5, 0.5, 1, 1])) @ sample["lidar2img"],
+                          rtol=1e-4, atol=1e-3)
+
+
+def test_box_velocity_one_sided_and_missing(nus_root, tmp_path):
+    everywhere = (-1e3, -1e3, -10, 1e3, 1e3, 10)                         # keep every box: order = annotations
+    ds0 = nus_reader(nus_root, pc_range=everywhere)
+    ref, toks = ds0[0]["boxes"], ds0.anns[ds0.index[0][1]]
+    a, b = [k for k, box in enumerate(ref) if box[7:9].norm() > 1][:2]
+
+    def edit(tables, new):
+        for r in tables["sample_annotation"]:
+            if r["token"] in (toks[a], toks[b]):
+                r["prev"] = ""                                          # a: one-sided difference
+            if r["token"] == toks[b]:
+                r["next"] = ""                                          # b: no neighbour, no velocity
+
+    got = nus_reader(nus_derived(nus_root, tmp_path, edit), pc_range=everywhere)[0]["boxes"]
+    assert torch.allclose(got[a], ref[a], atol=1e-4)                    # constant velocity: same estimate
+    assert (got[b, 7:9] == 0).all() and torch.allclose(got[b, :7], ref[b, :7])
+
+
+def test_radar_pcd_round_trip_and_empty_file(tmp_path):
+    pts = np.zeros(5, nus.RADAR_DTYPE)
+    for k, name in enumerate(nus.RADAR_FIELDS):
+        pts[name] = np.arange(5) + k
+    path = tmp_path / "r.pcd"
+    nus.write_radar_pcd(path, pts)
+    back = nus.read_radar_pcd(path)
+    assert back.dtype == nus.RADAR_DTYPE and (back == pts).all() and nus.RADAR_DTYPE.itemsize == 43
+    with open(path, "rb") as f:
+        body = f.read().split(b"DATA binary\n", 1)[1]
+    assert len(body) == 5 * 43 + 1                                     # one trailing byte, as official files
+    nus.write_radar_pcd(path, pts[:0])                                 # empty: one NaN point
+    assert b"POINTS 1\n" in path.read_bytes() and len(nus.read_radar_pcd(path)) == 0
+
+
+def test_corrupt_and_missing_inputs_name_the_file_or_token(nus_root, tmp_path):
+    ds0 = nus_reader(nus_root)
+    cut_radar = ds0._key_sd(ds0.index[0][1], "RADAR_BACK_LEFT")
+    cut_lidar = ds0._key_sd(ds0.index[0][2], "LIDAR_TOP")            # the first future frame
+    no_pose = ds0.db.t["sample_data"][ds0._key_sd(ds0.index[0][1], "RADAR_FRONT")["prev"]]
+
+    def edit(tables, new):
+        data = open(os.path.join(nus_root, cut_radar["filename"]), "rb").read()
+        (new / "probe" / "cut.pcd").write_bytes(data[:-50])            # payload short of POINTS x 43 bytes
+        data = open(os.path.join(nus_root, cut_lidar["filename"]), "rb").read()
+        (new / "probe" / "cut.pcd.bin").write_bytes(data[:-6])         # not a multiple of 20 bytes
+        for r in tables["sample_data"]:
+            r["filename"] = {cut_radar["token"]: "probe/cut.pcd", cut_lidar["token"]: "probe/cut.pcd.bin"}.get(
+                r["token"], r["filename"])
+        tables["ego_pose"] = [r for r in tables["ego_pose"] if r["token"] != no_pose["ego_pose_token"]]
+
+    ds = nus_reader(nus_derived(nus_root, tmp_path, edit))
+    with pytest.raises(KeyError, match=f"ego_pose.json .* token '{no_pose['ego_pose_token']}'"):
+        ds[0]                                                          # RADAR_FRONT's sweep comes first
+    ds.radars = ("RADAR_BACK_LEFT",)
+    with pytest.raises(ValueError, match=re.escape(os.path.join(ds.root, "probe/cut.pcd")) + ": truncated"):
+        ds[0]
+    ds.radars = ("RADAR_BACK_RIGHT",)
+    with pytest.raises(ValueError, match=re.escape(os.path.join(ds.root, "probe/cut.pcd.bin"))):
+        ds[0]
+    cs = ds.db.t["calibrated_sensor"].pop(cut_lidar["calibrated_sensor_token"])
+    with pytest.raises(KeyError, match=cut_lidar["calibrated_sensor_token"]):
+        ds[0]
+    ds.db.t["calibrated_sensor"][cs["token"]] = cs
+    os.remove(os.path.join(ds.root, "probe", "cut.pcd.bin"))
+    with pytest.raises(FileNotFoundError, match="cut.pcd.bin"):
+        ds[0]
+    os.remove(os.path.join(ds.root, NUS_VERSION, "sample_annotation.json"))
+    with pytest.raises(FileNotFoundError, match="sample_annotation.json"):
+        nus_reader(ds.root)
+
+
+def test_two_training_steps_on_the_nuscenes_fixture(nus_root, tmp_path):
+    """`--data nuscenes` end to end at reduced resolution: two steps, checkpoint, finite losses."""
+    import train as train_mod
+    flags = ["--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32",
+             "--mig_groups", "2", "--occ_bins", "4", "--radar_pfn_dim", "8", "--img_h", "90", "--img_w", "160",
+             "--n_cam", "6", "--n_sweeps", "6", "--n_future", "1", "--n_future_eval", "2", "--steps", "2",
+             "--batch_size", "2", "--camera_baseline", "false", "--evaluate", "false"]
+    train_mod.main(["--tiny", *flags, "--data", "nuscenes", "--dataroot", nus_root, "--version", NUS_VERSION,
+                    "--out_dir", str(tmp_path)])
+    ckpt = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert ckpt["step"] == 2 and all(math.isfinite(h["loss"]) for h in ckpt["history"])
