@@ -500,3 +500,17 @@ def test_torchrun_two_ranks_match_one_process(tmp_path):
     for k, v in one["model"].items():
         if v.is_floating_point():
             torch.testing.assert_close(two["model"][k], v, rtol=1e-3, atol=1e-4, msg=k)
+
+
+def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
+    from crisp import ResNetFPN
+    src = ResNetFPN(16, depth=50, n_levels=4)
+    resnet = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
+    torch.save({"state_dict": {**resnet, "backbone.fc.weight": torch.zeros(1000, 2048)}}, tmp_path / "r50.pth")
+    dst = ResNetFPN(16, depth=50, n_levels=4)
+    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"))
+    assert report["loaded"] == len(resnet) and report["unexpected"] == ["fc.weight"]
+    assert report["missing"] and all(k.startswith("fpn_") for k in report["missing"])
+    for k, v in src.state_dict().items():
+        if not k.startswith("fpn_"):                                        # every ResNet tensor, by name
+            assert torch.equal(dst.state_dict()[k], v), k

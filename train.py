@@ -56,7 +56,9 @@ class TrainConfig:
     component_ablation: bool = False
     eval_only: bool = False
     init: str = ""
+    epochs: float = 0.0              # > 0: steps = ceil(epochs * training samples / batch_size)
     ckpt_every: int = 0              # 0 = only at the end
+    img_ckpt: str = ""               # torchvision / FCOS3D-style ResNet checkpoint for the image encoder
     resume: bool = False             # continue from the checkpoint in out_dir
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
     bf16: bool = True                # bf16 autocast (CUDA only)
@@ -69,6 +71,15 @@ class TrainConfig:
     dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
     version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
     val_scene_list: str = ""         # nuScenes: file of held-out scene names ("" = every 10th scene by name)
+
+
+# the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
+PRESET_TRAIN = {
+    "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
+                  grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019),
+    "ablation": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
+                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019),
+}
 
 
 # --------------------------------------------------------------------------- command line
@@ -109,7 +120,7 @@ def parse_args(argv=None):
     if "n_future" in over and "w_tau" not in over:
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
-    return preset, over, replace(TrainConfig(), **tover)
+    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **tover})
 
 
 # --------------------------------------------------------------------------- data
@@ -271,6 +282,28 @@ def restore_rng(rng):
     random.setstate((3, tuple(int(v) for v in rng["python"].tolist()), None))
 
 
+IMG_CKPT_PREFIXES = ("module.", "backbone.", "img_backbone.", "model.")
+
+
+def load_image_backbone(img_encoder, path):
+    """Load a torchvision ResNet (or an FCOS3D / mmdet-style `img_backbone.` / `backbone.` checkpoint)
+    into the image encoder, whose ResNet parameters carry torchvision's names. Keys are matched by
+    name after stripping those prefixes and by shape; returns what matched, for the log."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = state.get("state_dict", state.get("model", state)) if isinstance(state, dict) else state
+    own = img_encoder.state_dict()
+    picked, unexpected = {}, []
+    for k, v in state.items():
+        for p in IMG_CKPT_PREFIXES:
+            k = k[len(p):] if k.startswith(p) else k
+        if k in own and own[k].shape == v.shape:
+            picked[k] = v
+        else:
+            unexpected.append(k)
+    img_encoder.load_state_dict(picked, strict=False)
+    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "unexpected": unexpected}
+
+
 def load_model(path, device="cpu"):
     ckpt = torch.load(path, map_location=device, weights_only=True)
     model = CRISP(CRISPConfig.from_dict(ckpt["config"])).to(device)
@@ -294,6 +327,13 @@ def train(cfg, tc, pool, name, out_path, log=print):
                          f"{world} * {tc.grad_accum}")
     torch.manual_seed(tc.seed)
     model = CRISP(cfg).to(device)
+    if tc.img_ckpt and not tc.resume:
+        report = load_image_backbone(model.img_encoder, tc.img_ckpt)
+        log(f"[{name}] --img_ckpt {tc.img_ckpt}: {report['loaded']} tensors loaded, "
+            f"{len(report['missing'])} missing (e.g. {report['missing'][:3]}), {len(report['unexpected'])} unused")
+    if tc.epochs > 0:
+        tc = replace(tc, steps=math.ceil(tc.epochs * len(pool) / tc.batch_size))
+        log(f"[{name}] {tc.epochs} epochs of {len(pool)} samples = {tc.steps} steps")
     if world > 1:
         model = sync_batchnorm(model, device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
