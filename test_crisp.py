@@ -1,5 +1,5 @@
 """Tests of the CRISP model (bev.py, radar.py, crisp.py) and of train.py: `python -m pytest -q` runs
-these and the other test_*.py files (about a minute on 2 CPU cores).
+these and the other test_*.py files (about 20 s on 2 CPU cores).
 
 Every test checks a property the paper's equations or the conventions imply, or agreement with an
 independent reference written here (naive loops, brute force, hand-computed values)."""
