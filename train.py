@@ -96,10 +96,6 @@ def _parse_value(kind, text):
     return kind(text)
 
 
-def _field_type(f, default):
-    return type(default) if not isinstance(default, list) else list
-
-
 def parse_args(argv=None):
     """Presets first, then every CRISPConfig / TrainConfig field as `--name value`."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -110,7 +106,7 @@ def parse_args(argv=None):
     for group, defaults in (("model", model_defaults), ("train", train_defaults)):
         for f in fields(defaults):
             default = getattr(defaults, f.name)
-            kind = _field_type(f, default)
+            kind = list if isinstance(default, list) else type(default)
             flag = dict(nargs="?", const=True) if kind is bool else {}        # `--resume` == `--resume true`
             ap.add_argument(f"--{f.name}", dest=f"{group}.{f.name}", default=None, metavar=kind.__name__.upper(),
                             type=lambda s, k=kind: _parse_value(k, s), help=f"(default {default})", **flag)
