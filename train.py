@@ -59,6 +59,7 @@ class TrainConfig:
     epochs: float = 0.0              # > 0: steps = ceil(epochs * training samples / batch_size)
     ckpt_every: int = 0              # 0 = only at the end
     img_ckpt: str = ""               # torchvision / FCOS3D-style ResNet checkpoint for the image encoder
+    workers: int = 0                 # DataLoader worker processes that prefetch batches (nuScenes: 4+)
     resume: bool = False             # continue from the checkpoint in out_dir
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
     bf16: bool = True                # bf16 autocast (CUDA only)
@@ -76,9 +77,9 @@ class TrainConfig:
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
-                  grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019),
+                  grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019, workers=4),
     "ablation": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
-                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019),
+                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4),
 }
 
 
@@ -351,15 +352,20 @@ def train(cfg, tc, pool, name, out_path, log=print):
     amp = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda" and tc.bf16)
     t0 = time.time()
     stop = min(tc.steps, tc.stop_at) if tc.stop_at else tc.steps
+    # micro-batches in step order; workers only prefetch them, so the order stays a function of the step
+    micro_batches = [idx[m::tc.grad_accum] for step in range(start, stop)
+                     for idx in [batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]]
+                     for m in range(tc.grad_accum)]
+    # its own generator: creating the iterator must not advance the global RNG (exact resume)
+    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=collate,
+                                              num_workers=tc.workers, generator=torch.Generator()))
     for step in range(start, stop):
         lr = lr_at(step, tc)
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]   # this rank's share
         terms = {}
         for micro in range(tc.grad_accum):
-            part = idx[micro::tc.grad_accum]
-            batch = to_device(collate([pool[i] for i in part]), device)
+            batch = to_device(next(loader), device)
             sync = micro == tc.grad_accum - 1 or world == 1
             with amp, (ddp.no_sync() if not sync else contextlib.nullcontext()):
                 out = step_fn(batch)
