@@ -166,15 +166,6 @@ class Device:
         return time.perf_counter() - t0
 
 
-def bench_fn(device, fn, repeats, first_timed=False):
-    """Memory call (its result is returned for correctness checks; a warm-up unless first_timed),
-    then `repeats` timed calls."""
-    out, first_s, peak, total = device.measured(fn)
-    times = ([first_s] if first_timed else []) + [device.timed(fn) for _ in range(repeats)]
-    return out, {"ms": 1e3 * min(times), "ms_median": 1e3 * statistics.median(times),
-                 "first_call_ms": 1e3 * first_s, "peak_mb": peak, "peak_total_mb": total, "runs": len(times)}
-
-
 def bench_side_by_side(device, calls, repeats, first_timed=False, min_s=2.0, max_rounds=8):
     """bench_fn for several implementations of the same thing, timed round-robin (one call of each per
     round), so that a load change on a shared machine hits all of them alike. At least `repeats`
@@ -194,6 +185,12 @@ def bench_side_by_side(device, calls, repeats, first_timed=False, min_s=2.0, max
     for name, t in times.items():
         metrics[name].update({"ms": 1e3 * min(t), "ms_median": 1e3 * statistics.median(t), "runs": len(t)})
     return outs, metrics
+
+
+def bench_fn(device, fn, repeats, first_timed=False):
+    """bench_side_by_side for a single implementation, exactly `repeats` timed rounds."""
+    outs, metrics = bench_side_by_side(device, {"fn": fn}, repeats, first_timed, min_s=0.0)
+    return outs["fn"], metrics["fn"]
 
 
 def matmul_rate(device, n):
@@ -484,17 +481,10 @@ def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
     batch = to_device(collate(pool), device.dev)
 
-    def fwd_bwd():
-        out = model(batch)
-        out["loss"].backward()
-        return out
-
-    # call 1: FLOPs of forward + backward (also the warm-up: first-call allocations, AdamW state)
+    # call 1: FLOPs of one step (also the warm-up: first-call allocations, AdamW state). FlopCounterMode
+    # counts matmul / conv / attention only, so this is the forward + backward count
     t1 = time.perf_counter()
-    _, flops, per_module = count_flops(fwd_bwd)
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-    opt.step()
-    opt.zero_grad(set_to_none=True)
+    _, flops, per_module = count_flops(lambda: training_step(model, opt, batch))
     device.sync()
     counted_s = time.perf_counter() - t1
     _, m = bench_fn(device, lambda: training_step(model, opt, batch), max(repeats, 1) - 1, first_timed=True)
@@ -528,10 +518,10 @@ def bench_paper(device, forward_overrides, log):
     cfg = CRISPConfig.preset("paper")
     with torch.device("meta"):                                              # counting needs no memory
         meta_model = CRISP(cfg)
-    params = {name: param_count(getattr(meta_model, name)) for name in ("img_encoder", "radar_encoder",
-                                                                        "encoder", "decoder")}
-    params = {"image_encoder": params["img_encoder"], "radar_encoder": params["radar_encoder"],
-              "backbone": params["encoder"], "decoder": params["decoder"], "total": param_count(meta_model)}
+    params = {key: param_count(getattr(meta_model, name)) for key, name in (
+        ("image_encoder", "img_encoder"), ("radar_encoder", "radar_encoder"), ("backbone", "encoder"),
+        ("decoder", "decoder"))}
+    params["total"] = param_count(meta_model)
     del meta_model
     n_images = (cfg.history + 1) * cfg.n_cam
     res = {"paper_params": params,
@@ -675,7 +665,7 @@ def main(argv=None):
                     help="comma-separated subset of: matmul, msda, sca, train, paper")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
                     help="ms_deform_attn used inside the models of sections 2-4 (patched into bev.py's module "
-                         "namespace; section 1 always measures all three)")
+                         "namespace; section 1 always measures both)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
     unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
