@@ -11,7 +11,6 @@
 Count the parameters of a preset with `python crisp.py --preset paper`.
 """
 import argparse
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import torch
