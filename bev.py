@@ -316,7 +316,9 @@ class SpatialCrossAttention(nn.Module):
 
 class RadarCrossAttention(nn.Module):
     """RCA, Eq. (12): O_rad = RCA(Q_pre, F_rad), dQ_rad = W_rad O_rad. BEV-to-BEV deformable
-    attention over the radar BEV map with 2-D reference points (no projection or visibility)."""
+    attention over the radar BEV map with 2-D reference points (no projection or visibility). The radar
+    map may have its own grid (H_r, W_r) over the same pc_range: the reference point of query (h, w) is
+    its normalised cell centre, the same metric (x, y) on either grid; offsets are in radar cells."""
 
     def __init__(self, dim, heads=8, points=4, dropout=0.1):
         super().__init__()
@@ -324,11 +326,22 @@ class RadarCrossAttention(nn.Module):
         self.output_proj = nn.Linear(dim, dim)                              # W_rad
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, query, radar, bev_hw, ref_2d):
-        """query (B, N, C); radar (B, N, C) = F_rad flattened; returns dQ_rad (B, N, C)."""
-        shapes = torch.tensor([list(bev_hw)], device=query.device)
+    def forward(self, query, radar_map, ref_2d):
+        """query (B, N, C); radar_map (B, C, H_r, W_r) = F_rad; ref_2d (N, 2); returns dQ_rad (B, N, C)."""
+        shapes = torch.tensor([list(radar_map.shape[-2:])], device=query.device)
+        value = radar_map.flatten(2).transpose(1, 2)                         # (B, H_r * W_r, C)
         ref = ref_2d[None, :, None, :].expand(query.shape[0], -1, -1, -1)    # (B, N, 1, 2)
-        return self.dropout(self.output_proj(self.attn(query, radar, shapes, ref)))
+        return self.dropout(self.output_proj(self.attn(query, value, shapes, ref)))
+
+
+def radar_on_bev_grid(radar, bev_hw):
+    """F_rad (B, C, H_r, W_r) on its pillar grid -> (B, C, H, W) on the BEV grid (same pc_range), for the
+    per-query radar feature of Eq. (5), r = Linear_r(F_rad): bilinear resampling with
+    align_corners=False, so BEV cell centre (x, y) reads the radar map at the same metric (x, y)
+    (cells outside the radar centres clamp to the border). The identity when the grids agree."""
+    if tuple(radar.shape[-2:]) == tuple(bev_hw):
+        return radar
+    return F.interpolate(radar, size=tuple(bev_hw), mode="bilinear", align_corners=False)
 
 
 # --------------------------------------------------------------------------- modality innovation gate
@@ -479,13 +492,15 @@ class EncoderLayer(nn.Module):
         self.ffn = FFN(dim, ffn_dim or 2 * dim, dropout)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d):
+    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d, radar_map=None):
+        """radar (B, N, C): F_rad on the BEV grid (for Eq. 5); radar_map (B, C, H_r, W_r): F_rad on its
+        own grid (for RCA, Eq. 12)."""
         q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d)        # Eq. (5)-(10)
         dq_cam = self.sca(q_pre, cam_value, uv, valid)                       # Eq. (1), (11)
         if self.rendering == "multimodal":
             innov = {"cam": dq_cam}
             if self.use_radar:
-                innov["rad"] = self.rca(q_pre, radar, bev_hw, ref_2d)        # Eq. (12)
+                innov["rad"] = self.rca(q_pre, radar_map, ref_2d)            # Eq. (12)
             q = self.mig(q_pre, innov)                                       # Eq. (13)-(14)
         else:
             q = self.cross_norm(q_pre + dq_cam)                              # BEVFormer residual + LN
@@ -527,7 +542,8 @@ class BEVEncoder(nn.Module):
 
     def forward(self, img_feats, lidar2img, img_hw, ego_state, hist=None, radar=None):
         """img_feats: list of (B, N_cam, C, H_l, W_l); lidar2img (B, N_cam, 4, 4); ego_state (B, 5);
-        hist (B, C, H, W) already ego-aligned or None; radar (B, C, H, W) = F_rad or None.
+        hist (B, C, H, W) already ego-aligned or None; radar (B, C, H_r, W_r) = F_rad or None, on its
+        pillar grid over the same pc_range (RCA reads it there; Eq. 5 reads radar_on_bev_grid).
         Returns B_t^fused (B, C, H, W)."""
         B = lidar2img.shape[0]
         H, W = self.bev_hw
@@ -536,9 +552,10 @@ class BEVEncoder(nn.Module):
         bev_pos = self.bev_pos()
         # (B, C, H, W) -> (B, N, C)
         hist = None if hist is None else hist.flatten(2).transpose(1, 2)
-        radar = None if radar is None else radar.flatten(2).transpose(1, 2)
+        radar_map = radar
+        radar = None if radar is None else radar_on_bev_grid(radar, (H, W)).flatten(2).transpose(1, 2)
         uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
         cam_value = flatten_levels([f.flatten(0, 1) for f in img_feats])    # once per frame, not per layer
         for layer in self.layers:
-            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d)
+            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d, radar_map)
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

@@ -54,8 +54,12 @@ class CRISPConfig:
     calibrate: bool = True           # Eq. (4)
     radar_pfn_dim: int = 32
     radar_max_points: int = 10
+    radar_pillar: float = 0.0        # radar pillar size in m (x and y); 0 = one pillar per BEV cell
     # image encoder
     img_backbone: str = "tiny"       # "tiny" | "resnet50" | "resnet101"
+    img_style: str = "pytorch"       # ResNet: "pytorch" (stride on the 3x3) | "caffe" (on the first 1x1; FCOS3D)
+    img_dcn: bool = False            # ResNet: DCNv2 in the 3x3 convs of stages 3 and 4 (mmdet stage_with_dcn)
+    img_out_indices: list = field(default_factory=lambda: [1, 2, 3])   # ResNet stages into the FPN (C2..C5 = 0..3)
     img_h: int = 48
     img_w: int = 96
     n_cam: int = 4
@@ -75,7 +79,8 @@ class CRISPConfig:
 
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
-                  "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101")}
+                  "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101"),
+                  "img_style": ("pytorch", "caffe")}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
@@ -84,6 +89,21 @@ class CRISPConfig:
                              f"got {len(self.w_tau)}")
         if len(self.pc_range) != 6:
             raise ValueError(f"pc_range: expected [x_min, y_min, z_min, x_max, y_max, z_max], got {self.pc_range}")
+        self.img_out_indices = [int(i) for i in self.img_out_indices]     # the CLI parses lists as floats
+        self.radar_hw                                                        # validates radar_pillar
+
+    @property
+    def radar_hw(self):
+        """(H_r, W_r) of the radar pillar grid over pc_range: the BEV grid when radar_pillar = 0, else
+        span / radar_pillar, which must be a whole number of pillars in x and y."""
+        if not self.radar_pillar:
+            return (self.bev_h, self.bev_w)
+        x_min, y_min, _, x_max, y_max, _ = self.pc_range
+        n = [(y_max - y_min) / self.radar_pillar, (x_max - x_min) / self.radar_pillar]
+        if self.radar_pillar < 0 or any(abs(v - round(v)) > 1e-6 or round(v) < 1 for v in n):
+            raise ValueError(f"radar_pillar: expected a positive size dividing the pc_range spans "
+                             f"{y_max - y_min:g} x {x_max - x_min:g} m, got {self.radar_pillar}")
+        return (int(round(n[0])), int(round(n[1])))
 
     @property
     def use_radar(self):
@@ -105,15 +125,21 @@ class CRISPConfig:
         return CRISPConfig(**{k: v for k, v in d.items() if k in known})
 
 
+# the paper's main configuration; the image backbone is FCOS3D's R101-DCN (caffe style, DCNv2 in stages 3-4)
+# + FPN over C3-C5 with one extra level, as BEVFormer-base; radar pillars 0.512 m (= the 200 x 200 BEV cell)
 PAPER = dict(pc_range=[-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], bev_h=200, bev_w=200, dim=256, heads=8,
-             layers=6, n_levels=4, n_heights=4, ffn_dim=512, mig_groups=8, radar_pfn_dim=64,
-             img_backbone="resnet101", img_h=928, img_w=1600, n_cam=6, occ_bins=16, dec_layers=3,
+             layers=6, n_levels=4, n_heights=4, ffn_dim=512, mig_groups=8, radar_pfn_dim=64, radar_pillar=0.512,
+             img_backbone="resnet101", img_style="caffe", img_dcn=True, img_out_indices=[1, 2, 3],
+             img_h=928, img_w=1600, n_cam=6, occ_bins=16, dec_layers=3,
              w_tau=[1.0] * 4, n_future=3, n_future_eval=6, n_sweeps=6, history=2)
 PRESETS = {
     "tiny": {},
     "paper": PAPER,
-    # BEVFormer-small-like ablation setting: 160 x 160, 3 layers, single-scale, images x 0.8
-    "ablation": {**PAPER, "bev_h": 160, "bev_w": 160, "layers": 3, "n_levels": 1, "img_backbone": "resnet101",
+    # the paper's ablation setting (BEVFormer-small-like): 160 x 160 BEV (0.64 m cells), 3 layers,
+    # single-scale features from C5 (out_indices (3,), one FPN output), images x 0.8 (1280 x 720 padded
+    # to 736); the radar pillar stays 0.512 m, so the radar grid (200 x 200) differs from the BEV grid.
+    # Its data recipe (1/8 pretraining, 1/4 finetuning subsets, full val) is train.py's PRESET_TRAIN.
+    "ablation": {**PAPER, "bev_h": 160, "bev_w": 160, "layers": 3, "n_levels": 1, "img_out_indices": [3],
                  "img_h": 736, "img_w": 1280},
 }
 
@@ -145,15 +171,104 @@ class TinyImageEncoder(nn.Module):
         return outs
 
 
+def _pair(v):
+    return (v, v) if isinstance(v, int) else tuple(v)
+
+
+def deform_conv2d(input, offset, weight, bias=None, stride=(1, 1), padding=(0, 0), dilation=(1, 1), mask=None):
+    """Modulated deformable convolution (DCNv2) in plain torch, with the signature, the tensor layouts
+    and the numerics of `torchvision.ops.deform_conv2d` (and of mmcv's modulated_deform_conv2d), so
+    either kernel can be swapped in through `ModulatedDeformConv2d.kernel`.
+
+        out[b, o, i, j] = bias[o] + sum_{c, k} weight[o, c, k] * m_k(i, j) * x_c(p_k(i, j))
+        p_k(i, j) = (i s_h - pad_h + a_k dil_h + dy_k(i, j),  j s_w - pad_w + b_k dil_w + dx_k(i, j))
+
+    for kernel tap k = a_k * kw + b_k. x_c(p) is bilinear in pixel coordinates (pixel i at i), a corner
+    outside the image contributing zero. Layouts: input (B, C_in, H, W); weight (C_out, C_in / groups,
+    kh, kw); offset (B, 2 * G * kh * kw, H_out, W_out), channel 2 (g kh kw + k) = dy and + 1 = dx of
+    tap k in offset group g (groups of C_in / G consecutive input channels); mask (B, G kh kw, H_out,
+    W_out) or None (= 1). Returns (B, C_out, H_out, W_out).
+    """
+    (sh, sw), (ph, pw), (dh, dw) = _pair(stride), _pair(padding), _pair(dilation)
+    B, C, H, W = input.shape
+    C_out, C_g, kh, kw = weight.shape
+    K = kh * kw
+    if offset.dim() != 4 or offset.shape[0] != B or offset.shape[1] % (2 * K) or C % (offset.shape[1] // (2 * K)):
+        raise ValueError(f"offset: expected (B={B}, 2 * G * {K}, H_out, W_out) with G dividing C_in={C}, "
+                         f"got {tuple(offset.shape)}")
+    G, (Ho, Wo) = offset.shape[1] // (2 * K), offset.shape[-2:]
+    if (Ho, Wo) != ((H + 2 * ph - dh * (kh - 1) - 1) // sh + 1, (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1):
+        raise ValueError(f"offset: spatial size {(Ho, Wo)} does not match the convolution's output")
+    if C % C_g:
+        raise ValueError(f"weight: expected (C_out, C_in / groups, kh, kw) with C_in={C}, got {tuple(weight.shape)}")
+    if mask is not None and tuple(mask.shape) != (B, G * K, Ho, Wo):
+        raise ValueError(f"mask: expected shape {(B, G * K, Ho, Wo)}, got {tuple(mask.shape)}")
+    dev, dt = input.device, input.dtype
+    # regular sampling positions (K, Ho, Wo), then the learned offsets: (B, G, K, Ho, Wo) each
+    a, b = torch.arange(kh, device=dev, dtype=dt) * dh, torch.arange(kw, device=dev, dtype=dt) * dw
+    base_y = (torch.arange(Ho, device=dev, dtype=dt) * sh - ph)[None, :, None] + a.repeat_interleave(kw)[:, None, None]
+    base_x = (torch.arange(Wo, device=dev, dtype=dt) * sw - pw)[None, None, :] + b.repeat(kh)[:, None, None]
+    off = offset.view(B, G, K, 2, Ho, Wo)
+    py, px = base_y + off[:, :, :, 0], base_x + off[:, :, :, 1]
+    # pixel coordinate p -> grid_sample's align_corners=False coordinate (2p + 1) / size - 1; zeros
+    # padding then gives the per-corner zero of the reference kernels
+    grid = torch.stack([(2 * px + 1) / W - 1, (2 * py + 1) / H - 1], -1)  # (B, G, K, Ho, Wo, 2)
+    cols = F.grid_sample(input.reshape(B * G, C // G, H, W), grid.view(B * G, K * Ho, Wo, 2), mode="bilinear",
+                         padding_mode="zeros", align_corners=False)     # (B*G, C/G, K*Ho, Wo)
+    cols = cols.view(B, G, C // G, K, Ho, Wo)
+    if mask is not None:
+        cols = cols * mask.view(B, G, 1, K, Ho, Wo)
+    n_wg = C // C_g                                                          # weight groups
+    # (B, C, K, Ho, Wo) -> (B, groups, C_in/groups * K, Ho*Wo), index c * K + k as weight.flatten(1)
+    cols = cols.reshape(B, n_wg, C_g * K, Ho * Wo)
+    out = torch.einsum("gok,bgkl->bgol", weight.reshape(n_wg, C_out // n_wg, C_g * K), cols)
+    out = out.reshape(B, C_out, Ho, Wo)
+    return out if bias is None else out + bias.view(1, -1, 1, 1)
+
+
+class ModulatedDeformConv2d(nn.Module):
+    """DCNv2 layer with mmcv's `ModulatedDeformConv2dPack` parameter names, so FCOS3D / mmdet checkpoints
+    map by name: `weight` (and `bias`), and `conv_offset`, a conv (zero-initialised, so training starts
+    from a plain conv with mask 0.5, as mmcv) predicting 3 G kh kw channels: [dy/dx (2 G K, read in
+    the kernel's interleaved layout), mask logits (G K)], mask = sigmoid. `kernel` is `deform_conv2d`;
+    set `ModulatedDeformConv2d.kernel = staticmethod(torchvision.ops.deform_conv2d)` for the CUDA kernel."""
+    kernel = staticmethod(deform_conv2d)
+
+    def __init__(self, cin, cout, kernel_size=3, stride=1, padding=1, dilation=1, deform_groups=1, bias=False):
+        super().__init__()
+        k = kernel_size
+        self.stride, self.padding, self.dilation = _pair(stride), _pair(padding), _pair(dilation)
+        self.weight = nn.Parameter(torch.empty(cout, cin, k, k))
+        self.bias = nn.Parameter(torch.zeros(cout)) if bias else None
+        nn.init.kaiming_uniform_(self.weight, a=5 ** 0.5)                   # nn.Conv2d's default
+        self.conv_offset = nn.Conv2d(cin, deform_groups * 3 * k * k, k, stride, padding, dilation, bias=True)
+        nn.init.zeros_(self.conv_offset.weight)
+        nn.init.zeros_(self.conv_offset.bias)
+
+    def forward(self, x):
+        o1, o2, m = self.conv_offset(x).chunk(3, dim=1)                    # mmcv's split of conv_offset
+        return self.kernel(x, torch.cat([o1, o2], 1), self.weight, self.bias, self.stride, self.padding,
+                           self.dilation, torch.sigmoid(m))
+
+
 class Bottleneck(nn.Module):
-    """torchvision's ResNet bottleneck, same parameter names (conv1/bn1/.../downsample.0/1)."""
+    """ResNet bottleneck with torchvision's / mmdet's parameter names (conv1/bn1/.../downsample.0/1).
+
+    style "pytorch" (torchvision, ResNet v1.5): the stride sits on the 3x3 conv2;
+    style "caffe" (mmdet's caffe style, FCOS3D's R101-DCN): the stride sits on the first 1x1 conv1.
+    dcn: conv2 is a modulated deformable conv (DCNv2, `ModulatedDeformConv2d`)."""
     expansion = 4
 
-    def __init__(self, cin, width, stride=1):
+    def __init__(self, cin, width, stride=1, style="pytorch", dcn=False):
         super().__init__()
+        if style not in ("pytorch", "caffe"):
+            raise ValueError(f"style: expected 'pytorch' or 'caffe', got {style!r}")
         cout = width * 4
-        self.conv1, self.bn1 = nn.Conv2d(cin, width, 1, bias=False), nn.BatchNorm2d(width)
-        self.conv2, self.bn2 = nn.Conv2d(width, width, 3, stride, 1, bias=False), nn.BatchNorm2d(width)
+        s1, s2 = (stride, 1) if style == "caffe" else (1, stride)
+        self.conv1, self.bn1 = nn.Conv2d(cin, width, 1, s1, bias=False), nn.BatchNorm2d(width)
+        self.conv2 = ModulatedDeformConv2d(width, width, 3, s2, 1) if dcn else \
+            nn.Conv2d(width, width, 3, s2, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width)
         self.conv3, self.bn3 = nn.Conv2d(width, cout, 1, bias=False), nn.BatchNorm2d(cout)
         self.downsample = None
         if stride != 1 or cin != cout:
@@ -167,37 +282,52 @@ class Bottleneck(nn.Module):
 
 
 class ResNetFPN(nn.Module):
-    """ResNet-50/101 (torchvision parameter names, no deformable conv) + FPN over C3-C5 with one
-    extra stride-2 output level: 4 levels at strides 8, 16, 32, 64 (BEVFormer-base's neck)."""
+    """ResNet-50/101 (torchvision / mmdet parameter names) + FPN, as BEVFormer's img_backbone + img_neck.
 
-    def __init__(self, dim, depth=101, n_levels=4):
+    style / dcn_stages: mmdet's `style` and `stage_with_dcn` (FCOS3D's R101-DCN: "caffe",
+    (False, False, True, True)). out_indices: the stages C2..C5 = 0..3 fed to the FPN (BEVFormer-base
+    (1, 2, 3), BEVFormer-small (3,)); n_levels: the FPN's num_outs, the outputs past len(out_indices)
+    made by one stride-2 3x3 conv on the last output (mmdet's add_extra_convs="on_output"; the ReLU of
+    relu_before_extra_convs applies only from a second extra level on, so none here). Base: 4 levels
+    at strides 8, 16, 32, 64; small: 1 level at stride 32."""
+
+    def __init__(self, dim, depth=101, n_levels=4, style="pytorch", dcn_stages=(False,) * 4, out_indices=(1, 2, 3)):
         super().__init__()
+        out_indices = tuple(int(i) for i in out_indices)
+        if not out_indices or list(out_indices) != sorted(set(out_indices)) or not 0 <= out_indices[0] <= out_indices[-1] <= 3:
+            raise ValueError(f"out_indices: expected increasing stage indices in 0..3, got {out_indices}")
+        if n_levels not in (len(out_indices), len(out_indices) + 1):
+            raise ValueError(f"n_levels: expected len(out_indices) = {len(out_indices)} or one extra level, got {n_levels}")
+        if len(dcn_stages) != 4:
+            raise ValueError(f"dcn_stages: expected 4 booleans (stage_with_dcn), got {dcn_stages}")
         blocks = {50: [3, 4, 6, 3], 101: [3, 4, 23, 3]}[depth]
+        self.style, self.dcn_stages, self.out_indices = style, tuple(bool(d) for d in dcn_stages), out_indices
         self.conv1, self.bn1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64)
         cin = 64
         for i, (n, width) in enumerate(zip(blocks, [64, 128, 256, 512])):
             layer = []
             for j in range(n):
-                layer.append(Bottleneck(cin, width, stride=(2 if j == 0 and i > 0 else 1)))
+                layer.append(Bottleneck(cin, width, (2 if j == 0 and i > 0 else 1), style, self.dcn_stages[i]))
                 cin = width * 4
             setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
         self.n_levels = n_levels
-        self.fpn_lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in (512, 1024, 2048)])
-        self.fpn_output = nn.ModuleList([nn.Conv2d(dim, dim, 3, 1, 1) for _ in range(3)])
-        self.fpn_extra = nn.Conv2d(dim, dim, 3, 2, 1)
+        self.fpn_lateral = nn.ModuleList([nn.Conv2d(256 * 2 ** i, dim, 1) for i in out_indices])
+        self.fpn_output = nn.ModuleList([nn.Conv2d(dim, dim, 3, 1, 1) for _ in out_indices])
+        self.fpn_extra = nn.Conv2d(dim, dim, 3, 2, 1) if n_levels > len(out_indices) else None
 
     def forward(self, x):
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
-        c2 = self.layer1(x)
-        c3 = self.layer2(c2)
-        c4 = self.layer3(c3)
-        c5 = self.layer4(c4)
-        lat = [l(c) for l, c in zip(self.fpn_lateral, (c3, c4, c5))]
-        for i in (1, 0):
+        c = []
+        for i in range(self.out_indices[-1] + 1):
+            x = getattr(self, f"layer{i + 1}")(x)
+            c.append(x)                                                      # C2, C3, C4, C5
+        lat = [l(c[i]) for l, i in zip(self.fpn_lateral, self.out_indices)]
+        for i in range(len(lat) - 2, -1, -1):                               # top-down
             lat[i] = lat[i] + F.interpolate(lat[i + 1], size=lat[i].shape[-2:], mode="nearest")
         outs = [o(l) for o, l in zip(self.fpn_output, lat)]
-        outs.append(self.fpn_extra(outs[-1]))
-        return outs[:self.n_levels] if self.n_levels > 1 else [outs[0]]
+        if self.fpn_extra is not None:
+            outs.append(self.fpn_extra(outs[-1]))
+        return outs
 
 
 # --------------------------------------------------------------------------- the model
@@ -219,8 +349,9 @@ class CRISP(nn.Module):
         if cfg.img_backbone == "tiny":
             self.img_encoder = TinyImageEncoder(cfg.dim, cfg.n_levels)
         else:
-            self.img_encoder = ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels)
-        self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, hw, cfg.radar_pfn_dim, cfg.radar_max_points,
+            self.img_encoder = ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels, cfg.img_style,
+                                         (False, False, cfg.img_dcn, cfg.img_dcn), cfg.img_out_indices)
+        self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, cfg.radar_hw, cfg.radar_pfn_dim, cfg.radar_max_points,
                                           cfg.ego_aware, cfg.calibrate) if cfg.use_radar else None
         self.encoder = BEVEncoder(
             cfg.dim, cfg.heads, cfg.layers, cfg.pc_range, hw, cfg.n_levels, cfg.n_heights,
@@ -261,6 +392,9 @@ class CRISP(nn.Module):
         radar = None
         if self.cfg.use_radar:
             pos = self.encoder.bev_pos().view(1, self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
+            if self.cfg.radar_hw != (self.cfg.bev_h, self.cfg.bev_w):
+                # P_bev of Eq. (4) on the radar grid: bilinear, cell centres on cell centres (same pc_range)
+                pos = F.interpolate(pos, size=self.cfg.radar_hw, mode="bilinear", align_corners=False)
             radar = self.radar_encoder([r[i] for r in batch["radar"]], batch["ego_state"][:, i], pos)
         return self.encoder(self.image_features(images), batch["lidar2img"][:, i], tuple(images.shape[-2:]),
                             batch["ego_state"][:, i], hist=hist, radar=radar)
