@@ -30,6 +30,13 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
 - lidar_points  LIDAR_TOP keyframe .pcd.bin (float32 x, y, z, intensity, ring) -> ego frame by its
               calibrated_sensor; points inside ego_box (EGO_BOX: the Renault Zoe body, ego frame at
               the rear axle, with margin) removed. lidar_origin: the calibrated_sensor translation.
+              With lidar_sweeps = n > 0 (ViDAR's training targets: CustomLoadPointsFromMultiSweeps,
+              sweeps_num 2, not random: the sweeps nearest in time among the keyframe's previous
+              ones) the n previous sample_data of the LIDAR_TOP chain are added, each sensor ->
+              ego(t_sweep) -> global -> ego(t_frame), its ego-body points removed in its own ego
+              frame (as ViDAR masks them in the sweep's sensor frame); fewer at a chain start. The
+              1 m thinning (losses.thin_points) comes after, in the model. lidar_origin stays the
+              keyframe's sensor origin (ViDAR's rays, too, start at the keyframe's LiDAR).
 - boxes, labels   sample_annotation of the current keyframe whose category has a detection class
               (CATEGORY_TO_CLASS, the devkit's detection mapping; others dropped), centre inside
               pc_range (x, y), global -> ego(t_frame); size (w, l, h) -> (l, w, h); yaw from the
@@ -41,6 +48,10 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
 Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyError) / ValueError
 naming the file or token. `write_fixture` writes a small dataset in this layout from SyntheticScenes
 (`python data.py --write_nuscenes_fixture DIR`); the official devkit opens it too.
+
+Splits. `split_scenes(version, split)` gives the official scene names of nuscenes_splits.json (the
+devkit's nuscenes/utils/splits.py lists: v1.0-trainval train 700 / val 150, v1.0-mini mini_train 8 /
+mini_val 2); any other version needs a file of val scene names (one per line or whitespace-separated).
 """
 import hashlib
 import json
@@ -223,10 +234,13 @@ class NuScenesScenes(torch.utils.data.Dataset):
 
     def __init__(self, dataroot, version="v1.0-trainval", history=1, n_future=6, img_hw=(256, 704), n_sweeps=6,
                  pc_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), radar_filters=True, cameras=CAMERAS,
-                 radars=RADARS, ego_box=EGO_BOX, img_mean=IMAGENET_MEAN, img_std=IMAGENET_STD, scenes=None):
-        if history < 0 or n_future < 1 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras:
-            raise ValueError(f"need history >= 0, n_future >= 1, n_sweeps >= 1, img_hw (H, W) >= 1 and a camera; "
-                             f"got {history}, {n_future}, {n_sweeps}, {img_hw}, {cameras}")
+                 radars=RADARS, ego_box=EGO_BOX, img_mean=IMAGENET_MEAN, img_std=IMAGENET_STD, scenes=None,
+                 lidar_sweeps=0, img_bgr=False):
+        if history < 0 or n_future < 1 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras \
+                or lidar_sweeps < 0:
+            raise ValueError(f"need history >= 0, n_future >= 1, n_sweeps >= 1, img_hw (H, W) >= 1, a camera and "
+                             f"lidar_sweeps >= 0; got {history}, {n_future}, {n_sweeps}, {img_hw}, {cameras}, "
+                             f"{lidar_sweeps}")
         if len(pc_range) != 6 or len(ego_box) != 6:
             raise ValueError(f"pc_range and ego_box must be [x_min, y_min, z_min, x_max, y_max, z_max], got "
                              f"{pc_range}, {ego_box}")
@@ -234,6 +248,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         self.img_hw, self.pc_range, self.ego_box = tuple(img_hw), tuple(pc_range), np.asarray(ego_box, np.float64)
         self.radar_filters, self.cameras, self.radars = radar_filters, tuple(cameras), tuple(radars)
         self.mean, self.std = np.asarray(img_mean, F32), np.asarray(img_std, F32)
+        self.lidar_sweeps, self.img_bgr = lidar_sweeps, img_bgr
         self.db = db = Tables(dataroot, version)
         channel, self.key = {}, defaultdict(dict)                    # sample -> channel -> keyframe sample_data
         for sd in db.t["sample_data"].values():
@@ -308,6 +323,8 @@ class NuScenesScenes(torch.utils.data.Dataset):
         cam_from_global = np.linalg.inv(self._pose(sd) @ record_matrix(cs))
         out -= 255 * self.mean[:, None, None]                          # in place: (rgb / 255 - mean) / std
         out *= 1 / (255 * self.std[:, None, None])
+        if self.img_bgr:                                               # caffe-style weights read BGR
+            out[:] = out[::-1].copy()
         return k4 @ cam_from_global @ frame_pose
 
     def _radar(self, sample, frame_pose, t_frame):
@@ -356,12 +373,24 @@ class NuScenesScenes(torch.utils.data.Dataset):
         rot = self._pose(sd)[:2, :2]                                   # ego -> global, in the plane
         return np.concatenate([rot.T @ d1[:2], rot.T @ d2[:2], d1[2:]])
 
-    def _lidar(self, sd):
-        """-> (M, 3) points in the ego frame without ego-box points, (3,) sensor origin."""
+    def _lidar_scan(self, sd):
+        """One LIDAR_TOP sample_data -> (M, 3) points in its own ego frame without ego-box points."""
         a = record_matrix(self._calib(sd))
         p = read_lidar_bin(self._path(sd))[:, :3].astype(np.float64) @ a[:3, :3].T + a[:3, 3]
         inside = ((p >= self.ego_box[:3]) & (p <= self.ego_box[3:])).all(1)
-        return p[~inside].astype(F32), a[:3, 3]
+        return p[~inside]
+
+    def _lidar(self, sd, n_sweeps=0):
+        """-> (M, 3) points of the keyframe sd plus its n_sweeps previous LIDAR_TOP sweeps in sd's ego
+        frame (module docstring), (3,) keyframe sensor origin."""
+        pts, frame_pose, cur = [self._lidar_scan(sd)], self._pose(sd), sd
+        for _ in range(n_sweeps):
+            cur = self._step(cur, "prev")
+            if cur is None:
+                break
+            a = np.linalg.inv(frame_pose) @ self._pose(cur)               # ego(t_sweep) -> ego(t_frame)
+            pts.append(self._lidar_scan(cur) @ a[:3, :3].T + a[:3, 3])
+        return np.concatenate(pts).astype(F32), record_matrix(self._calib(sd))[:3, 3]
 
     def _velocity(self, ann):
         """Global velocity (3,) of an annotation, the devkit's box_velocity; NaN when it has none."""
@@ -397,6 +426,10 @@ class NuScenesScenes(torch.utils.data.Dataset):
         return torch.from_numpy(boxes[keep].astype(F32)), torch.from_numpy(labels[keep])
 
     def __getitem__(self, i):
+        return self.sample(i, self.lidar_sweeps)
+
+    def sample(self, i, lidar_sweeps=0):
+        """Sample i with lidar_sweeps previous LiDAR sweeps aggregated into each target frame."""
         if not 0 <= i < len(self.index):
             raise IndexError(f"sample index {i} out of range [0, {len(self.index)})")
         frames, T_in = self.index[i], self.history + 1
@@ -410,7 +443,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
                 l2i[j, n] = self._camera(self._key_sd(frames[j], ch), P[j], images[j, n])
             radar.append(self._radar(frames[j], P[j], lidar_sd[j]["timestamp"]))
             ego.append(self._ego_state(lidar_sd[j]))
-        lidar = [self._lidar(sd) for sd in lidar_sd[T_in - 1:]]
+        lidar = [self._lidar(sd, lidar_sweeps) for sd in lidar_sd[T_in - 1:]]
         boxes, labels = self._boxes(frames[T_in - 1], P[T_in - 1])
         return {
             "images": torch.from_numpy(images),                                         # (T_in, N_cam, 3, H, W)
@@ -450,6 +483,28 @@ SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "veh
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
               "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
 FIXTURE_T0_US = 1_533_000_000_000_000
+SPLITS_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "nuscenes_splits.json")
+
+
+def split_scenes(version, split, val_scene_list=""):
+    """The scene names of `split` ("train" | "val") -> (set of names, or None meaning "every scene not in
+    the val set", the val set). v1.0-trainval / v1.0-mini: the official lists of SPLITS_FILE, unless
+    val_scene_list (a file of val scene names) is given; any other version needs val_scene_list."""
+    if split not in ("train", "val"):
+        raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
+    if val_scene_list:
+        with open(val_scene_list) as fh:
+            val = set(fh.read().split())
+        if not val:
+            raise ValueError(f"{val_scene_list}: expected val scene names, the file is empty")
+        return (val if split == "val" else None), val
+    with open(SPLITS_FILE) as fh:
+        table = json.load(fh)
+    if version not in table or version.startswith("_"):
+        raise ValueError(f"nuScenes {version!r} has no official train/val scene list here (known: "
+                         f"{[v for v in table if not v.startswith('_')]}); give a file of val scene names "
+                         f"(--val_scene_list)")
+    return set(table[version][split]), set(table[version]["val"])
 
 
 def token(*parts):
@@ -502,12 +557,27 @@ def _radar_file(ds, wd, tau, ch, rng):
     return out, pts[:, :2]
 
 
-def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, img_hw=(90, 160)):
+def fixture_scene_names(version, n_scenes):
+    """Scene names of the fixture: official ones of `version` alternating train / val (v1.0-mini:
+    scene-0061, scene-0103, ...), so the official split applies; scene-0001, ... for other versions."""
+    with open(SPLITS_FILE) as fh:
+        table = json.load(fh)
+    if version not in table or version.startswith("_"):
+        return [f"scene-{s + 1:04d}" for s in range(n_scenes)]
+    tr, va = table[version]["train"], table[version]["val"]
+    names = [n for pair in zip(tr, va) for n in pair] + tr[len(va):]
+    if n_scenes > len(names):
+        raise ValueError(f"write_fixture: {version} has {len(names)} official scene names, asked for {n_scenes}")
+    return names[:n_scenes]
+
+
+def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, img_hw=(90, 160), scene_names=None):
     """Write a tiny nuScenes dataset rendered from SyntheticScenes under root: n_scenes scenes of n_keyframes
     keyframes (2 Hz); 6 cameras (keyframe JPEGs, CAM_OFFSET_US after the LiDAR); LIDAR_TOP at 10 Hz
     (noise-free, plus 40 ego-body points per scan); 5 radars at 13 Hz from 6/13 s before the first
     keyframe (synthetic returns split by the nearest boresight, v_comp rotated into the sensor frame,
-    10% flagged invalid_state 1); all 13 tables, a map png. -> {table: record count, ...}."""
+    10% flagged invalid_state 1); all 13 tables, a map png. Scene names: `scene_names` or
+    fixture_scene_names(version, n_scenes). -> {table: record count, ...}."""
     from PIL import Image
     cfg = fixture_config(n_keyframes, img_hw)
     ds = SyntheticScenes(cfg, seed, n_scenes)
@@ -533,8 +603,11 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
     for c, _ in channels:
         for top in ("samples", "sweeps"):
             os.makedirs(os.path.join(root, top, c), exist_ok=True)
+    names = list(scene_names) if scene_names is not None else fixture_scene_names(version, n_scenes)
+    if len(names) != n_scenes or len(set(names)) != n_scenes:
+        raise ValueError(f"scene_names: expected {n_scenes} distinct names, got {names}")
     for s in range(n_scenes):
-        _write_scene(root, tab, ds, s, mounts, intrinsic, Image)
+        _write_scene(root, tab, ds, s, mounts, intrinsic, Image, names[s])
     map_tok = token("map", seed)
     Image.new("L", (8, 8)).save(os.path.join(root, "maps", map_tok + ".png"))
     tab["map"] = [{"token": map_tok, "log_tokens": [r["token"] for r in tab["log"]], "category": "semantic_prior",
@@ -546,7 +619,7 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
     return {"root": root, "version": version, **{name: len(recs) for name, recs in tab.items()}}
 
 
-def _write_scene(root, tab, ds, s, mounts, intrinsic, Image):
+def _write_scene(root, tab, ds, s, mounts, intrinsic, Image, name):
     """Tables and files of fixture scene s (see write_fixture)."""
     cfg, wd, rng = ds.cfg, ds.world(s), np.random.default_rng([ds.seed, s, 7])
     n_kf, g = cfg.n_future + 1, fixture_world_to_global(s)
@@ -560,7 +633,7 @@ def _write_scene(root, tab, ds, s, mounts, intrinsic, Image):
         tab["sample"].append({"token": tok, "timestamp": key_us[k], "prev": samples[k - 1] if k else "",
                               "next": samples[k + 1] if k + 1 < n_kf else "", "scene_token": scene})
     tab["scene"].append({"token": scene, "log_token": log, "nbr_samples": n_kf, "first_sample_token": samples[0],
-                         "last_sample_token": samples[-1], "name": f"scene-{s + 1:04d}",
+                         "last_sample_token": samples[-1], "name": name,
                          "description": "synthetic CRISP fixture scene"})
     timeline = {c: [(u + CAM_OFFSET_US[c], True) for u in key_us] for c in CAMERAS}
     timeline["LIDAR_TOP"] = [(u + 100_000 * j, j == 0) for u in key_us for j in range(5 if u < key_us[-1] else 1)]

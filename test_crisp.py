@@ -508,7 +508,7 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
     resnet = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
     torch.save({"state_dict": {**resnet, "backbone.fc.weight": torch.zeros(1000, 2048)}}, tmp_path / "r50.pth")
     dst = ResNetFPN(16, depth=50, n_levels=4)
-    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"))
+    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"), "pytorch")
     assert report["loaded"] == len(resnet) and report["unexpected"] == ["fc.weight"]
     assert report["missing"] and all(k.startswith("fpn_") for k in report["missing"])
     for k, v in src.state_dict().items():

@@ -43,7 +43,8 @@ def nus_world_time(ds, sample_token, us=None):
     sample = ds.db.t["sample"][sample_token]
     scene = ds.db.t["scene"][sample["scene_token"]]
     t0 = ds.db.t["sample"][scene["first_sample_token"]]["timestamp"]
-    return int(scene["name"].split("-")[1]) - 1, ((sample["timestamp"] if us is None else us) - t0) * 1e-6
+    s = nus.fixture_scene_names(NUS_VERSION, 2).index(scene["name"])   # fixture scene s has the s-th name
+    return s, ((sample["timestamp"] if us is None else us) - t0) * 1e-6
 
 
 def nus_world_pose(wd, t):
@@ -297,3 +298,88 @@ def test_two_training_steps_on_the_nuscenes_fixture(nus_root, tmp_path):
                     "--out_dir", str(tmp_path)])
     ckpt = torch.load(tmp_path / "ckpt.pt", weights_only=True)
     assert ckpt["step"] == 2 and all(math.isfinite(h["loss"]) for h in ckpt["history"])
+
+
+# ----------------------------------------------------------------------------- official split, LiDAR sweeps
+
+def test_official_split_lists_sizes_and_disjoint():
+    with open(nus.SPLITS_FILE) as fh:
+        table = json.load(fh)
+    tv, mini = table["v1.0-trainval"], table["v1.0-mini"]
+    assert (len(tv["train"]), len(tv["val"]), len(mini["train"]), len(mini["val"])) == (700, 150, 8, 2)
+    for sp in (tv, mini):
+        assert len(set(sp["train"])) == len(sp["train"]) and not set(sp["train"]) & set(sp["val"])
+    assert set(mini["train"] + mini["val"]) <= set(tv["train"] + tv["val"])   # mini scenes are trainval scenes
+    assert mini["val"] == ["scene-0103", "scene-0916"] and "scene-0061" in mini["train"]
+    assert all(re.fullmatch(r"scene-\d{4}", n) for sp in (tv, mini) for n in sp["train"] + sp["val"])
+    names, val = nus.split_scenes("v1.0-trainval", "val")
+    assert names == val == set(tv["val"])
+    with pytest.raises(ValueError, match="no official train/val scene list"):
+        nus.split_scenes("v1.0-test", "train")
+
+
+def _tc(nus_root, **kw):
+    return train_mod.TrainConfig(**{"data": "nuscenes", "dataroot": nus_root, "version": NUS_VERSION, **kw})
+
+
+def _cfg():
+    from crisp import CRISPConfig
+    return CRISPConfig(history=1, n_future=1, n_future_eval=6, img_h=NUS_HW[0], img_w=NUS_HW[1], n_cam=6,
+                       n_sweeps=6, pc_range=list(NUS_PC), w_tau=[1.0, 1.0])
+
+
+def test_split_file_selects_the_official_val_scenes(nus_root, tmp_path):
+    """The fixture's scenes carry official mini names: scene-0061 (mini_train), scene-0103 (mini_val)."""
+    ds = nus_reader(nus_root)
+    assert sorted(set(ds.index_scene)) == ["scene-0061", "scene-0103"]
+    val = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    train = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    reader = val.dataset
+    assert {reader.index_scene[i] for i in val.indices} == {"scene-0103"}
+    assert {reader.index_scene[i] for i in train.indices} == {"scene-0061"}
+    assert len(val) + len(train) == len(reader)
+    # another version is refused without a list; a list overrides (val = the listed scenes)
+    with pytest.raises(ValueError, match="val_scene_list"):
+        train_mod.nuscenes_pool(_cfg(), _tc(nus_root, version="v1.0-custom"), "val", 10, log=lambda *a: None)
+    lst = tmp_path / "val.txt"
+    lst.write_text("scene-0061\n")
+    val2 = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, val_scene_list=str(lst)), "val", 1000, log=lambda *a: None)
+    assert {val2.dataset.index_scene[i] for i in val2.indices} == {"scene-0061"}
+
+
+def test_train_subset_is_every_kth_sample_and_targets_carry_sweeps_only_in_train(nus_root):
+    full = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    for task, kw in (("pretrain", dict(pretrain_interval=3)), ("detect", dict(detect_interval=2))):
+        sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, task=task, **kw), "train", 0, log=lambda *a: None)
+        assert sub.indices == full.indices[::next(iter(kw.values()))]
+    assert train_mod.PRESET_TRAIN["ablation"]["pretrain_interval"] == 8
+    assert train_mod.PRESET_TRAIN["ablation"]["detect_interval"] == 4
+    val = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    assert full.lidar_sweeps == train_mod.TrainConfig().lidar_sweeps == 2 and val.lidar_sweeps == 0
+    i = full.indices[0]
+    assert len(full[0]["lidar_points"][0]) > len(full.dataset.sample(i, 0)["lidar_points"][0])
+
+
+def test_lidar_sweeps_are_the_previous_scans_in_the_keyframe_ego_frame(nus_root, nus_synth):
+    """Keyframe + 2 previous LIDAR_TOP sweeps (the fixture's LiDAR runs at 10 Hz: 0.1 s and 0.2 s
+    before), each the synthetic scan of its time moved by the world's ego poses into ego(t_key)."""
+    ds = nus_reader(nus_root)
+    i = 1                                                              # frames from keyframe 1: sweeps exist
+    got = ds.sample(i, lidar_sweeps=2)["lidar_points"]
+    assert torch.equal(ds[i]["lidar_points"][0], ds.sample(i, 0)["lidar_points"][0])   # default: keyframe alone
+    for j, tok in enumerate(ds.index[i][1:]):                          # frames t .. t + T_f
+        s, t = nus_world_time(ds, tok)
+        wd = nus_synth.world(s)
+        key_from_world = np.linalg.inv(nus_world_pose(wd, t))
+        parts = []
+        for dt in (0.0, 0.1, 0.2):
+            scan = nus.fixture_lidar(nus_synth, wd, t - dt)[0].astype(np.float64)   # ego(t - dt), no body points
+            a = key_from_world @ nus_world_pose(wd, t - dt)
+            parts.append(scan @ a[:3, :3].T + a[:3, 3])
+        truth = np.concatenate(parts)
+        assert got[j].shape == truth.shape, j
+        assert np.allclose(got[j].numpy(), truth, atol=2e-3), j
+    # a scene's first keyframe has no previous sweep (chain start): the keyframe alone
+    ds0 = nus_reader(nus_root, history=0)
+    assert ds0._key_sd(ds0.index[0][0], "LIDAR_TOP")["prev"] == ""
+    assert torch.equal(ds0.sample(0, 2)["lidar_points"][0], ds0.sample(0, 0)["lidar_points"][0])

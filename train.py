@@ -58,6 +58,7 @@ class TrainConfig:
     epochs: float = 0.0              # > 0: steps = ceil(epochs * training samples / batch_size)
     ckpt_every: int = 0              # 0 = only at the end
     img_ckpt: str = ""               # torchvision / FCOS3D-style ResNet checkpoint for the image encoder
+    img_ckpt_style: str = ""         # its style, stated (the weights cannot tell): "pytorch" | "caffe" (FCOS3D)
     workers: int = 0                 # DataLoader worker processes that prefetch batches (nuScenes: 4+)
     resume: bool = False             # continue from the checkpoint in out_dir
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
@@ -69,16 +70,22 @@ class TrainConfig:
     backbone_lr_mult: float = 1.0    # detect: lr multiplier of a pretrained backbone (the new head gets 1)
     data: str = "synthetic"          # "synthetic" | "nuscenes"
     dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
-    version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
-    val_scene_list: str = ""         # nuScenes: file of held-out scene names ("" = every 10th scene by name)
+    version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini (official splits) | other + val_scene_list
+    val_scene_list: str = ""         # nuScenes: file of val scene names ("" = the official split, nuscenes_splits.json)
+    pretrain_interval: int = 1       # nuScenes pretraining: every k-th train sample (ViDAR's load_frame_interval)
+    detect_interval: int = 1         # nuScenes detection finetuning: every k-th train sample
+    lidar_sweeps: int = 2            # nuScenes training targets: keyframe + k previous LiDAR sweeps (ViDAR: 2)
 
 
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
                   grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019, workers=4),
+    # the paper's ablation setting: pretraining on a fixed 1/8 of the train split (every 8th sample, as
+    # ViDAR's 1/8 configs), detection finetuning on a fixed 1/4 (every 4th), evaluation on all of val
     "ablation": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
-                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4),
+                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4,
+                     pretrain_interval=8, detect_interval=4),
 }
 
 
@@ -154,38 +161,56 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
 _NUSCENES = {}
 
 
+class SplitSamples(torch.utils.data.Subset):
+    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets."""
+
+    def __init__(self, dataset, indices, lidar_sweeps=0):
+        super().__init__(dataset, indices)
+        self.lidar_sweeps = lidar_sweeps
+
+    def __getitem__(self, i):
+        return self.dataset.sample(self.indices[i], self.lidar_sweeps)
+
+    def __getitems__(self, indices):
+        return [self[i] for i in indices]
+
+
 def nuscenes_pool(cfg, tc, split, n, log=print):
-    """The keyframes of one split of a nuScenes download, read lazily. Held-out scenes: the official
-    val split when the devkit is installed (its scene lists only), else the names listed in
-    --val_scene_list, else every 10th scene by name."""
-    from nuscenes_data import CAMERAS, NuScenesScenes
+    """The keyframes of one split of a nuScenes download, read lazily. Scenes: the official train / val
+    lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json), or --val_scene_list (val; train is
+    every other scene), required for other versions. train: every --pretrain_interval-th sample
+    (--detect_interval-th for --task detect), targets with --lidar_sweeps sweeps (ViDAR's training
+    pipeline); val: at most n samples, evenly spaced, keyframe LiDAR alone (ViDAR's test pipeline)."""
+    from nuscenes_data import CAMERAS, NuScenesScenes, split_scenes
     if not tc.dataroot or cfg.n_cam != len(CAMERAS):
         raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
     t0 = time.time()
-    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps)
+    names, val = split_scenes(tc.version, split, tc.val_scene_list)   # refuses unknown versions before reading
+    if min(tc.pretrain_interval, tc.detect_interval) < 1 or tc.lidar_sweeps < 0:
+        raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
+                         f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
+    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps,
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe")
     if key not in _NUSCENES:                             # train and val share one reader
+        # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
+        norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
+            if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
         _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
                                         n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
-                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range)
+                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range, **norm)
     ds = _NUSCENES[key]
-    names = sorted(set(ds.index_scene))
-    if tc.val_scene_list:
-        val = set(open(tc.val_scene_list).read().split())
-    else:
-        try:
-            from nuscenes.utils import splits          # optional: the official split lists
-            val = set(splits.mini_val if "mini" in tc.version else splits.val)
-        except ImportError:
-            val = set(names[::10])
-    idx = [i for i, s in enumerate(ds.index_scene) if (s in val) == (split == "val")]
+    idx = [i for i, s in enumerate(ds.index_scene) if (s in names if names is not None else s not in val)]
     if split == "val" and n < len(idx):
         idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
+    interval = tc.detect_interval if tc.task == "detect" else tc.pretrain_interval
+    if split == "train" and interval > 1:
+        idx = idx[::interval]                           # fixed subset: every k-th sample in scene order
     if not idx:
         raise ValueError(f"nuScenes {tc.version}: the {split} split has no keyframes with {cfg.history} history "
                          f"and {max(cfg.n_future, cfg.n_future_eval)} future frames")
     log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
         f"({time.time() - t0:.1f} s to index)")
-    return torch.utils.data.Subset(ds, idx)
+    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0)
 
 
 def batch_indices(n_pool, batch_size, seed, step):
@@ -281,23 +306,55 @@ def restore_rng(rng):
 IMG_CKPT_PREFIXES = ("module.", "backbone.", "img_backbone.", "model.")
 
 
-def load_image_backbone(img_encoder, path):
+def load_image_backbone(img_encoder, path, style=""):
     """Load a torchvision ResNet (or an FCOS3D / mmdet-style `img_backbone.` / `backbone.` checkpoint)
-    into the image encoder, whose ResNet parameters carry torchvision's names. Keys are matched by
-    name after stripping those prefixes and by shape; returns what matched, for the log."""
+    into the ResNet of the image encoder (crisp.ResNetFPN; torchvision's / mmdet's names). Keys are
+    matched by name after stripping those prefixes; returns what matched, for the log.
+
+    Refused (ValueError), so that a checkpoint never loads silently into the wrong network:
+    - `style` not stated or not the encoder's: caffe- and pytorch-style bottlenecks differ only in
+      which conv carries the stride, so their weights have the same names and shapes and the file
+      cannot tell (FCOS3D's R101-DCN is caffe; torchvision's ResNets are pytorch style, and a file with
+      torchvision's classifier `fc.weight` stated "caffe" is refused);
+    - DCN layout: the stages whose conv2 has `conv_offset` (mmcv's DCNv2) differ from the encoder's;
+    - a ResNet tensor of the encoder missing from the file, or present with another shape.
+    The FPN is not read (FCOS3D's neck is not BEVFormer's)."""
+    from crisp import ResNetFPN
+    if not isinstance(img_encoder, ResNetFPN):
+        raise ValueError(f"--img_ckpt: expected a ResNet image encoder (--img_backbone resnet50|resnet101), got "
+                         f"{type(img_encoder).__name__}")
+    if style not in ("pytorch", "caffe"):
+        raise ValueError(f"--img_ckpt needs --img_ckpt_style pytorch|caffe (got {style!r}): caffe- and "
+                         f"pytorch-style ResNet weights have the same names and shapes, so the file cannot tell")
+    if style != img_encoder.style:
+        raise ValueError(f"--img_ckpt {path}: a {style}-style checkpoint for a {img_encoder.style}-style encoder "
+                         f"(--img_style {style} builds the matching network)")
     state = torch.load(path, map_location="cpu", weights_only=True)
     state = state.get("state_dict", state.get("model", state)) if isinstance(state, dict) else state
-    own = img_encoder.state_dict()
-    picked, unexpected = {}, []
+    stripped = {}
     for k, v in state.items():
         for p in IMG_CKPT_PREFIXES:
             k = k[len(p):] if k.startswith(p) else k
-        if k in own and own[k].shape == v.shape:
-            picked[k] = v
-        else:
-            unexpected.append(k)
+        stripped[k] = v
+    if style == "caffe" and "fc.weight" in stripped:
+        raise ValueError(f"--img_ckpt {path}: has torchvision's classifier fc.weight, so it is a torchvision "
+                         f"(pytorch-style) ResNet, but --img_ckpt_style caffe was stated")
+    def dcn_stages(keys):
+        return sorted({k.split(".")[0] for k in keys if k.startswith("layer") and ".conv2.conv_offset." in k})
+    own = img_encoder.state_dict()
+    if dcn_stages(stripped) != dcn_stages(own):
+        raise ValueError(f"--img_ckpt {path}: DCNv2 (conv2.conv_offset) in {dcn_stages(stripped) or 'no stage'}, "
+                         f"the encoder has it in {dcn_stages(own) or 'no stage'} (--img_dcn)")
+    picked = {k: v for k, v in stripped.items() if k in own and own[k].shape == v.shape}
+    resnet = [k for k in own if not k.startswith("fpn_") and not k.endswith("num_batches_tracked")]
+    bad = [k for k in resnet if k not in picked]
+    if bad:
+        shapes = [f"{k} {tuple(stripped[k].shape)} vs {tuple(own[k].shape)}" for k in bad if k in stripped]
+        raise ValueError(f"--img_ckpt {path}: {len(bad)} ResNet tensors of the encoder are missing or differ in "
+                         f"shape (e.g. {(shapes or bad)[:3]}); another depth or architecture?")
     img_encoder.load_state_dict(picked, strict=False)
-    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "unexpected": unexpected}
+    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "style": style,
+            "unexpected": [k for k in stripped if k not in picked]}
 
 
 def load_model(path, device="cpu"):
@@ -324,8 +381,8 @@ def train(cfg, tc, pool, name, out_path, log=print):
     torch.manual_seed(tc.seed)
     model = CRISP(cfg).to(device)
     if tc.img_ckpt and not tc.resume:
-        report = load_image_backbone(model.img_encoder, tc.img_ckpt)
-        log(f"[{name}] --img_ckpt {tc.img_ckpt}: {report['loaded']} tensors loaded, "
+        report = load_image_backbone(model.img_encoder, tc.img_ckpt, tc.img_ckpt_style)
+        log(f"[{name}] --img_ckpt {tc.img_ckpt} ({report['style']} style): {report['loaded']} tensors loaded, "
             f"{len(report['missing'])} missing (e.g. {report['missing'][:3]}), {len(report['unexpected'])} unused")
     if tc.epochs > 0:
         tc = replace(tc, steps=math.ceil(tc.epochs * len(pool) / tc.batch_size))
