@@ -291,7 +291,8 @@ class ResNetFPN(nn.Module):
     relu_before_extra_convs applies only from a second extra level on, so none here). Base: 4 levels
     at strides 8, 16, 32, 64; small: 1 level at stride 32."""
 
-    def __init__(self, dim, depth=101, n_levels=4, style="pytorch", dcn_stages=(False,) * 4, out_indices=(1, 2, 3)):
+    def __init__(self, dim, depth=101, n_levels=4, style="pytorch", dcn_stages=(False,) * 4, out_indices=(1, 2, 3),
+                 blocks=None):
         super().__init__()
         out_indices = tuple(int(i) for i in out_indices)
         if not out_indices or list(out_indices) != sorted(set(out_indices)) or not 0 <= out_indices[0] <= out_indices[-1] <= 3:
@@ -300,7 +301,7 @@ class ResNetFPN(nn.Module):
             raise ValueError(f"n_levels: expected len(out_indices) = {len(out_indices)} or one extra level, got {n_levels}")
         if len(dcn_stages) != 4:
             raise ValueError(f"dcn_stages: expected 4 booleans (stage_with_dcn), got {dcn_stages}")
-        blocks = {50: [3, 4, 6, 3], 101: [3, 4, 23, 3]}[depth]
+        blocks = blocks or {50: [3, 4, 6, 3], 101: [3, 4, 23, 3]}[depth]     # `blocks` per stage: small test nets
         self.style, self.dcn_stages, self.out_indices = style, tuple(bool(d) for d in dcn_stages), out_indices
         self.conv1, self.bn1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64)
         cin = 64

@@ -10,8 +10,10 @@ Ego-state vector c_t (what the data must provide, shape (B, 5)):
 Doppler is measured relative to the ego vehicle, so the same vx_comp/vy_comp pattern means
 different things at different ego speeds and yaw rates; Eq. (3) lets the encoder condition on c_t.
 
-Output F_rad: (B, C, H, W) on the BEV grid of bev.py (one pillar per BEV cell, as in the paper's
-0.512 x 0.512 x 8 m voxels over [-51.2, 51.2]^2 x [-5, 3]).
+Output F_rad: (B, C, H_r, W_r) on the radar pillar grid `bev_hw` = (H_r, W_r) over pc_range, with
+bev.py's grid convention. The paper's pillars are 0.512 x 0.512 x 8 m over [-51.2, 51.2]^2 x [-5, 3]:
+200 x 200, one per cell of the paper's BEV, but not of the ablation setting's 160 x 160 BEV
+(CRISPConfig.radar_hw; bev.py reads F_rad on either grid).
 """
 import torch
 import torch.nn as nn

@@ -166,8 +166,8 @@ def test_bottleneck_style_puts_the_stride_where_it_says(style):
 
 def test_resnet_dcn_stages_and_single_scale_c5_features():
     torch.manual_seed(0)
-    net = ResNetFPN(16, depth=50, n_levels=1, style="caffe", dcn_stages=(False, False, True, True),
-                    out_indices=(3,)).eval()
+    net = ResNetFPN(16, n_levels=1, style="caffe", dcn_stages=(False, False, True, True), out_indices=(3,),
+                    blocks=(2, 1, 2, 2)).eval()
     dcn = {n.split(".")[0] for n, _ in net.named_parameters() if "conv_offset" in n}
     assert dcn == {"layer3", "layer4"}
     assert all(isinstance(b.conv2, ModulatedDeformConv2d) == (i >= 2)
@@ -182,12 +182,12 @@ def test_resnet_dcn_stages_and_single_scale_c5_features():
         ref = net.fpn_output[0](net.fpn_lateral[0](c5))                    # BEVFormer-small: FPN on C5 alone
     assert len(outs) == 1 and outs[0].shape == (2, 16, 2, 3)                # stride 32
     torch.testing.assert_close(outs[0], ref)
-    base = ResNetFPN(16, depth=50, n_levels=4)                              # BEVFormer-base: C3-C5 + 1 extra
+    base = ResNetFPN(16, n_levels=4, blocks=(1, 1, 1, 1))                   # BEVFormer-base: C3-C5 + 1 extra
     with torch.no_grad():
         shapes = [tuple(o.shape[-2:]) for o in base.eval()(x)]
     assert shapes == [(8, 12), (4, 6), (2, 3), (1, 2)]
     with pytest.raises(ValueError, match="n_levels"):
-        ResNetFPN(16, depth=50, n_levels=3, out_indices=(3,))
+        ResNetFPN(16, n_levels=3, out_indices=(3,), blocks=(1, 1, 1, 1))
 
 
 def test_presets_paper_caffe_dcn_and_ablation_c5_with_its_own_radar_grid():
@@ -214,11 +214,13 @@ def _save(tmp_path, name, state):
 
 def test_img_ckpt_loads_an_fcos3d_style_caffe_dcn_checkpoint_by_name(tmp_path):
     torch.manual_seed(0)
-    src = ResNetFPN(16, depth=50, n_levels=4, style="caffe", dcn_stages=(False, False, True, True))
+    small = dict(n_levels=4, blocks=(2, 1, 2, 1))
+    dcn = (False, False, True, True)
+    src = ResNetFPN(16, style="caffe", dcn_stages=dcn, **small)
     state = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
     state["neck.lateral_convs.0.conv.weight"] = torch.zeros(256, 512, 1, 1)   # FCOS3D's neck: not read
     path = _save(tmp_path, "fcos3d.pth", state)
-    dst = ResNetFPN(16, depth=50, n_levels=4, style="caffe", dcn_stages=(False, False, True, True))
+    dst = ResNetFPN(16, style="caffe", dcn_stages=dcn, **small)
     report = train_mod.load_image_backbone(dst, path, "caffe")
     assert report["style"] == "caffe" and report["loaded"] == len(state) - 1
     assert report["unexpected"] == ["neck.lateral_convs.0.conv.weight"]
@@ -229,19 +231,19 @@ def test_img_ckpt_loads_an_fcos3d_style_caffe_dcn_checkpoint_by_name(tmp_path):
     with pytest.raises(ValueError, match="img_ckpt_style"):
         train_mod.load_image_backbone(dst, path, "")
     with pytest.raises(ValueError, match="caffe-style checkpoint for a pytorch-style encoder"):
-        train_mod.load_image_backbone(ResNetFPN(16, depth=50, n_levels=4, dcn_stages=(False, False, True, True)),
-                                      path, "caffe")
-    with pytest.raises(ValueError, match="DCNv2"):
-        train_mod.load_image_backbone(ResNetFPN(16, depth=50, n_levels=4, style="caffe"), path, "caffe")
-    plain = {k: v for k, v in ResNetFPN(16, depth=50, n_levels=4).state_dict().items() if not k.startswith("fpn_")}
-    tv = _save(tmp_path, "tv.pth", {**plain, "fc.weight": torch.zeros(1000, 2048)})
+        train_mod.load_image_backbone(ResNetFPN(16, dcn_stages=dcn, **small), path, "caffe")
+    plain_net = ResNetFPN(16, style="caffe", **small)
+    with pytest.raises(ValueError, match="DCNv2"):                         # conv_offset into a plain encoder
+        train_mod.load_image_backbone(plain_net, path, "caffe")
+    plain = {k: v for k, v in plain_net.state_dict().items() if not k.startswith("fpn_")}
     no_dcn = _save(tmp_path, "caffe_plain.pth", plain)
     with pytest.raises(ValueError, match="DCNv2"):                         # no conv_offset into a DCN encoder
         train_mod.load_image_backbone(dst, no_dcn, "caffe")
+    tv = _save(tmp_path, "tv.pth", {**plain, "fc.weight": torch.zeros(1000, 2048)})
     with pytest.raises(ValueError, match="fc.weight"):
-        train_mod.load_image_backbone(ResNetFPN(16, depth=50, n_levels=4, style="caffe"), tv, "caffe")
-    with pytest.raises(ValueError, match="missing or differ"):              # a ResNet-50 file into a ResNet-101
-        train_mod.load_image_backbone(ResNetFPN(16, depth=101, n_levels=4), tv, "pytorch")
+        train_mod.load_image_backbone(plain_net, tv, "caffe")
+    with pytest.raises(ValueError, match="missing or differ"):              # a shallower file into a deeper net
+        train_mod.load_image_backbone(ResNetFPN(16, n_levels=4, blocks=(2, 1, 3, 1)), tv, "pytorch")
 
 
 # --------------------------------------------------------------------------- radar grid != BEV grid
