@@ -500,6 +500,8 @@ class EncoderLayer(nn.Module):
         if self.rendering == "multimodal":
             innov = {"cam": dq_cam}
             if self.use_radar:
+                if radar_map is None:                                        # F_rad given on the BEV grid only
+                    radar_map = radar.transpose(1, 2).unflatten(2, tuple(bev_hw))   # (B, N, C) -> (B, C, H, W)
                 innov["rad"] = self.rca(q_pre, radar_map, ref_2d)            # Eq. (12)
             q = self.mig(q_pre, innov)                                       # Eq. (13)-(14)
         else:
