@@ -234,12 +234,25 @@ class CRISP(nn.Module):
 
     # ---- inputs
     def _check_batch(self, batch):
+        """Shapes, dtypes and finiteness of the inputs the backbone reads; ValueError naming the key and
+        what was expected. T_in must be history + 1: fewer frames would silently skip the temporal path."""
         cfg = self.cfg
         imgs = batch.get("images")
         if not torch.is_tensor(imgs) or imgs.dim() != 6 or imgs.shape[2:4] != (cfg.n_cam, 3):
             got = tuple(imgs.shape) if torch.is_tensor(imgs) else imgs
             raise ValueError(f"images: expected shape (B, T_in, {cfg.n_cam}, 3, H_img, W_img), got {got}")
+        if not imgs.is_floating_point():
+            raise ValueError(f"images: expected a floating-point tensor normalised as in data.py, got {imgs.dtype}"
+                             + (" (uint8 pixels: convert with (x / 255 - mean) / std)" if imgs.dtype == torch.uint8
+                                else ""))
         B, T = imgs.shape[:2]
+        if T != cfg.history + 1:
+            raise ValueError(f"images: expected T_in = history + 1 = {cfg.history + 1} input frames "
+                             f"(config history={cfg.history}), got {T}")
+        shape = batch.get("img_shape")
+        if shape is None or tuple(shape) != tuple(imgs.shape[-2:]):
+            raise ValueError(f"img_shape: expected the images' (H, W) = {tuple(imgs.shape[-2:])} that lidar2img "
+                             f"projects to, got {shape} (resize the images and lidar2img together)")
         for name, shape in (("lidar2img", (B, T, cfg.n_cam, 4, 4)), ("ego_state", (B, T, 5)),
                             ("hist_cur_to_prev", (B, T, 4, 4))):
             t = batch.get(name)
@@ -247,7 +260,22 @@ class CRISP(nn.Module):
                 raise ValueError(f"{name}: expected shape {shape}, got {None if t is None else tuple(t.shape)}")
         if cfg.use_radar and (len(batch.get("radar", [])) != B or any(len(r) != T for r in batch["radar"])):
             raise ValueError(f"radar: expected a list of {B} lists of {T} point tensors (N, 7)")
+        _check_finite(batch, ("images", "lidar2img", "ego_state", "hist_cur_to_prev", "fut_cur_to_prev"))
         return B, T
+
+    def _check_lidar(self, batch, n_future):
+        """lidar_points: B lists of >= n_future + 1 (M, 3) finite tensors; lidar_origin (B, >= n_future + 1, 3)."""
+        pts, org = batch.get("lidar_points"), batch.get("lidar_origin")
+        B = batch["images"].shape[0]
+        if not isinstance(pts, (list, tuple)) or len(pts) != B or \
+                any(len(p) < n_future + 1 or any(q.dim() != 2 or q.shape[1] != 3 for q in p) for p in pts):
+            raise ValueError(f"lidar_points: expected a list of {B} lists of >= {n_future + 1} (M, 3) tensors")
+        if not torch.is_tensor(org) or org.dim() != 3 or org.shape[0] != B or org.shape[1] < n_future + 1 \
+                or org.shape[2] != 3:
+            raise ValueError(f"lidar_origin: expected shape ({B}, >= {n_future + 1}, 3), "
+                             f"got {None if org is None else tuple(org.shape)}")
+        _check_finite({"lidar_points": [q for p in pts for q in p[:n_future + 1]], "lidar_origin": org},
+                      ("lidar_points", "lidar_origin"))
 
     def image_features(self, images):
         """images (B, N_cam, 3, H, W) -> list of levels (B, N_cam, C, H_l, W_l)."""
@@ -286,6 +314,7 @@ class CRISP(nn.Module):
     def forward(self, batch):
         """Pretraining loss terms, Eq. (18)."""
         cfg = self.cfg
+        self._check_lidar(batch, cfg.n_future)
         logits = self.occupancy(batch, cfg.n_future)
         lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
         return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,
@@ -297,6 +326,7 @@ class CRISP(nn.Module):
         query rays of that frame (origins from `lidar_origin`, directions of `lidar_points`).
         Returns a list (B) of lists (n_future) of (M, 3) points, each in its own future ego frame."""
         n_future = n_future or self.cfg.n_future_eval
+        self._check_lidar(batch, n_future)
         logits = logits or self.occupancy(batch, n_future)
         out = []
         for b in range(len(batch["lidar_points"])):
@@ -313,6 +343,18 @@ class CRISP(nn.Module):
     def backbone_state_dict(self):
         """The weights kept for downstream use: camera branch, radar encoder, BEV backbone."""
         return {k: v for k, v in self.state_dict().items() if k.startswith(self.BACKBONE_PREFIXES)}
+
+
+def _check_finite(batch, names):
+    """ValueError naming the first of `names` (tensors or lists of tensors, absent ones skipped) that holds
+    a NaN or inf; one device sync for all of them."""
+    names = [n for n in names if batch.get(n) is not None]
+    parts = [batch[n] if isinstance(batch[n], (list, tuple)) else [batch[n]] for n in names]
+    flags = [torch.isfinite(torch.cat([t.reshape(-1) for t in p])).all() for p in parts if len(p)]
+    names = [n for n, p in zip(names, parts) if len(p)]
+    ok = torch.stack([f.to(flags[0].device) for f in flags]).tolist() if flags else []
+    if not all(ok):
+        raise ValueError(f"{names[ok.index(False)]}: expected finite values, got NaN or inf")
 
 
 def param_count(module):

@@ -559,14 +559,9 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--index", type=int, default=0)
     ap.add_argument("--bench", type=int, default=20, help="time this many samples (0: skip)")
-    ap.add_argument("--write_nuscenes_fixture", metavar="DIR", help="write the tiny nuScenes-format test dataset")
     args = ap.parse_args()
     if args.preview:
         preview(args.preview, args.seed, args.index)
-    if args.write_nuscenes_fixture:                                  # lazy: nuscenes.py imports this module
-        from nuscenes_data import write_fixture
-        print(write_fixture(args.write_nuscenes_fixture, seed=args.seed))
-        args.bench = 0
     if args.bench > 0:
         import time
         ds = SyntheticScenes(SceneConfig(), args.seed, args.bench)

@@ -27,9 +27,10 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
               through three ego poses of the LIDAR_TOP chain, the frame's and the nearest ones at
               least EGO_DT before and after (two after / before at a chain end; a line through two).
 - hist_cur_to_prev, fut_cur_to_prev   inv(P_{j-1}) @ P_j, P_j = global_from_ego of frame j.
-- lidar_points  LIDAR_TOP keyframe .pcd.bin (float32 x, y, z, intensity, ring) -> ego frame by its
-              calibrated_sensor; points inside ego_box (EGO_BOX: the Renault Zoe body, ego frame at
-              the rear axle, with margin) removed. lidar_origin: the calibrated_sensor translation.
+- lidar_points  LIDAR_TOP keyframe .pcd.bin (float32 x, y, z, intensity, ring; points with a non-finite
+              x, y or z dropped, as for radar) -> ego frame by its calibrated_sensor; points inside
+              ego_box (EGO_BOX: the Renault Zoe body, ego frame at the rear axle, with margin) removed.
+              lidar_origin: the calibrated_sensor translation.
 - boxes, labels   sample_annotation of the current keyframe whose category has a detection class
               (CATEGORY_TO_CLASS, the devkit's detection mapping; others dropped), centre inside
               pc_range (x, y), global -> ego(t_frame); size (w, l, h) -> (l, w, h); yaw from the
@@ -40,7 +41,7 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
 
 Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyError) / ValueError
 naming the file or token. `write_fixture` writes a small dataset in this layout from SyntheticScenes
-(`python data.py --write_nuscenes_fixture DIR`); the official devkit opens it too.
+(`python nuscenes_data.py --write_fixture DIR`); the official devkit opens it too.
 """
 import hashlib
 import json
@@ -181,12 +182,14 @@ def write_radar_pcd(path, pts):
 
 
 def read_lidar_bin(path):
-    """LiDAR .pcd.bin -> float32 (N, 5) x, y, z, intensity, ring; ValueError naming the file unless its
-    size is a multiple of 20 bytes."""
+    """LiDAR .pcd.bin -> float32 (N, 5) x, y, z, intensity, ring; rows with a non-finite x, y or z dropped,
+    as read_radar_pcd does (a NaN point has no position to voxelise or ray to cast). ValueError naming
+    the file unless its size is a multiple of 20 bytes."""
     size = os.path.getsize(path)
     if size % 20:
         raise ValueError(f"{path}: {size} bytes is not a multiple of 20 (float32 x, y, z, intensity, ring)")
-    return np.fromfile(path, "<f4").reshape(-1, 5)
+    pts = np.fromfile(path, "<f4").reshape(-1, 5)
+    return pts[np.isfinite(pts[:, :3]).all(1)]
 
 
 class Tables:
@@ -647,3 +650,20 @@ def _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g):
         tab["instance"].append({"token": inst, "category_token": token("category", SYNTH_CATEGORY[lab]),
                                 "nbr_annotations": len(toks), "first_annotation_token": toks[0],
                                 "last_annotation_token": toks[-1]})
+
+
+def main(argv=None):
+    import argparse
+    ap = argparse.ArgumentParser(description="Write the small nuScenes-format test dataset (rendered by data.py).")
+    ap.add_argument("--write_fixture", metavar="DIR", required=True, help="folder to write the dataset into")
+    ap.add_argument("--version", default="v1.0-mini")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n_scenes", type=int, default=2)
+    ap.add_argument("--n_keyframes", type=int, default=9)
+    args = ap.parse_args(argv)
+    print(write_fixture(args.write_fixture, version=args.version, n_scenes=args.n_scenes,
+                        n_keyframes=args.n_keyframes, seed=args.seed))
+
+
+if __name__ == "__main__":
+    main()

@@ -375,8 +375,10 @@ def test_history_changes_the_output_through_ego_align():
     model = CRISP(cfg).eval()
     one_frame = dict(batch, **{k: batch[k][:, 1:] for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev")},
                      radar=[r[1:] for r in batch["radar"]])
+    single = CRISP(small_cfg(history=0)).eval()                              # same weights, T_in = 1
+    single.load_state_dict(model.state_dict())
     with torch.no_grad():
-        assert not torch.allclose(model.backbone(batch), model.backbone(one_frame))
+        assert not torch.allclose(model.backbone(batch), single.backbone(one_frame))
 
 
 def test_loss_falls_when_overfitting_one_batch():

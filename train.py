@@ -14,11 +14,14 @@ are an error. The resolved config is printed and stored in every checkpoint.
 """
 import argparse
 import contextlib
+import errno
+import glob
 import json
 import math
 import os
 import random
 import time
+import zipfile
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
@@ -117,6 +120,53 @@ def parse_args(argv=None):
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
     return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **tover})
+
+
+POSITIVE_TRAIN = ("steps", "batch_size", "train_scenes", "val_scenes", "log_every", "grad_accum")
+POSITIVE_MODEL = ("bev_h", "bev_w", "dim", "heads", "n_cam", "img_h", "img_w", "occ_bins", "n_future_eval")
+
+
+def validate_args(tc, cfg, over=()):
+    """Refuse flags that cannot work, before anything is trained or written: SystemExit with a one-line
+    message naming the flag and what was expected. `over`: the model flags given explicitly. Returns
+    (cfg, notes): with --data nuscenes, n_cam is the rig's camera count (notes say so for the log)."""
+    notes = []
+    for k in POSITIVE_TRAIN:
+        if getattr(tc, k) < 1 and not (k == "steps" and tc.epochs > 0):
+            raise SystemExit(f"--{k}: expected a positive integer, got {getattr(tc, k)}")
+    for k in POSITIVE_MODEL:
+        if getattr(cfg, k) < 1:
+            raise SystemExit(f"--{k}: expected a positive integer, got {getattr(cfg, k)}")
+    if cfg.history < 0 or tc.epochs < 0:
+        raise SystemExit(f"--history / --epochs: expected >= 0, got {cfg.history} / {tc.epochs}")
+    if tc.data not in ("synthetic", "nuscenes"):
+        raise SystemExit(f"--data: expected synthetic or nuscenes, got {tc.data!r}")
+    if tc.data == "nuscenes":
+        from nuscenes_data import CAMERAS
+        if not tc.dataroot:
+            raise SystemExit("--data nuscenes needs --dataroot DIR (the folder holding <version>/, samples/, sweeps/)")
+        if "n_cam" in over and over["n_cam"] != len(CAMERAS):
+            raise SystemExit(f"--n_cam {over['n_cam']}: --data nuscenes reads the {len(CAMERAS)} cameras of the "
+                             f"nuScenes rig ({', '.join(CAMERAS)}); drop --n_cam")
+        if not tc.eval_only:                             # --eval_only: the checkpoint's n_cam
+            cfg = replace(cfg, n_cam=len(CAMERAS))
+            notes.append(f"n_cam {len(CAMERAS)}: the cameras of the nuScenes rig ({', '.join(CAMERAS)})")
+    if tc.init and not os.path.isfile(tc.init):
+        raise SystemExit(f"--init {tc.init}: no such file (expected a checkpoint written by train.py)")
+    if tc.init and tc.task == "pretrain" and not tc.eval_only:
+        raise SystemExit("--init: pretraining starts from scratch and does not read --init (it is for --eval_only "
+                         "and --task detect); --resume continues a run from --out_dir, --img_ckpt initialises "
+                         "the image encoder")
+    if tc.init and tc.task == "detect":
+        load_checkpoint(tc.init, flag="--init")          # a pretraining checkpoint, else a one-line error
+    if tc.resume and tc.task == "detect":
+        raise SystemExit("--resume continues a pretraining run; --task detect always trains from its start")
+    if tc.resume and not tc.eval_only:
+        found = [f for f in glob.glob(os.path.join(tc.out_dir, "ckpt*.pt")) if not f.endswith("ckpt_detect.pt")]
+        if not found:
+            raise SystemExit(f"--resume: no checkpoint (ckpt*.pt) in {tc.out_dir} to resume from; drop --resume "
+                             f"to start a new run, or pass the --out_dir of the interrupted run")
+    return cfg, notes
 
 
 # --------------------------------------------------------------------------- data
@@ -259,17 +309,111 @@ def lr_at(step, tc):
     return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or written; the message names the path (one line)."""
+
+
+class DivergedError(RuntimeError):
+    """A non-finite loss or gradient: the run stopped before the optimizer step (one-line message)."""
+
+
+def _os_reason(e):
+    """'no space left on device (ENOSPC)' for an OSError anywhere in e's chain, else e's first line."""
+    for x in (e, e.__cause__, e.__context__):
+        if isinstance(x, OSError) and x.errno:
+            return f"{os.strerror(x.errno).lower()} ({errno.errorcode.get(x.errno, x.errno)})"
+    return (str(e).splitlines() or [type(e).__name__])[0]
+
+
+def atomic_save(obj, path):
+    """torch.save(obj) to path.tmp, flush + fsync it, rename it over path, fsync the folder: neither a
+    crash nor a power loss while saving costs the previous file. On a failed write (disk full, file
+    too large, read-only disk) the partial .tmp is removed and CheckpointError names path and reason."""
+    tmp = path + ".tmp"
+    try:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)     # make the rename itself durable
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except (OSError, RuntimeError) as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise CheckpointError(f"could not save the checkpoint {path}: {_os_reason(e)}") from None
+
+
+def _describe_file(path):
+    """What a file that torch.load(weights_only=True) refused looks like, for the error message."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if size == 0:
+        return "an empty file (0 bytes)"
+    if head.startswith(b"PK\x03\x04"):
+        if not zipfile.is_zipfile(path):
+            return f"a truncated or damaged torch archive ({size} bytes)"
+        with zipfile.ZipFile(path) as z:
+            if any(n.endswith("data.pkl") for n in z.namelist()):
+                return "a torch archive holding objects other than tensors (refused: weights_only loading)"
+        return "a zip archive that is not a torch checkpoint"
+    if head.startswith(b"\x93NUMPY"):
+        return "a NumPy .npy file"
+    if head.startswith(b"\x80"):
+        return "a pickle file (refused: only torch.save archives of tensors are loaded)"
+    try:
+        head.decode("utf-8")
+        return f"a text file ({size} bytes)"
+    except UnicodeDecodeError:
+        return f"not a torch.save file ({size} bytes)"
+
+
+def _describe_loaded(ckpt):
+    """None for a pretraining checkpoint (a dict with 'model' and 'config'), else what it is."""
+    if not isinstance(ckpt, dict):
+        return f"a {type(ckpt).__name__}, not a dict"
+    if ckpt.get("task") == "detect":
+        return ("a detection checkpoint (--task detect, CRISPDetector weights); --eval_only scores LiDAR "
+                "forecasts of a pretraining checkpoint, a detector is scored at the end of --task detect")
+    if "model" in ckpt and "config" in ckpt:
+        return None
+    if ckpt and all(torch.is_tensor(v) for v in ckpt.values()):
+        return f"a bare state dict of {len(ckpt)} tensors, without the 'config' it was trained with"
+    if "state_dict" in ckpt:
+        return "an mmdet / torchvision-style checkpoint ('state_dict'; an image encoder goes to --img_ckpt)"
+    return f"a dict with keys {sorted(map(str, ckpt))[:8]}"
+
+
+def load_checkpoint(path, device="cpu", flag="--init"):
+    """torch.load(weights_only=True) of a train.py pretraining checkpoint. CheckpointError, one line naming
+    `flag`, the path, what the file is and what was expected, for a missing, empty, truncated or
+    foreign file, a bare state dict or a detection checkpoint."""
+    expected = "expected a pretraining checkpoint written by train.py (ckpt.pt: a dict with 'model' and 'config')"
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{flag} {path}: no such file; {expected}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception:                                    # torch raises EOFError, KeyError, RuntimeError, ...
+        raise CheckpointError(f"{flag} {path}: {_describe_file(path)}; {expected}") from None
+    what = _describe_loaded(ckpt)
+    if what:
+        raise CheckpointError(f"{flag} {path}: {what}; {expected}")
+    return ckpt
+
+
 def save_checkpoint(path, model, opt, step, cfg, tc, history=()):
-    """Atomic: write a temporary file, then rename, so a crash while saving leaves the previous
-    checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    """Atomic and durable (atomic_save): a crash, a power loss or a full disk while saving leaves the
+    previous checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
              "config": cfg.to_dict(), "train_config": asdict(tc), "history": list(history),
              "rng": {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].copy()),
                      "python": torch.tensor(random.getstate()[1], dtype=torch.int64)}}
-    tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    atomic_save(state, path)
 
 
 def restore_rng(rng):
@@ -301,10 +445,24 @@ def load_image_backbone(img_encoder, path):
 
 
 def load_model(path, device="cpu"):
-    ckpt = torch.load(path, map_location=device, weights_only=True)
-    model = CRISP(CRISPConfig.from_dict(ckpt["config"])).to(device)
-    model.load_state_dict(ckpt["model"])
+    ckpt = load_checkpoint(path, device)
+    try:
+        model = CRISP(CRISPConfig.from_dict(ckpt["config"])).to(device)
+        model.load_state_dict(ckpt["model"])
+    except (ValueError, TypeError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: its weights do not fit its config ({_os_reason(e)})") from None
     return model, ckpt
+
+
+def check_step_finite(loss, grad_norm, step, name, last_ckpt=None):
+    """The NaN guard: DivergedError naming the step unless the loss and the gradient norm are finite.
+    Called before the optimizer step, so no non-finite value reaches the weights or a checkpoint."""
+    if bool(torch.isfinite(loss) & torch.isfinite(grad_norm)):
+        return
+    kept = f"{last_ckpt[0]} (step {last_ckpt[1]}) is the last good checkpoint" if last_ckpt else \
+        "no checkpoint was saved before it (--ckpt_every N saves every N steps)"
+    raise DivergedError(f"[{name}] step {step}: non-finite loss {float(loss)} / gradient norm {float(grad_norm)}, "
+                        f"stopped before the optimizer step; {kept}; try a lower --lr or a longer --warmup")
 
 
 def train(cfg, tc, pool, name, out_path, log=print):
@@ -333,13 +491,21 @@ def train(cfg, tc, pool, name, out_path, log=print):
     if world > 1:
         model = sync_batchnorm(model, device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    start, history = 0, []
+    start, history, last_ckpt = 0, [], None
+    if tc.resume and not os.path.exists(out_path):    # validate_args: some checkpoint of the run exists
+        log(f"[{name}] --resume: no checkpoint {out_path} yet (the run stopped before this model); from step 0")
     if tc.resume and os.path.exists(out_path):
-        ckpt = torch.load(out_path, map_location=device, weights_only=True)
+        ckpt = load_checkpoint(out_path, device, flag="--resume")
+        saved = ckpt["config"]
+        diff = {k: (saved[k], v) for k, v in cfg.to_dict().items() if k in saved and saved[k] != v}
+        if diff:
+            raise CheckpointError(f"--resume {out_path}: saved with another config (checkpoint vs now: {diff}); "
+                                  f"use the run's flags or another --out_dir")
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start, history = ckpt["step"], list(ckpt["history"])
         restore_rng(ckpt["rng"])
+        last_ckpt = (out_path, start)
         log(f"[{name}] resumed from {out_path} at step {start}")
     ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) \
         if world > 1 else model
@@ -371,7 +537,8 @@ def train(cfg, tc, pool, name, out_path, log=print):
                 (out["loss"] / tc.grad_accum).backward()
             for k, v in out.items():
                 terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        check_step_finite(terms["loss"], grad_norm, step, name, last_ckpt)     # the NaN guard
         opt.step()
         opt.zero_grad(set_to_none=True)
         if world > 1:                                  # log the global-batch mean
@@ -388,6 +555,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
                 f"{ms:.0f} ms/step | eta {ms * (tc.steps - step - 1) / 1000:.0f} s")
         if tc.ckpt_every and (step + 1) % tc.ckpt_every == 0 and rank == 0:
             save_checkpoint(out_path, model, opt, step + 1, cfg, tc, history)
+            last_ckpt = (out_path, step + 1)
     train_s = time.time() - t0
     if rank == 0 and stop > start:
         save_checkpoint(out_path, model, opt, stop, cfg, tc, history)
@@ -554,6 +722,11 @@ CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
 
 def main(argv=None):
     preset, over, tc = parse_args(argv)
+    try:
+        cfg = CRISPConfig.preset(preset, **over)
+    except ValueError as e:                              # CRISPConfig's own checks (w_tau, modality, ...)
+        raise SystemExit(str(e)) from None
+    cfg, notes = validate_args(tc, cfg, over)
     rank, world, local_rank = dist_info()
     if world > 1:
         dist.init_process_group("nccl" if tc.device == "cuda" else "gloo")
@@ -562,10 +735,11 @@ def main(argv=None):
     os.makedirs(tc.out_dir, exist_ok=True)
     log_file = open(os.path.join(tc.out_dir, "log.txt"), "a") if rank == 0 else None
 
-    def log(msg):                                       # rank 0 logs and saves
+    def log(msg):                                       # rank 0 logs and saves, line by line
         if rank == 0:
             print(msg, flush=True)
             log_file.write(msg + "\n")
+            log_file.flush()                            # a killed run keeps its log
 
     t_start = time.time()
     if tc.task not in ("pretrain", "detect"):
@@ -574,24 +748,30 @@ def main(argv=None):
         if world > 1 or tc.eval_only:
             raise SystemExit("--task detect runs in one process and trains before it evaluates "
                              "(no torchrun, no --eval_only)")
-        cfg = CRISPConfig.preset(preset, **over)
         log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
         log(f"train config: {json.dumps(asdict(tc))}")
+        for note in notes:
+            log(note)
         return run_detect(cfg, tc, log, t_start)
     if tc.eval_only:
         if not tc.init:
             raise SystemExit("--eval_only needs --init CKPT")
         model, _ = load_model(tc.init, tc.device)
+        ignored = {k: v for k, v in over.items() if getattr(model.cfg, k) != v}
+        log(f"--eval_only: the model config is the checkpoint's ({tc.init})"
+            + ("; ignored model flags (flag vs checkpoint): " if ignored else "")
+            + ", ".join(f"--{k} {v} vs {getattr(model.cfg, k)}" for k, v in ignored.items())
+            + (f"; the --{preset} preset's model settings are ignored" if preset != "tiny" else ""))
         cfg = model.cfg
         models = {"CRISP" if cfg.use_radar else "camera-only": model}
         cam_path = os.path.join(os.path.dirname(tc.init), "ckpt_camera.pt")
         if cfg.use_radar and os.path.exists(cam_path) and os.path.abspath(cam_path) != os.path.abspath(tc.init):
             models["camera-only"] = load_model(cam_path, tc.device)[0]
         train_s = None
-    else:
-        cfg = CRISPConfig.preset(preset, **over)
     log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
     log(f"train config: {json.dumps(asdict(tc))}")
+    for note in notes:
+        log(note)
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
 
     if not tc.eval_only:
@@ -612,7 +792,8 @@ def main(argv=None):
         val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
         t_eval = time.time()
         res, example = evaluate(models, val_pool, cfg, log=log)
-        log(f"evaluated {len(val_pool)} held-out scenes (seed {tc.val_seed}) in {time.time() - t_eval:.1f} s")
+        what = f"scenes (seed {tc.val_seed})" if tc.data == "synthetic" else f"nuScenes {tc.version} keyframes"
+        log(f"evaluated {len(val_pool)} held-out {what} in {time.time() - t_eval:.1f} s")
         print_table(res, horizons, log, title="Forecasting on held-out scenes (CD m^2, AEE m; lower is better)")
         out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
                "train_seconds": train_s, "total_seconds": time.time() - t_start,
@@ -628,4 +809,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (CheckpointError, DivergedError) as e:       # one line, exit status 1, no results written
+        raise SystemExit(f"train.py: {e}") from None
