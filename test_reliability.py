@@ -163,6 +163,8 @@ def test_non_positive_counts_are_refused_before_anything_runs(tmp_path, flag, va
 def test_resume_without_a_checkpoint_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match=rf"--resume: no checkpoint \(ckpt\*\.pt\) in {tmp_path}"):
         train_mod.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--resume continues a pretraining run; --task detect"):
+        train_mod.main([*FLAGS, "--task", "detect", "--resume", "--out_dir", str(tmp_path)])
 
 
 def test_init_during_pretraining_is_refused_and_a_missing_file_named(tmp_path):

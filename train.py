@@ -701,7 +701,7 @@ def run_detect(cfg, tc, log, t_start):
         model, out = train_detector(cfg, tc, pool, val_pool, tc.init, tc.label_fraction, log,
                                     tc.backbone_lr_mult, class_names=names)
         path = os.path.join(tc.out_dir, "ckpt_detect.pt")
-        torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "train_config": asdict(tc),
+        atomic_save({"model": model.state_dict(), "config": cfg.to_dict(), "train_config": asdict(tc),
                     "task": "detect"}, path)
         log(f"detector -> {path}")
     out.update(config=cfg.to_dict(), train_config=asdict(tc), val_seed=tc.val_seed, val_scenes=len(val_pool),
