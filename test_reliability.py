@@ -221,7 +221,8 @@ def test_init_with_a_file_that_is_not_a_checkpoint_says_what_it_is(tmp_path, mod
 def test_detection_checkpoint_to_eval_only_gets_one_line(tmp_path):
     cfg = cfg_()
     torch.save({"model": {"crisp.x": torch.ones(1)}, "config": cfg.to_dict(), "task": "detect"}, tmp_path / "d.pt")
-    with pytest.raises(train_mod.CheckpointError, match=r"a detection checkpoint \(--task detect") as e:
+    with pytest.raises(train_mod.CheckpointError,
+                       match=r"a detection checkpoint \(written by --task detect.*expected a pretraining checkpoint") as e:
         train_mod.main([*FLAGS, "--eval_only", "--init", str(tmp_path / "d.pt"), "--out_dir", str(tmp_path)])
     assert "Missing key" not in one_line(e)
 

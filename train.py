@@ -378,8 +378,8 @@ def _describe_loaded(ckpt):
     if not isinstance(ckpt, dict):
         return f"a {type(ckpt).__name__}, not a dict"
     if ckpt.get("task") == "detect":
-        return ("a detection checkpoint (--task detect, CRISPDetector weights); --eval_only scores LiDAR "
-                "forecasts of a pretraining checkpoint, a detector is scored at the end of --task detect")
+        return ("a detection checkpoint (written by --task detect: CRISPDetector weights, no forecasting "
+                "decoder; a detector is evaluated at the end of its --task detect run)")
     if "model" in ckpt and "config" in ckpt:
         return None
     if ckpt and all(torch.is_tensor(v) for v in ckpt.values()):
