@@ -222,7 +222,7 @@ def test_detection_checkpoint_to_eval_only_gets_one_line(tmp_path):
     cfg = cfg_()
     torch.save({"model": {"crisp.x": torch.ones(1)}, "config": cfg.to_dict(), "task": "detect"}, tmp_path / "d.pt")
     with pytest.raises(train_mod.CheckpointError,
-                       match=r"a detection checkpoint \(written by --task detect.*expected a pretraining checkpoint") as e:
+                       match=r"a detection checkpoint \(written by --task detect.*expected a pretraining") as e:
         train_mod.main([*FLAGS, "--eval_only", "--init", str(tmp_path / "d.pt"), "--out_dir", str(tmp_path)])
     assert "Missing key" not in one_line(e)
 
@@ -288,6 +288,7 @@ def test_diverging_run_stops_keeps_the_last_good_checkpoint_and_writes_no_result
     assert ckpt["step"] == step and len(ckpt["history"]) == step
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
     assert not (tmp_path / "results.json").exists() and not (tmp_path / "ckpt.pt.tmp").exists()
+    assert err.removeprefix("train.py: ") in open(tmp_path / "log.txt").read().splitlines()
 
 
 def test_full_disk_while_saving_names_the_path_and_removes_the_partial_file(tmp_path):

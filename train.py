@@ -454,15 +454,18 @@ def load_model(path, device="cpu"):
     return model, ckpt
 
 
-def check_step_finite(loss, grad_norm, step, name, last_ckpt=None):
-    """The NaN guard: DivergedError naming the step unless the loss and the gradient norm are finite.
-    Called before the optimizer step, so no non-finite value reaches the weights or a checkpoint."""
+def check_step_finite(loss, grad_norm, step, name, last_ckpt=None, log=None):
+    """The NaN guard: DivergedError naming the step (also logged) unless the loss and the gradient norm
+    are finite. Called before the optimizer step, so no non-finite value reaches the weights or a checkpoint."""
     if bool(torch.isfinite(loss) & torch.isfinite(grad_norm)):
         return
     kept = f"{last_ckpt[0]} (step {last_ckpt[1]}) is the last good checkpoint" if last_ckpt else \
         "no checkpoint was saved before it (--ckpt_every N saves every N steps)"
-    raise DivergedError(f"[{name}] step {step}: non-finite loss {float(loss)} / gradient norm {float(grad_norm)}, "
-                        f"stopped before the optimizer step; {kept}; try a lower --lr or a longer --warmup")
+    msg = (f"[{name}] step {step}: non-finite loss {float(loss)} / gradient norm {float(grad_norm)}, "
+           f"stopped before the optimizer step; {kept}; try a lower --lr or a longer --warmup")
+    if log is not None:
+        log(msg)
+    raise DivergedError(msg)
 
 
 def train(cfg, tc, pool, name, out_path, log=print):
@@ -538,7 +541,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
             for k, v in out.items():
                 terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        check_step_finite(terms["loss"], grad_norm, step, name, last_ckpt)     # the NaN guard
+        check_step_finite(terms["loss"], grad_norm, step, name, last_ckpt, log)     # the NaN guard
         opt.step()
         opt.zero_grad(set_to_none=True)
         if world > 1:                                  # log the global-batch mean
