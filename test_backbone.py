@@ -295,7 +295,7 @@ def test_encoder_and_crisp_run_with_a_radar_grid_other_than_the_bev_grid():
     model = CRISP(cfg)
     assert model.radar_encoder.bev_hw == RAD_HW
     B, T = 2, 2
-    batch = {"images": torch.randn(B, T, 2, 3, 32, 48), "lidar2img": torch.eye(4).expand(B, T, 2, 4, 4).clone(),
+    batch = {"images": torch.randn(B, T, 2, 3, 32, 48), "img_shape": (32, 48), "lidar2img": torch.eye(4).expand(B, T, 2, 4, 4).clone(),
              "ego_state": torch.randn(B, T, 5), "hist_cur_to_prev": torch.eye(4).expand(B, T, 4, 4).clone(),
              "radar": [[torch.tensor([[3.1, 1.7, 0.5, 1.0, 0.5, 0.0, 0.0]]) for _ in range(T)] for _ in range(B)]}
     f_rad = model.radar_encoder([r[0] for r in batch["radar"]], batch["ego_state"][:, 0],
