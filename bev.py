@@ -23,19 +23,19 @@ import torch.nn.functional as F
 
 # --------------------------------------------------------------------------- grid helpers
 
-def bev_cell_centres(pc_range, H, W, device=None):
+def bev_cell_centres(pc_range, H, W, device=None, dtype=torch.float32):
     """Metric cell centres (H, W, 2) as (x, y), following the grid convention above."""
     x_min, y_min, _, x_max, y_max, _ = pc_range
-    xs = x_min + (torch.arange(W, device=device, dtype=torch.float32) + 0.5) * (x_max - x_min) / W
-    ys = y_min + (torch.arange(H, device=device, dtype=torch.float32) + 0.5) * (y_max - y_min) / H
+    xs = x_min + (torch.arange(W, device=device, dtype=dtype) + 0.5) * (x_max - x_min) / W
+    ys = y_min + (torch.arange(H, device=device, dtype=dtype) + 0.5) * (y_max - y_min) / H
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([xx, yy], dim=-1)
 
 
-def bev_ref_points(H, W, device=None):
+def bev_ref_points(H, W, device=None, dtype=torch.float32):
     """Normalised 2-D reference points (H * W, 2) in [0, 1], ordered (x, y), index h * W + w."""
-    xs = (torch.arange(W, device=device, dtype=torch.float32) + 0.5) / W
-    ys = (torch.arange(H, device=device, dtype=torch.float32) + 0.5) / H
+    xs = (torch.arange(W, device=device, dtype=dtype) + 0.5) / W
+    ys = (torch.arange(H, device=device, dtype=dtype) + 0.5) / H
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([xx, yy], dim=-1).reshape(H * W, 2)
 
@@ -189,6 +189,11 @@ class TemporalSelfAttention(nn.Module):
     Eq. (8)  g_temp = sigmoid(phi_temp(Q_p)), phi_temp a two-layer MLP   (temporal_gate)
     Eq. (9)  O_temp = g_temp * O_cur + (1 - g_temp) * O_hist   (off: the fixed average of Eq. 2)
     Eq. (10) Q_tsa = LN(Q^ + Dropout(Linear_o(O_temp)))
+
+    The current queue entry's value: with radar priming it is this layer's primed query Q^ (the
+    paper). Without it (standard TSA) the encoder passes `cur_value` = Q^(0), the initial query,
+    as BEVFormer and ViDAR stack the queue [B_{t-1}^ego, Q^(0)] once before the layer loop; with no
+    history both entries are this layer's query, as in BEVFormer.
     """
 
     def __init__(self, dim, heads=8, points=4, dropout=0.1, radar_prime=True, temporal_gate=True):
@@ -214,12 +219,16 @@ class TemporalSelfAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
-    def forward(self, query, bev_pos, hist, radar, bev_hw, ref_2d):
+    def forward(self, query, bev_pos, hist, radar, bev_hw, ref_2d, cur_value=None):
         """query (B, N, C) = Q^(l-1); bev_pos (1|B, N, C) = P_bev; hist (B, N, C) = B_{t-1}^ego or
         None (then the current query stands in, as in BEVFormer); radar (B, N, C) = F_rad or None;
-        bev_hw (H, W); ref_2d (N, 2) in [0, 1]. Returns Q_tsa (B, N, C)."""
+        bev_hw (H, W); ref_2d (N, 2) in [0, 1]; cur_value (B, N, C): the current entry's value
+        (standard TSA only), None = this layer's query. Returns Q_tsa (B, N, C)."""
         B, N, C = query.shape
         h, P = self.heads, self.points
+        if cur_value is not None and (self.radar_prime or hist is None):
+            raise ValueError("cur_value: only the standard TSA with history takes the current value "
+                             "(radar-enhanced TSA attends over its own primed query Q^)")
         if self.radar_prime:
             if radar is None:
                 raise ValueError("radar_prime=True needs the radar BEV feature F_rad (B, N, C)")
@@ -236,7 +245,8 @@ class TemporalSelfAttention(nn.Module):
         loc = ref_2d.view(1, N, 1, 1, 1, 1, 2) + off / off.new_tensor([W, H])
         shapes = torch.tensor([[H, W]], device=query.device)
         # the two queue entries run as one batch of 2B: (2, B, N, C) -> (2B, N, heads, d)
-        v = self.value_proj(torch.stack([hist, query])).view(2 * B, N, h, C // h)
+        cur = query if cur_value is None else cur_value
+        v = self.value_proj(torch.stack([hist, cur])).view(2 * B, N, h, C // h)
         loc = loc.permute(2, 0, 1, 3, 4, 5, 6).reshape(2 * B, N, h, 1, P, 2)
         attn = attn.permute(2, 0, 1, 3, 4, 5).reshape(2 * B, N, h, 1, P)
         o_hist, o_cur = ms_deform_attn(v, shapes, loc, attn).view(2, B, N, C)
@@ -251,11 +261,18 @@ class TemporalSelfAttention(nn.Module):
 # --------------------------------------------------------------------------- spatial cross-attention
 
 def pillar_points(pc_range, H, W, n_heights, device=None):
-    """3-D reference points (N, n_heights, 3): each BEV cell centre at n_heights heights evenly inside
-    [z_min, z_max] (z_k = z_min + (k + 0.5) * (z_max - z_min) / n_heights)."""
-    z_min, z_max = pc_range[2], pc_range[5]
+    """3-D reference points (N, n_heights, 3): each BEV cell centre at BEVFormer's pillar heights
+
+        z_k = z_min + linspace(0.5, Z_r - 0.5, n_heights)_k / Z_r * (z_max - z_min),  Z_r = z_max - z_min (m)
+
+    i.e. from 0.5 m above z_min to 0.5 m below z_max (-4.5, -2.17, 0.17, 2.5 m for 4 over [-5, 3])."""
+    z_min, z_max = float(pc_range[2]), float(pc_range[5])
+    z_r = z_max - z_min
+    if z_r <= 1.0:
+        raise ValueError(f"pc_range: BEVFormer's pillar heights need z_max - z_min > 1 m, got {z_r}")
     xy = bev_cell_centres(pc_range, H, W, device).view(H * W, 1, 2).expand(-1, n_heights, -1)
-    z = z_min + (torch.arange(n_heights, device=device, dtype=torch.float32) + 0.5) * (z_max - z_min) / n_heights
+    z = z_min + torch.linspace(0.5, z_r - 0.5, n_heights, dtype=torch.float64) / z_r * (z_max - z_min)
+    z = z.to(device=device, dtype=torch.float32)
     return torch.cat([xy, z.view(1, n_heights, 1).expand(H * W, -1, -1)], -1)
 
 
@@ -281,9 +298,11 @@ class SpatialCrossAttention(nn.Module):
     Rebatching as in BEVFormer: for every (sample, camera) only the queries that hit that camera are
     gathered (padded to the largest hit count), attended, and scattered back; the sum is divided by
     the hit count clamped to >= 1, so a query that no camera sees gets exactly zero, never NaN.
+    `dropout` is BEVFormer's dropout on the SCA output, used only in the BEVFormer/ViDAR layer
+    (rendering="latent"); CRISP's Eq. (11) has none, so the multimodal layer builds it with 0.
     """
 
-    def __init__(self, dim, heads=8, levels=4, points=8, n_heights=4, dropout=0.1):
+    def __init__(self, dim, heads=8, levels=4, points=8, n_heights=4, dropout=0.0):
         super().__init__()
         self.attn = DeformAttn(dim, heads, levels, points, n_anchors=n_heights)
         self.output_proj = nn.Linear(dim, dim)                              # W_cam
@@ -316,19 +335,19 @@ class SpatialCrossAttention(nn.Module):
 
 class RadarCrossAttention(nn.Module):
     """RCA, Eq. (12): O_rad = RCA(Q_pre, F_rad), dQ_rad = W_rad O_rad. BEV-to-BEV deformable
-    attention over the radar BEV map with 2-D reference points (no projection or visibility)."""
+    attention over the radar BEV map with 2-D reference points (no projection or visibility).
+    No dropout: Eq. (12) has none."""
 
-    def __init__(self, dim, heads=8, points=4, dropout=0.1):
+    def __init__(self, dim, heads=8, points=4):
         super().__init__()
         self.attn = DeformAttn(dim, heads, 1, points)
         self.output_proj = nn.Linear(dim, dim)                              # W_rad
-        self.dropout = nn.Dropout(dropout)
 
     def forward(self, query, radar, bev_hw, ref_2d):
         """query (B, N, C); radar (B, N, C) = F_rad flattened; returns dQ_rad (B, N, C)."""
         shapes = torch.tensor([list(bev_hw)], device=query.device)
         ref = ref_2d[None, :, None, :].expand(query.shape[0], -1, -1, -1)    # (B, N, 1, 2)
-        return self.dropout(self.output_proj(self.attn(query, radar, shapes, ref)))
+        return self.output_proj(self.attn(query, radar, shapes, ref))
 
 
 # --------------------------------------------------------------------------- modality innovation gate
@@ -383,57 +402,88 @@ class ModalityInnovationGate(nn.Module):
 # --------------------------------------------------------------------------- ViDAR latent rendering
 
 class LatentRendering(nn.Module):
-    """ViDAR's latent rendering (the camera-only baseline's operator that CRISP replaces).
+    """ViDAR's latent rendering, the operator of the camera-only (ViDAR) baseline that CRISP replaces.
 
-    Our reading of ViDAR's description (no code copied): per BEV cell, Z_r height-bin logits
-    sigma = Linear(C, Z_r); a 2-D ray from the BEV centre to each cell sampled at one-cell steps
-    (bilinear grid_sample); per height bin the first-hit probability at sample j is
-    P_j = p_j * prod_{i nearer the centre} (1 - p_i), p = sigmoid(sigma); the ray feature is the
-    P-weighted mean (eps 1e-3) of a 16-channel projection of F over the ray samples; it is
-    back-projected to C channels in Z_r groups, group z scaled by the cell's own P_z. No residual
-    (ViDAR's choice); the layer's FFN follows.
+    Facts from ViDAR's released operator and configs (no code copied). Normalised BEV coordinates
+    c_q in [0, 1] (the grid convention above); per cell q the ray from the centre through q has the
+    unit direction u_q = (c_q - 0.5) / |c_q - 0.5| and K = 256 samples
+
+        s_k = 0.5 + u_q * t_k,   t_k = (k + 0.5) * d,   d = grid_step / (min(H, W) // 2),  grid_step 0.5
+
+    stepping outward, past q, to the grid boundary. With Z height bins and p = sigmoid(sigma),
+    sigma = Linear(C, Z) logits read by bilinear interpolation (grid_sample, zeros outside):
+
+        first hit      P_z(q) = p_z(q) * prod_{k: t_k < |c_q - 0.5|} (1 - p_z(s_k))
+        pooling        w_z(q, k) = m_qk P_z(s_k) / (sum_k m_qk P_z(s_k) + 1e-3),   m_qk = [t_k < b_q]
+                       (P_z(s_k): the P map resampled bilinearly; b_q = 0.5 min(1/|u_x|, 1/|u_y|) is
+                       where the ray leaves the BEV square)
+        ray feature    r_g(q) = sum_k w_z(q, k) f_g(s_k),  f = Linear(C, 16) F, channel g in group
+                       z = g // (16 / Z)
+        output         out(q) = Linear(16, C)(r(q)), channel group z (of C / Z) times P_z(q); no
+                       residual (the layer's FFN follows).
+
+    Weights are xavier-uniform, biases PyTorch's default, as ViDAR's transformer initialises them.
+    Samples past every cell's boundary are never used, so only the first K_eff <= K are computed
+    (same result). The centre cell of an odd x odd grid has u = 0 (ViDAR's nan_to_num): its K
+    samples all sit on the centre, kept as one sample of multiplicity K.
     """
 
-    def __init__(self, dim, pc_range, bev_hw, n_bins=16, latent=16, eps=1e-3):
+    def __init__(self, dim, bev_hw, n_bins=16, latent=16, grid_num=256, grid_step=0.5, eps=1e-3):
         super().__init__()
-        if dim % n_bins:
-            raise ValueError(f"latent rendering needs dim % n_bins == 0, got {dim}, {n_bins}")
-        self.sigma = nn.Linear(dim, n_bins)
-        self.latent = nn.Linear(dim, latent)
-        self.back = nn.Linear(latent, dim)
-        self.n_bins, self.eps = n_bins, eps
+        if latent % n_bins or dim % n_bins:
+            raise ValueError(f"latent rendering: the height bins Z must divide the {latent}-channel "
+                             f"projection and dim, got Z={n_bins}, dim={dim}")
         H, W = bev_hw
-        # ray samples in normalised grid coords: for cell q at radius r (in cells), sample j sits at
-        # radius r - j (j = 0 is the cell itself), j = 0..K-1; samples past the centre are masked
-        c = bev_ref_points(H, W) * 2 - 1                                     # (N, 2) in [-1, 1]
-        cell = torch.tensor([2.0 / W, 2.0 / H])
-        r_cells = (c / cell).norm(dim=-1)                                    # (N,) radius in cells
-        K = int(math.ceil(float(r_cells.max()))) + 1
-        j = torch.arange(K, dtype=torch.float32)
-        frac = ((r_cells[:, None] - j[None]) / r_cells.clamp(min=1e-6)[:, None])  # (N, K)
-        self.register_buffer("grid", (c[:, None, :] * frac.clamp(min=0)[..., None]), persistent=False)
-        self.register_buffer("mask", (frac >= 0).float(), persistent=False)  # (N, K)
-        self.bev_hw = (H, W)
+        if min(H, W) < 2:
+            raise ValueError(f"latent rendering: needs a BEV grid of at least 2 x 2, got {H} x {W}")
+        self.sigma = nn.Linear(dim, n_bins)                                  # height-bin logits
+        self.latent = nn.Linear(dim, latent)                                 # C -> 16
+        self.back = nn.Linear(latent, dim)                                   # 16 -> C
+        for lin in (self.sigma, self.latent, self.back):
+            nn.init.xavier_uniform_(lin.weight)
+        self.n_bins, self.eps, self.bev_hw = n_bins, eps, (H, W)
+        # ray geometry in float64 (ties such as t_k == |c_q - 0.5| decided once, not per dtype)
+        c = bev_ref_points(H, W, dtype=torch.float64)                        # (N, 2)
+        rel = c - 0.5
+        r = rel.norm(dim=-1)                                                 # (N,) |c_q - 0.5|
+        u = torch.nan_to_num(rel / r[:, None])                               # (N, 2), 0 at the centre
+        t = (torch.arange(grid_num, dtype=torch.float64) + 0.5) * (grid_step / (min(H, W) // 2))
+        b = 0.5 * torch.minimum(1 / u[:, 0].abs(), 1 / u[:, 1].abs())        # (N,), inf at the centre
+        pool = (t[None] < b[:, None]).double()                               # (N, K) m_qk
+        centre = torch.isinf(b)
+        k_eff = max(int(pool[~centre].sum(-1).max()) if (~centre).any() else 1, 1)
+        pool = pool[:, :k_eff]
+        pool[centre] = 0.0
+        pool[centre, 0] = float(grid_num)                                    # K coincident samples
+        t = t[:k_eff]
+        self.register_buffer("grid", (2 * (0.5 + u[:, None, :] * t[None, :, None]) - 1), persistent=False)
+        self.register_buffer("nearer", (t[None] < r[:, None]).double(), persistent=False)  # (N, K_eff)
+        self.register_buffer("pool", pool, persistent=False)                 # (N, K_eff)
 
     def forward(self, query):
         """query (B, N, C) -> rendered (B, N, C)."""
         B, N, C = query.shape
         H, W = self.bev_hw
-        maps = torch.cat([self.sigma(query), self.latent(query)], -1)       # (B, N, Z_r + 16)
-        maps = maps.transpose(1, 2).reshape(B, -1, H, W)
-        grid = self.grid[None].expand(B, -1, -1, -1)                         # (B, N, K, 2)
-        samp = F.grid_sample(maps, grid, mode="bilinear", align_corners=False)  # (B, Z_r+16, N, K)
-        p = torch.sigmoid(samp[:, :self.n_bins]) * self.mask                 # (B, Z_r, N, K)
-        feat = samp[:, self.n_bins:]                                         # (B, 16, N, K)
-        # transmittance: product of (1 - p) over samples nearer the centre (larger j)
-        log_free = torch.log1p(-p.clamp(max=1 - 1e-6))
-        nearer = log_free.flip(-1).cumsum(-1).flip(-1) - log_free            # sum over i > j
-        P = p * nearer.exp()                                                 # (B, Z_r, N, K)
-        w = P.mean(1, keepdim=True)                                          # (B, 1, N, K)
-        ray = (w * feat).sum(-1) / (w.sum(-1) + self.eps)                    # (B, 16, N)
+        Z = self.n_bins
+        check_shape("query", query, (None, H * W, None))
+        grid = self.grid.to(query.dtype)[None].expand(B, -1, -1, -1)         # (B, N, K, 2) in [-1, 1]
+        sigma = self.sigma(query)                                            # (B, N, Z)
+        # (B, N, Z + 16) -> (B, Z + 16, H, W): logits and the 16-channel projection, sampled together
+        maps = torch.cat([sigma, self.latent(query)], -1).transpose(1, 2).reshape(B, -1, H, W)
+        samp = F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros",
+                             align_corners=False)                            # (B, Z + 16, N, K)
+        # log(1 - p) = logsigmoid(-sigma): finite values and gradients for any logit
+        log_free = (F.logsigmoid(-samp[:, :Z]) * self.nearer.to(query.dtype)).sum(-1)   # (B, Z, N)
+        P = torch.sigmoid(sigma).transpose(1, 2) * log_free.exp()            # (B, Z, N): P_z(q)
+        P_ray = F.grid_sample(P.reshape(B, Z, H, W), grid, mode="bilinear", padding_mode="zeros",
+                              align_corners=False) * self.pool.to(query.dtype)   # (B, Z, N, K)
+        w = P_ray / (P_ray.sum(-1, keepdim=True) + self.eps)
+        feat = samp[:, Z:]                                                   # (B, 16, N, K)
+        # (B, 16, N, K) -> (B, Z, 16 / Z, N, K): channel group z pooled with bin z's weights
+        ray = (feat.unflatten(1, (Z, -1)) * w[:, :, None]).sum(-1).flatten(1, 2)   # (B, 16, N)
         out = self.back(ray.transpose(1, 2))                                 # (B, N, C)
-        # group z of the C channels scaled by the cell's own first-hit probability P_z (j = 0)
-        return (out.view(B, N, self.n_bins, C // self.n_bins) * P[..., 0].transpose(1, 2)[..., None]).view(B, N, C)
+        # (B, N, C) -> (B, N, Z, C / Z): group z scaled by the cell's own P_z(q)
+        return (out.view(B, N, Z, C // Z) * P.transpose(1, 2)[..., None]).view(B, N, C)
 
 
 # --------------------------------------------------------------------------- encoder layer and encoder
@@ -453,7 +503,8 @@ class EncoderLayer(nn.Module):
 
     multimodal rendering (CRISP):  Q_tsa (Eq. 5-10) -> Q_rend = MIG(Q_pre, dQ_cam, dQ_rad)
                                    (Eq. 11-14) -> Q^(l) = LN(Q_rend + FFN(Q_rend))   (Eq. 15)
-    latent rendering (ViDAR):      Q_tsa -> LN(Q_pre + dQ_cam) [-> latent rendering] -> LN(. + FFN(.))
+    latent rendering (ViDAR):      Q_tsa -> LN(Q_pre + Dropout(dQ_cam)) [-> latent rendering]
+                                   -> LN(. + FFN(.))   (BEVFormer's layer; its SCA dropout 0.1)
     """
 
     def __init__(self, dim, heads, pc_range, bev_hw, n_levels, n_heights, tsa_points=4, sca_points=8,
@@ -466,21 +517,23 @@ class EncoderLayer(nn.Module):
         self.rendering, self.use_radar = rendering, use_radar
         self.tsa = TemporalSelfAttention(dim, heads, tsa_points, dropout, radar_prime and use_radar,
                                          temporal_gate)
-        self.sca = SpatialCrossAttention(dim, heads, n_levels, sca_points, n_heights, dropout)
+        # Eq. (11)-(12) carry no dropout; BEVFormer's SCA output does
+        self.sca = SpatialCrossAttention(dim, heads, n_levels, sca_points, n_heights,
+                                         dropout if rendering == "latent" else 0.0)
         if rendering == "multimodal":
             mods = ("cam", "rad") if use_radar else ("cam",)
             if use_radar:
-                self.rca = RadarCrossAttention(dim, heads, rca_points, dropout)
+                self.rca = RadarCrossAttention(dim, heads, rca_points)
             self.mig = ModalityInnovationGate(dim, mig_groups, fusion, mods)
         else:
             # ablation row 2 (radar-enhanced TSA, latent rendering): radar enters through TSA only
             self.cross_norm = nn.LayerNorm(dim)
-            self.latent = LatentRendering(dim, pc_range, bev_hw, latent_bins) if latent_render else None
+            self.latent = LatentRendering(dim, bev_hw, latent_bins) if latent_render else None
         self.ffn = FFN(dim, ffn_dim or 2 * dim, dropout)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d):
-        q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d)        # Eq. (5)-(10)
+    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d, cur_value=None):
+        q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d, cur_value)   # Eq. (5)-(10)
         dq_cam = self.sca(q_pre, cam_value, uv, valid)                       # Eq. (1), (11)
         if self.rendering == "multimodal":
             innov = {"cam": dq_cam}
@@ -497,24 +550,29 @@ class EncoderLayer(nn.Module):
 class BEVEncoder(nn.Module):
     """L encoder layers over one frame: Q^(0) -> Q^(L) = B_t^fused.
 
-    The initial query is a learned BEV embedding plus BEVFormer's ego-state MLP; P_bev is a learned
-    row/column embedding. History enters as `hist` = ego_align(B_{t-1}^fused).
+    The initial query Q^(0) is a learned BEV embedding plus BEVFormer's ego-state MLP; P_bev is a
+    learned row/column embedding. History enters as `hist` = ego_align(B_{t-1}^fused).
+    Standard TSA (no radar priming) with history attends over [B_{t-1}^ego, Q^(0)] in every layer
+    (BEVFormer stacks the queue once, before the loop); with latent rendering at layer
+    `render_layer`, that layer's output replaces Q^(0) for the layers after it (ViDAR's encoder).
     """
 
     def __init__(self, dim, heads, layers, pc_range, bev_hw, n_levels, n_heights, ego_dim=5,
-                 rendering="multimodal", **layer_kw):
+                 rendering="multimodal", render_layer=2, **layer_kw):
         super().__init__()
         H, W = bev_hw
+        if rendering == "latent" and not 0 <= render_layer < layers:
+            raise ValueError(f"render_layer: expected an encoder layer index in [0, {layers}), got {render_layer}")
         self.pc_range, self.bev_hw, self.n_heights = list(pc_range), (H, W), n_heights
         self.bev_embedding = nn.Embedding(H * W, dim)
         self.row_embed = nn.Embedding(H, dim // 2)
         self.col_embed = nn.Embedding(W, dim - dim // 2)
         self.ego_mlp = nn.Sequential(nn.Linear(ego_dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim),
                                      nn.ReLU(inplace=True), nn.LayerNorm(dim))
-        latent_layer = layers // 2 if rendering == "latent" else -1          # ViDAR: one middle layer
+        self.render_layer = render_layer if rendering == "latent" else -1   # ViDAR: one layer
         self.layers = nn.ModuleList([
             EncoderLayer(dim, heads, pc_range, bev_hw, n_levels, n_heights, rendering=rendering,
-                         latent_render=(i == latent_layer), **layer_kw) for i in range(layers)])
+                         latent_render=(i == self.render_layer), **layer_kw) for i in range(layers)])
         self.register_buffer("ref_2d", bev_ref_points(H, W), persistent=False)
         self.register_buffer("ref_3d", pillar_points(pc_range, H, W, n_heights), persistent=False)
 
@@ -539,6 +597,10 @@ class BEVEncoder(nn.Module):
         radar = None if radar is None else radar.flatten(2).transpose(1, 2)
         uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
         cam_value = flatten_levels([f.flatten(0, 1) for f in img_feats])    # once per frame, not per layer
-        for layer in self.layers:
-            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d)
+        # standard TSA: the current entry's value is Q^(0) in every layer (BEVFormer, ViDAR)
+        cur_value = query if hist is not None and not self.layers[0].tsa.radar_prime else None
+        for i, layer in enumerate(self.layers):
+            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d, cur_value)
+            if cur_value is not None and i == self.render_layer:
+                cur_value = query                                            # ViDAR: the rendered layer's output
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

@@ -49,7 +49,11 @@ class CRISPConfig:
     rendering: str = "multimodal"    # "multimodal" (MIG, Eq. 11-14) | "latent" (ViDAR)
     fusion: str = "innovation"       # "innovation" | "scalar" | "full"
     mig_groups: int = 8
-    latent_bins: int = 16
+    latent_bins: int = 16            # Z of ViDAR's latent rendering; must divide 16 and dim
+    # encoder layer of ViDAR's latent rendering (rendering="latent"): ViDAR's index 2 (0-based) in
+    # the paper and ablation presets. Tiny rule (2 layers): layer 0, so that, as in ViDAR, a later
+    # layer reads the rendered BEV (in its TSA current branch and through SCA)
+    render_layer: int = 0
     ego_aware: bool = True           # Eq. (3)
     calibrate: bool = True           # Eq. (4)
     radar_pfn_dim: int = 32
@@ -82,6 +86,9 @@ class CRISPConfig:
         if len(self.w_tau) != self.n_future + 1:
             raise ValueError(f"w_tau: expected n_future + 1 = {self.n_future + 1} weights (tau = 0..n_future), "
                              f"got {len(self.w_tau)}")
+        if self.rendering == "latent" and not 0 <= self.render_layer < self.layers:
+            raise ValueError(f"render_layer: expected an encoder layer index in [0, layers = {self.layers}), "
+                             f"got {self.render_layer}")
         if len(self.pc_range) != 6:
             raise ValueError(f"pc_range: expected [x_min, y_min, z_min, x_max, y_max, z_max], got {self.pc_range}")
 
@@ -108,7 +115,7 @@ class CRISPConfig:
 PAPER = dict(pc_range=[-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], bev_h=200, bev_w=200, dim=256, heads=8,
              layers=6, n_levels=4, n_heights=4, ffn_dim=512, mig_groups=8, radar_pfn_dim=64,
              img_backbone="resnet101", img_h=928, img_w=1600, n_cam=6, occ_bins=16, dec_layers=3,
-             w_tau=[1.0] * 4, n_future=3, n_future_eval=6, n_sweeps=6, history=2)
+             w_tau=[1.0] * 4, n_future=3, n_future_eval=6, n_sweeps=6, history=2, render_layer=2)
 PRESETS = {
     "tiny": {},
     "paper": PAPER,
@@ -227,7 +234,7 @@ class CRISP(nn.Module):
             rendering=cfg.rendering, tsa_points=cfg.tsa_points, sca_points=cfg.sca_points,
             rca_points=cfg.rca_points, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, use_radar=cfg.use_radar,
             radar_prime=cfg.radar_prime, temporal_gate=cfg.temporal_gate, fusion=cfg.fusion,
-            mig_groups=cfg.mig_groups, latent_bins=cfg.latent_bins)
+            mig_groups=cfg.mig_groups, latent_bins=cfg.latent_bins, render_layer=cfg.render_layer)
         # the decoder exists only for pretraining; downstream models build CRISP(cfg, with_decoder=False)
         self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
                                      cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None

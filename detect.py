@@ -36,7 +36,7 @@ REG_LOSS_WEIGHT = 0.25
 BACKBONE_FIELDS = ("pc_range", "bev_h", "bev_w", "dim", "heads", "layers", "n_levels", "n_heights",
                    "tsa_points", "sca_points", "rca_points", "ffn_dim", "modality", "radar_prime",
                    "temporal_gate", "rendering", "fusion", "mig_groups", "latent_bins", "ego_aware", "calibrate",
-                   "radar_pfn_dim", "radar_max_points", "img_backbone")
+                   "radar_pfn_dim", "radar_max_points", "img_backbone", "render_layer")
 INPUT_FIELDS = ("img_h", "img_w", "n_cam", "history", "n_sweeps")
 
 

@@ -1,0 +1,410 @@
+"""The baselines as their authors built them: ViDAR's latent rendering, BEVFormer's standard TSA and
+pillar heights, ViDAR's future decoder (Eq. 16-17), and the dropout-free Eq. (11)-(12).
+
+Each operator is compared by value with a naive float64 transcription written here (loops over
+cells, ray samples and sampling points, hand bilinear interpolation), on non-square grids, batch 2,
+random non-trivial weights, and ego motion that differs per step and per sample."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bev import (BEVEncoder, EncoderLayer, LatentRendering, RadarCrossAttention, bev_ref_points, pillar_points)
+from crisp import CRISPConfig
+from decoder import FutureDecoder
+
+
+# ---- naive helpers (numpy, float64) ----
+def bilinear(img, x, y):
+    """img (d, H, W); (x, y) normalised to [0, 1], pixel centres at (i + 0.5) / size, zeros outside
+    (grid_sample's bilinear, align_corners=False, zeros padding, written out)."""
+    d, H, W = img.shape
+    px, py = x * W - 0.5, y * H - 0.5
+    x0, y0 = math.floor(px), math.floor(py)
+    out = np.zeros(d)
+    for xi in (x0, x0 + 1):
+        for yi in (y0, y0 + 1):
+            if 0 <= xi < W and 0 <= yi < H:
+                out += img[:, yi, xi] * (1 - abs(px - xi)) * (1 - abs(py - yi))
+    return out
+
+
+def np_(t):
+    return t.detach().double().numpy()
+
+
+def sigmoid(x):
+    return 1 / (1 + np.exp(-x))
+
+
+def randomise(module, gen, scale=0.3):
+    """Non-trivial weights: every parameter gets N(0, scale^2) noise added (offsets, weights, biases)."""
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * scale)
+    return module
+
+
+# ---- ViDAR latent rendering ----
+def test_latent_rendering_hand_made_rays():
+    """2 x 4 grid: d = 0.5 / (2 // 2) = 0.5, t_k = 0.25, 0.75, ...; every cell is at radius sqrt(5)/8
+    or sqrt(13)/8 (0.28, 0.45) with its ray leaving the square at 0.56 or 0.60, so each ray has exactly
+    one sample s_q = 0.5 + 0.25 u_q, both nearer than q and inside the square. With constant bin logits
+    (p_z = c_z): P_z = c_z (1 - c_z) in every cell, the P map is constant at s_q, the pooling weight is
+    P_z / (P_z + 1e-3), and the ray feature is that weight times the 16-channel projection at s_q."""
+    H, W, C, Z = 2, 4, 8, 2
+    g = torch.Generator().manual_seed(0)
+    m = LatentRendering(C, (H, W), n_bins=Z).double()
+    randomise(m, g)
+    with torch.no_grad():
+        m.sigma.weight.zero_()
+        m.sigma.bias.copy_(torch.tensor([0.7, -1.3], dtype=torch.float64))
+    q = torch.randn(2, H * W, C, generator=g, dtype=torch.float64)
+    out = m(q)
+    c = sigmoid(np.array([0.7, -1.3]))
+    P = c * (1 - c)                                                          # (Z,)
+    w = P / (P + 1e-3)
+    lat = np_(m.latent(q)).transpose(0, 2, 1).reshape(2, 16, H, W)          # (B, 16, H, W)
+    Wb, bb = np_(m.back.weight), np_(m.back.bias)
+    for b in range(2):
+        for h in range(H):
+            for x in range(W):
+                rx, ry = (x + 0.5) / W - 0.5, (h + 0.5) / H - 0.5
+                r = math.hypot(rx, ry)
+                assert 0.25 < r < 0.75 and 0.25 < 0.5 * min(r / abs(rx), r / abs(ry)) < 0.75
+                s = (0.5 + 0.25 * rx / r, 0.5 + 0.25 * ry / r)
+                ray = np.repeat(w, 16 // Z) * bilinear(lat[b], *s)           # channel g in bin g // 8
+                expect = (Wb @ ray + bb) * np.repeat(P, C // Z)
+                np.testing.assert_allclose(np_(out[b, h * W + x]), expect, rtol=1e-10, atol=1e-12)
+
+
+def naive_latent_rendering(m, query, H, W, grid_num=256, grid_step=0.5, eps=1e-3):
+    """ViDAR's latent rendering with loops over cells and all 256 ray samples."""
+    B, N, C = query.shape
+    Z = m.n_bins
+    sig = np_(m.sigma(query)).transpose(0, 2, 1).reshape(B, Z, H, W)
+    lat = np_(m.latent(query)).transpose(0, 2, 1).reshape(B, -1, H, W)
+    L = lat.shape[1]
+    d = grid_step / (min(H, W) // 2)
+    ts = [(k + 0.5) * d for k in range(grid_num)]
+
+    def ray(h, x):
+        rx, ry = (x + 0.5) / W - 0.5, (h + 0.5) / H - 0.5
+        r = math.hypot(rx, ry)
+        ux, uy = (rx / r, ry / r) if r > 0 else (0.0, 0.0)
+        bound = 0.5 * min(1 / abs(ux) if ux else math.inf, 1 / abs(uy) if uy else math.inf)
+        return r, ux, uy, bound
+
+    P = np.zeros((B, Z, H, W))
+    for b in range(B):
+        for h in range(H):
+            for x in range(W):
+                r, ux, uy, _ = ray(h, x)
+                T = np.ones(Z)
+                for t in ts:
+                    if t < r:                                                # strictly nearer the centre
+                        T *= 1 - sigmoid(bilinear(sig[b], 0.5 + ux * t, 0.5 + uy * t))
+                P[b, :, h, x] = sigmoid(sig[b, :, h, x]) * T
+    Wb, bb = np_(m.back.weight), np_(m.back.bias)
+    out = np.zeros((B, N, C))
+    for b in range(B):
+        for h in range(H):
+            for x in range(W):
+                _, ux, uy, bound = ray(h, x)
+                wsum, acc = np.zeros(Z), np.zeros((Z, L // Z))
+                for t in ts:
+                    if t < bound:                                            # inside the BEV square
+                        s = (0.5 + ux * t, 0.5 + uy * t)
+                        pk = bilinear(P[b], *s)
+                        wsum += pk
+                        acc += pk[:, None] * bilinear(lat[b], *s).reshape(Z, L // Z)
+                feat = (acc / (wsum + eps)[:, None]).reshape(L)
+                out[b, h * W + x] = ((Wb @ feat + bb).reshape(Z, C // Z) * P[b, :, h, x][:, None]).reshape(C)
+    return out
+
+
+@pytest.mark.parametrize("H, W", [(5, 8), (5, 7)])                          # (5, 7): a centre cell, u = 0
+def test_latent_rendering_equals_naive_vidar_loops(H, W):
+    g = torch.Generator().manual_seed(H * W)
+    C, Z = 8, 4
+    m = randomise(LatentRendering(C, (H, W), n_bins=Z).double(), g)
+    q = torch.randn(2, H * W, C, generator=g, dtype=torch.float64) * 2
+    np.testing.assert_allclose(np_(m(q)), naive_latent_rendering(m, q, H, W), rtol=1e-9, atol=1e-12)
+
+
+def test_latent_rendering_init_and_bad_sizes():
+    m = LatentRendering(64, (6, 10), n_bins=16)
+    assert m.grid.shape[-2] < 256                                            # samples past every boundary skipped
+    for lin in (m.sigma, m.latent, m.back):                                  # xavier-uniform bound
+        bound = math.sqrt(6 / sum(lin.weight.shape))
+        assert lin.weight.abs().max() <= bound and lin.weight.abs().max() > 0.8 * bound
+    with pytest.raises(ValueError, match="divide"):
+        LatentRendering(64, (4, 4), n_bins=32)                               # Z must divide 16
+    with pytest.raises(ValueError, match="divide"):
+        LatentRendering(12, (4, 4), n_bins=8)                                # ... and C
+    with pytest.raises(ValueError, match="render_layer"):
+        CRISPConfig(rendering="latent", layers=2, render_layer=2)
+    assert CRISPConfig.preset("paper").render_layer == 2 and CRISPConfig.preset("ablation").render_layer == 2
+    assert CRISPConfig.preset("tiny").render_layer == 0
+
+
+# ---- BEVFormer pillar heights ----
+def test_pillar_heights_are_bevformers():
+    pts = pillar_points([-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], 3, 5, 4)
+    torch.testing.assert_close(pts[0, :, 2], torch.tensor([-4.5, -2.5 + 1 / 3, 0.5 - 1 / 3, 2.5]))
+    for z_min, z_max, n in ((-2.0, 4.0, 4), (-5.0, 3.0, 8), (-1.0, 2.5, 3)):
+        zr = z_max - z_min                                                   # BEVFormer's Z (metres)
+        expect = [z_min + (0.5 + k * (zr - 1) / (n - 1)) / zr * (z_max - z_min) for k in range(n)]
+        got = pillar_points([-8, -8, z_min, 8, 8, z_max], 2, 3, n)
+        torch.testing.assert_close(got[..., 2], torch.tensor(expect).expand(6, n))
+    with pytest.raises(ValueError, match="z_max - z_min"):
+        pillar_points([-8, -8, 0.0, 8, 8, 1.0], 2, 2, 4)
+
+
+# ---- BEVFormer's standard TSA: the current branch is Q^(0) in every layer ----
+PC = [-12.0, -12.0, -2.0, 12.0, 12.0, 4.0]
+
+
+def camera():
+    """lidar2img (4, 4) of a forward-looking pinhole at 1.6 m, image 48 x 96."""
+    E = torch.eye(4, dtype=torch.float64)
+    E[:3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]], dtype=torch.float64)
+    E[:3, 3] = -E[:3, :3] @ torch.tensor([0.0, 0, 1.6], dtype=torch.float64)
+    K = torch.eye(4, dtype=torch.float64)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 40.0, 40.0, 48.0, 24.0
+    return K @ E
+
+
+def encoder_inputs(gen, B=2, C=16):
+    feats = [torch.randn(B, 1, C, 6, 12, generator=gen, dtype=torch.float64)]
+    l2i = camera()[None, None].expand(B, 1, 4, 4)
+    ego = torch.randn(B, 5, generator=gen, dtype=torch.float64)
+    return feats, l2i, ego
+
+
+def naive_tsa(tsa, x, pos, hist, cur, H, W):
+    """Eq. (2) written out: offsets / weights from concat(hist, x + pos), deformable attention over
+    the queue [hist, cur], fixed average, Q_tsa = LN(x + Linear_o(.)). x, hist, cur (B, N, C)."""
+    B, N, C = x.shape
+    h, P = tsa.heads, tsa.points
+    z = torch.cat([hist, x + pos], -1)
+    off = np_(tsa.sampling_offsets(z)).reshape(B, N, 2, h, P, 2)
+    a = np_(tsa.attention_weights(z)).reshape(B, N, 2, h, P)
+    a = np.exp(a) / np.exp(a).sum(-1, keepdims=True)
+    ref = np_(bev_ref_points(H, W))
+    vals = [np_(tsa.value_proj(v)).reshape(B, H, W, h, C // h).transpose(0, 3, 4, 1, 2) for v in (hist, cur)]
+    o = np.zeros((2, B, N, h, C // h))
+    for e in range(2):
+        for b in range(B):
+            for n in range(N):
+                for k in range(h):
+                    for p in range(P):
+                        loc = ref[n] + off[b, n, e, k, p] / np.array([W, H])
+                        o[e, b, n, k] += a[b, n, e, k, p] * bilinear(vals[e][b, k], *loc)
+    o_temp = torch.from_numpy(0.5 * o[1] + 0.5 * o[0]).reshape(B, N, C)
+    return tsa.norm(x + tsa.output_proj(o_temp))
+
+
+def record_tsa(encoder):
+    """Forward hooks on every layer's TSA: list of (args, output) per layer."""
+    seen = [[] for _ in encoder.layers]
+    for i, layer in enumerate(encoder.layers):
+        layer.tsa.register_forward_hook(lambda mod, args, out, i=i: seen[i].append((args, out)))
+    return seen
+
+
+def standard_encoder(gen, rendering="multimodal", render_layer=2, H=4, W=6, C=16, radar_prime=False):
+    enc = BEVEncoder(C, 2, 3, PC, (H, W), 1, 4, rendering=rendering, render_layer=render_layer,
+                     tsa_points=2, sca_points=4, rca_points=2, ffn_dim=32, dropout=0.0,
+                     use_radar=radar_prime, radar_prime=radar_prime, temporal_gate=False, mig_groups=2,
+                     latent_bins=4)
+    return randomise(enc.double().eval(), gen)
+
+
+def test_standard_tsa_current_branch_is_the_initial_query_in_every_layer():
+    g = torch.Generator().manual_seed(1)
+    H, W, C = 4, 6, 16
+    enc = standard_encoder(g)
+    feats, l2i, ego = encoder_inputs(g)
+    hist = torch.randn(2, C, H, W, generator=g, dtype=torch.float64)
+    seen = record_tsa(enc)
+    with torch.no_grad():
+        enc(feats, l2i, (48, 96), ego, hist=hist)
+        q0 = enc.bev_embedding.weight[None] + enc.ego_mlp(ego)[:, None]       # Q^(0)
+        hist_q = hist.flatten(2).transpose(1, 2)
+        for i in range(3):
+            (x, pos, *_), out = seen[i][0]
+            torch.testing.assert_close(out, naive_tsa(enc.layers[i].tsa, x, pos, hist_q, q0, H, W))
+        # the layer's own query (the old reading) gives a different layer-2 TSA: the test can fail
+        (x, pos, *_), out = seen[2][0]
+        assert (out - naive_tsa(enc.layers[2].tsa, x, pos, hist_q, x, H, W)).abs().max() > 1e-3
+        # no history: BEVFormer puts this layer's query in both queue entries
+        seen[2].clear()
+        enc(feats, l2i, (48, 96), ego, hist=None)
+        (x, pos, *_), out = seen[2][0]
+        torch.testing.assert_close(out, naive_tsa(enc.layers[2].tsa, x, pos, x, x, H, W))
+
+
+def test_vidar_rendering_layer_output_replaces_the_current_value():
+    """ViDAR's encoder: after the latent-rendering layer, the current half of the TSA value is that
+    layer's output for the following layers; before it, Q^(0)."""
+    g = torch.Generator().manual_seed(2)
+    H, W, C = 4, 6, 16
+    enc = standard_encoder(g, rendering="latent", render_layer=1)
+    assert [layer.latent is not None for layer in enc.layers] == [False, True, False]
+    feats, l2i, ego = encoder_inputs(g)
+    hist = torch.randn(2, C, H, W, generator=g, dtype=torch.float64)
+    outs = []
+    for layer in enc.layers:
+        layer.register_forward_hook(lambda mod, args, out: outs.append(out))
+    seen = record_tsa(enc)
+    with torch.no_grad():
+        enc(feats, l2i, (48, 96), ego, hist=hist)
+        q0 = enc.bev_embedding.weight[None] + enc.ego_mlp(ego)[:, None]
+        hist_q = hist.flatten(2).transpose(1, 2)
+        for i, cur in ((0, q0), (1, q0), (2, outs[1])):
+            (x, pos, *_), out = seen[i][0]
+            torch.testing.assert_close(out, naive_tsa(enc.layers[i].tsa, x, pos, hist_q, cur, H, W))
+
+
+def test_radar_primed_tsa_attends_over_its_own_primed_query():
+    g = torch.Generator().manual_seed(3)
+    enc = standard_encoder(g, radar_prime=True)
+    feats, l2i, ego = encoder_inputs(g)
+    hist = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    radar = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    seen = record_tsa(enc)
+    with torch.no_grad():
+        enc(feats, l2i, (48, 96), ego, hist=hist, radar=radar)
+    assert all(s[0][0][6] is None for s in seen)                            # cur_value: the layer's own Q^
+
+
+# ---- Eq. (11)-(12): no dropout on dQ_cam / dQ_rad; BEVFormer's SCA dropout kept in its layer ----
+def test_innovations_carry_no_dropout():
+    torch.manual_seed(0)
+    kw = dict(tsa_points=2, sca_points=4, rca_points=2, ffn_dim=32, dropout=0.5, mig_groups=2, latent_bins=4)
+    crisp_layer = EncoderLayer(16, 2, PC, (4, 6), 1, 4, **kw).train()
+    vidar_layer = EncoderLayer(16, 2, PC, (4, 6), 1, 4, rendering="latent", use_radar=False, **kw).train()
+    assert crisp_layer.sca.dropout.p == 0.0 and vidar_layer.sca.dropout.p == 0.5
+    rca = RadarCrossAttention(16, 2, 2).train()
+    assert not any(isinstance(m, torch.nn.Dropout) for m in rca.modules())
+    q, radar = torch.randn(2, 24, 16), torch.randn(2, 24, 16)
+    args = (q, radar, (4, 6), bev_ref_points(4, 6))
+    torch.testing.assert_close(rca(*args), rca(*args))
+
+
+# ---- ViDAR's future decoder (Eq. 16-17) ----
+def se2(yaw, x, y, z=0.0):
+    T = torch.eye(4, dtype=torch.float64)
+    T[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    T[:3, 3] = torch.tensor([x, y, z])
+    return T
+
+
+def make_decoder(gen, H=4, W=6, C=16, layers=2):
+    dec = FutureDecoder(C, 2, PC, (H, W), n_bins=4, layers=layers, points=2, ffn_dim=32, dropout=0.0)
+    return randomise(dec.double().eval(), gen)
+
+
+def naive_deform(attn, query, value, ref, H, W):
+    """One-level deformable attention written out: query (B, N, C) predicts offsets (in cells) and
+    softmax weights; bilinear samples of value_proj(value) at ref + offset / (W, H)."""
+    B, N, C = query.shape
+    h, P = attn.heads, attn.points
+    off = np_(attn.sampling_offsets(query)).reshape(B, N, h, P, 2)
+    a = np_(attn.attention_weights(query)).reshape(B, N, h, P)
+    a = np.exp(a) / np.exp(a).sum(-1, keepdims=True)
+    v = np_(attn.value_proj(value)).reshape(B, H, W, h, C // h).transpose(0, 3, 4, 1, 2)
+    out = np.zeros((B, N, h, C // h))
+    for b in range(B):
+        for n in range(N):
+            for k in range(h):
+                for p in range(P):
+                    out[b, n, k] += a[b, n, k, p] * bilinear(v[b, k], *(ref[b][n] + off[b, n, k, p] / np.array([W, H])))
+    return torch.from_numpy(out.reshape(B, N, C))
+
+
+def naive_decoder(dec, bev, fut, n_future, ego_mode="cumulative"):
+    """Eq. (16)-(17) written out. ego_mode: "cumulative" (dT_{t -> t+tau}, the paper), or the wrong
+    readings "one_step" (dT_{t+tau-1 -> t+tau}) and "first" (step 0's motion at every step)."""
+    B, C, H, W = bev.shape
+    x_min, y_min, _, x_max, y_max, _ = PC
+    head = lambda s: dec.occ_head(s).transpose(1, 2).reshape(B, -1, H, W)
+    pos = torch.cat([dec.row_embed.weight[:, None].expand(H, W, -1),
+                     dec.col_embed.weight[None].expand(H, W, -1)], -1).reshape(1, H * W, C)
+    ref_self = [np_(bev_ref_points(H, W))] * B
+    state = bev.flatten(2).transpose(1, 2)
+    logits = [head(state)]
+    cum = [np.eye(4) for _ in range(B)]
+    for tau in range(n_future):
+        ego, ref_cross = [], []
+        for b in range(B):
+            step = np_(fut[b, tau])
+            cum[b] = cum[b] @ step
+            M = {"cumulative": cum[b], "one_step": step, "first": np_(fut[b, 0])}[ego_mode]
+            ego.append([M[0, 3], M[1, 3], M[2, 3], math.atan2(M[1, 0], M[0, 0])])
+            pts = []
+            for h in range(H):
+                for x in range(W):
+                    p = np.array([x_min + (x + 0.5) * (x_max - x_min) / W, y_min + (h + 0.5) * (y_max - y_min) / H])
+                    q = step[:2, :2] @ p + step[:2, 3]                       # into frame t+tau-1
+                    pts.append([(q[0] - x_min) / (x_max - x_min), (q[1] - y_min) / (y_max - y_min)])
+            ref_cross.append(np.array(pts))
+        query = dec.query_embed.weight[None] + dec.ego_mlp(torch.tensor(ego, dtype=torch.float64))[:, None]
+        prev = state + dec.prev_embed
+        for L in dec.layers:
+            q = L.norms[0](query + L.self_proj(naive_deform(L.self_attn, query + pos, query, ref_self, H, W)))
+            q = L.norms[1](q + L.cross_proj(naive_deform(L.cross_attn, q + pos, prev, ref_cross, H, W)))
+            query = L.norms[2](q + L.ffn(q))
+        state = query
+        logits.append(head(state))
+    return logits
+
+
+def future_motion(B=2, T=3):
+    """Per-sample, per-step different SE(2) motions with z offsets: fut[b, k] maps frame t+k+1 -> t+k."""
+    return torch.stack([torch.stack([se2(0.05 + 0.1 * k - 0.07 * b, 1.5 + 0.8 * k + b, -0.4 + 0.3 * k * (b + 1),
+                                         0.05 * k) for k in range(T)]) for b in range(B)])
+
+
+def test_decoder_equals_naive_eq16_with_cumulative_ego_and_one_step_geometry():
+    g = torch.Generator().manual_seed(4)
+    dec = make_decoder(g)
+    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    fut = future_motion()
+    with torch.no_grad():
+        got = dec(bev, fut, 3)
+        want = naive_decoder(dec, bev, fut, 3)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b)
+        assert not hasattr(dec, "cur_head")                                  # one head for every frame
+        for mode in ("one_step", "first"):                                   # the wrong readings differ
+            wrong = naive_decoder(dec, bev, fut, 3, mode)
+            assert (got[2] - wrong[2]).abs().max() > 1e-4 and (got[3] - wrong[3]).abs().max() > 1e-4
+
+
+def test_decoder_output_depends_on_query_pos():
+    g = torch.Generator().manual_seed(5)
+    dec = make_decoder(g, layers=1)
+    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    fut = future_motion(T=2)
+    with torch.no_grad():
+        a = dec(bev, fut, 2)
+        dec.row_embed.weight.add_(torch.randn(dec.row_embed.weight.shape, generator=g, dtype=torch.float64))
+        b = dec(bev, fut, 2)
+    torch.testing.assert_close(a[0], b[0])                                  # tau = 0 reads B_t only
+    assert all((x - y).abs().max() > 1e-4 for x, y in zip(a[1:], b[1:]))
+
+
+def test_one_cell_ego_translation_shifts_cross_attention_refs_by_one_cell():
+    dec = make_decoder(torch.Generator().manual_seed(6))
+    H, W = dec.bev_hw
+    cell = ((PC[3] - PC[0]) / W, (PC[4] - PC[1]) / H)
+    T = torch.stack([se2(0.0, cell[0], 0.0), se2(0.0, 0.0, -cell[1])])     # +1 cell in x; -1 cell in y
+    ref = dec.cross_ref_points(T)[:, :, 0]                                   # (B, N, 2)
+    yy, xx = torch.meshgrid((torch.arange(H, dtype=torch.float64) + 0.5) / H,
+                            (torch.arange(W, dtype=torch.float64) + 0.5) / W, indexing="ij")
+    base = torch.stack([xx, yy], -1).reshape(H * W, 2)                       # cell centres in [0, 1]
+    torch.testing.assert_close(ref[0], base + torch.tensor([1 / W, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(ref[1], base - torch.tensor([0.0, 1 / H], dtype=torch.float64), rtol=0, atol=1e-12)
