@@ -12,7 +12,7 @@ Grid convention (the one used everywhere in this repo)
 One encoder layer (Sec. 3.3): radar-enhanced TSA (Eq. 5-10) -> multimodal feature rendering
 (SCA Eq. 1/11, RCA Eq. 12, MIG Eq. 13-14) -> FFN + LN (Eq. 15). With `modality="camera"` and
 `rendering="latent"` the layer is BEVFormer's (TSA -> SCA -> FFN) with ViDAR's latent rendering in
-one middle layer: the ViDAR baseline.
+layer `render_layer`: the ViDAR baseline.
 """
 import math
 
