@@ -274,7 +274,7 @@ def test_radar_point_at_known_xy_is_read_by_the_bev_query_at_that_xy():
     torch.testing.assert_close(on_bev, expect)
     # RCA (Eq. 12) over the radar grid: with the sampling offsets at zero every query samples its own
     # reference point; only query h * W + w sees v (through value_proj, then W_rad)
-    rca = RadarCrossAttention(C, heads=2, points=2, dropout=0.0).double()
+    rca = RadarCrossAttention(C, heads=2, points=2).double()
     with torch.no_grad():
         rca.attn.sampling_offsets.bias.zero_()
         for lin in (rca.attn.value_proj, rca.output_proj):
