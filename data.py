@@ -70,6 +70,10 @@ STRUCT_PALETTE = [(0.55, 0.55, 0.55), (0.6, 0.45, 0.3), (0.45, 0.35, 0.28), (0.7
 RCS = np.array([8.0, 15.0, -3.0, 0.0])  # dBsm by class; structures 12, poles 3, clutter -5
 SUN = np.array([0.4, 0.3, 0.866]) / np.linalg.norm([0.4, 0.3, 0.866])  # world frame
 SKY = np.array([0.65, 0.78, 0.95], np.float32)
+# the 5 radars of nuScenes (FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT): x, y, z (m), yaw (rad)
+# in the ego frame; the same numbers as nuscenes_data.RADAR_MOUNT (a test checks)
+RADAR_MOUNTS = ((3.41, 0.0, 0.5, 0.0), (2.42, 0.80, 0.5, 1.54), (2.42, -0.80, 0.5, -1.54), (-0.56, 0.63, 0.5, 3.05),
+                (-0.56, -0.62, 0.5, -3.05))
 EGO_HALF = np.array([2.4, 1.0])  # ego footprint half extents for collision avoidance, m
 F32 = np.float32
 
@@ -87,7 +91,9 @@ class SceneConfig:
     cam_height: float = 1.6
     n_sweeps: int = 3            # radar sweeps per input frame, sweep_dt apart (back in time)
     sweep_dt: float = 1.0 / 13.0
-    radar_range: float = 70.0
+    radar_range: float = 70.0    # per sensor, from its mount (ARS 408 near range)
+    radar_fov_deg: float = 120.0  # per sensor, centred on its boresight (ARS 408 near range +-60 deg)
+    radar_dropout: float = 0.05  # probability that one sensor's sweep is lost
     lidar_elev_deg: Tuple[float, float] = (-25.0, 3.0)  # lowest / highest beam
     lidar_n_beams: int = 16
     lidar_n_azimuth: int = 360
@@ -114,14 +120,67 @@ def wrap_angle(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def ego_pose(v, w, t):
-    """Exact planar pose (x, y, yaw) (..., 3) in the world at times t (s) for constant
-    speed v and yaw rate w, starting at the origin heading +x at t = 0."""
-    t = np.asarray(t, np.float64)
-    a = w * t
-    x = v * t * np.sinc(a / np.pi)                        # v sin(a) / w
-    y = v * t * np.sin(a / 2) * np.sinc(a / (2 * np.pi))  # v (1 - cos a) / w
-    return np.stack([x, y, a], -1)
+MANOEUVRES = ("cruise", "accelerate", "brake", "stop", "turn", "lane_change")
+MANOEUVRE_P = (0.25, 0.2, 0.15, 0.07, 0.18, 0.15)
+EGO_V_MAX = 15.0      # m/s
+EGO_DT = 0.01         # s, integration step of the ego profile (poses interpolated linearly between steps)
+EGO_T_LO = -2.0       # s, the profile covers [EGO_T_LO, t_hi]; frame 0 is t = 0
+RAMP = 0.2            # s, the control ramps linearly over 2 * RAMP at each segment boundary (finite jerk)
+N_SEGMENTS = 16       # manoeuvre segments drawn per scene (a fixed number of draws: scenes stay reproducible)
+
+
+def ego_profile(rng, n=N_SEGMENTS):
+    """Draw a piecewise control profile: n segments of 1-2.5 s from EGO_T_LO, each a manoeuvre of
+    MANOEUVRES with a constant target longitudinal acceleration a (m/s^2) and path curvature kappa
+    (1/m); a lane change is kappa then -kappa over its two halves. -> initial speed v0 at EGO_T_LO
+    and control knots (times (K,), a (K,), kappa (K,)), linear in between."""
+    v0 = rng.uniform(2, 13) * (rng.random() > 0.05)                 # 5% start at rest
+    kind = rng.choice(len(MANOEUVRES), n, p=MANOEUVRE_P)
+    dur = rng.uniform(1.0, 2.5, n)
+    acc = np.select([kind == 1, kind == 2, kind == 3, kind == 4], [rng.uniform(0.8, 2.5, n), rng.uniform(-3, -1, n),
+                    rng.uniform(-5, -3, n), rng.uniform(-1, 0.5, n)], 0.0)
+    side = rng.choice([-1.0, 1.0], n)
+    kap = np.select([kind == 4, kind == 5], [side * rng.uniform(0.02, 0.06, n), side * rng.uniform(0.01, 0.03, n)],
+                    rng.normal(0, 0.002, n))
+    t, a, k, t0 = [], [], [], EGO_T_LO
+    for j in range(n):
+        halves = (kap[j], -kap[j]) if kind[j] == 5 else (kap[j],)
+        h = dur[j] / len(halves)
+        for q, kq in enumerate(halves):                              # knots just inside each piece
+            t += [t0 + q * h + RAMP, t0 + (q + 1) * h - RAMP]
+            a += [acc[j]] * 2
+            k += [kq] * 2
+        t0 += dur[j]
+    return float(v0), np.array(t), np.array(a), np.array(k)
+
+
+def integrate_profile(v0, knots_t, knots_a, knots_k, t_hi):
+    """Integrate the unicycle model on the grid EGO_T_LO + EGO_DT * k up to t_hi (midpoint rule):
+    v' = a (v clipped to [0, EGO_V_MAX]: a stop holds at 0), yaw' = kappa v. Rebased so that the
+    pose at t = 0 is the origin heading +x. -> grid t (G,), pose (G, 3) x, y, yaw, state (G, 3):
+    v, the realised dv/dt and the yaw rate, at the grid times."""
+    n = int(math.ceil((t_hi - EGO_T_LO) / EGO_DT)) + 1
+    t = EGO_T_LO + EGO_DT * np.arange(n)
+    mid = t[:-1] + EGO_DT / 2
+    a, kap = np.interp(mid, knots_t, knots_a), np.interp(mid, knots_t, knots_k)
+    v = np.empty(n)
+    v[0] = v0
+    for i in range(n - 1):                                           # sequential: the clip makes it a recursion
+        v[i + 1] = min(max(v[i] + a[i] * EGO_DT, 0.0), EGO_V_MAX)
+    v_mid = (v[:-1] + v[1:]) / 2
+    dyaw = kap * v_mid * EGO_DT
+    yaw = np.concatenate([[0.0], np.cumsum(dyaw)])
+    yaw_mid = yaw[:-1] + dyaw / 2
+    x = np.concatenate([[0.0], np.cumsum(v_mid * np.cos(yaw_mid) * EGO_DT)])
+    y = np.concatenate([[0.0], np.cumsum(v_mid * np.sin(yaw_mid) * EGO_DT)])
+    i0 = int(round(-EGO_T_LO / EGO_DT))                              # grid index of t = 0
+    c, s = math.cos(yaw[i0]), math.sin(yaw[i0])
+    dx, dy = x - x[i0], y - y[i0]
+    pose = np.stack([c * dx + s * dy, -s * dx + c * dy, yaw - yaw[i0]], 1)
+    dv = np.diff(v) / EGO_DT                                         # realised acceleration per step
+    acc = np.interp(t, mid, dv)
+    rate = np.interp(t, mid, kap) * v
+    return t, pose, np.stack([v, acc, rate], 1)
 
 
 def pose_matrix(pose):
@@ -242,8 +301,10 @@ def _pairwise_overlap(cen, yaw, half):
 class World:
     """One scene in the world frame at time 0 (= frame 0). Objects: structures first
     (label -1), then agents (label = CLASSES index)."""
-    v: float
-    w: float
+    ego_t: np.ndarray = field(repr=False)      # (G,) grid times of the integrated ego profile, s
+    ego_grid: np.ndarray = field(repr=False)   # (G, 3) ego pose x, y, yaw in the world at ego_t
+    ego_state_grid: np.ndarray = field(repr=False)  # (G, 3) speed, dv/dt, yaw rate at ego_t
+    knots: tuple = field(repr=False)           # the control profile: (v0, times, a, kappa), see ego_profile
     label: np.ndarray = field(repr=False)   # (K,) int64
     pos0: np.ndarray = field(repr=False)    # (K, 2) footprint centre at t = 0
     vel: np.ndarray = field(repr=False)     # (K, 2) world velocity, m/s
@@ -252,6 +313,20 @@ class World:
     color: np.ndarray = field(repr=False)   # (K, 3) rgb in [0, 1]
     rcs: np.ndarray = field(repr=False)     # (K,) mean rcs, dBsm
 
+    def ego_pose(self, t):
+        """Ego pose (..., 3) x, y, yaw in the world at times t (s), linear between grid steps."""
+        t = np.asarray(t, np.float64)
+        if t.min() < self.ego_t[0] - 1e-9 or t.max() > self.ego_t[-1] + 1e-9:
+            raise ValueError(f"ego_pose: t in [{self.ego_t[0]}, {self.ego_t[-1]}] s expected, got {t.min()}..{t.max()}")
+        return np.stack([np.interp(t, self.ego_t, self.ego_grid[:, k]) for k in range(3)], -1)
+
+    def ego_state(self, t):
+        """c_t of Eq. (3) at times t: (..., 5) (vx, vy, ax, ay, yaw_rate) in the ego's own frame
+        (no side slip: vy = 0; ax = dv/dt; ay = v * yaw_rate, the centripetal acceleration)."""
+        t = np.asarray(t, np.float64)
+        v, a, w = (np.interp(t, self.ego_t, self.ego_state_grid[:, k]) for k in range(3))
+        return np.stack([v, np.zeros_like(v), a, v * w, w], -1)
+
     def boxes_at(self, t):
         """Box centres (K, 3) and yaws (K,) in the world at time t."""
         xy = self.pos0 + self.vel * t
@@ -259,7 +334,7 @@ class World:
 
     def boxes_in_ego(self, t):
         """center (K, 3), yaw (K,), velocity (K, 2) in the ego frame at time t."""
-        ex, ey, eyaw = ego_pose(self.v, self.w, t)
+        ex, ey, eyaw = self.ego_pose(t)
         cen, yaw = self.boxes_at(t)
         c, s = math.cos(eyaw), math.sin(eyaw)
         rot = np.array([[c, s], [-s, c]])                                # world -> ego
@@ -311,7 +386,9 @@ def _agent_candidates(rng, n):
 def make_world(cfg, rng):
     """Sample ego motion, structures and agents; drop candidates that would overlap the ego,
     a structure or an earlier agent at any sensor time (greedy rejection)."""
-    v, w = rng.uniform(3, 10), rng.uniform(-0.04, 0.04)
+    t_hi = max(8.0, (cfg.history + cfg.n_future) * cfg.frame_dt + 1.0)
+    profile = ego_profile(rng)
+    ego_t, ego_grid, ego_state = integrate_profile(*profile, t_hi)
     n_s = rng.integers(cfg.n_structures[0], cfg.n_structures[1] + 1)
     n_a = rng.integers(cfg.n_agents[0], cfg.n_agents[1] + 1)
     ns, na = 3 * cfg.n_structures[1], 4 * cfg.n_agents[1]            # candidates to pick from
@@ -321,7 +398,7 @@ def make_world(cfg, rng):
     vel, size = np.concatenate([np.zeros((ns, 2)), a_vel]), np.concatenate([s_size, a_size])
     yaw = np.concatenate([s_yaw, a_yaw])
     times = np.arange(-(cfg.n_sweeps - 1) * cfg.sweep_dt, (cfg.history + cfg.n_future) * cfg.frame_dt + 0.2, 0.2)
-    ego = ego_pose(v, w, times)                                       # (T, 3)
+    ego = np.stack([np.interp(times, ego_t, ego_grid[:, k]) for k in range(3)], -1)  # (T, 3)
     cen = np.concatenate([ego[None, :, :2], pos0[:, None] + vel[:, None] * times[:, None]])  # (1 + N, T, 2)
     yaws = np.concatenate([ego[None, :, 2], np.repeat(yaw[:, None], len(times), 1)])        # (1 + N, T)
     half = np.concatenate([EGO_HALF[None], size[:, :2] / 2]) + 0.3    # 0.3 m clearance each
@@ -333,7 +410,8 @@ def make_world(cfg, rng):
             keep.append(j)
             quota[group] -= 1
     k = np.array(keep[1:], dtype=np.int64) - 1
-    return World(v=float(v), w=float(w), label=label[k], pos0=pos0[k], vel=vel[k], half=size[k] / 2, yaw=yaw[k],
+    knots = (profile[0],) + tuple(tuple(map(float, p)) for p in profile[1:])
+    return World(ego_t=ego_t, ego_grid=ego_grid, ego_state_grid=ego_state, knots=knots, label=label[k], pos0=pos0[k], vel=vel[k], half=size[k] / 2, yaw=yaw[k],
                  color=np.concatenate([s_col, a_col])[k], rcs=np.concatenate([s_rcs, RCS[a_label]])[k])
 
 
@@ -385,7 +463,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         cen, yaw, _ = wd.boxes_in_ego(t)
         origin = np.array([0, 0, cfg.cam_height], F32)
         dist, idx, nrm = cast_rays(origin, self.cam_dirs, cen, wd.half, yaw, sort=self.cam_sort)
-        ex, ey, eyaw = ego_pose(wd.v, wd.w, t)
+        ex, ey, eyaw = wd.ego_pose(t)
         c, s = math.cos(eyaw), math.sin(eyaw)
         sun = np.array([c * SUN[0] + s * SUN[1], -s * SUN[0] + c * SUN[1], SUN[2]], F32)  # in the ego frame
         rgb = np.empty((len(idx), 3), F32)
@@ -412,41 +490,62 @@ class SyntheticScenes(torch.utils.data.Dataset):
         r = dist[hit] + rng.normal(0, 0.02, hit.sum()).astype(F32)
         return origin + self.lidar_dirs[hit] * r[:, None]
 
-    def _radar_sweep(self, wd, tau, rng):
-        """One 360-degree radar sweep at time tau -> (N, 6) x, y, z, rcs, vx, vy in ego(tau)."""
+    def _radar_sweep(self, wd, tau, rng, sensors=None):
+        """One sweep of the radars (indices `sensors` of RADAR_MOUNTS, default all) at time tau ->
+        (N, 9) x, y, z, rcs, vx_comp, vy_comp, vx, vy, sensor in ego(tau).
+
+        Each sensor sees within radar_fov_deg of its boresight and radar_range of its mount; a
+        sweep is lost with probability radar_dropout. Returns per object: Poisson, on its visible
+        side (not occluded); + 1-4 static clutter returns per sensor. Doppler is radial along the
+        true line of sight r_hat from the mount: raw v_r = (v_abs - v_s) . r_hat + noise, with
+        v_s = (v - w y_m, w x_m) the mount's velocity (ego speed v, yaw rate w, mount x_m, y_m);
+        the compensated v_r_comp = v_r + v_s . r_hat_m, r_hat_m the reported azimuth's direction;
+        both reported as vectors along r_hat_m: (vx, vy) = v_r r_hat_m, (vx_comp, vy_comp) =
+        v_r_comp r_hat_m."""
         cfg = self.cfg
         cen, yaw, vel = wd.boxes_in_ego(tau)
-        o = np.array([0, 0, 0.5], F32)
-        rng_c = np.hypot(cen[:, 0], cen[:, 1])
+        v, _, _, _, w = wd.ego_state(tau)
         size = 2 * wd.half[:, :2].max(1)
-        lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size / np.maximum(rng_c, 5), 0.5, 5), 0)
-        n = rng.poisson(lam)                                           # returns per object (K,)
-        lo, hi = box_azimuths(o, cen, wd.half, yaw)
-        owner = np.repeat(np.arange(len(n)), n)
-        az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
-        dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
-        dist, idx, _ = cast_rays(o, dirs, cen, wd.half, yaw, cfg.radar_range)
-        seen = idx == owner                                            # visible side, not occluded
-        n_c = rng.integers(5, 16)                                      # + static ground clutter
-        r = np.concatenate([dist[seen], rng.uniform(5, cfg.radar_range, n_c)])
-        az_t = np.concatenate([az[seen], rng.uniform(-np.pi, np.pi, n_c)])
-        v_abs = np.concatenate([vel[owner[seen]], np.zeros((n_c, 2))])
-        rcs = np.concatenate([wd.rcs[owner[seen]], np.full(n_c, -5.0)])
-        m = len(r)
-        los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
-        v_r = (v_abs * los).sum(1) + rng.normal(0, 0.15, m)            # Doppler of the true line of sight
-        r_m, az_m = r + rng.normal(0, 0.2, m), az_t + rng.normal(0, math.radians(1), m)
-        los_m = np.stack([np.cos(az_m), np.sin(az_m)], 1)              # reported line of sight
-        xy = r_m[:, None] * los_m
-        z = 0.5 + rng.normal(0, 0.2, m)                                # poor elevation
-        return np.concatenate([xy, z[:, None], (rcs + rng.normal(0, 2, m))[:, None], v_r[:, None] * los_m], 1)
+        half_fov = math.radians(cfg.radar_fov_deg) / 2
+        out = []
+        for s in range(len(RADAR_MOUNTS)) if sensors is None else sensors:
+            mx, my, mz, myaw = RADAR_MOUNTS[s]
+            lost = rng.random() < cfg.radar_dropout                    # fixed draws per sensor: reproducible
+            o = np.array([mx, my, mz], F32)
+            rng_c = np.hypot(cen[:, 0] - mx, cen[:, 1] - my)
+            lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size / np.maximum(rng_c, 5), 0.5, 5), 0)
+            n = rng.poisson(lam)                                       # returns per object (K,)
+            lo, hi = box_azimuths(o, cen, wd.half, yaw)
+            owner = np.repeat(np.arange(len(n)), n)
+            az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
+            dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
+            dist, idx, _ = cast_rays(o, dirs, cen, wd.half, yaw, cfg.radar_range)
+            seen = (idx == owner) & (np.abs(wrap_angle(az - myaw)) <= half_fov)   # visible side, in the FOV
+            n_c = rng.integers(1, 5)                                   # + static ground clutter
+            r = np.concatenate([dist[seen], rng.uniform(3, cfg.radar_range, n_c)])
+            az_t = np.concatenate([az[seen], myaw + rng.uniform(-half_fov, half_fov, n_c)])
+            v_abs = np.concatenate([vel[owner[seen]], np.zeros((n_c, 2))])
+            rcs = np.concatenate([wd.rcs[owner[seen]], np.full(n_c, -5.0)])
+            m = len(r)
+            los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
+            v_s = np.array([v - w * my, w * mx])                      # mount velocity in ego(tau)
+            v_raw = ((v_abs - v_s) * los).sum(1) + rng.normal(0, 0.1, m)   # Doppler of the true line of sight
+            r_m, az_m = r + rng.normal(0, 0.2, m), az_t + rng.normal(0, math.radians(1), m)
+            los_m = np.stack([np.cos(az_m), np.sin(az_m)], 1)          # reported line of sight
+            v_comp = v_raw + los_m @ v_s                               # the sensor's ego-motion compensation
+            xy = o[:2] + r_m[:, None] * los_m
+            z = mz + rng.normal(0, 0.2, m)                             # poor elevation
+            pts = np.concatenate([xy, z[:, None], (rcs + rng.normal(0, 2, m))[:, None], v_comp[:, None] * los_m,
+                                  v_raw[:, None] * los_m, np.full((m, 1), s)], 1)
+            out.append(pts[:0] if lost else pts)
+        return np.concatenate(out) if out else np.zeros((0, 9))
 
     def __getitem__(self, i):
         cfg, wd = self.cfg, self.world(i)
         rng = np.random.default_rng([self.seed, i, 1])                 # sensor noise stream
         T_in, T_f = cfg.history + 1, cfg.n_future
         times = cfg.frame_dt * np.arange(T_in + T_f)                   # frame 0 .. t + T_f
-        m = pose_matrix(ego_pose(wd.v, wd.w, times))                   # (F, 4, 4) ego_to_world
+        m = pose_matrix(wd.ego_pose(times))                            # (F, 4, 4) ego_to_world
         cur_to_prev = np.linalg.inv(m[:-1]) @ m[1:]                    # (F-1, 4, 4) frame j+1 -> j
         images = np.stack([self._camera(wd, times[j]) for j in range(T_in)])
         lidar = [self._lidar(wd, times[j], rng) for j in range(T_in - 1, T_in + T_f)]
@@ -455,9 +554,9 @@ class SyntheticScenes(torch.utils.data.Dataset):
             sweeps = []
             for s in range(cfg.n_sweeps):
                 tau = times[j] - s * cfg.sweep_dt
-                pts = self._radar_sweep(wd, tau, rng)
+                pts = self._radar_sweep(wd, tau, rng)[:, :6]           # the fields the encoder reads
                 # ego(tau) -> world -> ego(t_j): positions and velocities
-                a = np.linalg.inv(m[j]) @ pose_matrix(ego_pose(wd.v, wd.w, tau))
+                a = np.linalg.inv(m[j]) @ pose_matrix(wd.ego_pose(tau))
                 pts[:, :3] = pts[:, :3] @ a[:3, :3].T + a[:3, 3]
                 pts[:, 4:6] = pts[:, 4:6] @ a[:2, :2].T
                 sweeps.append(np.concatenate([pts, np.full((len(pts), 1), s * cfg.sweep_dt)], 1))
@@ -466,13 +565,12 @@ class SyntheticScenes(torch.utils.data.Dataset):
         x0, y0, _, x1, y1, _ = cfg.pc_range
         keep = (wd.label >= 0) & (cen[:, 0] >= x0) & (cen[:, 0] <= x1) & (cen[:, 1] >= y0) & (cen[:, 1] <= y1)
         boxes = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]  # (K, 9)
-        v, w = wd.v, wd.w
         return {
             "images": torch.from_numpy(images),
             "lidar2img": torch.from_numpy(np.repeat(self.lidar2img[None], T_in, 0)),
             "img_shape": tuple(cfg.img_hw),
             "radar": radar,
-            "ego_state": torch.tensor([[v, 0.0, 0.0, v * w, w]] * T_in, dtype=torch.float32),
+            "ego_state": torch.from_numpy(wd.ego_state(times[:T_in]).astype(F32)),
             "hist_cur_to_prev": torch.from_numpy(np.concatenate([np.eye(4)[None], cur_to_prev[:T_in - 1]]).astype(F32)),
             "fut_cur_to_prev": torch.from_numpy(cur_to_prev[T_in - 1:].astype(F32)),
             "lidar_points": [torch.from_numpy(p.astype(F32)) for p in lidar],

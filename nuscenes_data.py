@@ -51,7 +51,7 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from data import F32, SceneConfig, SyntheticScenes, cast_rays, ego_pose, pose_matrix
+from data import F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
@@ -480,17 +480,11 @@ def fixture_lidar(ds, wd, t):
 
 def _radar_file(ds, wd, tau, ch, rng):
     """The returns of one radar channel at time tau (RADAR_DTYPE, sensor frame) and the ego-frame xy."""
-    pts = ds._radar_sweep(wd, tau, rng)                                # (N, 6) x, y, z, rcs, vx, vy in ego(tau)
-    mounts = np.array([RADAR_MOUNT[c][3] for c in RADARS])
-    az = np.arctan2(pts[:, 1], pts[:, 0])
-    owner = np.abs((az[:, None] - mounts + np.pi) % (2 * np.pi) - np.pi).argmin(1)  # nearest boresight
-    pts = pts[owner == RADARS.index(ch)]
+    pts = ds._radar_sweep(wd, tau, rng, [RADARS.index(ch)])           # (N, 9) x, y, z, rcs, v_comp, v, sensor
     x, y, z, yaw = RADAR_MOUNT[ch]
     m = yaw_matrix(x, y, z, yaw)
     xyz = (pts[:, :3] - m[:3, 3]) @ m[:3, :3]                          # ego -> sensor: R^T (p - t)
-    los = pts[:, :2] / np.maximum(np.linalg.norm(pts[:, :2], axis=1, keepdims=True), 1e-6)
-    v_sensor = np.array([wd.v - wd.w * y, wd.w * x])                   # mount velocity from the ego motion
-    v_rel = pts[:, 4:6] - (los @ v_sensor)[:, None] * los              # uncompensated Doppler vector
+    v_rel = pts[:, 6:8]                                                # uncompensated Doppler vector
     out = np.zeros(len(pts), RADAR_DTYPE)
     out["x"], out["y"], out["z"], out["rcs"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], pts[:, 3]
     out["vx_comp"], out["vy_comp"] = (pts[:, 4:6] @ m[:2, :2]).T
@@ -506,7 +500,7 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
     """Write a tiny nuScenes dataset rendered from SyntheticScenes under root: n_scenes scenes of n_keyframes
     keyframes (2 Hz); 6 cameras (keyframe JPEGs, CAM_OFFSET_US after the LiDAR); LIDAR_TOP at 10 Hz
     (noise-free, plus 40 ego-body points per scan); 5 radars at 13 Hz from 6/13 s before the first
-    keyframe (synthetic returns split by the nearest boresight, v_comp rotated into the sensor frame,
+    keyframe (the synthetic world's 5 radars, v_comp and raw v rotated into the sensor frame,
     10% flagged invalid_state 1); all 13 tables, a map png. -> {table: record count, ...}."""
     from PIL import Image
     cfg = fixture_config(n_keyframes, img_hw)
@@ -602,7 +596,7 @@ def _write_scene(root, tab, ds, s, mounts, intrinsic, Image):
                 write_radar_pcd(path, pts)
                 if key:
                     key_radar[k].append(xy)
-            pose = g @ pose_matrix(ego_pose(wd.v, wd.w, t))
+            pose = g @ pose_matrix(wd.ego_pose(t))
             tab["ego_pose"].append({"token": toks[n], "timestamp": u, "rotation": matrix_to_quat(pose[:3, :3]).tolist(),
                                     "translation": pose[:3, 3].tolist()})
             tab["sample_data"].append({

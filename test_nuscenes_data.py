@@ -12,7 +12,7 @@ import torch
 
 import nuscenes_data as nus
 import train as train_mod
-from data import SceneConfig, SyntheticScenes, collate, ego_pose, pose_matrix, wrap_angle
+from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
 
 
 NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = 9, 0, (90, 160), "v1.0-mini"
@@ -47,7 +47,7 @@ def nus_world_time(ds, sample_token, us=None):
 
 
 def nus_world_pose(wd, t):
-    return pose_matrix(ego_pose(wd.v, wd.w, t))                        # ego(t) -> world, float64
+    return pose_matrix(wd.ego_pose(t))                                 # ego(t) -> world, float64
 
 
 def nus_derived(nus_root, tmp_path, edit):
@@ -193,8 +193,24 @@ def test_ego_state_and_relative_ego_motion_match_the_world(nus_root, nus_synth):
         assert torch.allclose(sample["hist_cur_to_prev"][0], torch.eye(4))
         assert np.allclose(sample["hist_cur_to_prev"][1], cur_to_prev[0], atol=1e-4)
         assert np.allclose(sample["fut_cur_to_prev"], cur_to_prev[1:], atol=1e-4)
-        ref = torch.tensor([wd.v, 0.0, 0.0, wd.v * wd.w, wd.w], dtype=torch.float32)
-        assert torch.allclose(sample["ego_state"], ref.expand(2, 5), atol=2e-3), (sample["ego_state"], ref)
+        # the reader differentiates the polynomial through the LIDAR_TOP poses (10 Hz) nearest EGO_DT
+        # before / after (two on one side at a chain end): transcribed here on the world's poses
+        chain = 0.1 * np.arange(10 * 0.5 * (NUS_N_KF - 1) + 1)
+        for j, t in enumerate(times[:2]):
+            before, after = chain[chain <= t - nus.EGO_DT + 1e-9], chain[chain >= t + nus.EGO_DT - 1e-9]
+            nodes = ([before[-1]] if len(before) else []) + [t] + ([after[0]] if len(after) else [])
+            if not len(before):
+                nodes.append(chain[chain >= nodes[-1] + nus.EGO_DT - 1e-9][0])
+            if not len(after):
+                nodes.insert(0, chain[chain <= nodes[0] - nus.EGO_DT + 1e-9][-1])
+            p = np.stack([wd.ego_pose(u) for u in nodes])              # world poses (3, 3) x, y, yaw
+            c = np.polyfit(np.array(nodes) - t, p, 2)
+            yaw_t = wd.ego_pose(t)[2]
+            rot = np.array([[math.cos(yaw_t), math.sin(yaw_t)], [-math.sin(yaw_t), math.cos(yaw_t)]])  # world -> ego
+            ref = np.concatenate([rot @ c[1, :2], rot @ (2 * c[0, :2]), [c[1, 2]]])
+            assert np.allclose(sample["ego_state"][j].numpy(), ref, atol=2e-3), (sample["ego_state"][j], ref)
+            # and close to the world's own c_t: the speed to the fit's error
+            assert abs(sample["ego_state"][j, 0] - wd.ego_state(t)[0]) < 0.1
 
 
 def test_images_and_lidar2img_match_the_synthetic_cameras(nus_root, nus_synth):
