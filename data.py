@@ -2,8 +2,11 @@
 
 World (x along the road, y left, z up, ground z = 0): a straight 4-lane road (lane centres
 y = -5.25, -1.75, 1.75, 5.25, dashed stripes, edge lines at |y| = 7), sidewalk 7 < |y| < 10,
-grass beyond. The ego starts at the origin at frame 0 (oldest input frame) heading +x, with
-constant speed v in [3, 10] m/s and yaw rate w in [-0.04, 0.04] rad/s (exact arc). Static
+grass beyond. The ego is at the origin heading +x at frame 0 (oldest input frame, t = 0); its
+motion integrates a piecewise control profile (`ego_profile`, `integrate_profile`): 16 segments
+of 1-2.5 s from t = -2 s, each one manoeuvre (cruise, accelerate, brake, stop and hold, turn,
+lane change) with a target longitudinal acceleration and path curvature, linear 0.4 s ramps
+between segments, speed in [0, 15] m/s. Static
 structures (buildings/walls in |y| in [10, 20], poles at |y| ~ 7.3; never in `boxes`) and
 agents with constant world velocity, yaw = heading: parked cars at y = +-8.5, cars/trucks
 in lanes (y < 0 with the ego, y > 0 oncoming, 2-12 m/s), pedestrians/cyclists crossing or
@@ -18,10 +21,15 @@ noise from default_rng([seed, i, 1])):
   axes (z forward, x right, y down), square pixels; Lambertian shading, slight fog.
 - LiDAR: lidar_n_beams x lidar_n_azimuth beams from (0, 0, lidar_height), hits within
   lidar_max_range (sky gives none), range noise 2 cm.
-- radar: 360 deg at (0, 0, 0.5), n_sweeps sweeps sweep_dt apart back from each input
-  frame; ~0.5-5 (Poisson) returns on the visible side of each object within radar_range,
-  5-15 static ground-clutter returns; noise: range 0.2 m, azimuth 1 deg, Doppler 0.15 m/s,
-  rcs 2 dB; z = 0.5 +- 0.2 m (poor elevation).
+- radar: the 5 radars of nuScenes (RADAR_MOUNTS: front, front corners at +-88 deg, back corners
+  at +-175 deg), each seeing radar_fov_deg (120) around its boresight within radar_range (70 m)
+  of its mount, all sweeping at the same times, n_sweeps sweeps sweep_dt apart back from each
+  input frame; a sensor's sweep is lost with probability radar_dropout (5%); ~0.5-5 (Poisson)
+  returns on the visible side of each object, 1-4 static clutter returns per sensor; noise:
+  range 0.2 m, azimuth 1 deg, Doppler 0.1 m/s, rcs 2 dB; z = mount height +- 0.2 m (poor
+  elevation). Raw Doppler is relative to the moving, turning mount, the compensated one adds
+  the mount's velocity back (see `_radar_sweep`); the sample carries the compensated one only,
+  as nuscenes_data.RADAR_USED (the fixture's files carry both).
 
 Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every tensor and
 makes lists of length B of the rest). T_in = history + 1 input frames (oldest first,
@@ -32,10 +40,10 @@ index -1 = frame t), T_f = n_future, N_cam cameras.
 - img_shape   (H, W) python tuple.
 - radar       list of T_in float32 (N, 7): x, y, z (m), rcs (dBsm), vx_comp, vy_comp (m/s),
               dt (s) in the ego frame of that input frame, n_sweeps sweeps aggregated,
-              dt = time lag of the sweep (>= 0); v_comp = (v_abs . r_hat) r_hat, v_abs the
-              reflector's absolute velocity, r_hat the horizontal line of sight.
+              dt = time lag of the sweep (>= 0); v_comp = (v_abs . r_hat) r_hat (+ noise), v_abs
+              the reflector's absolute velocity, r_hat the horizontal line of sight from the mount.
 - ego_state   float32 (T_in, 5): (vx, vy, ax, ay, yaw_rate) in the ego's own frame
-              (m/s, m/s^2, rad/s); here (v, 0, 0, v * w, w).
+              (m/s, m/s^2, rad/s) = c_t of Eq. (3): (v, 0, dv/dt, v * yaw_rate, yaw_rate).
 - hist_cur_to_prev float32 (T_in, 4, 4): entry i >= 1 maps ego frame i -> i-1; entry 0 = I.
 - fut_cur_to_prev  float32 (T_f, 4, 4): index k-1 maps ego frame t+k -> t+k-1.
 - lidar_points list of T_f+1 float32 (M, 3): LiDAR hits (m) of frames t..t+T_f, each in
@@ -91,8 +99,8 @@ class SceneConfig:
     cam_height: float = 1.6
     n_sweeps: int = 3            # radar sweeps per input frame, sweep_dt apart (back in time)
     sweep_dt: float = 1.0 / 13.0
-    radar_range: float = 70.0    # per sensor, from its mount (ARS 408 near range)
-    radar_fov_deg: float = 120.0  # per sensor, centred on its boresight (ARS 408 near range +-60 deg)
+    radar_range: float = 70.0    # per sensor, from its mount
+    radar_fov_deg: float = 120.0  # per sensor, centred on its boresight (our choice, not a datasheet fit)
     radar_dropout: float = 0.05  # probability that one sensor's sweep is lost
     lidar_elev_deg: Tuple[float, float] = (-25.0, 3.0)  # lowest / highest beam
     lidar_n_beams: int = 16

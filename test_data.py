@@ -336,3 +336,121 @@ def test_radar_doppler_and_dt():
     # a stray ground-clutter return (zero velocity) may sit next to an agent: allow a few
     assert n_parked[1] >= 10 and n_parked[1] >= 0.9 * n_parked[0], n_parked
     assert n_moving[1] >= 10 and n_moving[1] >= 0.9 * n_moving[0], n_moving
+
+
+# ----------------------------------------------------------------------------- ego motion and radar model
+def hand_world(v0=10.0, kappa=0.05, agents=(((8.0, 9.0), (3.0, -1.0)),), accel=0.0):
+    """A world built here: constant speed v0 and path curvature kappa (yaw rate v0 kappa), one car per
+    ((x, y), (vx, vy)) in `agents` (world frame at t = 0), no structures."""
+    from data import World, integrate_profile
+    knots = (v0, (-2.0, 20.0), (accel, accel), (kappa, kappa))
+    t, pose, state = integrate_profile(knots[0], np.array(knots[1]), np.array(knots[2]), np.array(knots[3]), 8.0)
+    n = len(agents)
+    return World(ego_t=t, ego_grid=pose, ego_state_grid=state, knots=knots, label=np.zeros(n, np.int64),
+                 pos0=np.array([p for p, _ in agents], float), vel=np.array([v for _, v in agents], float),
+                 half=np.tile([2.25, 0.95, 0.8], (n, 1)), yaw=np.zeros(n), color=np.full((n, 3), 0.5),
+                 rcs=np.full(n, 8.0))
+
+
+def test_radar_doppler_of_a_turning_ego_hand_computed():
+    """Ego at 10 m/s turning at 0.5 rad/s; a car ahead-left at 3 m/s forward, -1 m/s sideways. The
+    FRONT_LEFT mount (2.42, 0.80) moves at v_s = (v - w y_m, w x_m) = (9.6, 1.21) m/s: the raw Doppler
+    of each return is (v_car - v_s) . r_hat, the compensated one v_car . r_hat (r_hat from the mount),
+    and v_comp - v_raw = (v_s . r_hat_m) r_hat_m exactly (the sensor's compensation)."""
+    wd, ds = hand_world(), dataset()
+    ego = wd.ego_state(0.0)
+    assert np.allclose(ego, [10, 0, 0, 5.0, 0.5], atol=1e-9)
+    pts = np.concatenate([ds._radar_sweep(wd, 0.0, np.random.default_rng(k), sensors=[1]) for k in range(5)])
+    assert (pts[:, 8] == 1).all()
+    mx, my = RADAR_MOUNTS[1][:2]
+    v_s = np.array([10 - 0.5 * my, 0.5 * mx])                          # (9.6, 1.21)
+    cen, _, vel = wd.boxes_in_ego(0.0)
+    on_car = footprint_dist(pts[:, :2], cen, wd.half, wd.yaw)[:, 0] < 0.8
+    assert on_car.sum() >= 2
+    rel = pts[:, :2] - (mx, my)
+    los_m = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    np.testing.assert_allclose(pts[:, 4:6] - pts[:, 6:8], (los_m @ v_s)[:, None] * los_m, atol=1e-6)
+    raw_r, comp_r = (pts[:, 6:8] * los_m).sum(1), (pts[:, 4:6] * los_m).sum(1)
+    tol = 5 * 0.1 + 10 * math.radians(5)                               # Doppler noise + 5 sigma of azimuth
+    car = on_car
+    np.testing.assert_allclose(raw_r[car], los_m[car] @ (vel[0] - v_s), atol=tol)
+    np.testing.assert_allclose(comp_r[car], los_m[car] @ vel[0], atol=5 * 0.1 + 3.2 * math.radians(5))
+    # the yaw-rate term matters: a straight-driving mount velocity (10, 0) does not explain the raw Doppler
+    assert np.abs(raw_r[car] - los_m[car] @ (vel[0] - np.array([10.0, 0.0]))).max() > 0.5
+    # clutter (static) has v_comp ~ 0 and raw Doppler = -v_s . r_hat
+    static = footprint_dist(pts[:, :2], cen, wd.half, wd.yaw)[:, 0] > 3
+    assert np.abs(comp_r[static]).max() < 0.5
+
+
+def test_radar_fields_of_view_and_dropout():
+    """Every return of sensor s lies within radar_fov_deg / 2 of its boresight (+ azimuth noise) and
+    radar_range of its mount; a car right behind is seen by the back radars only; dropout 1 gives none."""
+    wd = hand_world(kappa=0.0, agents=(((-14.0, 0.0), (0.0, 0.0)), ((20.0, 0.0), (12.0, 0.0)),
+                                       ((0.0, 12.0), (0.0, 0.0))))
+    ds = dataset()
+    cen, _, _ = wd.boxes_in_ego(0.0)
+    counts = np.zeros((5, 3), int)
+    for k in range(20):
+        pts = ds._radar_sweep(wd, 0.0, np.random.default_rng(k))
+        for s, (mx, my, _, myaw) in enumerate(RADAR_MOUNTS):
+            p = pts[pts[:, 8] == s]
+            az = np.arctan2(p[:, 1] - my, p[:, 0] - mx)
+            assert (np.abs((az - myaw + np.pi) % (2 * np.pi) - np.pi) <= math.radians(60 + 5)).all()
+            assert (np.hypot(p[:, 0] - mx, p[:, 1] - my) <= CFG.radar_range + 1.5).all()
+            counts[s] += (footprint_dist(p[:, :2], cen, wd.half, wd.yaw) < 0.8).sum(0)
+    # car behind (agent 0): BACK_LEFT / BACK_RIGHT only; car ahead (1): FRONT (+ the front corners' edges
+    # of view do not reach 0 deg); car on the left (2): FRONT_LEFT (and BACK_LEFT, 115..235 deg) only
+    assert counts[3:, 0].sum() > 20 and counts[:3, 0].sum() == 0
+    assert counts[0, 1] > 20 and counts[3:, 1].sum() == 0
+    assert counts[1, 2] > 10 and counts[[0, 2, 4], 2].sum() == 0
+    lost = SyntheticScenes(SceneConfig(radar_dropout=1.0), SEED, 1)
+    assert len(lost._radar_sweep(wd, 0.0, np.random.default_rng(0))) == 0
+
+
+def test_radar_mounts_are_the_nuscenes_fixture_mounts():
+    import nuscenes_data as nus
+    assert [nus.RADAR_MOUNT[ch] for ch in nus.RADARS] == list(RADAR_MOUNTS)
+
+
+def test_ego_profile_braking_stopping_turning():
+    """Integrated profiles against closed forms: constant deceleration, a stop that holds, a circle."""
+    from data import EGO_DT, integrate_profile
+    # brake at -2 m/s^2 from 8 m/s: v(t) = 8 - 2 (t + 2) until 0 at t = 2, then stays 0 (no reversing)
+    t, pose, st = integrate_profile(8.0, np.array([-2.0, 20.0]), np.array([-2.0, -2.0]), np.zeros(2), 6.0)
+    v_ref = np.clip(8 - 2 * (t + 2), 0, None)
+    np.testing.assert_allclose(st[:, 0], v_ref, atol=1e-9)
+    assert np.allclose(st[(t > -1.9) & (t < 1.9), 1], -2.0) and (st[t > 2.1, 1] == 0).all()
+    stop = np.searchsorted(t, 2.0 - 1e-9)
+    assert np.allclose(pose[stop:], pose[stop], atol=1e-12)                       # parked after the stop
+    np.testing.assert_allclose(pose[0], [-12, 0, 0], atol=1e-9)      # 8 * 2 - 2^2 m driven from t = -2 to 0
+    np.testing.assert_allclose(pose[stop], [4, 0, 0], atol=1e-9)     # and 4 m more until the stop
+    # a circle: speed 6, curvature 0.1 -> radius 10, yaw = 0.6 t, position on the circle
+    t, pose, st = integrate_profile(6.0, np.array([-2.0, 20.0]), np.zeros(2), np.full(2, 0.1), 6.0)
+    sel = t >= 0
+    np.testing.assert_allclose(pose[sel, 2], 0.6 * t[sel], atol=1e-9)
+    np.testing.assert_allclose(pose[sel, 0], 10 * np.sin(0.6 * t[sel]), atol=1e-4)
+    np.testing.assert_allclose(pose[sel, 1], 10 * (1 - np.cos(0.6 * t[sel])), atol=1e-4)
+    assert np.allclose(st[:, 2], 0.6) and EGO_DT <= 0.01
+
+
+def test_worlds_have_varied_ego_motion_and_consistent_ego_state():
+    """Across scenes: speeds from rest to fast, braking and accelerating, turning both ways, within a
+    scene the ego state changes; ego_state's speed and yaw rate match finite differences of the poses."""
+    ds = SyntheticScenes(CFG, SEED, 24)
+    t = np.arange(0, 3.5, 0.05)
+    st = np.stack([ds.world(i).ego_state(t) for i in range(24)])          # (24, T, 5)
+    assert st[..., 0].min() < 0.5 and st[..., 0].max() > 10
+    assert st[..., 2].min() < -1 and st[..., 2].max() > 1
+    assert st[..., 4].min() < -0.1 and st[..., 4].max() > 0.1
+    assert (st[..., 0].std(1) > 0.3).mean() > 0.5                          # speed varies inside most scenes
+    for i in range(3):
+        wd = ds.world(i)
+        p = wd.ego_pose(t)
+        d = np.diff(p, axis=0)
+        speed = np.hypot(d[:, 0], d[:, 1]) / 0.05
+        np.testing.assert_allclose(speed, (wd.ego_state(t[1:])[:, 0] + wd.ego_state(t[:-1])[:, 0]) / 2, atol=0.05)
+        np.testing.assert_allclose(d[:, 2] / 0.05, (wd.ego_state(t[1:])[:, 4] + wd.ego_state(t[:-1])[:, 4]) / 2,
+                                   atol=0.02)
+        s = ds[i]
+        np.testing.assert_allclose(s["ego_state"].numpy(), wd.ego_state(CFG.frame_dt * np.arange(CFG.history + 1)),
+                                   atol=1e-5)

@@ -1,7 +1,8 @@
 """Pretrain CRISP by forecasting future LiDAR, and evaluate the forecasts.
 
     python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~5 min
-    python train.py --tiny --component_ablation     # the paper's component ablation in miniature
+    python train.py --tiny --table component        # an ablation table of the paper (component, radar_encoder,
+                                                    # tsa, rendering, history), 2 seeds, ~15 min
     python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
     python train.py --tiny --task detect --init out/tiny/ckpt.pt --label_fraction 0.25   # finetune detection
     python train.py --tiny --task detect --label_efficiency true --init out/tiny/ckpt.pt --steps 60 --warmup 10 \
@@ -52,7 +53,11 @@ class TrainConfig:
     val_scenes: int = 24             # held-out scenes (seed = --val_seed, disjoint from training)
     val_seed: int = 1000
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
-    component_ablation: bool = False
+    component_ablation: bool = False  # alias of --table component
+    table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering, history
+    seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
+    det_steps: int = 0               # --table: detection finetuning steps per row (0 = --steps)
+    pretrain_fraction: float = 1.0   # --table: pretrain on the first fraction of the training pool
     eval_only: bool = False
     init: str = ""
     epochs: float = 0.0              # > 0: steps = ceil(epochs * training samples / batch_size)
@@ -78,7 +83,8 @@ PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
                   grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019, workers=4),
     "ablation": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
-                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4),
+                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4,
+                     pretrain_fraction=0.125),   # --table: the paper's ablations pretrain on 1/8 of train
 }
 
 
@@ -116,7 +122,10 @@ def parse_args(argv=None):
     if "n_future" in over and "w_tau" not in over:
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
-    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **tover})
+    if tover.get("component_ablation") and not tover.get("table"):
+        tover["table"] = "component"                  # the old flag is an alias
+    table = TABLE_TRAIN if tover.get("table") and preset == "tiny" else {}
+    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **table, **tover})
 
 
 # --------------------------------------------------------------------------- data
@@ -461,8 +470,8 @@ def evaluate(models, val_pool, cfg, batch_size=4, log=print):
                 example[name] = fc[0]
         if s == 0:
             example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
-    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee]}
-           for name, (cd, aee) in sums.items()}
+    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee],
+                  "cd_per_scene": cd, "aee_per_scene": aee} for name, (cd, aee) in sums.items()}
     return res, example
 
 
@@ -543,13 +552,281 @@ def run_detect(cfg, tc, log, t_start):
     log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, 'results.json')}")
 
 
-ABLATION_ROWS = {   # the component ablation of the paper, cumulative rows (Table "ablation_main")
-    "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
-    "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
-    "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
-    "+ enhanced radar encoder": dict(),
+# --------------------------------------------------------------------------- ablation tables
+
+# The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
+# in order; the paired differences compare each row with the one above it.
+ABLATION_TABLES = {
+    "component": {      # Table "ablation_main": cumulative
+        "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
+        "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
+        "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
+        "+ enhanced radar encoder": dict(),
+    },
+    "radar_encoder": {  # Table "ablation_radar_encoder": cumulative, the rest of CRISP as is
+        "PointPillars": dict(ego_aware=False, calibrate=False),
+        "+ ego-motion awareness": dict(calibrate=False),
+        "+ residual spatial calibration": dict(),
+    },
+    "tsa": {            # Table "ablation_tsa": cumulative
+        "standard TSA": dict(radar_prime=False, temporal_gate=False),
+        "+ gated radar conditioning": dict(temporal_gate=False),
+        "+ temporal gating": dict(),
+    },
+    "rendering": {      # Table "ablation_rendering": alternatives for the fusion in multimodal rendering
+        "adaptive scalar weight": dict(fusion="scalar"),
+        "full gating": dict(fusion="full"),
+        "innovation gating": dict(),
+    },
+    "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
+        "0 s": dict(history=0),
+        "1 s": dict(history=2),
+        "3 s": dict(history=6),
+    },
 }
+ABLATION_ROWS = ABLATION_TABLES["component"]
 CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
+# --table on the tiny preset: a smaller per-row budget so that one table fits ~15 min of 2 CPU cores
+TABLE_TRAIN = dict(steps=100, warmup=10, train_scenes=120, det_steps=40, out_dir="out/ablation")
+TABLE_HORIZONS = (1.0, 2.0, 3.0)                     # the paper's CD / AEE columns, s
+
+
+def mean_std(values):
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) of a list of numbers."""
+    v = np.asarray(values, np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95):
+    """Percentile bootstrap interval of stat(seed_idx, scene_idx) (a number, or an array of numbers:
+    one interval each): each resample draws n_seeds training seeds and n_scenes validation scenes with
+    replacement (numpy default_rng(seed): deterministic)."""
+    rng = np.random.default_rng(seed)
+    vals = np.array([stat(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes))
+                     for _ in range(n_boot)])
+    lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
+
+
+def paired_difference(a, b, n_boot=2000, seed=0, level=0.95):
+    """Paired difference b - a of two rows' per-scene metrics a, b (n_seeds, n_scenes) (same seeds, same
+    scenes): (mean, lo, hi), the interval from bootstrap_interval over seeds and scenes jointly."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"paired_difference: expected (n_seeds, n_scenes) arrays, got shape {d.shape}")
+    return (float(d.mean()),) + bootstrap_interval(lambda si, ni: d[np.ix_(si, ni)].mean(), *d.shape, n_boot,
+                                                   seed, level)
+
+
+DET_COLUMNS = ("mAP", "NDS", "mAVE")
+
+
+def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95):
+    """Paired differences b - a of the detection columns (mAP, NDS, mAVE are not means over scenes, so
+    they are recomputed on every resample of seeds and scenes). preds_a / preds_b: per seed, a list of
+    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}."""
+    from detect import evaluate_detections
+
+    def metrics(preds, ni):
+        m = evaluate_detections([preds[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
+        return np.array([m[k] for k in DET_COLUMNS])
+
+    def stat(si, ni):
+        return np.mean([metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in si], 0)
+    full = stat(range(len(preds_a)), range(len(gts)))
+    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level)
+    return {k: (float(full[j]), float(lo[j]), float(hi[j])) for j, k in enumerate(DET_COLUMNS)}
+
+
+def with_history(sample, h):
+    """The sample with only its last h + 1 input frames (h history frames); the oldest kept frame's
+    hist_cur_to_prev becomes the identity, as for a sample rendered with history h."""
+    T = sample["images"].shape[0]
+    if not 0 <= h < T:
+        raise ValueError(f"with_history: expected 0 <= h < {T} input frames, got {h}")
+    out = dict(sample)
+    for k in ("images", "lidar2img", "ego_state"):
+        out[k] = sample[k][T - h - 1:]
+    out["radar"] = sample["radar"][T - h - 1:]
+    hc = sample["hist_cur_to_prev"][T - h - 1:].clone()
+    hc[0] = torch.eye(4)
+    out["hist_cur_to_prev"] = hc
+    return out
+
+
+class HistoryView(torch.utils.data.Dataset):
+    """A pool whose samples keep only h history frames (with_history), for the history table."""
+
+    def __init__(self, pool, h):
+        self.pool, self.h = pool, h
+
+    def __len__(self):
+        return len(self.pool)
+
+    def __getitem__(self, i):
+        return with_history(self.pool[i], self.h)
+
+
+def _det_metrics(metrics):
+    """The detection columns of the ablation tables from evaluate_detector's result."""
+    return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
+
+
+@torch.no_grad()
+def detection_predictions(model, val_pool, batch_size=4):
+    """Per-scene decoded detections (evaluate_detector's decoding) and ground truth, for the bootstrap."""
+    from detect import _without_lidar
+    model.eval()
+    device = next(model.parameters()).device
+    preds, gts = [], []
+    for s in range(0, len(val_pool), batch_size):
+        batch = _without_lidar(collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))]))
+        preds += [{k: v.cpu() for k, v in p.items()} for p in model.predict(to_device(batch, device), 0.05, 100)]
+        gts += [{"boxes": b, "labels": l} for b, l in zip(batch["boxes"], batch["labels"])]
+    return preds, gts
+
+
+def _row_key(cfg, tc, seed, render_history):
+    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once."""
+    keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
+            "val_scenes", "val_seed", "epochs", "img_ckpt", "data", "dataroot", "version", "val_scene_list",
+            "det_steps", "backbone_lr_mult", "pretrain_fraction")
+    blob = json.dumps({"cfg": cfg.to_dict(), "tc": {k: getattr(tc, k) for k in keys}, "seed": seed,
+                       "base_seed": tc.seed, "render_history": render_history}, sort_keys=True)
+    import hashlib
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def run_row(cfg, tc, seed, pool, val_pool, name, row_dir, log, class_names):
+    """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
+    for detection on the first 1/4 of the pool's labels and evaluate. Cached in row_dir."""
+    from detect import train_detector
+    path = os.path.join(row_dir, "row.json")
+    if os.path.exists(path):
+        log(f"[{name} seed {seed}] cached: {path}")
+        with open(path) as f:
+            res = json.load(f)
+        return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
+    os.makedirs(row_dir, exist_ok=True)
+    t0 = time.time()
+    ckpt = os.path.join(row_dir, "ckpt.pt")
+    model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
+    t1 = time.time()
+    fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
+    del model
+    t2 = time.time()
+    det_steps = tc.det_steps or tc.steps
+    tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
+    det, r = train_detector(cfg, tc_det, pool, val_pool, ckpt, 0.25, log, tc.backbone_lr_mult,
+                            name=f"{name} s{seed} detect", class_names=class_names)
+    preds, gts = detection_predictions(det, val_pool, tc.batch_size)
+    res = {"seed": seed, "cd": fc[name]["cd"], "aee": fc[name]["aee"], "cd_per_scene": fc[name]["cd_per_scene"],
+           "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
+           **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
+           "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
+           "row_seconds": time.time() - t0}
+    torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
+    with open(path, "w") as f:
+        json.dump(res, f)
+    return res, {"preds": preds, "gts": gts}
+
+
+def run_table(cfg, tc, log, t_start):
+    """--table NAME: every row of ABLATION_TABLES[NAME] x --seeds training seeds, same data and budget;
+    prints the paper's columns (mean +- std over seeds) and each row's paired difference from the row
+    above with a 95% bootstrap interval over validation scenes and seeds; writes ablation_<NAME>.json."""
+    if tc.table not in ABLATION_TABLES:
+        raise SystemExit(f"--table: expected one of {sorted(ABLATION_TABLES)}, got {tc.table!r}")
+    if tc.seeds < 1 or dist_info()[1] > 1:
+        raise SystemExit("--table needs --seeds >= 1 and runs in one process (no torchrun)")
+    if tc.data == "nuscenes":
+        from nuscenes_data import NUSCENES_CLASSES as class_names
+    else:
+        from data import CLASSES as class_names
+    rows = ABLATION_TABLES[tc.table]
+    horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
+    cols = [horizons.index(h) for h in TABLE_HORIZONS if h in horizons]
+    # one rendering for every row: at the largest history of the table, sliced per row
+    render_h = max(replace(cfg, **sw).history for sw in rows.values())
+    base = replace(cfg, history=render_h)
+    pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train")
+    if tc.pretrain_fraction < 1:
+        pool = torch.utils.data.Subset(pool, range(max(1, round(tc.pretrain_fraction * len(pool)))))
+    val_pool = make_pool(base, tc.val_seed, tc.val_scenes, log, tc, "val")
+    seeds = [tc.seed + k for k in range(tc.seeds)]
+    out_rows, preds = {}, {}
+    for name, sw in rows.items():
+        row_cfg = replace(cfg, **sw)
+        tr, va = pool, val_pool
+        if row_cfg.history != render_h:
+            tr, va = HistoryView(pool, row_cfg.history), HistoryView(val_pool, row_cfg.history)
+        per_seed, preds[name] = [], []
+        for s in seeds:
+            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
+            res, p = run_row(row_cfg, tc, s, tr, va, name, d, log, class_names)
+            per_seed.append(res)
+            preds[name].append(p["preds"])
+            gts = p["gts"]                               # the same held-out scenes for every row
+        out_rows[name] = {"switches": sw, "seeds": per_seed}
+    # mean +- std over seeds, and the paired difference from the previous row
+    names = list(rows)
+    for j, name in enumerate(names):
+        r = out_rows[name]
+        per = r["seeds"]
+        summ = {}
+        for k in cols:
+            summ[f"CD@{horizons[k]:g}s"] = mean_std([p["cd"][k] for p in per])
+            summ[f"AEE@{horizons[k]:g}s"] = mean_std([p["aee"][k] for p in per])
+        for m in ("mAP", "NDS", "mAVE"):
+            summ[m] = mean_std([p[m] for p in per])
+        r["mean_std"] = summ
+        if j == 0:
+            continue
+        prev = out_rows[names[j - 1]]["seeds"]
+        diff = {}
+        for k in cols:
+            for metric in ("cd", "aee"):
+                a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
+                b = np.array([p[f"{metric}_per_scene"][k] for p in per])
+                diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
+        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, seed=j))
+        r["diff_vs_previous"] = diff
+    print_ablation_table(tc.table, out_rows, cols, horizons, log)
+    out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
+           "static_cd": out_rows[names[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
+           "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
+           "train_scenes": len(pool), "total_seconds": time.time() - t_start,
+           "interval": "95% percentile bootstrap over validation scenes and training seeds, paired"}
+    path = os.path.join(tc.out_dir, f"ablation_{tc.table}.json")
+    with open(path, "w") as f:
+        json.dump(out, f, indent=1)
+    log(f"total time {time.time() - t_start:.1f} s -> {path}")
+    return out
+
+
+def print_ablation_table(name, rows, cols, horizons, log=print):
+    """Mean +- std over seeds (mAP, NDS in %), then each row minus the row above with its 95% interval;
+    `*` marks an interval that excludes 0 (a resolved effect)."""
+    keys = [f"CD@{horizons[k]:g}s" for k in cols] + [f"AEE@{horizons[k]:g}s" for k in cols] + ["mAP", "NDS", "mAVE"]
+    scale = {"mAP": 100, "NDS": 100}
+    n = len(next(iter(rows.values()))["seeds"])
+    log(f"Ablation '{name}': mean +- std over {n} seed(s); CD m^2, AEE m (lower is better), mAP / NDS % "
+        f"(higher), mAVE m/s (lower)")
+    head = f"{'variant':<32s}" + "".join(f"{k:>15s}" for k in keys)
+    log(head)
+    log("-" * len(head))
+    for row, r in rows.items():
+        log(f"{row:<32s}" + "".join(f"{r['mean_std'][k][0] * scale.get(k, 1):8.3f}"
+                                    f"+-{r['mean_std'][k][1] * scale.get(k, 1):5.3f}" for k in keys))
+    log("Paired difference from the row above, [95% interval]; * = interval excludes 0")
+    for row, r in rows.items():
+        if "diff_vs_previous" not in r:
+            continue
+        cells = []
+        for k in keys:
+            d, lo, hi = (v * scale.get(k, 1) for v in r["diff_vs_previous"][k])
+            cells.append(f"{d:+.3f} [{lo:+.3f},{hi:+.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
+        log(f"{row:<32s}" + "  ".join(cells))
 
 
 def main(argv=None):
@@ -578,6 +855,11 @@ def main(argv=None):
         log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
         log(f"train config: {json.dumps(asdict(tc))}")
         return run_detect(cfg, tc, log, t_start)
+    if tc.table:
+        cfg = CRISPConfig.preset(preset, **over)
+        log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
+        log(f"train config: {json.dumps(asdict(tc))}")
+        return run_table(cfg, tc, log, t_start)
     if tc.eval_only:
         if not tc.init:
             raise SystemExit("--eval_only needs --init CKPT")
@@ -596,8 +878,7 @@ def main(argv=None):
 
     if not tc.eval_only:
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
-        rows = ABLATION_ROWS if tc.component_ablation else (
-            {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
+        rows = {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}}
         models, train_s = {}, 0.0
         for i, (name, row) in enumerate(rows.items()):
             fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
@@ -617,11 +898,10 @@ def main(argv=None):
         out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
                "train_seconds": train_s, "total_seconds": time.time() - t_start,
                "val_seed": tc.val_seed, "val_scenes": len(val_pool)}
-        name = "ablation.json" if tc.component_ablation else "results.json"
+        name = "results.json"
         with open(os.path.join(tc.out_dir, name), "w") as f:
             json.dump(out, f, indent=1)
-        if not tc.component_ablation:
-            save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
+        save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
         log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, name)}")
     if world > 1:
         dist.destroy_process_group()

@@ -1,0 +1,193 @@
+"""Tests of the ablation tables (train.py --table): every row builds the switches it claims, the
+statistics (mean +- std, paired bootstrap intervals) behave as their definitions say, history slicing,
+and one whole table on a very small config (JSON with every row and per-seed numbers, rows cached)."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import train as train_mod
+from crisp import CRISP, CRISPConfig
+from data import SyntheticScenes, collate
+from train import (ABLATION_TABLES, bootstrap_interval, mean_std, paired_difference, parse_args, scene_config,
+                   with_history)
+
+SMALL = dict(bev_h=8, bev_w=10, dim=16, heads=2, layers=2, ffn_dim=32, mig_groups=4, radar_pfn_dim=8,
+             img_h=16, img_w=32, occ_bins=4, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
+
+
+def built(**switches):
+    return CRISP(CRISPConfig.preset("tiny", **{**SMALL, **switches}))
+
+
+def module_names(model):
+    return {n.split(".")[-1] for n, _ in model.named_modules()}
+
+
+def layer_flags(model):
+    """What each encoder layer contains, read off the built modules."""
+    out = []
+    for layer in model.encoder.layers:
+        mig = getattr(layer, "mig", None)
+        out.append({"radar_gate": hasattr(layer.tsa, "radar_gate"),
+                    "temporal_gate": hasattr(layer.tsa, "temporal_gate_mlp"),
+                    "rca": hasattr(layer, "rca"), "latent": getattr(layer, "latent", None) is not None,
+                    "mig_group_gates": mig is not None and hasattr(mig, "phi"),
+                    "mig_scalar": mig is not None and hasattr(mig, "scalar_logits"),
+                    "fusion": None if mig is None else mig.fusion})
+    return out
+
+
+def radar_flags(model):
+    enc = model.radar_encoder
+    return None if enc is None else {"ego_mlp": hasattr(enc, "ego_mlp"), "calibrator": hasattr(enc, "psi")}
+
+
+def test_every_row_builds_the_switches_it_claims():
+    rows = {(t, r): built(**sw) for t, tab in ABLATION_TABLES.items() for r, sw in tab.items()
+            if "history" not in sw}
+    comp = [rows["component", r] for r in ABLATION_TABLES["component"]]
+    # ViDAR: camera only (no radar encoder, no radar gate, no RCA), standard TSA, latent rendering in one layer
+    assert radar_flags(comp[0]) is None
+    assert not any(f["radar_gate"] or f["temporal_gate"] or f["rca"] for f in layer_flags(comp[0]))
+    assert sum(f["latent"] for f in layer_flags(comp[0])) == 1
+    # + radar-enhanced TSA: radar gate and temporal gate, still latent rendering, PointPillars encoder
+    assert all(f["radar_gate"] and f["temporal_gate"] and not f["rca"] for f in layer_flags(comp[1]))
+    assert sum(f["latent"] for f in layer_flags(comp[1])) == 1
+    assert radar_flags(comp[1]) == {"ego_mlp": False, "calibrator": False}
+    # + multimodal rendering: RCA + MIG with per-group gates, no latent rendering; still PointPillars
+    assert all(f["rca"] and f["mig_group_gates"] and not f["latent"] for f in layer_flags(comp[2]))
+    assert radar_flags(comp[2]) == {"ego_mlp": False, "calibrator": False}
+    # + enhanced radar encoder = full CRISP
+    assert radar_flags(comp[3]) == {"ego_mlp": True, "calibrator": True}
+    enc = [radar_flags(rows["radar_encoder", r]) for r in ABLATION_TABLES["radar_encoder"]]
+    assert enc == [{"ego_mlp": False, "calibrator": False}, {"ego_mlp": True, "calibrator": False},
+                   {"ego_mlp": True, "calibrator": True}]
+    tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
+    assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
+    ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]
+    assert [(f["fusion"], f["mig_group_gates"], f["mig_scalar"]) for f in ren] == \
+        [("scalar", False, True), ("full", True, False), ("innovation", True, False)]
+    # the rows that are full CRISP really are: same parameter names as the default config
+    full = set(dict(built().named_parameters()))
+    for t in ("radar_encoder", "tsa", "rendering"):
+        assert set(dict(rows[t, list(ABLATION_TABLES[t])[-1]].named_parameters())) == full
+    assert set(dict(comp[3].named_parameters())) == full
+
+
+def test_history_rows_and_slicing():
+    assert [sw["history"] for sw in ABLATION_TABLES["history"].values()] == [0, 2, 6]
+    cfg = CRISPConfig.preset("tiny", **{**SMALL, "history": 2})
+    s = SyntheticScenes(scene_config(cfg), 3, 1)[0]
+    for h in (0, 1, 2):
+        v = with_history(s, h)
+        assert v["images"].shape[0] == h + 1 and len(v["radar"]) == h + 1
+        assert torch.equal(v["hist_cur_to_prev"][0], torch.eye(4))
+        assert torch.equal(v["hist_cur_to_prev"][1:], s["hist_cur_to_prev"][3 - h:])
+        assert torch.equal(v["images"], s["images"][2 - h:]) and torch.equal(v["ego_state"], s["ego_state"][2 - h:])
+        assert v["lidar_points"] is s["lidar_points"] and torch.equal(v["fut_cur_to_prev"], s["fut_cur_to_prev"])
+        model = built(history=h)
+        model.eval()
+        with torch.no_grad():
+            assert model.backbone(collate([v])).shape == (1, 16, 8, 10)
+    with pytest.raises(ValueError, match="0 <= h < 3"):
+        with_history(s, 3)
+
+
+def test_mean_std():
+    assert mean_std([1.0, 3.0]) == (2.0, pytest.approx(2 ** 0.5))
+    assert mean_std([5.0]) == (5.0, 0.0)
+
+
+def test_paired_bootstrap_covers_the_true_difference_and_is_deterministic():
+    rng = np.random.default_rng(0)
+    true = 0.3
+    covered, widths = 0, []
+    for rep in range(40):
+        scene = rng.normal(0, 1, 30)                                   # shared scene difficulty: pairing helps
+        a = scene + rng.normal(0, 0.2, (3, 30)) + rng.normal(0, 0.01, (3, 1))
+        b = scene + true + rng.normal(0, 0.2, (3, 30)) + rng.normal(0, 0.01, (3, 1))
+        d, lo, hi = paired_difference(a, b, n_boot=400, seed=rep)
+        assert lo <= d <= hi and d == pytest.approx((b - a).mean())
+        covered += lo <= true <= hi
+        widths.append(hi - lo)
+    assert covered >= 34                                               # nominal 95%: 38 of 40
+    # unpaired, the shared scene term (std 1 over 30 scenes) alone would give a width of ~1.0
+    assert np.mean(widths) < 0.35
+    a, b = rng.normal(0, 1, (2, 20)), rng.normal(0, 1, (2, 20))
+    assert paired_difference(a, b, seed=5) == paired_difference(a, b, seed=5)
+    assert paired_difference(a, b, seed=5) != paired_difference(a, b, seed=6)
+    # the interval of a constant difference is that constant; the resampling covers seeds and scenes
+    assert paired_difference(a, a + 1.5, n_boot=50) == pytest.approx((1.5, 1.5, 1.5))
+    seen = set()
+    bootstrap_interval(lambda si, ni: seen.update([(tuple(si), tuple(ni))]) or 0.0, 2, 3, n_boot=30, seed=1)
+    assert len(seen) > 5 and all(len(si) == 2 and len(ni) == 3 for si, ni in seen)
+    with pytest.raises(ValueError, match="n_seeds, n_scenes"):
+        paired_difference(np.zeros(3), np.zeros(3))
+
+
+def test_table_flags_and_component_alias():
+    _, _, tc = parse_args(["--tiny", "--table", "tsa"])
+    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes) == ("tsa", 2, 100, 40, 120)
+    _, _, tc = parse_args(["--tiny", "--component_ablation", "--steps", "7"])
+    assert (tc.table, tc.steps) == ("component", 7)
+    _, _, tc = parse_args(["--ablation", "--table", "history"])
+    assert tc.pretrain_fraction == 0.125 and tc.data == "nuscenes"
+    _, _, tc = parse_args(["--tiny"])
+    assert tc.table == "" and tc.steps == 200
+
+
+def test_one_small_table_end_to_end(tmp_path, monkeypatch):
+    """Two rows x two seeds at 1 step each: the JSON holds every row with per-seed numbers, the rows'
+    differences have intervals, and a second table reuses a row it shares with the first."""
+    monkeypatch.setitem(ABLATION_TABLES, "tiny_a", {"PointPillars": dict(ego_aware=False, calibrate=False),
+                                                    "+ ego": dict(calibrate=False)})
+    monkeypatch.setitem(ABLATION_TABLES, "tiny_b", {"+ ego": dict(calibrate=False), "full": dict()})
+    flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
+             "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100"]
+    flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
+    train_mod.main(flags + ["--table", "tiny_a"])
+    out = json.load(open(tmp_path / "ablation_tiny_a.json"))
+    assert list(out["rows"]) == ["PointPillars", "+ ego"] and out["seeds"] == [0, 1]
+    for r in out["rows"].values():
+        assert [p["seed"] for p in r["seeds"]] == [0, 1]
+        for p in r["seeds"]:
+            assert len(p["cd_per_scene"]) == 2 and all(len(v) == 2 for v in p["cd_per_scene"])
+            assert all(np.isfinite(p[k]) for k in ("mAP", "NDS", "mAVE")) and p["labelled_scenes"] == 1
+    d = out["rows"]["+ ego"]["diff_vs_previous"]
+    assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"}
+    assert all(lo <= hi for _, lo, hi in d.values())
+    n_rows = len(os.listdir(tmp_path / "rows"))
+    train_mod.main(flags + ["--table", "tiny_b"])
+    assert len(os.listdir(tmp_path / "rows")) == n_rows + 2            # "+ ego" reused for both seeds
+    out_b = json.load(open(tmp_path / "ablation_tiny_b.json"))
+    assert out_b["rows"]["+ ego"]["seeds"] == out["rows"]["+ ego"]["seeds"]
+
+
+def test_detection_difference_recomputes_the_metric_per_resample():
+    """Identical predictions differ by exactly 0; predictions equal to the ground truth beat noisy
+    ones on mAP by an interval that excludes 0; the full-sample difference is evaluate_detections'."""
+    from detect import evaluate_detections
+    from train import detection_difference
+    rng = np.random.default_rng(0)
+    gts, good, bad = [], [], []
+    for i in range(12):
+        n = 3
+        boxes = np.c_[rng.uniform(-20, 20, (n, 2)), np.zeros(n), np.tile([4.5, 1.9, 1.6], (n, 1)),
+                      rng.uniform(-3, 3, n), rng.normal(0, 3, (n, 2))].astype(np.float32)
+        labels = np.zeros(n, np.int64)
+        gts.append({"boxes": torch.from_numpy(boxes), "labels": torch.from_numpy(labels)})
+        good.append({"boxes": torch.from_numpy(boxes), "scores": torch.ones(n), "labels": torch.from_numpy(labels)})
+        noisy = boxes.copy()
+        noisy[:, :2] += rng.normal(0, 1.5, (n, 2)).astype(np.float32)
+        noisy[:, 7:9] += rng.normal(0, 1.0, (n, 2)).astype(np.float32)
+        bad.append({"boxes": torch.from_numpy(noisy), "scores": torch.rand(n), "labels": torch.from_numpy(labels)})
+    classes = ("car",)
+    same = detection_difference([bad, bad], [bad, bad], gts, classes, n_boot=20)
+    assert all(v == (0.0, 0.0, 0.0) for v in same.values())
+    d = detection_difference([bad], [good], gts, classes, n_boot=100, seed=3)
+    ref = evaluate_detections(good, gts, class_names=classes)["mAP"] - evaluate_detections(bad, gts, class_names=classes)["mAP"]
+    assert d["mAP"][0] == pytest.approx(ref) and d["mAP"][1] > 0 and d["mAVE"][2] < 0
+    assert d == detection_difference([bad], [good], gts, classes, n_boot=100, seed=3)
