@@ -527,8 +527,13 @@ class SyntheticScenes(torch.utils.data.Dataset):
             owner = np.repeat(np.arange(len(n)), n)
             az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
             dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
-            dist, idx, _ = cast_rays(o, dirs, cen, wd.half, yaw, cfg.radar_range)
-            seen = (idx == owner) & (np.abs(wrap_angle(az - myaw)) <= half_fov)   # visible side, in the FOV
+            # only rays in the FOV are cast, against the boxes that overlap it (no other box can block them)
+            ray = np.flatnonzero(np.abs(wrap_angle(az - myaw)) <= half_fov)
+            box = np.flatnonzero(np.abs(wrap_angle((lo + hi) / 2 - myaw)) <= (hi - lo) / 2 + half_fov)
+            seen, dist = np.zeros(len(az), bool), np.full(len(az), np.inf, F32)
+            if len(ray):
+                dist[ray], idx, _ = cast_rays(o, dirs[ray], cen[box], wd.half[box], yaw[box], cfg.radar_range)
+                seen[ray] = (idx >= 0) & (box[np.maximum(idx, 0)] == owner[ray])   # visible side, in the FOV
             n_c = rng.integers(1, 5)                                   # + static ground clutter
             r = np.concatenate([dist[seen], rng.uniform(3, cfg.radar_range, n_c)])
             az_t = np.concatenate([az[seen], myaw + rng.uniform(-half_fov, half_fov, n_c)])

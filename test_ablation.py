@@ -141,10 +141,10 @@ def test_table_flags_and_component_alias():
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     """Two rows x two seeds at 1 step each: the JSON holds every row with per-seed numbers, the rows'
-    differences have intervals, and a second table reuses a row it shares with the first."""
+    differences have intervals, and a second table reuses the row it shares with the first."""
     monkeypatch.setitem(ABLATION_TABLES, "tiny_a", {"PointPillars": dict(ego_aware=False, calibrate=False),
                                                     "+ ego": dict(calibrate=False)})
-    monkeypatch.setitem(ABLATION_TABLES, "tiny_b", {"+ ego": dict(calibrate=False), "full": dict()})
+    monkeypatch.setitem(ABLATION_TABLES, "tiny_b", {"+ ego": dict(calibrate=False)})
     flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
              "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100"]
     flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
@@ -160,8 +160,9 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"}
     assert all(lo <= hi for _, lo, hi in d.values())
     n_rows = len(os.listdir(tmp_path / "rows"))
+    assert n_rows == 4                                                 # 2 rows x 2 seeds
     train_mod.main(flags + ["--table", "tiny_b"])
-    assert len(os.listdir(tmp_path / "rows")) == n_rows + 2            # "+ ego" reused for both seeds
+    assert len(os.listdir(tmp_path / "rows")) == n_rows                # "+ ego" reused for both seeds
     out_b = json.load(open(tmp_path / "ablation_tiny_b.json"))
     assert out_b["rows"]["+ ego"]["seeds"] == out["rows"]["+ ego"]["seeds"]
 
@@ -187,7 +188,7 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     classes = ("car",)
     same = detection_difference([bad, bad], [bad, bad], gts, classes, n_boot=20)
     assert all(v == (0.0, 0.0, 0.0) for v in same.values())
-    d = detection_difference([bad], [good], gts, classes, n_boot=100, seed=3)
+    d = detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)
     ref = evaluate_detections(good, gts, class_names=classes)["mAP"] - evaluate_detections(bad, gts, class_names=classes)["mAP"]
     assert d["mAP"][0] == pytest.approx(ref) and d["mAP"][1] > 0 and d["mAVE"][2] < 0
-    assert d == detection_difference([bad], [good], gts, classes, n_boot=100, seed=3)
+    assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)

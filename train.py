@@ -819,14 +819,15 @@ def print_ablation_table(name, rows, cols, horizons, log=print):
         log(f"{row:<32s}" + "".join(f"{r['mean_std'][k][0] * scale.get(k, 1):8.3f}"
                                     f"+-{r['mean_std'][k][1] * scale.get(k, 1):5.3f}" for k in keys))
     log("Paired difference from the row above, [95% interval]; * = interval excludes 0")
+    log(f"{'variant':<32s}" + "".join(f"{k:>27s}" for k in keys))
     for row, r in rows.items():
         if "diff_vs_previous" not in r:
             continue
         cells = []
         for k in keys:
             d, lo, hi = (v * scale.get(k, 1) for v in r["diff_vs_previous"][k])
-            cells.append(f"{d:+.3f} [{lo:+.3f},{hi:+.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
-        log(f"{row:<32s}" + "  ".join(cells))
+            cells.append(f"{d:+8.3f} [{lo:+7.3f},{hi:+7.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
+        log(f"{row:<32s}" + "".join(cells))
 
 
 def main(argv=None):
