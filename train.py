@@ -708,7 +708,7 @@ def run_row(cfg, tc, seed, pool, val_pool, name, row_dir, log, class_names):
             res = json.load(f)
         return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
     os.makedirs(row_dir, exist_ok=True)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     ckpt = os.path.join(row_dir, "ckpt.pt")
     model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
     t1 = time.time()
@@ -724,7 +724,7 @@ def run_row(cfg, tc, seed, pool, val_pool, name, row_dir, log, class_names):
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
-           "row_seconds": time.time() - t0}
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
     torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
     with open(path, "w") as f:
         json.dump(res, f)
