@@ -56,7 +56,8 @@ class TrainConfig:
     component_ablation: bool = False  # alias of --table component
     table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering, history
     seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
-    det_steps: int = 0               # --table: detection finetuning steps per row (0 = --steps)
+    det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
+    det_boot: int = 200              # --table: bootstrap resamples of the detection differences
     pretrain_fraction: float = 1.0   # --table: pretrain on the first fraction of the training pool
     eval_only: bool = False
     init: str = ""
@@ -715,7 +716,7 @@ def run_row(cfg, tc, seed, pool, val_pool, name, row_dir, log, class_names):
     fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
     del model
     t2 = time.time()
-    det_steps = tc.det_steps or tc.steps
+    det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
     tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
     det, r = train_detector(cfg, tc_det, pool, val_pool, ckpt, 0.25, log, tc.backbone_lr_mult,
                             name=f"{name} s{seed} detect", class_names=class_names)
@@ -789,7 +790,7 @@ def run_table(cfg, tc, log, t_start):
                 a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
                 b = np.array([p[f"{metric}_per_scene"][k] for p in per])
                 diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
-        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, seed=j))
+        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j))
         r["diff_vs_previous"] = diff
     print_ablation_table(tc.table, out_rows, cols, horizons, log)
     out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
