@@ -21,7 +21,7 @@ noise from default_rng([seed, i, 1])):
   axes (z forward, x right, y down), square pixels; Lambertian shading, slight fog.
 - LiDAR: lidar_n_beams x lidar_n_azimuth beams from (0, 0, lidar_height), hits within
   lidar_max_range (sky gives none), range noise 2 cm.
-- radar: the 5 radars of nuScenes (RADAR_MOUNTS: front, front corners at +-88 deg, back corners
+- radar: 5 radars at a real rig's mounts (RADAR_MOUNTS: front, front corners at +-88 deg, back corners
   at +-175 deg), each seeing radar_fov_deg (120) around its boresight within radar_range (70 m)
   of its mount, all sweeping at the same times, n_sweeps sweeps sweep_dt apart back from each
   input frame; a sensor's sweep is lost with probability radar_dropout (5%); ~0.5-5 (Poisson)
@@ -29,7 +29,7 @@ noise from default_rng([seed, i, 1])):
   range 0.2 m, azimuth 1 deg, Doppler 0.1 m/s, rcs 2 dB; z = mount height +- 0.2 m (poor
   elevation). Raw Doppler is relative to the moving, turning mount, the compensated one adds
   the mount's velocity back (see `_radar_sweep`); the sample carries the compensated one only,
-  as nuscenes_data.RADAR_USED (the fixture's files carry both).
+  the point features the real-data reader gives the encoder (its fixture's files carry both).
 
 Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every tensor and
 makes lists of length B of the rest). T_in = history + 1 input frames (oldest first,
@@ -78,8 +78,8 @@ STRUCT_PALETTE = [(0.55, 0.55, 0.55), (0.6, 0.45, 0.3), (0.45, 0.35, 0.28), (0.7
 RCS = np.array([8.0, 15.0, -3.0, 0.0])  # dBsm by class; structures 12, poles 3, clutter -5
 SUN = np.array([0.4, 0.3, 0.866]) / np.linalg.norm([0.4, 0.3, 0.866])  # world frame
 SKY = np.array([0.65, 0.78, 0.95], np.float32)
-# the 5 radars of nuScenes (FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT): x, y, z (m), yaw (rad)
-# in the ego frame; the same numbers as nuscenes_data.RADAR_MOUNT (a test checks)
+# 5 radars at a real rig's mounts (FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT): x, y, z (m),
+# yaw (rad) in the ego frame; the real-data reader's fixture uses the same numbers (a test checks)
 RADAR_MOUNTS = ((3.41, 0.0, 0.5, 0.0), (2.42, 0.80, 0.5, 1.54), (2.42, -0.80, 0.5, -1.54), (-0.56, 0.63, 0.5, 3.05),
                 (-0.56, -0.62, 0.5, -3.05))
 EGO_HALF = np.array([2.4, 1.0])  # ego footprint half extents for collision avoidance, m
@@ -670,14 +670,9 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--index", type=int, default=0)
     ap.add_argument("--bench", type=int, default=20, help="time this many samples (0: skip)")
-    ap.add_argument("--write_nuscenes_fixture", metavar="DIR", help="write the tiny nuScenes-format test dataset")
     args = ap.parse_args()
     if args.preview:
         preview(args.preview, args.seed, args.index)
-    if args.write_nuscenes_fixture:                                  # lazy: nuscenes.py imports this module
-        from nuscenes_data import write_fixture
-        print(write_fixture(args.write_nuscenes_fixture, seed=args.seed))
-        args.bench = 0
     if args.bench > 0:
         import time
         ds = SyntheticScenes(SceneConfig(), args.seed, args.bench)

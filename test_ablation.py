@@ -134,7 +134,7 @@ def test_table_flags_and_component_alias():
     _, _, tc = parse_args(["--tiny", "--component_ablation", "--steps", "7"])
     assert (tc.table, tc.steps) == ("component", 7)
     _, _, tc = parse_args(["--ablation", "--table", "history"])
-    assert tc.pretrain_fraction == 0.125 and tc.data == "nuscenes"
+    assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
     _, _, tc = parse_args(["--tiny"])
     assert tc.table == "" and tc.steps == 200
 
