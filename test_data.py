@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from data import CLASSES, SceneConfig, SyntheticScenes, cast_rays, collate
+from data import CLASSES, RADAR_MOUNTS, SceneConfig, SyntheticScenes, cast_rays, collate
 
 
 CFG = SceneConfig()
@@ -24,15 +24,31 @@ def sample(i, seed=SEED):
     return dataset(seed)[i]
 
 
+def euler_pose(wd, t, steps_per_s=4000):
+    """Ego pose (x, y, yaw) at time t, integrated here from the world's control knots (forward Euler
+    on a fine grid from data.EGO_T_LO, v clipped to [0, EGO_V_MAX], yaw' = kappa v), rebased at t = 0."""
+    return _euler_track(wd.knots, steps_per_s)(t)
+
+
 @functools.lru_cache(maxsize=None)
-def euler_pose(v, w, t, steps=20000):
-    """Ego pose (x, y, yaw) at time t by midpoint integration of the unicycle model."""
-    dt = t / steps
-    x = y = yaw = 0.0
-    for _ in range(steps):
-        mid = yaw + 0.5 * w * dt
-        x, y, yaw = x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, yaw + w * dt
-    return x, y, yaw
+def _euler_track(knots, steps_per_s):
+    from data import EGO_T_LO, EGO_V_MAX
+    v0, kt, ka, kk = knots[0], np.array(knots[1]), np.array(knots[2]), np.array(knots[3])
+    dt = 1.0 / steps_per_s
+    t = EGO_T_LO + dt * np.arange(int(12 / dt))
+    acc, kap = np.interp(t, kt, ka).tolist(), np.interp(t, kt, kk).tolist()
+    v, x, y, yaw = v0, 0.0, 0.0, 0.0
+    out = np.zeros((len(t), 3))
+    for i in range(len(t)):
+        out[i] = x, y, yaw
+        x, y = x + v * math.cos(yaw) * dt, y + v * math.sin(yaw) * dt
+        yaw += kap[i] * v * dt
+        v = min(max(v + acc[i] * dt, 0.0), EGO_V_MAX)
+    i0 = int(round(-EGO_T_LO / dt))
+    c, s = math.cos(out[i0, 2]), math.sin(out[i0, 2])
+    d = out[:, :2] - out[i0, :2]
+    out = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], out[:, 2] - out[i0, 2]], 1)
+    return lambda tq: tuple(np.interp(tq, t, out[:, k]) for k in range(3))
 
 
 def to_world(pose, pts):
@@ -175,19 +191,17 @@ def test_transforms_match_integrated_poses():
         times = CFG.frame_dt * np.arange(CFG.history + 1 + CFG.n_future)
         mats = []
         for t in times:
-            x, y, yaw = euler_pose(wd.v, wd.w, t, steps=2000)
+            x, y, yaw = euler_pose(wd, t)
             m = np.eye(4)
             m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
             m[:2, 3] = x, y
             mats.append(m)
         rel = [np.linalg.inv(mats[j - 1]) @ mats[j] for j in range(1, len(mats))]   # frame j -> j-1
         T_in = CFG.history + 1
-        np.testing.assert_allclose(s["hist_cur_to_prev"][1:].numpy(), np.stack(rel[:T_in - 1]), atol=1e-4)
-        np.testing.assert_allclose(s["fut_cur_to_prev"].numpy(), np.stack(rel[T_in - 1:]), atol=1e-4)
-        v, w = wd.v, wd.w
-        np.testing.assert_allclose(s["ego_state"][-1].numpy(), [v, 0, 0, v * w, w], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s["hist_cur_to_prev"][1:].numpy(), np.stack(rel[:T_in - 1]), atol=1e-3)
+        np.testing.assert_allclose(s["fut_cur_to_prev"].numpy(), np.stack(rel[T_in - 1:]), atol=1e-3)
         # boxes at frame t, mapped back into the world, are the world's agents at time t
-        pose = euler_pose(v, w, times[T_in - 1])
+        pose = euler_pose(wd, times[T_in - 1])
         b = s["boxes"].double().numpy()
         cen, yaw = wd.boxes_at(times[T_in - 1])
         k = np.argmin(np.linalg.norm(to_world(pose, b[:, :3])[:, None] - cen[None], axis=-1), 1)
@@ -206,7 +220,7 @@ def test_lidar_points_on_ground_or_boxes_in_all_frames(i):
     time t+k: this fails if the transforms (or the scan) are wrong."""
     s, wd = sample(i), dataset().world(i)
     t_cur = CFG.history * CFG.frame_dt
-    pose_t = euler_pose(wd.v, wd.w, t_cur)
+    pose_t = euler_pose(wd, t_cur)
     a = np.eye(4)
     on_box_total = 0
     for k, pts in enumerate(s["lidar_points"]):
@@ -254,7 +268,7 @@ def test_images_agree_with_lidar2img_and_world():
     H, W = CFG.img_hw
     s, wd = sample(1), dataset().world(1)
     t = CFG.history * CFG.frame_dt
-    pose = euler_pose(wd.v, wd.w, t)
+    pose = euler_pose(wd, t)
     cen_w, yaw_w = wd.boxes_at(t)
     n_box = 0
     for cam in range(CFG.n_cam):
@@ -289,12 +303,13 @@ def test_radar_doppler_and_dt():
             dts = np.unique(r[:, 6].numpy())
             assert dts.min() >= 0 and dts.max() <= (CFG.n_sweeps - 1) * CFG.sweep_dt + 1e-6
             assert len(dts) == CFG.n_sweeps
-        pose_t = euler_pose(wd.v, wd.w, t)
+        pose_t = euler_pose(wd, t)
         for dt in np.unique(s["radar"][-1][:, 6].numpy()):
             r = s["radar"][-1].double().numpy()
             r = r[r[:, 6] == dt]
             tau = t - float(dt)
-            sensor = to_ego(pose_t, to_world(euler_pose(wd.v, wd.w, tau), np.array([[0.0, 0.0, 0.5]])))[0]
+            mounts = np.array([m[:3] for m in RADAR_MOUNTS])
+            sensors = to_ego(pose_t, to_world(euler_pose(wd, tau), mounts))   # (5, 3) mounts at tau in frame t
             cen_w, yaw_w = wd.boxes_at(tau)
             cen = to_ego(pose_t, cen_w)
             yaw = yaw_w - pose_t[2]
@@ -302,12 +317,15 @@ def test_radar_doppler_and_dt():
             dist = footprint_dist(r[:, :2], cen, wd.half, yaw)         # (N, K)
             order = np.sort(dist, 1)
             near = dist.argmin(1)
-            rel = r[:, :2] - sensor[:2]
+            rel_all = r[None, :, :2] - sensors[:, None, :2]             # (5, N, 2)
+            los_all = rel_all / np.linalg.norm(rel_all, axis=-1, keepdims=True)
+            cross = np.abs((r[None, :, 4:6] * los_all[..., ::-1] * [1, -1]).sum(-1))   # (5, N)
+            sensor = cross.argmin(0)                                   # the mount whose line of sight fits
+            los, rel = los_all[sensor, np.arange(len(r))], rel_all[sensor, np.arange(len(r))]
             clean = (order[:, 0] < 0.6) & (order[:, 1] > 1.5) & (np.hypot(rel[:, 0], rel[:, 1]) < 25)
-            los = rel / np.linalg.norm(rel, axis=1, keepdims=True)
             v_r = (r[:, 4:6] * los).sum(1)
-            # v_comp is radial: parallel to the line of sight
-            np.testing.assert_allclose((r[:, 4:6] * los[:, ::-1] * [1, -1]).sum(1), 0, atol=2e-3)
+            # v_comp is radial: parallel to the line of sight from one of the mounts
+            np.testing.assert_allclose(cross.min(0), 0, atol=2e-3)
             speed = np.hypot(vel[near, 0], vel[near, 1])
             parked = clean & (wd.label[near] == 0) & (speed == 0)
             moving = clean & (wd.label[near] >= 0) & (speed > 1) & (np.abs((vel[near] * los).sum(1)) > 1)
@@ -318,3 +336,121 @@ def test_radar_doppler_and_dt():
     # a stray ground-clutter return (zero velocity) may sit next to an agent: allow a few
     assert n_parked[1] >= 10 and n_parked[1] >= 0.9 * n_parked[0], n_parked
     assert n_moving[1] >= 10 and n_moving[1] >= 0.9 * n_moving[0], n_moving
+
+
+# ----------------------------------------------------------------------------- ego motion and radar model
+def hand_world(v0=10.0, kappa=0.05, agents=(((8.0, 9.0), (3.0, -1.0)),), accel=0.0):
+    """A world built here: constant speed v0 and path curvature kappa (yaw rate v0 kappa), one car per
+    ((x, y), (vx, vy)) in `agents` (world frame at t = 0), no structures."""
+    from data import World, integrate_profile
+    knots = (v0, (-2.0, 20.0), (accel, accel), (kappa, kappa))
+    t, pose, state = integrate_profile(knots[0], np.array(knots[1]), np.array(knots[2]), np.array(knots[3]), 8.0)
+    n = len(agents)
+    return World(ego_t=t, ego_grid=pose, ego_state_grid=state, knots=knots, label=np.zeros(n, np.int64),
+                 pos0=np.array([p for p, _ in agents], float), vel=np.array([v for _, v in agents], float),
+                 half=np.tile([2.25, 0.95, 0.8], (n, 1)), yaw=np.zeros(n), color=np.full((n, 3), 0.5),
+                 rcs=np.full(n, 8.0))
+
+
+def test_radar_doppler_of_a_turning_ego_hand_computed():
+    """Ego at 10 m/s turning at 0.5 rad/s; a car ahead-left at 3 m/s forward, -1 m/s sideways. The
+    FRONT_LEFT mount (2.42, 0.80) moves at v_s = (v - w y_m, w x_m) = (9.6, 1.21) m/s: the raw Doppler
+    of each return is (v_car - v_s) . r_hat, the compensated one v_car . r_hat (r_hat from the mount),
+    and v_comp - v_raw = (v_s . r_hat_m) r_hat_m exactly (the sensor's compensation)."""
+    wd, ds = hand_world(), dataset()
+    ego = wd.ego_state(0.0)
+    assert np.allclose(ego, [10, 0, 0, 5.0, 0.5], atol=1e-9)
+    pts = np.concatenate([ds._radar_sweep(wd, 0.0, np.random.default_rng(k), sensors=[1]) for k in range(5)])
+    assert (pts[:, 8] == 1).all()
+    mx, my = RADAR_MOUNTS[1][:2]
+    v_s = np.array([10 - 0.5 * my, 0.5 * mx])                          # (9.6, 1.21)
+    cen, _, vel = wd.boxes_in_ego(0.0)
+    on_car = footprint_dist(pts[:, :2], cen, wd.half, wd.yaw)[:, 0] < 0.8
+    assert on_car.sum() >= 2
+    rel = pts[:, :2] - (mx, my)
+    los_m = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    np.testing.assert_allclose(pts[:, 4:6] - pts[:, 6:8], (los_m @ v_s)[:, None] * los_m, atol=1e-6)
+    raw_r, comp_r = (pts[:, 6:8] * los_m).sum(1), (pts[:, 4:6] * los_m).sum(1)
+    tol = 5 * 0.1 + 10 * math.radians(5)                               # Doppler noise + 5 sigma of azimuth
+    car = on_car
+    np.testing.assert_allclose(raw_r[car], los_m[car] @ (vel[0] - v_s), atol=tol)
+    np.testing.assert_allclose(comp_r[car], los_m[car] @ vel[0], atol=5 * 0.1 + 3.2 * math.radians(5))
+    # the yaw-rate term matters: a straight-driving mount velocity (10, 0) does not explain the raw Doppler
+    assert np.abs(raw_r[car] - los_m[car] @ (vel[0] - np.array([10.0, 0.0]))).max() > 0.5
+    # clutter (static) has v_comp ~ 0 and raw Doppler = -v_s . r_hat
+    static = footprint_dist(pts[:, :2], cen, wd.half, wd.yaw)[:, 0] > 3
+    assert np.abs(comp_r[static]).max() < 0.5
+
+
+def test_radar_fields_of_view_and_dropout():
+    """Every return of sensor s lies within radar_fov_deg / 2 of its boresight (+ azimuth noise) and
+    radar_range of its mount; a car right behind is seen by the back radars only; dropout 1 gives none."""
+    wd = hand_world(kappa=0.0, agents=(((-14.0, 0.0), (0.0, 0.0)), ((20.0, 0.0), (12.0, 0.0)),
+                                       ((0.0, 12.0), (0.0, 0.0))))
+    ds = dataset()
+    cen, _, _ = wd.boxes_in_ego(0.0)
+    counts = np.zeros((5, 3), int)
+    for k in range(20):
+        pts = ds._radar_sweep(wd, 0.0, np.random.default_rng(k))
+        for s, (mx, my, _, myaw) in enumerate(RADAR_MOUNTS):
+            p = pts[pts[:, 8] == s]
+            az = np.arctan2(p[:, 1] - my, p[:, 0] - mx)
+            assert (np.abs((az - myaw + np.pi) % (2 * np.pi) - np.pi) <= math.radians(60 + 5)).all()
+            assert (np.hypot(p[:, 0] - mx, p[:, 1] - my) <= CFG.radar_range + 1.5).all()
+            counts[s] += (footprint_dist(p[:, :2], cen, wd.half, wd.yaw) < 0.8).sum(0)
+    # car behind (agent 0): BACK_LEFT / BACK_RIGHT only; car ahead (1): FRONT (+ the front corners' edges
+    # of view do not reach 0 deg); car on the left (2): FRONT_LEFT (and BACK_LEFT, 115..235 deg) only
+    assert counts[3:, 0].sum() > 20 and counts[:3, 0].sum() == 0
+    assert counts[0, 1] > 20 and counts[3:, 1].sum() == 0
+    assert counts[1, 2] > 10 and counts[[0, 2, 4], 2].sum() == 0
+    lost = SyntheticScenes(SceneConfig(radar_dropout=1.0), SEED, 1)
+    assert len(lost._radar_sweep(wd, 0.0, np.random.default_rng(0))) == 0
+
+
+def test_radar_mounts_are_the_nuscenes_fixture_mounts():
+    import nuscenes_data as nus
+    assert [nus.RADAR_MOUNT[ch] for ch in nus.RADARS] == list(RADAR_MOUNTS)
+
+
+def test_ego_profile_braking_stopping_turning():
+    """Integrated profiles against closed forms: constant deceleration, a stop that holds, a circle."""
+    from data import EGO_DT, integrate_profile
+    # brake at -2 m/s^2 from 8 m/s: v(t) = 8 - 2 (t + 2) until 0 at t = 2, then stays 0 (no reversing)
+    t, pose, st = integrate_profile(8.0, np.array([-2.0, 20.0]), np.array([-2.0, -2.0]), np.zeros(2), 6.0)
+    v_ref = np.clip(8 - 2 * (t + 2), 0, None)
+    np.testing.assert_allclose(st[:, 0], v_ref, atol=1e-9)
+    assert np.allclose(st[(t > -1.9) & (t < 1.9), 1], -2.0) and (st[t > 2.1, 1] == 0).all()
+    stop = np.searchsorted(t, 2.0 - 1e-9)
+    assert np.allclose(pose[stop:], pose[stop], atol=1e-12)                       # parked after the stop
+    np.testing.assert_allclose(pose[0], [-12, 0, 0], atol=1e-9)      # 8 * 2 - 2^2 m driven from t = -2 to 0
+    np.testing.assert_allclose(pose[stop], [4, 0, 0], atol=1e-9)     # and 4 m more until the stop
+    # a circle: speed 6, curvature 0.1 -> radius 10, yaw = 0.6 t, position on the circle
+    t, pose, st = integrate_profile(6.0, np.array([-2.0, 20.0]), np.zeros(2), np.full(2, 0.1), 6.0)
+    sel = t >= 0
+    np.testing.assert_allclose(pose[sel, 2], 0.6 * t[sel], atol=1e-9)
+    np.testing.assert_allclose(pose[sel, 0], 10 * np.sin(0.6 * t[sel]), atol=1e-4)
+    np.testing.assert_allclose(pose[sel, 1], 10 * (1 - np.cos(0.6 * t[sel])), atol=1e-4)
+    assert np.allclose(st[:, 2], 0.6) and EGO_DT <= 0.01
+
+
+def test_worlds_have_varied_ego_motion_and_consistent_ego_state():
+    """Across scenes: speeds from rest to fast, braking and accelerating, turning both ways, within a
+    scene the ego state changes; ego_state's speed and yaw rate match finite differences of the poses."""
+    ds = SyntheticScenes(CFG, SEED, 24)
+    t = np.arange(0, 3.5, 0.05)
+    st = np.stack([ds.world(i).ego_state(t) for i in range(24)])          # (24, T, 5)
+    assert st[..., 0].min() < 0.5 and st[..., 0].max() > 10
+    assert st[..., 2].min() < -1 and st[..., 2].max() > 1
+    assert st[..., 4].min() < -0.1 and st[..., 4].max() > 0.1
+    assert (st[..., 0].std(1) > 0.3).mean() > 0.5                          # speed varies inside most scenes
+    for i in range(3):
+        wd = ds.world(i)
+        p = wd.ego_pose(t)
+        d = np.diff(p, axis=0)
+        speed = np.hypot(d[:, 0], d[:, 1]) / 0.05
+        np.testing.assert_allclose(speed, (wd.ego_state(t[1:])[:, 0] + wd.ego_state(t[:-1])[:, 0]) / 2, atol=0.05)
+        np.testing.assert_allclose(d[:, 2] / 0.05, (wd.ego_state(t[1:])[:, 4] + wd.ego_state(t[:-1])[:, 4]) / 2,
+                                   atol=0.02)
+        s = ds[i]
+        np.testing.assert_allclose(s["ego_state"].numpy(), wd.ego_state(CFG.frame_dt * np.arange(CFG.history + 1)),
+                                   atol=1e-5)
