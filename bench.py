@@ -54,11 +54,13 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 import bev
+import crisp
+import losses
 from bev import SpatialCrossAttention, _direction_grid_bias, flatten_levels, ms_deform_attn, pillar_points, \
     project_to_cameras
 from crisp import CRISP, CRISPConfig, ResNetFPN, param_count
-from data import collate
-from train import make_pool, to_device
+from data import SyntheticScenes, collate
+from train import make_pool, scene_config, to_device
 
 # nuScenes-like camera rig (the geometry of SCA): 1600 x 900 images padded to 928 x 1600,
 # focal ~1266 px, yaws of CAM_FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT, BACK.
@@ -78,9 +80,11 @@ QUICK = dict(
     repeats=1, first_timed=True,            # kernels: the first call is timed too, then >= 1 round
     min_s=1.0,                              # kernels: more rounds (<= 8) while a case took less than this
     train_repeats=1, tiny_repeats=3,        # training steps timed after the FLOP-counting (warm-up) step
+    stage_repeats=1,
 )
 FULL = dict(bev_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
-            repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5)
+            repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5,
+            stage_repeats=3)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -502,6 +506,123 @@ def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
     return res
 
 
+# (stage, what it replays): modules by attribute path under CRISP, loss functions by name
+STAGE_MODULES = (("image encoder", "img_encoder"), ("radar encoder", "radar_encoder"), ("TSA", "tsa"),
+                 ("SCA", "sca"), ("RCA", "rca"), ("MIG", "mig"), ("FFN", "ffn"), ("decoder", "decoder"))
+STAGE_FUNCS = (("loss L_occ (sparse ray)", losses, "sparse_ray_loss"),
+               ("loss L_dense (BCE)", losses, "dense_occupancy_loss"),
+               ("targets: occupancy_targets", losses, "occupancy_targets"),
+               ("targets: thin_points", crisp, "thin_points"))
+
+
+def _leafify(x):
+    """Captured arguments -> fresh leaves: float tensors detached (requires_grad as captured)."""
+    if torch.is_tensor(x):
+        return x.detach().clone().requires_grad_(x.requires_grad) if x.is_floating_point() else x
+    if isinstance(x, (list, tuple)):
+        return type(x)(_leafify(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _leafify(v) for k, v in x.items()}
+    return x
+
+
+def _tensors(x):
+    if torch.is_tensor(x):
+        return [x]
+    if isinstance(x, (list, tuple)):
+        return [t for v in x for t in _tensors(v)]
+    if isinstance(x, dict):
+        return [t for v in x.values() for t in _tensors(v)]
+    return []
+
+
+def _replay(fn, calls):
+    """fn over every captured (args, kwargs), forward + backward of the outputs that carry a graph
+    (gradient = a fixed random tensor of the output's shape, drawn once)."""
+    prepared = []
+    for args, kwargs in calls:
+        args, kwargs = _leafify(args), _leafify(kwargs)
+        outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+        prepared.append((args, kwargs, [torch.randn_like(t) for t in outs]))
+
+    def run():
+        for args, kwargs, grads in prepared:
+            outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+            if outs:
+                torch.autograd.backward(outs, grads)
+    return run
+
+
+def bench_stages(device, preset, batch_size, repeats, log, min_s=2.0):
+    """Per-stage breakdown of one training step (forward + backward) of `preset` at `batch_size`.
+
+    One step runs with hooks that record the inputs of every stage: the modules of STAGE_MODULES
+    (each TSA / SCA / ... call of every layer and frame) and the functions of STAGE_FUNCS. Then
+    each stage is replayed alone on those inputs (detached copies, same requires_grad), forward
+    and backward with a fixed random output gradient, timed round-robin with the whole step, the
+    optimizer (clip + AdamW + zero_grad) and the data (rendering the batch's scenes + collate).
+    Stages nest in nothing (the decoder is one stage); the step time not covered by the stages is
+    `other` (embeddings, ego_align, camera projection, layer norms, autograd bookkeeping)."""
+    cfg = CRISPConfig.preset(preset)
+    ds = SyntheticScenes(scene_config(cfg), seed=0, length=batch_size)
+    samples = [ds[i] for i in range(batch_size)]
+    batch = to_device(collate(samples), device.dev)
+    torch.manual_seed(0)
+    model = CRISP(cfg).to(device.dev).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
+    captured, handles = {}, []
+    for stage, attr in STAGE_MODULES:
+        for name, mod in model.named_modules():
+            if name.split(".")[-1] == attr and (attr == "decoder" or not name.startswith("decoder.")):
+                captured.setdefault(stage, [])
+                handles.append(mod.register_forward_pre_hook(
+                    lambda m, a, k, stage=stage: captured[stage].append((m, a, k)) and None, with_kwargs=True))
+    originals = {}
+    for stage, owner, fname in STAGE_FUNCS:
+        f = getattr(owner, fname)
+        originals[(owner, fname)] = f
+
+        def wrapped(*a, _f=f, _stage=stage, **k):
+            captured.setdefault(_stage, []).append((_f, a, k))
+            return _f(*a, **k)
+        setattr(owner, fname, wrapped)
+    try:
+        training_step(model, opt, batch)
+    finally:
+        for h in handles:
+            h.remove()
+        for (owner, fname), f in originals.items():
+            setattr(owner, fname, f)
+    calls = {}
+    for stage, recs in captured.items():
+        if recs:
+            by_fn = {}
+            for f, a, k in recs:
+                by_fn.setdefault(f, []).append((a, k))
+            runs = [_replay(f, c) for f, c in by_fn.items()]
+            calls[stage] = lambda runs=runs: [r() for r in runs]
+    calls["optimizer (clip + AdamW)"] = lambda: (torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0),
+                                                 opt.step())
+    calls["data (render + collate)"] = lambda: to_device(collate([ds[i] for i in range(batch_size)]), device.dev)
+    calls["whole step"] = lambda: training_step(model, opt, batch)
+    for p in model.parameters():                  # the optimizer stage needs gradients to clip
+        p.grad = torch.zeros_like(p)
+    _, m = bench_side_by_side(device, calls, repeats, min_s=min_s)
+    for p in model.parameters():
+        p.grad = None
+    stages = {k: {"ms": v["ms"], "ms_median": v["ms_median"], "calls_per_step": len(captured.get(k, [])) or 1}
+              for k, v in m.items()}
+    step = stages.pop("whole step")
+    data = stages.pop("data (render + collate)")
+    covered = sum(v["ms"] for v in stages.values())
+    res = {"preset": preset, "batch_size": batch_size, "step_ms": step["ms"], "step_ms_median": step["ms_median"],
+           "stages": stages, "other_ms": step["ms"] - covered, "data_ms": data["ms"],
+           "note": "forward + backward of each stage replayed alone on its captured inputs; min over rounds; "
+                   "data (rendering) is outside the step: train.py renders each scene once per run"}
+    log(f"  stages {preset}: step {step['ms']:.0f} ms, stages cover {covered:.0f} ms")
+    return res
+
+
 def image_encoder_flops_meta(cfg, n_images):
     """Forward FLOPs of the preset's image encoder at full resolution, on the meta device (no data)."""
     with torch.device("meta"):
@@ -636,6 +757,15 @@ def print_report(r):
                   f"BEV {sh['bev'][0]}x{sh['bev'][1]}, img {sh['img'][0]}x{sh['img'][1]} x {sh['n_cam']} cams "
                   f"x {sh['T_in']} frames"
                   + (" (reduced)" if row["overrides"] else ""))
+    if "stages" in r:
+        st = r["stages"]
+        print(f"\n3b. stage breakdown of one {st['preset']} training step (batch {st['batch_size']}, forward + backward, "
+              f"each stage replayed alone): step {st['step_ms']:.1f} ms")
+        rows = sorted(st["stages"].items(), key=lambda kv: -kv[1]["ms"]) + [("other (not in a stage)",
+                                                                              {"ms": st["other_ms"], "calls_per_step": ""})]
+        for name, row in rows:
+            print(f"  {name:<30s}{row['ms']:9.1f} ms {100 * row['ms'] / st['step_ms']:6.1f}%   calls/step {row['calls_per_step']}")
+        print(f"  {'data (render + collate, once per scene)':<30s}{st['data_ms']:9.1f} ms")
     if "paper" in r:
         p = r["paper"]
         pp = r["paper_params"]
@@ -661,14 +791,14 @@ def main(argv=None):
     ap.add_argument("--out", default="bench.json")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's; --quick on a busy CPU: 1, see the busy warning)")
-    ap.add_argument("--only", default="matmul,msda,sca,train,paper",
-                    help="comma-separated subset of: matmul, msda, sca, train, paper")
+    ap.add_argument("--only", default="matmul,msda,sca,train,stages,paper",
+                    help="comma-separated subset of: matmul, msda, sca, train, stages, paper")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
                     help="ms_deform_attn used inside the models of sections 2-4 (patched into bev.py's module "
                          "namespace; section 1 always measures both)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
-    unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
+    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "paper"}
     if unknown:
         raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
     device = Device(args.device)
@@ -730,6 +860,8 @@ def main(argv=None):
         r["train_step"] = {
             "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),
             "ablation": bench_train(device, "ablation", P["ablation"], 1, P["train_repeats"], r["matmul"], log)}
+    if "stages" in sections:
+        r["stages"] = bench_stages(device, "tiny", 4, P["stage_repeats"], log, min_s=P["min_s"])
     if "paper" in sections:
         paper = bench_paper(device, P["paper_forward"], log)
         r["paper_params"] = paper.pop("paper_params")

@@ -19,6 +19,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import torch.utils.checkpoint
 
 
 # --------------------------------------------------------------------------- grid helpers
@@ -517,6 +518,7 @@ class BEVEncoder(nn.Module):
                          latent_render=(i == latent_layer), **layer_kw) for i in range(layers)])
         self.register_buffer("ref_2d", bev_ref_points(H, W), persistent=False)
         self.register_buffer("ref_3d", pillar_points(pc_range, H, W, n_heights), persistent=False)
+        self.grad_checkpoint = False                                          # CRISPConfig.grad_checkpoint
 
     def bev_pos(self):
         """P_bev (1, N, C): concat(row_embed[h], col_embed[w]) at index h * W + w."""
@@ -540,5 +542,9 @@ class BEVEncoder(nn.Module):
         uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
         cam_value = flatten_levels([f.flatten(0, 1) for f in img_feats])    # once per frame, not per layer
         for layer in self.layers:
-            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d)
+            args = (query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d)
+            if self.grad_checkpoint and torch.is_grad_enabled():             # with_cp: recompute in backward
+                query = torch.utils.checkpoint.checkpoint(layer, *args, use_reentrant=False)
+            else:
+                query = layer(*args)
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from bev import BEVEncoder, ego_align
 from decoder import FutureDecoder, occupancy_to_points
@@ -72,6 +73,8 @@ class CRISPConfig:
     n_future_eval: int = 6           # rolled out at evaluation (0.5 s ... 3.0 s)
     n_sweeps: int = 3                # radar sweeps aggregated per frame
     history_grad: bool = False       # BEVFormer/ViDAR: history frames run without gradient
+    grad_checkpoint: bool = False    # activation checkpointing (BEVFormer's with_cp) of the image backbone
+                                     # stages and the encoder layers: recompute in backward, same gradients
 
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
@@ -120,6 +123,15 @@ PRESETS = {
 
 # --------------------------------------------------------------------------- image encoders
 
+def run_stage(stage, x, grad_checkpoint):
+    """stage(x), under activation checkpointing when asked and gradients are on (with_cp): its
+    activations are recomputed in backward instead of stored. The RNG state is replayed, so the
+    recomputation matches; BatchNorm running statistics are updated by both passes (as mmcv's with_cp)."""
+    if grad_checkpoint and torch.is_grad_enabled():
+        return checkpoint(stage, x, use_reentrant=False)
+    return stage(x)
+
+
 def conv_bn(cin, cout, stride=1):
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
@@ -133,12 +145,13 @@ class TinyImageEncoder(nn.Module):
         self.stages = nn.ModuleList([conv_bn(width, width * 2, 2) for _ in range(n_levels - 1)])
         chans = [width] + [width * 2] * (n_levels - 1)
         self.lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in chans])
+        self.grad_checkpoint = False
 
     def forward(self, x):
         """x (B', 3, H, W) -> list of (B', dim, H / 4 / 2^l, W / 4 / 2^l)."""
-        feats = [self.stem(x)]
+        feats = [run_stage(self.stem, x, self.grad_checkpoint)]
         for stage in self.stages:
-            feats.append(stage(feats[-1]))
+            feats.append(run_stage(stage, feats[-1], self.grad_checkpoint))
         outs = [lat(f) for lat, f in zip(self.lateral, feats)]
         for i in range(len(outs) - 2, -1, -1):                               # top-down
             outs[i] = outs[i] + F.interpolate(outs[i + 1], size=outs[i].shape[-2:], mode="nearest")
@@ -185,13 +198,18 @@ class ResNetFPN(nn.Module):
         self.fpn_lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in (512, 1024, 2048)])
         self.fpn_output = nn.ModuleList([nn.Conv2d(dim, dim, 3, 1, 1) for _ in range(3)])
         self.fpn_extra = nn.Conv2d(dim, dim, 3, 2, 1)
+        self.grad_checkpoint = False
+
+    def _stem(self, x):
+        return F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
 
     def forward(self, x):
-        x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
-        c2 = self.layer1(x)
-        c3 = self.layer2(c2)
-        c4 = self.layer3(c3)
-        c5 = self.layer4(c4)
+        cp = self.grad_checkpoint
+        x = run_stage(self._stem, x, cp)
+        c2 = run_stage(self.layer1, x, cp)
+        c3 = run_stage(self.layer2, c2, cp)
+        c4 = run_stage(self.layer3, c3, cp)
+        c5 = run_stage(self.layer4, c4, cp)
         lat = [l(c) for l, c in zip(self.fpn_lateral, (c3, c4, c5))]
         for i in (1, 0):
             lat[i] = lat[i] + F.interpolate(lat[i + 1], size=lat[i].shape[-2:], mode="nearest")
@@ -231,6 +249,7 @@ class CRISP(nn.Module):
         # the decoder exists only for pretraining; downstream models build CRISP(cfg, with_decoder=False)
         self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
                                      cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None
+        self.img_encoder.grad_checkpoint = self.encoder.grad_checkpoint = cfg.grad_checkpoint
 
     # ---- inputs
     def _check_batch(self, batch):

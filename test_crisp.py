@@ -514,3 +514,51 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
     for k, v in src.state_dict().items():
         if not k.startswith("fpn_"):                                        # every ResNet tensor, by name
             assert torch.equal(dst.state_dict()[k], v), k
+
+
+def test_grad_checkpoint_gives_the_plain_steps_gradients(backbone="tiny"):
+    """--grad_checkpoint (BEVFormer's with_cp) recomputes the image backbone stages and the encoder layers
+    in backward: same loss and gradients (float64, dropout on: the RNG state is replayed), fewer saved
+    activations. Camera-only: radar.py's pillarisation computes in float32."""
+    kw = dict(img_backbone=backbone, dropout=0.1, history=1, history_grad=True, modality="camera",
+              radar_prime=False, ego_aware=False, calibrate=False)
+    cfg = small_cfg(**kw)
+    batch = {k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
+             for k, v in small_batch(cfg).items()}
+    batch["lidar_points"] = [[p.double() for p in ps] for ps in batch["lidar_points"]]
+    results = []
+    for cp in (False, True):
+        torch.manual_seed(0)
+        model = CRISP(small_cfg(**kw, grad_checkpoint=cp)).double().train()
+        saved = []
+        torch.manual_seed(1)
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+            out = model(batch)
+        out["loss"].backward()
+        results.append((out["loss"].detach(), {n: p.grad for n, p in model.named_parameters()}, sum(saved)))
+    (l0, g0, s0), (l1, g1, s1) = results
+    assert torch.allclose(l0, l1, rtol=1e-12, atol=1e-12)
+    assert g0.keys() == g1.keys()
+    for n in g0:
+        assert (g0[n] is None) == (g1[n] is None), n
+        if g0[n] is not None:
+            assert torch.allclose(g0[n], g1[n], rtol=1e-9, atol=1e-12), n
+    assert s1 < 0.7 * s0, (s0, s1)                                           # the activations are not kept
+
+
+def test_grad_checkpoint_of_the_resnet_stages_gives_the_same_gradients():
+    from crisp import ResNetFPN
+    torch.manual_seed(0)
+    plain = ResNetFPN(16, depth=50, n_levels=4).double().train()
+    cp = ResNetFPN(16, depth=50, n_levels=4).double().train()
+    cp.load_state_dict(plain.state_dict())
+    cp.grad_checkpoint = True
+    x = torch.randn(1, 3, 64, 64, dtype=torch.float64)
+    with torch.no_grad():
+        w = [torch.randn(o.shape, dtype=torch.float64) for o in plain(x)]
+    grads = []
+    for net in (plain, cp):
+        sum((o * wi).sum() for o, wi in zip(net(x), w)).backward()
+        grads.append({n: p.grad for n, p in net.named_parameters()})
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], rtol=1e-9, atol=1e-12), n
