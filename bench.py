@@ -536,20 +536,23 @@ def _tensors(x):
     return []
 
 
-def _replay(fn, calls):
-    """fn over every captured (args, kwargs), forward + backward of the outputs that carry a graph
-    (gradient = a fixed random tensor of the output's shape, drawn once)."""
+def _replay(fn, calls, grad):
+    """fn over every captured (args, kwargs), in the captured grad mode; with gradients, forward +
+    backward of the outputs that carry a graph (gradient = a fixed random tensor of the output's
+    shape, drawn once). History frames run without gradient in training, so they replay forward only."""
     prepared = []
-    for args, kwargs in calls:
-        args, kwargs = _leafify(args), _leafify(kwargs)
-        outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
-        prepared.append((args, kwargs, [torch.randn_like(t) for t in outs]))
+    with torch.set_grad_enabled(grad):
+        for args, kwargs in calls:
+            args, kwargs = _leafify(args), _leafify(kwargs)
+            outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+            prepared.append((args, kwargs, [torch.randn_like(t) for t in outs]))
 
     def run():
-        for args, kwargs, grads in prepared:
-            outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
-            if outs:
-                torch.autograd.backward(outs, grads)
+        with torch.set_grad_enabled(grad):
+            for args, kwargs, grads in prepared:
+                outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+                if outs:
+                    torch.autograd.backward(outs, grads)
     return run
 
 
@@ -576,14 +579,15 @@ def bench_stages(device, preset, batch_size, repeats, log, min_s=2.0):
             if name.split(".")[-1] == attr and (attr == "decoder" or not name.startswith("decoder.")):
                 captured.setdefault(stage, [])
                 handles.append(mod.register_forward_pre_hook(
-                    lambda m, a, k, stage=stage: captured[stage].append((m, a, k)) and None, with_kwargs=True))
+                    lambda m, a, k, stage=stage: captured[stage].append((m, a, k, torch.is_grad_enabled())) and None,
+                    with_kwargs=True))
     originals = {}
     for stage, owner, fname in STAGE_FUNCS:
         f = getattr(owner, fname)
         originals[(owner, fname)] = f
 
         def wrapped(*a, _f=f, _stage=stage, **k):
-            captured.setdefault(_stage, []).append((_f, a, k))
+            captured.setdefault(_stage, []).append((_f, a, k, torch.is_grad_enabled()))
             return _f(*a, **k)
         setattr(owner, fname, wrapped)
     try:
@@ -597,9 +601,9 @@ def bench_stages(device, preset, batch_size, repeats, log, min_s=2.0):
     for stage, recs in captured.items():
         if recs:
             by_fn = {}
-            for f, a, k in recs:
-                by_fn.setdefault(f, []).append((a, k))
-            runs = [_replay(f, c) for f, c in by_fn.items()]
+            for f, a, k, grad in recs:
+                by_fn.setdefault((f, grad), []).append((a, k))
+            runs = [_replay(f, c, grad) for (f, grad), c in by_fn.items()]
             calls[stage] = lambda runs=runs: [r() for r in runs]
     calls["optimizer (clip + AdamW)"] = lambda: (torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0),
                                                  opt.step())
@@ -692,6 +696,66 @@ def bench_paper(device, forward_overrides, log):
     return res
 
 
+def nuscenes_shaped_batch(cfg, gen, n_lidar=34000, n_radar=600):
+    """A batch of 1 with the tensors of a nuScenes sample at cfg's shapes, random contents: images
+    (1, T_in, N_cam, 3, H, W), the nuScenes-like rig, ~34k LiDAR points per frame (one nuScenes sweep)
+    on rays from the sensor, n_radar points per radar sweep of 5 radars x n_sweeps, ego moving ~1 m per
+    frame. For memory and time only: what is computed depends on shapes, not on the scene."""
+    T_in, n_fut = cfg.history + 1, max(cfg.n_future, cfg.n_future_eval)
+    x0, y0, z0, x1, y1, z1 = cfg.pc_range
+    step = torch.eye(4).clone()
+    step[0, 3] = 1.0                                                     # frame j+1 -> j: 1 m forward
+
+    def lidar():
+        d = F.normalize(torch.randn(n_lidar, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.1]), dim=-1)
+        return d * (2 + 60 * torch.rand(n_lidar, 1, generator=gen)) + torch.tensor([0.0, 0.0, 1.8])
+
+    def radar():
+        n = n_radar * cfg.n_sweeps
+        xyz = torch.rand(n, 3, generator=gen) * torch.tensor([x1 - x0, y1 - y0, 2.0]) + torch.tensor([x0, y0, 0.0])
+        return torch.cat([xyz, torch.randn(n, 3, generator=gen),
+                          0.05 * torch.randint(cfg.n_sweeps, (n, 1), generator=gen)], 1)
+    return {"images": torch.randn(1, T_in, cfg.n_cam, 3, cfg.img_h, cfg.img_w, generator=gen),
+            "lidar2img": nuscenes_lidar2img((cfg.img_h, cfg.img_w))[:, None].expand(1, T_in, -1, -1, -1).contiguous(),
+            "img_shape": (cfg.img_h, cfg.img_w),
+            "radar": [[radar() for _ in range(T_in)]],
+            "ego_state": torch.tensor([[2.0, 0.0, 0.0, 0.0, 0.0]]).expand(1, T_in, 5).contiguous(),
+            "hist_cur_to_prev": step.expand(1, T_in, 4, 4).contiguous(),
+            "fut_cur_to_prev": step.expand(1, n_fut, 4, 4).contiguous(),
+            "lidar_points": [[lidar() for _ in range(n_fut + 1)]],
+            "lidar_origin": torch.tensor([0.0, 0.0, 1.8]).expand(1, n_fut + 1, 3).contiguous()}
+
+
+def bench_paper_step(grad_checkpoint, overrides=None):
+    """One full training step (forward, backward, clip, AdamW) of the `paper` preset at batch 1 on a
+    nuScenes-shaped batch, in this process: seconds and the peak resident set of the process
+    (getrusage ru_maxrss, which includes the model, AdamW state and the interpreter). Run it in a
+    fresh process (`python bench.py --only paper_step [--grad_checkpoint]`) so the peak is this step's."""
+    import resource
+    cfg = CRISPConfig.preset("paper", grad_checkpoint=grad_checkpoint, **(overrides or {}))
+    gen = torch.Generator().manual_seed(0)
+    batch = nuscenes_shaped_batch(cfg, gen)
+    torch.manual_seed(0)
+    model = CRISP(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20     # KiB -> GiB
+    t0 = time.perf_counter()
+    loss = training_step(model, opt, batch, grad_clip=35.0)
+    step_s = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    res = {"grad_checkpoint": grad_checkpoint, "step_s": step_s, "peak_rss_gib": peak,
+           "rss_before_step_gib": rss_before, "loss": loss, "params": param_count(model),
+           "threads": torch.get_num_threads(), "overrides": overrides or {},
+           "shapes": {"bev": [cfg.bev_h, cfg.bev_w], "img": [cfg.img_h, cfg.img_w], "n_cam": cfg.n_cam,
+                      "T_in": cfg.history + 1, "layers": cfg.layers, "img_backbone": cfg.img_backbone,
+                      "lidar_points_per_frame": int(batch["lidar_points"][0][0].shape[0])},
+           "note": "fp32 on CPU, batch 1; peak = ru_maxrss of the process (model, AdamW state, inputs, "
+                   "activations, allocator slack)"}
+    print(f"  paper step (grad_checkpoint={grad_checkpoint}): {step_s:.1f} s, peak RSS {peak:.2f} GiB "
+          f"(before the step {rss_before:.2f} GiB)", flush=True)
+    return res
+
+
 # --------------------------------------------------------------------------- report
 
 def fmt_ms(v):
@@ -766,6 +830,10 @@ def print_report(r):
         for name, row in rows:
             print(f"  {name:<30s}{row['ms']:9.1f} ms {100 * row['ms'] / st['step_ms']:6.1f}%   calls/step {row['calls_per_step']}")
         print(f"  {'data (render + collate, once per scene)':<30s}{st['data_ms']:9.1f} ms")
+    if "paper_step" in r:
+        ps = r["paper_step"]
+        print(f"\n4b. paper preset, one training step at batch 1 on this machine (grad_checkpoint="
+              f"{ps['grad_checkpoint']}): {ps['step_s']:.1f} s, peak RSS {ps['peak_rss_gib']:.2f} GiB")
     if "paper" in r:
         p = r["paper"]
         pp = r["paper_params"]
@@ -792,13 +860,15 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's; --quick on a busy CPU: 1, see the busy warning)")
     ap.add_argument("--only", default="matmul,msda,sca,train,stages,paper",
-                    help="comma-separated subset of: matmul, msda, sca, train, stages, paper")
+                    help="comma-separated subset of: matmul, msda, sca, train, stages, paper, paper_step")
+    ap.add_argument("--grad_checkpoint", action="store_true",
+                    help="paper_step: with activation checkpointing (CRISPConfig.grad_checkpoint)")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
                     help="ms_deform_attn used inside the models of sections 2-4 (patched into bev.py's module "
                          "namespace; section 1 always measures both)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
-    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "paper"}
+    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "paper", "paper_step"}
     if unknown:
         raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
     device = Device(args.device)
@@ -860,6 +930,8 @@ def main(argv=None):
         r["train_step"] = {
             "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),
             "ablation": bench_train(device, "ablation", P["ablation"], 1, P["train_repeats"], r["matmul"], log)}
+    if "paper_step" in sections:
+        r["paper_step"] = bench_paper_step(args.grad_checkpoint)
     if "stages" in sections:
         r["stages"] = bench_stages(device, "tiny", 4, P["stage_repeats"], log, min_s=P["min_s"])
     if "paper" in sections:

@@ -20,7 +20,7 @@ from torch.utils.checkpoint import checkpoint
 
 from bev import BEVEncoder, ego_align
 from decoder import FutureDecoder, occupancy_to_points
-from losses import pretrain_loss, thin_points
+from losses import pretrain_loss, pretrain_targets, thin_points
 from radar import RadarEncoder
 
 IMG_MEAN, IMG_STD = 0.5, 0.25   # the synthetic images are normalised as (rgb - 0.5) / 0.25
@@ -302,13 +302,30 @@ class CRISP(nn.Module):
         """Occupancy logits (B, Z, H, W) for tau = 0..n_future (Eq. 16-17)."""
         return self.decoder(self.backbone(batch), batch["fut_cur_to_prev"], n_future)
 
+    def target_key(self):
+        """What the sample-only training targets depend on (see sample_targets)."""
+        cfg = self.cfg
+        return (tuple(cfg.pc_range), cfg.occ_bins, cfg.bev_h, cfg.bev_w, cfg.target_thin, cfg.n_future)
+
+    def sample_targets(self, sample):
+        """(thinned LiDAR points per frame, occupancy targets (T+1, Z, H, W)) of one sample: a function
+        of the sample and target_key() only, so they can be built once per sample (train.py does)."""
+        cfg, n = self.cfg, self.cfg.n_future + 1
+        return pretrain_targets(sample["lidar_points"][:n], sample["lidar_origin"][:n], cfg.pc_range,
+                                (cfg.occ_bins, cfg.bev_h, cfg.bev_w), cfg.target_thin)
+
     def forward(self, batch):
-        """Pretraining loss terms, Eq. (18)."""
+        """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "target_lidar" / "target_occ"
+        when its "target_key" is this model's, else builds the targets."""
         cfg = self.cfg
         logits = self.occupancy(batch, cfg.n_future)
-        lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
+        occ = None
+        if batch.get("target_key") == self.target_key():
+            lidar, occ = batch["target_lidar"], batch["target_occ"]
+        else:
+            lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
         return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,
-                             cfg.w_tau, cfg.lambda_dense)
+                             cfg.w_tau, cfg.lambda_dense, occ_targets=occ)
 
     @torch.no_grad()
     def forecast(self, batch, n_future=None, logits=None):

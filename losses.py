@@ -125,12 +125,14 @@ def dense_occupancy_loss(logits, targets):
 
 
 def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, lambda_dense,
-                  step=None, n_samples=None):
+                  step=None, n_samples=None, occ_targets=None):
     """CRISP pretraining loss, Eq. (18) -> dict of scalars.
 
     logits_per_step: list over tau = 0..T of (B, Z, H, W) occupancy logits (tau = 0: current frame);
     lidar_points: list (B) of list (T+1) of (M, 3) LiDAR points, each in its frame's ego frame;
     lidar_origin: (B, T+1, 3); w_tau: T+1 frame weights; lambda_dense: weight of L_dense.
+    occ_targets: None, or list (B) of (T+1, Z, H, W) occupancy_targets of those points (they depend on
+    the sample only, so train.py builds them once per sample instead of every step).
     Returns {"occ_0", "dense_0", ..., "occ_T", "dense_T", "loss"}; per-step terms are batch means.
     """
     n = len(logits_per_step)
@@ -147,13 +149,17 @@ def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, 
         raise ValueError(f"lidar_origin must be (B, T+1, 3) = ({B}, {n}, 3), got {tuple(lidar_origin.shape)}")
     if len(lidar_points) != B or any(len(p) != n for p in lidar_points):
         raise ValueError(f"lidar_points must be a list of B = {B} lists of T+1 = {n} (M, 3) tensors")
+    if occ_targets is not None and (len(occ_targets) != B or any(tuple(t.shape) != (n, *shape[1:])
+                                                                 for t in occ_targets)):
+        raise ValueError(f"occ_targets must be a list of B = {B} tensors (T+1, Z, H, W) = {(n, *shape[1:])}")
     out = {}
     for tau, logits in enumerate(logits_per_step):
         occ, dense = [], []
         for b in range(B):
             pts, o = lidar_points[b][tau], lidar_origin[b, tau]
             occ.append(sparse_ray_loss(logits[b], o, pts, pc_range, step, n_samples))
-            targets = occupancy_targets(o, pts, pc_range, shape[1:])
+            targets = occupancy_targets(o, pts, pc_range, shape[1:]) if occ_targets is None \
+                else occ_targets[b][tau]
             dense.append(dense_occupancy_loss(logits[b], targets))
         out[f"occ_{tau}"] = torch.stack(occ).mean()
         out[f"dense_{tau}"] = torch.stack(dense).mean()
@@ -161,6 +167,13 @@ def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, 
     out["loss"] = sum(float(w) * (out[f"occ_{tau}"] + lambda_dense * out[f"dense_{tau}"])
                       for tau, w in enumerate(w_tau))
     return out
+
+
+def pretrain_targets(points, origin, pc_range, occ_shape, thin):
+    """The sample-only targets of Eq. (18) for one sample: its LiDAR points per frame (list of (M, 3))
+    thinned by thin_points, and their occupancy_targets (T+1, Z, H, W) int8 (origin (T+1, 3))."""
+    thinned = [thin_points(p, thin) for p in points]
+    return thinned, torch.stack([occupancy_targets(o, p, pc_range, occ_shape) for o, p in zip(origin, thinned)])
 
 
 def thin_points(points, voxel):

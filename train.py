@@ -137,6 +137,27 @@ def to_device(batch, device):
     return {k: move(v) for k, v in batch.items()}
 
 
+class TrainCollate:
+    """collate + the model's sample-only training targets (thinned LiDAR, occupancy targets of Eq. (18)),
+    built the first time a sample is drawn and kept in the sample (a pool of dicts keeps them for the
+    run; worker processes and lazily read datasets rebuild them): ray traversal once per sample, not
+    every step. Same values as building them in the step."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, samples):
+        key = self.model.target_key()
+        for s in samples:
+            if s.get("_target_key") != key:
+                s["_targets"], s["_target_key"] = self.model.sample_targets(s), key
+        batch = collate(samples)
+        batch["target_key"] = key
+        batch["target_lidar"] = [s["_targets"][0] for s in samples]
+        batch["target_occ"] = [s["_targets"][1] for s in samples]
+        return batch
+
+
 def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
     """Render `n` synthetic scenes once (shared by every model trained in this run); with --data nuscenes
     the keyframes of the split instead, read lazily (val: at most n, evenly spaced)."""
@@ -356,7 +377,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
                      for idx in [batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]]
                      for m in range(tc.grad_accum)]
     # its own generator: creating the iterator must not advance the global RNG (exact resume)
-    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=collate,
+    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=TrainCollate(model),
                                               num_workers=tc.workers, generator=torch.Generator()))
     for step in range(start, stop):
         lr = lr_at(step, tc)
