@@ -562,3 +562,24 @@ def test_grad_checkpoint_of_the_resnet_stages_gives_the_same_gradients():
         grads.append({n: p.grad for n, p in net.named_parameters()})
     for n in grads[0]:
         assert torch.allclose(grads[0][n], grads[1][n], rtol=1e-9, atol=1e-12), n
+
+
+def test_models_trained_side_by_side_in_processes_equal_those_trained_in_turn(tmp_path):
+    """train_models with --procs 2 (forked processes, 1 thread each) gives the same checkpoints as
+    training the CRISP and camera-only models one after the other in this process at 1 thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        hist = {}
+        for procs in ("1", "2"):
+            out = tmp_path / procs
+            train_mod.main(["--tiny", *SMALL_FLAGS, "--out_dir", str(out), "--camera_baseline", "true",
+                            "--procs", procs])
+            hist[procs] = [torch.load(out / f, weights_only=True) for f in ("ckpt.pt", "ckpt_camera.pt")]
+    finally:
+        torch.set_num_threads(threads)
+    for seq, par in zip(hist["1"], hist["2"]):
+        assert seq["history"] == par["history"]
+        for k, v in seq["model"].items():
+            assert torch.equal(v, par["model"][k]), k
+    assert hist["1"][0]["history"] != hist["1"][1]["history"]                # two different models

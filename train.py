@@ -71,6 +71,8 @@ class TrainConfig:
     dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
     version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
     val_scene_list: str = ""         # nuScenes: file of held-out scene names ("" = every 10th scene by name)
+    procs: int = 0                   # models trained at once in forked processes, threads split among them
+                                     # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
 
 
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
@@ -416,6 +418,59 @@ def train(cfg, tc, pool, name, out_path, log=print):
     return model, train_s, history
 
 
+def _train_child(queue, job, cfg, tc, pool, threads):
+    """Forked worker of train_models: one model, `threads` threads; log lines and the result go to the parent."""
+    name, row, path = job
+    try:
+        torch.set_num_threads(threads)
+        _, s, _ = train(replace(cfg, **row), tc, pool, name, path, log=lambda msg: queue.put(("log", name, msg)))
+        queue.put(("done", name, s))
+    except BaseException:                                  # noqa: BLE001 -- reported by the parent
+        import traceback
+        queue.put(("error", name, traceback.format_exc()))
+
+
+def train_models(cfg, tc, pool, jobs, log=print):
+    """Train every (name, config overrides, checkpoint path) of `jobs` -> ({name: model}, total train s).
+
+    On a CPU, models are trained tc.procs at a time in forked processes with the threads split among
+    them (each a pure function of its seed, as in one process): small ops scale badly over OpenMP
+    threads, so two 1-thread trainings side by side beat two 2-thread trainings in turn on 2 cores.
+    Results come back through the checkpoints."""
+    rank, world, _ = dist_info()
+    procs = tc.procs or (2 if tc.device == "cpu" and world == 1 and torch.get_num_threads() >= 2 else 1)
+    procs = min(procs, len(jobs))
+    if procs <= 1 or world > 1 or tc.device != "cpu":
+        models, total = {}, 0.0
+        for name, row, path in jobs:
+            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, path, log)
+            total += s
+        return models, total
+    import multiprocessing as mp
+    ctx = mp.get_context("fork")                      # the children share the rendered pool, copy-on-write
+    queue = ctx.Queue()
+    threads = max(1, torch.get_num_threads() // procs)
+    log(f"training {len(jobs)} models {procs} at a time in forked processes, {threads} thread(s) each")
+    todo, running, total = list(jobs), {}, 0.0
+    while todo or running:
+        while todo and len(running) < procs:
+            job = todo.pop(0)
+            running[job[0]] = ctx.Process(target=_train_child, args=(queue, job, cfg, tc, pool, threads))
+            running[job[0]].start()
+        kind, name, payload = queue.get()
+        if kind == "log":
+            log(payload)
+            continue
+        running.pop(name).join()
+        if kind == "error":
+            for p in running.values():
+                p.terminate()
+            raise RuntimeError(f"training {name} failed in its process:\n{payload}")
+        total += payload
+    models = {name: load_model(path, tc.device)[0] for name, _, path in jobs if os.path.exists(path)}
+    return models, total
+
+
 # --------------------------------------------------------------------------- evaluation
 
 def fut_to_cur(batch, tau):
@@ -619,12 +674,12 @@ def main(argv=None):
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
         rows = ABLATION_ROWS if tc.component_ablation else (
             {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
-        models, train_s = {}, 0.0
+        jobs = []
         for i, (name, row) in enumerate(rows.items()):
             fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
                 "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else f"ckpt_row{i + 1}.pt"
-            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
-            train_s += s
+            jobs.append((name, row, os.path.join(tc.out_dir, fname)))
+        models, train_s = train_models(cfg, tc, pool, jobs, log)
         if tc.stop_at and tc.stop_at < tc.steps:
             log(f"stopped at step {tc.stop_at} (--stop_at); continue with --resume true")
             models = {}
