@@ -4,7 +4,9 @@
                                             # (on a busy CPU it runs 1 thread; --threads N overrides)
     python bench.py                         # the paper's shapes (slow on a CPU: see the notes)
     python bench.py --device cuda           # the same on a GPU
-    python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, paper
+    python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, stages, paper, paper_step
+    python bench.py --only paper_step [--grad_checkpoint] --threads 1   # one full paper training step
+                                            # on this machine: seconds and peak RSS (not in the default set)
 
 Sections (one JSON file, --out, default bench.json; a readable table on stdout):
 1. ms_deform_attn: ours (bev.ms_deform_attn) against mmcv's pure-PyTorch algorithm (a per-level
@@ -20,8 +22,13 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
    presets on SyntheticScenes samples (train.py's make_pool / collate / to_device): ms/step,
    samples/s, FLOPs per step (torch.utils.flop_counter over forward + backward) and that rate as a
    fraction of the float32 matrix-multiply rate measured in the same run.
-4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and the peak
-   memory of one training step (GPU only: a paper step does not fit the CPU budget).
+3b. stages: where one `tiny` training step goes (image encoder, radar encoder, TSA, SCA, RCA, MIG,
+   FFN, decoder, each loss term, target building, optimizer, data), each stage replayed alone on the
+   inputs it saw in a real step, forward + backward (bench_stages).
+4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and on CUDA the peak
+   memory of one training step. paper_step (run alone, in a fresh process): one full training step of
+   the paper preset at batch 1 on a nuScenes-shaped batch, on this device's CPU: seconds and peak RSS,
+   with or without --grad_checkpoint.
 
 Measurement conventions
 - time: wall clock (CUDA: synchronised) of one call; `*_ms` is the minimum over the timed calls,
@@ -691,8 +698,8 @@ def bench_paper(device, forward_overrides, log):
     elif device.cuda:
         res["train_step_peak_memory"] = "skipped (--quick)"
     else:
-        res["train_step_peak_memory"] = "skipped (CPU): one paper step (ResNet-101 on 18 images at 928 x 1600, " \
-                                        "200 x 200 BEV) takes many minutes on this CPU"
+        res["train_step_peak_memory"] = "skipped (CPU): see --only paper_step (one full paper step, peak RSS), " \
+                                        "which runs in a process of its own"
     return res
 
 
