@@ -25,6 +25,8 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
 3b. stages: where one `tiny` training step goes (image encoder, radar encoder, TSA, SCA, RCA, MIG,
    FFN, decoder, each loss term, target building, optimizer, data), each stage replayed alone on the
    inputs it saw in a real step, forward + backward (bench_stages).
+3c. procs: the CRISP and camera-only tiny trainings in turn at all threads vs side by side in two
+   forked processes at half the threads each (train.py --procs).
 4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and on CUDA the peak
    memory of one training step. paper_step (run alone, in a fresh process): one full training step of
    the paper preset at batch 1 on a nuScenes-shaped batch, on this device's CPU: seconds and peak RSS,
@@ -87,11 +89,11 @@ QUICK = dict(
     repeats=1, first_timed=True,            # kernels: the first call is timed too, then >= 1 round
     min_s=1.0,                              # kernels: more rounds (<= 8) while a case took less than this
     train_repeats=1, tiny_repeats=3,        # training steps timed after the FLOP-counting (warm-up) step
-    stage_repeats=1,
+    stage_repeats=1, procs_steps=3,
 )
 FULL = dict(bev_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
             repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5,
-            stage_repeats=3)
+            stage_repeats=3, procs_steps=10)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -634,6 +636,57 @@ def bench_stages(device, preset, batch_size, repeats, log, min_s=2.0):
     return res
 
 
+def _steps_child(queue, preset, row, batch_size, n_steps, threads):
+    torch.set_num_threads(threads)
+    queue.put(_tiny_steps(preset, row, batch_size, n_steps))
+
+
+def _tiny_steps(preset, row, batch_size, n_steps):
+    """n_steps training steps of one model on a fixed batch -> seconds (model built outside the timing)."""
+    cfg = CRISPConfig.preset(preset, **row)
+    pool = make_pool(cfg, 0, batch_size, log=lambda *_: None)
+    batch = collate(pool)
+    torch.manual_seed(0)
+    model = CRISP(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    training_step(model, opt, batch)                                    # warm-up
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        training_step(model, opt, batch)
+    return time.perf_counter() - t0
+
+
+def bench_procs(preset, batch_size, n_steps, rounds, log):
+    """train.py's two trainings (CRISP and camera-only) on a CPU: in turn in this process at all threads,
+    against side by side in two forked processes at half the threads each (train.py --procs 2).
+    Seconds for n_steps steps of both models, alternated for `rounds` rounds; min over rounds."""
+    import multiprocessing as mp
+    from train import CAMERA_ONLY
+    rows = ({}, CAMERA_ONLY)
+    threads = torch.get_num_threads()
+    ctx = mp.get_context("fork")
+    turn, side = [], []
+    for _ in range(rounds):
+        turn.append(sum(_tiny_steps(preset, row, batch_size, n_steps) for row in rows))
+        q = ctx.Queue()
+        procs = [ctx.Process(target=_steps_child, args=(q, preset, row, batch_size, n_steps, max(1, threads // 2)))
+                 for row in rows]
+        t0 = time.perf_counter()
+        for p in procs:
+            p.start()
+        [q.get() for _ in procs]
+        for p in procs:
+            p.join()
+        side.append(time.perf_counter() - t0)
+    res = {"preset": preset, "batch_size": batch_size, "steps": n_steps, "threads": threads,
+           "in_turn_s": min(turn), "side_by_side_s": min(side), "speedup": min(turn) / min(side),
+           "note": "side by side includes forking and building both models in the children; in turn only "
+                   "the steps (a conservative comparison)"}
+    log(f"  procs: {n_steps} steps of 2 models in turn ({threads} threads) {min(turn):.1f} s, side by side "
+        f"({max(1, threads // 2)} thread each) {min(side):.1f} s")
+    return res
+
+
 def image_encoder_flops_meta(cfg, n_images):
     """Forward FLOPs of the preset's image encoder at full resolution, on the meta device (no data)."""
     with torch.device("meta"):
@@ -837,6 +890,11 @@ def print_report(r):
         for name, row in rows:
             print(f"  {name:<30s}{row['ms']:9.1f} ms {100 * row['ms'] / st['step_ms']:6.1f}%   calls/step {row['calls_per_step']}")
         print(f"  {'data (render + collate, once per scene)':<30s}{st['data_ms']:9.1f} ms")
+    if "procs" in r:
+        pr = r["procs"]
+        print(f"\n3c. the two tiny trainings, {pr['steps']} steps each: in turn at {pr['threads']} threads "
+              f"{pr['in_turn_s']:.1f} s, side by side in 2 processes {pr['side_by_side_s']:.1f} s "
+              f"({pr['speedup']:.2f}x)")
     if "paper_step" in r:
         ps = r["paper_step"]
         print(f"\n4b. paper preset, one training step at batch 1 on this machine (grad_checkpoint="
@@ -866,8 +924,8 @@ def main(argv=None):
     ap.add_argument("--out", default="bench.json")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's; --quick on a busy CPU: 1, see the busy warning)")
-    ap.add_argument("--only", default="matmul,msda,sca,train,stages,paper",
-                    help="comma-separated subset of: matmul, msda, sca, train, stages, paper, paper_step")
+    ap.add_argument("--only", default="matmul,msda,sca,train,stages,procs,paper",
+                    help="comma-separated subset of: matmul, msda, sca, train, stages, procs, paper, paper_step")
     ap.add_argument("--grad_checkpoint", action="store_true",
                     help="paper_step: with activation checkpointing (CRISPConfig.grad_checkpoint)")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
@@ -875,7 +933,7 @@ def main(argv=None):
                          "namespace; section 1 always measures both)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
-    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "paper", "paper_step"}
+    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "procs", "paper", "paper_step"}
     if unknown:
         raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
     device = Device(args.device)
@@ -939,6 +997,8 @@ def main(argv=None):
             "ablation": bench_train(device, "ablation", P["ablation"], 1, P["train_repeats"], r["matmul"], log)}
     if "paper_step" in sections:
         r["paper_step"] = bench_paper_step(args.grad_checkpoint)
+    if "procs" in sections:
+        r["procs"] = bench_procs("tiny", 4, P["procs_steps"], P["stage_repeats"], log)
     if "stages" in sections:
         r["stages"] = bench_stages(device, "tiny", 4, P["stage_repeats"], log, min_s=P["min_s"])
     if "paper" in sections:
