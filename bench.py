@@ -798,12 +798,24 @@ def bench_paper_step(grad_checkpoint, overrides=None):
     torch.manual_seed(0)
     model = CRISP(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20     # KiB -> GiB
-    t0 = time.perf_counter()
-    loss = training_step(model, opt, batch, grad_clip=35.0)
+    def maxrss():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20          # KiB -> GiB
+    rss_before = maxrss()
+    phases, t0 = {}, time.perf_counter()
+    out = model(batch)                                  # training_step, in phases (progress on a slow CPU)
+    phases["forward"] = (time.perf_counter() - t0, maxrss())
+    print(f"  forward {phases['forward'][0]:.1f} s, peak RSS so far {phases['forward'][1]:.2f} GiB", flush=True)
+    out["loss"].backward()
+    phases["backward"] = (time.perf_counter() - t0, maxrss())
+    print(f"  + backward {phases['backward'][0]:.1f} s, peak RSS so far {phases['backward'][1]:.2f} GiB", flush=True)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    loss = float(out["loss"].detach())
     step_s = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    peak = maxrss()
     res = {"grad_checkpoint": grad_checkpoint, "step_s": step_s, "peak_rss_gib": peak,
+           "phases_cumulative_s_and_peak_gib": phases,
            "rss_before_step_gib": rss_before, "loss": loss, "params": param_count(model),
            "threads": torch.get_num_threads(), "overrides": overrides or {},
            "shapes": {"bev": [cfg.bev_h, cfg.bev_w], "img": [cfg.img_h, cfg.img_w], "n_cam": cfg.n_cam,
