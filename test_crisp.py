@@ -583,3 +583,25 @@ def test_models_trained_side_by_side_in_processes_equal_those_trained_in_turn(tm
         for k, v in seq["model"].items():
             assert torch.equal(v, par["model"][k]), k
     assert hist["1"][0]["history"] != hist["1"][1]["history"]                # two different models
+
+
+def test_prebuilt_training_targets_give_the_same_losses():
+    """train.py's TrainCollate builds the thinned LiDAR and occupancy targets once per sample; the loss
+    terms equal those of building them in the step. A batch built for another grid is not used."""
+    cfg = small_cfg()
+    sc = SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history, n_future=cfg.n_future_eval,
+                     n_cam=cfg.n_cam, img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps,
+                     lidar_n_azimuth=90, lidar_n_beams=8)
+    samples = [SyntheticScenes(sc, 5, 2)[i] for i in range(2)]
+    torch.manual_seed(0)
+    model = CRISP(cfg).eval()
+    plain = model(collate(samples))
+    cached = train_mod.TrainCollate(model)
+    first = model(cached(samples))
+    assert all("_targets" in s for s in samples)
+    again = model(cached(samples))                                           # from the samples' cache
+    for k in plain:
+        assert torch.equal(plain[k], first[k]) and torch.equal(plain[k], again[k]), k
+    other = CRISP(small_cfg(occ_bins=2)).eval()                              # another Z: targets rebuilt
+    assert other.target_key() != model.target_key()
+    assert torch.equal(other(cached(samples))["loss"], other(collate(samples))["loss"])
