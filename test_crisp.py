@@ -375,8 +375,10 @@ def test_history_changes_the_output_through_ego_align():
     model = CRISP(cfg).eval()
     one_frame = dict(batch, **{k: batch[k][:, 1:] for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev")},
                      radar=[r[1:] for r in batch["radar"]])
+    single = CRISP(small_cfg(history=0)).eval()                              # same weights, T_in = 1
+    single.load_state_dict(model.state_dict())
     with torch.no_grad():
-        assert not torch.allclose(model.backbone(batch), model.backbone(one_frame))
+        assert not torch.allclose(model.backbone(batch), single.backbone(one_frame))
 
 
 def test_loss_falls_when_overfitting_one_batch():
@@ -508,7 +510,7 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
     resnet = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
     torch.save({"state_dict": {**resnet, "backbone.fc.weight": torch.zeros(1000, 2048)}}, tmp_path / "r50.pth")
     dst = ResNetFPN(16, depth=50, n_levels=4)
-    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"))
+    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"), "pytorch")
     assert report["loaded"] == len(resnet) and report["unexpected"] == ["fc.weight"]
     assert report["missing"] and all(k.startswith("fpn_") for k in report["missing"])
     for k, v in src.state_dict().items():
