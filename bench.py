@@ -4,7 +4,9 @@
                                             # (on a busy CPU it runs 1 thread; --threads N overrides)
     python bench.py                         # the paper's shapes (slow on a CPU: see the notes)
     python bench.py --device cuda           # the same on a GPU
-    python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, paper
+    python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, stages, paper, paper_step
+    python bench.py --only paper_step [--grad_checkpoint] --threads 1   # one full paper training step
+                                            # on this machine: seconds and peak RSS (not in the default set)
 
 Sections (one JSON file, --out, default bench.json; a readable table on stdout):
 1. ms_deform_attn: ours (bev.ms_deform_attn) against mmcv's pure-PyTorch algorithm (a per-level
@@ -20,8 +22,15 @@ Sections (one JSON file, --out, default bench.json; a readable table on stdout):
    presets on SyntheticScenes samples (train.py's make_pool / collate / to_device): ms/step,
    samples/s, FLOPs per step (torch.utils.flop_counter over forward + backward) and that rate as a
    fraction of the float32 matrix-multiply rate measured in the same run.
-4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and the peak
-   memory of one training step (GPU only: a paper step does not fit the CPU budget).
+3b. stages: where one `tiny` training step goes (image encoder, radar encoder, TSA, SCA, RCA, MIG,
+   FFN, decoder, each loss term, target building, optimizer, data), each stage replayed alone on the
+   inputs it saw in a real step, forward + backward (bench_stages).
+3c. procs: the CRISP and camera-only tiny trainings in turn at all threads vs side by side in two
+   forked processes at half the threads each (train.py --procs).
+4. The `paper` preset: parameters by component, FLOPs of one forward at batch 1, and on CUDA the peak
+   memory of one training step. paper_step (run alone, in a fresh process): one full training step of
+   the paper preset at batch 1 on a nuScenes-shaped batch, on this device's CPU: seconds and peak RSS,
+   with or without --grad_checkpoint.
 
 Measurement conventions
 - time: wall clock (CUDA: synchronised) of one call; `*_ms` is the minimum over the timed calls,
@@ -54,11 +63,13 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 import bev
+import crisp
+import losses
 from bev import SpatialCrossAttention, _direction_grid_bias, flatten_levels, ms_deform_attn, pillar_points, \
     project_to_cameras
 from crisp import CRISP, CRISPConfig, ResNetFPN, param_count
-from data import collate
-from train import make_pool, to_device
+from data import SyntheticScenes, collate
+from train import make_pool, scene_config, to_device
 
 # nuScenes-like camera rig (the geometry of SCA): 1600 x 900 images padded to 928 x 1600,
 # focal ~1266 px, yaws of CAM_FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT, BACK.
@@ -78,9 +89,11 @@ QUICK = dict(
     repeats=1, first_timed=True,            # kernels: the first call is timed too, then >= 1 round
     min_s=1.0,                              # kernels: more rounds (<= 8) while a case took less than this
     train_repeats=1, tiny_repeats=3,        # training steps timed after the FLOP-counting (warm-up) step
+    stage_repeats=1, procs_steps=3,
 )
 FULL = dict(bev_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
-            repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5)
+            repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5,
+            stage_repeats=3, procs_steps=10)
 
 
 # --------------------------------------------------------------------------- measurement
@@ -502,6 +515,178 @@ def bench_train(device, preset, overrides, batch_size, repeats, matmul, log):
     return res
 
 
+# (stage, what it replays): modules by attribute path under CRISP, loss functions by name
+STAGE_MODULES = (("image encoder", "img_encoder"), ("radar encoder", "radar_encoder"), ("TSA", "tsa"),
+                 ("SCA", "sca"), ("RCA", "rca"), ("MIG", "mig"), ("FFN", "ffn"), ("decoder", "decoder"))
+STAGE_FUNCS = (("loss L_occ (sparse ray)", losses, "sparse_ray_loss"),
+               ("loss L_dense (BCE)", losses, "dense_occupancy_loss"),
+               ("targets: occupancy_targets", losses, "occupancy_targets"),
+               ("targets: thin_points", crisp, "thin_points"))
+
+
+def _leafify(x):
+    """Captured arguments -> fresh leaves: float tensors detached (requires_grad as captured)."""
+    if torch.is_tensor(x):
+        return x.detach().clone().requires_grad_(x.requires_grad) if x.is_floating_point() else x
+    if isinstance(x, (list, tuple)):
+        return type(x)(_leafify(v) for v in x)
+    if isinstance(x, dict):
+        return {k: _leafify(v) for k, v in x.items()}
+    return x
+
+
+def _tensors(x):
+    if torch.is_tensor(x):
+        return [x]
+    if isinstance(x, (list, tuple)):
+        return [t for v in x for t in _tensors(v)]
+    if isinstance(x, dict):
+        return [t for v in x.values() for t in _tensors(v)]
+    return []
+
+
+def _replay(fn, calls, grad):
+    """fn over every captured (args, kwargs), in the captured grad mode; with gradients, forward +
+    backward of the outputs that carry a graph (gradient = a fixed random tensor of the output's
+    shape, drawn once). History frames run without gradient in training, so they replay forward only."""
+    prepared = []
+    with torch.set_grad_enabled(grad):
+        for args, kwargs in calls:
+            args, kwargs = _leafify(args), _leafify(kwargs)
+            outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+            prepared.append((args, kwargs, [torch.randn_like(t) for t in outs]))
+
+    def run():
+        with torch.set_grad_enabled(grad):
+            for args, kwargs, grads in prepared:
+                outs = [t for t in _tensors(fn(*args, **kwargs)) if t.requires_grad]
+                if outs:
+                    torch.autograd.backward(outs, grads)
+    return run
+
+
+def bench_stages(device, preset, batch_size, repeats, log, min_s=2.0):
+    """Per-stage breakdown of one training step (forward + backward) of `preset` at `batch_size`.
+
+    One step runs with hooks that record the inputs of every stage: the modules of STAGE_MODULES
+    (each TSA / SCA / ... call of every layer and frame) and the functions of STAGE_FUNCS. Then
+    each stage is replayed alone on those inputs (detached copies, same requires_grad), forward
+    and backward with a fixed random output gradient, timed round-robin with the whole step, the
+    optimizer (clip + AdamW + zero_grad) and the data (rendering the batch's scenes + collate).
+    Stages nest in nothing (the decoder is one stage); the step time not covered by the stages is
+    `other` (embeddings, ego_align, camera projection, layer norms, autograd bookkeeping)."""
+    cfg = CRISPConfig.preset(preset)
+    ds = SyntheticScenes(scene_config(cfg), seed=0, length=batch_size)
+    samples = [ds[i] for i in range(batch_size)]
+    batch = to_device(collate(samples), device.dev)
+    torch.manual_seed(0)
+    model = CRISP(cfg).to(device.dev).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
+    captured, handles = {}, []
+    for stage, attr in STAGE_MODULES:
+        for name, mod in model.named_modules():
+            if name.split(".")[-1] == attr and (attr == "decoder" or not name.startswith("decoder.")):
+                captured.setdefault(stage, [])
+                handles.append(mod.register_forward_pre_hook(
+                    lambda m, a, k, stage=stage: captured[stage].append((m, a, k, torch.is_grad_enabled())) and None,
+                    with_kwargs=True))
+    originals = {}
+    for stage, owner, fname in STAGE_FUNCS:
+        f = getattr(owner, fname)
+        originals[(owner, fname)] = f
+
+        def wrapped(*a, _f=f, _stage=stage, **k):
+            captured.setdefault(_stage, []).append((_f, a, k, torch.is_grad_enabled()))
+            return _f(*a, **k)
+        setattr(owner, fname, wrapped)
+    try:
+        training_step(model, opt, batch)
+    finally:
+        for h in handles:
+            h.remove()
+        for (owner, fname), f in originals.items():
+            setattr(owner, fname, f)
+    calls = {}
+    for stage, recs in captured.items():
+        if recs:
+            by_fn = {}
+            for f, a, k, grad in recs:
+                by_fn.setdefault((f, grad), []).append((a, k))
+            runs = [_replay(f, c, grad) for (f, grad), c in by_fn.items()]
+            calls[stage] = lambda runs=runs: [r() for r in runs]
+    calls["optimizer (clip + AdamW)"] = lambda: (torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0),
+                                                 opt.step())
+    calls["data (render + collate)"] = lambda: to_device(collate([ds[i] for i in range(batch_size)]), device.dev)
+    calls["whole step"] = lambda: training_step(model, opt, batch)
+    for p in model.parameters():                  # the optimizer stage needs gradients to clip
+        p.grad = torch.zeros_like(p)
+    _, m = bench_side_by_side(device, calls, repeats, min_s=min_s)
+    for p in model.parameters():
+        p.grad = None
+    stages = {k: {"ms": v["ms"], "ms_median": v["ms_median"], "calls_per_step": len(captured.get(k, [])) or 1}
+              for k, v in m.items()}
+    step = stages.pop("whole step")
+    data = stages.pop("data (render + collate)")
+    covered = sum(v["ms"] for v in stages.values())
+    res = {"preset": preset, "batch_size": batch_size, "step_ms": step["ms"], "step_ms_median": step["ms_median"],
+           "stages": stages, "other_ms": step["ms"] - covered, "data_ms": data["ms"],
+           "note": "forward + backward of each stage replayed alone on its captured inputs; min over rounds; "
+                   "data (rendering) is outside the step: train.py renders each scene once per run"}
+    log(f"  stages {preset}: step {step['ms']:.0f} ms, stages cover {covered:.0f} ms")
+    return res
+
+
+def _steps_child(queue, preset, row, batch_size, n_steps, threads):
+    torch.set_num_threads(threads)
+    queue.put(_tiny_steps(preset, row, batch_size, n_steps))
+
+
+def _tiny_steps(preset, row, batch_size, n_steps):
+    """n_steps training steps of one model on a fixed batch -> seconds (model built outside the timing)."""
+    cfg = CRISPConfig.preset(preset, **row)
+    pool = make_pool(cfg, 0, batch_size, log=lambda *_: None)
+    batch = collate(pool)
+    torch.manual_seed(0)
+    model = CRISP(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    training_step(model, opt, batch)                                    # warm-up
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        training_step(model, opt, batch)
+    return time.perf_counter() - t0
+
+
+def bench_procs(preset, batch_size, n_steps, rounds, log):
+    """train.py's two trainings (CRISP and camera-only) on a CPU: in turn in this process at all threads,
+    against side by side in two forked processes at half the threads each (train.py --procs 2).
+    Seconds for n_steps steps of both models, alternated for `rounds` rounds; min over rounds."""
+    import multiprocessing as mp
+    from train import CAMERA_ONLY
+    rows = ({}, CAMERA_ONLY)
+    threads = torch.get_num_threads()
+    ctx = mp.get_context("fork")
+    turn, side = [], []
+    for _ in range(rounds):
+        turn.append(sum(_tiny_steps(preset, row, batch_size, n_steps) for row in rows))
+        q = ctx.Queue()
+        procs = [ctx.Process(target=_steps_child, args=(q, preset, row, batch_size, n_steps, max(1, threads // 2)))
+                 for row in rows]
+        t0 = time.perf_counter()
+        for p in procs:
+            p.start()
+        [q.get() for _ in procs]
+        for p in procs:
+            p.join()
+        side.append(time.perf_counter() - t0)
+    res = {"preset": preset, "batch_size": batch_size, "steps": n_steps, "threads": threads,
+           "in_turn_s": min(turn), "side_by_side_s": min(side), "speedup": min(turn) / min(side),
+           "note": "side by side includes forking and building both models in the children; in turn only "
+                   "the steps (a conservative comparison)"}
+    log(f"  procs: {n_steps} steps of 2 models in turn ({threads} threads) {min(turn):.1f} s, side by side "
+        f"({max(1, threads // 2)} thread each) {min(side):.1f} s")
+    return res
+
+
 def image_encoder_flops_meta(cfg, n_images):
     """Forward FLOPs of the preset's image encoder at full resolution, on the meta device (no data)."""
     with torch.device("meta"):
@@ -566,8 +751,80 @@ def bench_paper(device, forward_overrides, log):
     elif device.cuda:
         res["train_step_peak_memory"] = "skipped (--quick)"
     else:
-        res["train_step_peak_memory"] = "skipped (CPU): one paper step (ResNet-101 on 18 images at 928 x 1600, " \
-                                        "200 x 200 BEV) takes many minutes on this CPU"
+        res["train_step_peak_memory"] = "skipped (CPU): see --only paper_step (one full paper step, peak RSS), " \
+                                        "which runs in a process of its own"
+    return res
+
+
+def nuscenes_shaped_batch(cfg, gen, n_lidar=34000, n_radar=600):
+    """A batch of 1 with the tensors of a nuScenes sample at cfg's shapes, random contents: images
+    (1, T_in, N_cam, 3, H, W), the nuScenes-like rig, ~34k LiDAR points per frame (one nuScenes sweep)
+    on rays from the sensor, n_radar points per radar sweep of 5 radars x n_sweeps, ego moving ~1 m per
+    frame. For memory and time only: what is computed depends on shapes, not on the scene."""
+    T_in, n_fut = cfg.history + 1, max(cfg.n_future, cfg.n_future_eval)
+    x0, y0, z0, x1, y1, z1 = cfg.pc_range
+    step = torch.eye(4).clone()
+    step[0, 3] = 1.0                                                     # frame j+1 -> j: 1 m forward
+
+    def lidar():
+        d = F.normalize(torch.randn(n_lidar, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.1]), dim=-1)
+        return d * (2 + 60 * torch.rand(n_lidar, 1, generator=gen)) + torch.tensor([0.0, 0.0, 1.8])
+
+    def radar():
+        n = n_radar * cfg.n_sweeps
+        xyz = torch.rand(n, 3, generator=gen) * torch.tensor([x1 - x0, y1 - y0, 2.0]) + torch.tensor([x0, y0, 0.0])
+        return torch.cat([xyz, torch.randn(n, 3, generator=gen),
+                          0.05 * torch.randint(cfg.n_sweeps, (n, 1), generator=gen)], 1)
+    return {"images": torch.randn(1, T_in, cfg.n_cam, 3, cfg.img_h, cfg.img_w, generator=gen),
+            "lidar2img": nuscenes_lidar2img((cfg.img_h, cfg.img_w))[:, None].expand(1, T_in, -1, -1, -1).contiguous(),
+            "img_shape": (cfg.img_h, cfg.img_w),
+            "radar": [[radar() for _ in range(T_in)]],
+            "ego_state": torch.tensor([[2.0, 0.0, 0.0, 0.0, 0.0]]).expand(1, T_in, 5).contiguous(),
+            "hist_cur_to_prev": step.expand(1, T_in, 4, 4).contiguous(),
+            "fut_cur_to_prev": step.expand(1, n_fut, 4, 4).contiguous(),
+            "lidar_points": [[lidar() for _ in range(n_fut + 1)]],
+            "lidar_origin": torch.tensor([0.0, 0.0, 1.8]).expand(1, n_fut + 1, 3).contiguous()}
+
+
+def bench_paper_step(grad_checkpoint, overrides=None):
+    """One full training step (forward, backward, clip, AdamW) of the `paper` preset at batch 1 on a
+    nuScenes-shaped batch, in this process: seconds and the peak resident set of the process
+    (getrusage ru_maxrss, which includes the model, AdamW state and the interpreter). Run it in a
+    fresh process (`python bench.py --only paper_step [--grad_checkpoint]`) so the peak is this step's."""
+    import resource
+    cfg = CRISPConfig.preset("paper", grad_checkpoint=grad_checkpoint, **(overrides or {}))
+    gen = torch.Generator().manual_seed(0)
+    batch = nuscenes_shaped_batch(cfg, gen)
+    torch.manual_seed(0)
+    model = CRISP(cfg).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
+    def maxrss():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20          # KiB -> GiB
+    rss_before = maxrss()
+    phases, t0 = {}, time.perf_counter()
+    out = model(batch)                                  # training_step, in phases (progress on a slow CPU)
+    phases["forward"] = (time.perf_counter() - t0, maxrss())
+    print(f"  forward {phases['forward'][0]:.1f} s, peak RSS so far {phases['forward'][1]:.2f} GiB", flush=True)
+    out["loss"].backward()
+    phases["backward"] = (time.perf_counter() - t0, maxrss())
+    print(f"  + backward {phases['backward'][0]:.1f} s, peak RSS so far {phases['backward'][1]:.2f} GiB", flush=True)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    loss = float(out["loss"].detach())
+    step_s = time.perf_counter() - t0
+    peak = maxrss()
+    res = {"grad_checkpoint": grad_checkpoint, "step_s": step_s, "peak_rss_gib": peak,
+           "phases_cumulative_s_and_peak_gib": phases,
+           "rss_before_step_gib": rss_before, "loss": loss, "params": param_count(model),
+           "threads": torch.get_num_threads(), "overrides": overrides or {},
+           "shapes": {"bev": [cfg.bev_h, cfg.bev_w], "img": [cfg.img_h, cfg.img_w], "n_cam": cfg.n_cam,
+                      "T_in": cfg.history + 1, "layers": cfg.layers, "img_backbone": cfg.img_backbone,
+                      "lidar_points_per_frame": int(batch["lidar_points"][0][0].shape[0])},
+           "note": "fp32 on CPU, batch 1; peak = ru_maxrss of the process (model, AdamW state, inputs, "
+                   "activations, allocator slack)"}
+    print(f"  paper step (grad_checkpoint={grad_checkpoint}): {step_s:.1f} s, peak RSS {peak:.2f} GiB "
+          f"(before the step {rss_before:.2f} GiB)", flush=True)
     return res
 
 
@@ -636,6 +893,24 @@ def print_report(r):
                   f"BEV {sh['bev'][0]}x{sh['bev'][1]}, img {sh['img'][0]}x{sh['img'][1]} x {sh['n_cam']} cams "
                   f"x {sh['T_in']} frames"
                   + (" (reduced)" if row["overrides"] else ""))
+    if "stages" in r:
+        st = r["stages"]
+        print(f"\n3b. stage breakdown of one {st['preset']} training step (batch {st['batch_size']}, forward + backward, "
+              f"each stage replayed alone): step {st['step_ms']:.1f} ms")
+        rows = sorted(st["stages"].items(), key=lambda kv: -kv[1]["ms"]) + [("other (not in a stage)",
+                                                                              {"ms": st["other_ms"], "calls_per_step": ""})]
+        for name, row in rows:
+            print(f"  {name:<30s}{row['ms']:9.1f} ms {100 * row['ms'] / st['step_ms']:6.1f}%   calls/step {row['calls_per_step']}")
+        print(f"  {'data (render + collate, once per scene)':<30s}{st['data_ms']:9.1f} ms")
+    if "procs" in r:
+        pr = r["procs"]
+        print(f"\n3c. the two tiny trainings, {pr['steps']} steps each: in turn at {pr['threads']} threads "
+              f"{pr['in_turn_s']:.1f} s, side by side in 2 processes {pr['side_by_side_s']:.1f} s "
+              f"({pr['speedup']:.2f}x)")
+    if "paper_step" in r:
+        ps = r["paper_step"]
+        print(f"\n4b. paper preset, one training step at batch 1 on this machine (grad_checkpoint="
+              f"{ps['grad_checkpoint']}): {ps['step_s']:.1f} s, peak RSS {ps['peak_rss_gib']:.2f} GiB")
     if "paper" in r:
         p = r["paper"]
         pp = r["paper_params"]
@@ -661,14 +936,16 @@ def main(argv=None):
     ap.add_argument("--out", default="bench.json")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's; --quick on a busy CPU: 1, see the busy warning)")
-    ap.add_argument("--only", default="matmul,msda,sca,train,paper",
-                    help="comma-separated subset of: matmul, msda, sca, train, paper")
+    ap.add_argument("--only", default="matmul,msda,sca,train,stages,procs,paper",
+                    help="comma-separated subset of: matmul, msda, sca, train, stages, procs, paper, paper_step")
+    ap.add_argument("--grad_checkpoint", action="store_true",
+                    help="paper_step: with activation checkpointing (CRISPConfig.grad_checkpoint)")
     ap.add_argument("--msda", default="ours", choices=sorted(MSDA_IMPLS),
                     help="ms_deform_attn used inside the models of sections 2-4 (patched into bev.py's module "
                          "namespace; section 1 always measures both)")
     args = ap.parse_args(argv)
     sections = set(args.only.split(","))
-    unknown = sections - {"matmul", "msda", "sca", "train", "paper"}
+    unknown = sections - {"matmul", "msda", "sca", "train", "stages", "procs", "paper", "paper_step"}
     if unknown:
         raise SystemExit(f"--only: unknown sections {sorted(unknown)}")
     device = Device(args.device)
@@ -730,6 +1007,12 @@ def main(argv=None):
         r["train_step"] = {
             "tiny": bench_train(device, "tiny", {}, 4, P["tiny_repeats"], r["matmul"], log),
             "ablation": bench_train(device, "ablation", P["ablation"], 1, P["train_repeats"], r["matmul"], log)}
+    if "paper_step" in sections:
+        r["paper_step"] = bench_paper_step(args.grad_checkpoint)
+    if "procs" in sections:
+        r["procs"] = bench_procs("tiny", 4, P["procs_steps"], P["stage_repeats"], log)
+    if "stages" in sections:
+        r["stages"] = bench_stages(device, "tiny", 4, P["stage_repeats"], log, min_s=P["min_s"])
     if "paper" in sections:
         paper = bench_paper(device, P["paper_forward"], log)
         r["paper_params"] = paper.pop("paper_params")

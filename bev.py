@@ -19,6 +19,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import torch.utils.checkpoint
 
 
 # --------------------------------------------------------------------------- grid helpers
@@ -593,6 +594,7 @@ class BEVEncoder(nn.Module):
                          latent_render=(i == self.render_layer), **layer_kw) for i in range(layers)])
         self.register_buffer("ref_2d", bev_ref_points(H, W), persistent=False)
         self.register_buffer("ref_3d", pillar_points(pc_range, H, W, n_heights), persistent=False)
+        self.grad_checkpoint = False                                          # CRISPConfig.grad_checkpoint
 
     def bev_pos(self):
         """P_bev (1, N, C): concat(row_embed[h], col_embed[w]) at index h * W + w."""
@@ -620,8 +622,11 @@ class BEVEncoder(nn.Module):
         # standard TSA: the current entry's value is Q^(0) in every layer (BEVFormer, ViDAR)
         cur_value = query if hist is not None and not self.layers[0].tsa.radar_prime else None
         for i, layer in enumerate(self.layers):
-            query = layer(query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d, radar_map,
-                          cur_value)
+            args = (query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d, radar_map, cur_value)
+            if self.grad_checkpoint and torch.is_grad_enabled():             # with_cp: recompute in backward
+                query = torch.utils.checkpoint.checkpoint(layer, *args, use_reentrant=False)
+            else:
+                query = layer(*args)
             if cur_value is not None and i == self.render_layer:
                 cur_value = query                                            # ViDAR: the rendered layer's output
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused

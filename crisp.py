@@ -16,10 +16,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from bev import BEVEncoder, ego_align
 from decoder import FutureDecoder, occupancy_to_points
-from losses import pretrain_loss, thin_points
+from losses import pretrain_loss, pretrain_targets, thin_points
 from radar import RadarEncoder
 
 IMG_MEAN, IMG_STD = 0.5, 0.25   # the synthetic images are normalised as (rgb - 0.5) / 0.25
@@ -80,6 +81,8 @@ class CRISPConfig:
     n_future_eval: int = 6           # rolled out at evaluation (0.5 s ... 3.0 s)
     n_sweeps: int = 3                # radar sweeps aggregated per frame
     history_grad: bool = False       # BEVFormer/ViDAR: history frames run without gradient
+    grad_checkpoint: bool = False    # activation checkpointing (BEVFormer's with_cp) of the image backbone
+                                     # stages and the encoder layers: recompute in backward, same gradients
 
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
@@ -153,6 +156,15 @@ PRESETS = {
 
 # --------------------------------------------------------------------------- image encoders
 
+def run_stage(stage, x, grad_checkpoint):
+    """stage(x), under activation checkpointing when asked and gradients are on (with_cp): its
+    activations are recomputed in backward instead of stored. The RNG state is replayed, so the
+    recomputation matches; BatchNorm running statistics are updated by both passes (as mmcv's with_cp)."""
+    if grad_checkpoint and torch.is_grad_enabled():
+        return checkpoint(stage, x, use_reentrant=False)
+    return stage(x)
+
+
 def conv_bn(cin, cout, stride=1):
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
@@ -166,12 +178,13 @@ class TinyImageEncoder(nn.Module):
         self.stages = nn.ModuleList([conv_bn(width, width * 2, 2) for _ in range(n_levels - 1)])
         chans = [width] + [width * 2] * (n_levels - 1)
         self.lateral = nn.ModuleList([nn.Conv2d(c, dim, 1) for c in chans])
+        self.grad_checkpoint = False
 
     def forward(self, x):
         """x (B', 3, H, W) -> list of (B', dim, H / 4 / 2^l, W / 4 / 2^l)."""
-        feats = [self.stem(x)]
+        feats = [run_stage(self.stem, x, self.grad_checkpoint)]
         for stage in self.stages:
-            feats.append(stage(feats[-1]))
+            feats.append(run_stage(stage, feats[-1], self.grad_checkpoint))
         outs = [lat(f) for lat, f in zip(self.lateral, feats)]
         for i in range(len(outs) - 2, -1, -1):                               # top-down
             outs[i] = outs[i] + F.interpolate(outs[i + 1], size=outs[i].shape[-2:], mode="nearest")
@@ -322,12 +335,16 @@ class ResNetFPN(nn.Module):
         self.fpn_lateral = nn.ModuleList([nn.Conv2d(256 * 2 ** i, dim, 1) for i in out_indices])
         self.fpn_output = nn.ModuleList([nn.Conv2d(dim, dim, 3, 1, 1) for _ in out_indices])
         self.fpn_extra = nn.Conv2d(dim, dim, 3, 2, 1) if n_levels > len(out_indices) else None
+        self.grad_checkpoint = False
+
+    def _stem(self, x):
+        return F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
 
     def forward(self, x):
-        x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
+        x = run_stage(self._stem, x, self.grad_checkpoint)
         c = []
         for i in range(self.out_indices[-1] + 1):
-            x = getattr(self, f"layer{i + 1}")(x)
+            x = run_stage(getattr(self, f"layer{i + 1}"), x, self.grad_checkpoint)
             c.append(x)                                                      # C2, C3, C4, C5
         lat = [l(c[i]) for l, i in zip(self.fpn_lateral, self.out_indices)]
         for i in range(len(lat) - 2, -1, -1):                               # top-down
@@ -370,6 +387,7 @@ class CRISP(nn.Module):
         # the decoder exists only for pretraining; downstream models build CRISP(cfg, with_decoder=False)
         self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
                                      cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None
+        self.img_encoder.grad_checkpoint = self.encoder.grad_checkpoint = cfg.grad_checkpoint
 
     # ---- inputs
     def _check_batch(self, batch):
@@ -453,14 +471,31 @@ class CRISP(nn.Module):
         """Occupancy logits (B, Z, H, W) for tau = 0..n_future (Eq. 16-17)."""
         return self.decoder(self.backbone(batch), batch["fut_cur_to_prev"], n_future)
 
+    def target_key(self):
+        """What the sample-only training targets depend on (see sample_targets)."""
+        cfg = self.cfg
+        return (tuple(cfg.pc_range), cfg.occ_bins, cfg.bev_h, cfg.bev_w, cfg.target_thin, cfg.n_future)
+
+    def sample_targets(self, sample):
+        """(thinned LiDAR points per frame, occupancy targets (T+1, Z, H, W)) of one sample: a function
+        of the sample and target_key() only, so they can be built once per sample (train.py does)."""
+        cfg, n = self.cfg, self.cfg.n_future + 1
+        return pretrain_targets(sample["lidar_points"][:n], sample["lidar_origin"][:n], cfg.pc_range,
+                                (cfg.occ_bins, cfg.bev_h, cfg.bev_w), cfg.target_thin)
+
     def forward(self, batch):
-        """Pretraining loss terms, Eq. (18)."""
+        """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "target_lidar" / "target_occ"
+        when its "target_key" is this model's, else builds the targets."""
         cfg = self.cfg
         self._check_lidar(batch, cfg.n_future)
         logits = self.occupancy(batch, cfg.n_future)
-        lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
+        occ = None
+        if batch.get("target_key") == self.target_key():
+            lidar, occ = batch["target_lidar"], batch["target_occ"]
+        else:
+            lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
         return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,
-                             cfg.w_tau, cfg.lambda_dense)
+                             cfg.w_tau, cfg.lambda_dense, occ_targets=occ)
 
     @torch.no_grad()
     def forecast(self, batch, n_future=None, logits=None):

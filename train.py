@@ -83,6 +83,8 @@ class TrainConfig:
     pretrain_interval: int = 1       # nuScenes pretraining: every k-th train sample (ViDAR's load_frame_interval)
     detect_interval: int = 1         # nuScenes detection finetuning: every k-th train sample
     lidar_sweeps: int = 2            # nuScenes training targets: keyframe + k previous LiDAR sweeps (ViDAR: 2)
+    procs: int = 0                   # models trained at once in forked processes, threads split among them
+                                     # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
 
 
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
@@ -200,6 +202,27 @@ def to_device(batch, device):
             return [move(v) for v in x]
         return x
     return {k: move(v) for k, v in batch.items()}
+
+
+class TrainCollate:
+    """collate + the model's sample-only training targets (thinned LiDAR, occupancy targets of Eq. (18)),
+    built the first time a sample is drawn and kept in the sample (a pool of dicts keeps them for the
+    run; worker processes and lazily read datasets rebuild them): ray traversal once per sample, not
+    every step. Same values as building them in the step."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, samples):
+        key = self.model.target_key()
+        for s in samples:
+            if s.get("_target_key") != key:
+                s["_targets"], s["_target_key"] = self.model.sample_targets(s), key
+        batch = collate(samples)
+        batch["target_key"] = key
+        batch["target_lidar"] = [s["_targets"][0] for s in samples]
+        batch["target_occ"] = [s["_targets"][1] for s in samples]
+        return batch
 
 
 def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
@@ -590,7 +613,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
                      for idx in [batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]]
                      for m in range(tc.grad_accum)]
     # its own generator: creating the iterator must not advance the global RNG (exact resume)
-    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=collate,
+    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=TrainCollate(model),
                                               num_workers=tc.workers, generator=torch.Generator()))
     for step in range(start, stop):
         lr = lr_at(step, tc)
@@ -629,6 +652,67 @@ def train(cfg, tc, pool, name, out_path, log=print):
         save_checkpoint(out_path, model, opt, stop, cfg, tc, history)
         log(f"[{name}] trained {stop - start} steps in {train_s:.1f} s -> {out_path}")
     return model, train_s, history
+
+
+def _train_child(queue, job, cfg, tc, pool, threads):
+    """Forked worker of train_models: one model, `threads` threads; log lines and the result go to the parent."""
+    name, row, path = job
+    try:
+        torch.set_num_threads(threads)
+        _, s, _ = train(replace(cfg, **row), tc, pool, name, path, log=lambda msg: queue.put(("log", name, msg)))
+        queue.put(("done", name, s))
+    except BaseException as e:                             # noqa: BLE001 -- re-raised by the parent
+        import pickle
+        import traceback
+        try:
+            pickle.dumps(e)
+        except Exception:                                  # noqa: BLE001
+            e = None
+        queue.put(("error", name, (e, traceback.format_exc())))
+
+
+def train_models(cfg, tc, pool, jobs, log=print):
+    """Train every (name, config overrides, checkpoint path) of `jobs` -> ({name: model}, total train s).
+
+    On a CPU, models are trained tc.procs at a time in forked processes with the threads split among
+    them (each a pure function of its seed, as in one process): small ops scale badly over OpenMP
+    threads, so two 1-thread trainings side by side beat two 2-thread trainings in turn on 2 cores.
+    Results come back through the checkpoints."""
+    rank, world, _ = dist_info()
+    procs = tc.procs or (2 if tc.device == "cpu" and world == 1 and torch.get_num_threads() >= 2 else 1)
+    procs = min(procs, len(jobs))
+    if procs <= 1 or world > 1 or tc.device != "cpu":
+        models, total = {}, 0.0
+        for name, row, path in jobs:
+            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, path, log)
+            total += s
+        return models, total
+    import multiprocessing as mp
+    ctx = mp.get_context("fork")                      # the children share the rendered pool, copy-on-write
+    queue = ctx.Queue()
+    threads = max(1, torch.get_num_threads() // procs)
+    log(f"training {len(jobs)} models {procs} at a time in forked processes, {threads} thread(s) each")
+    todo, running, total = list(jobs), {}, 0.0
+    while todo or running:
+        while todo and len(running) < procs:
+            job = todo.pop(0)
+            running[job[0]] = ctx.Process(target=_train_child, args=(queue, job, cfg, tc, pool, threads))
+            running[job[0]].start()
+        kind, name, payload = queue.get()
+        if kind == "log":
+            log(payload)
+            continue
+        running.pop(name).join()
+        if kind == "error":
+            for p in running.values():
+                p.terminate()
+            exc, tb = payload
+            if isinstance(exc, (CheckpointError, DivergedError, SystemExit)):
+                raise exc                                  # the one-line errors of a run, as in one process
+            raise RuntimeError(f"training {name} failed in its process:\n{tb}")
+        total += payload
+    models = {name: load_model(path, tc.device)[0] for name, _, path in jobs if os.path.exists(path)}
+    return models, total
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -1123,12 +1207,12 @@ def main(argv=None):
     if not tc.eval_only:
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
         rows = {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}}
-        models, train_s = {}, 0.0
+        jobs = []
         for i, (name, row) in enumerate(rows.items()):
             fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
                 "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else f"ckpt_row{i + 1}.pt"
-            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
-            train_s += s
+            jobs.append((name, row, os.path.join(tc.out_dir, fname)))
+        models, train_s = train_models(cfg, tc, pool, jobs, log)
         if tc.stop_at and tc.stop_at < tc.steps:
             log(f"stopped at step {tc.stop_at} (--stop_at); continue with --resume true")
             models = {}
