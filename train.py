@@ -654,13 +654,12 @@ def train(cfg, tc, pool, name, out_path, log=print):
     return model, train_s, history
 
 
-def _train_child(queue, job, cfg, tc, pool, threads):
-    """Forked worker of train_models: one model, `threads` threads; log lines and the result go to the parent."""
-    name, row, path = job
+def _fork_child(queue, name, fn, threads):
+    """Forked worker of fork_map: runs fn(log) with `threads` threads; log lines and the result go to the
+    parent through the queue."""
     try:
         torch.set_num_threads(threads)
-        _, s, _ = train(replace(cfg, **row), tc, pool, name, path, log=lambda msg: queue.put(("log", name, msg)))
-        queue.put(("done", name, s))
+        queue.put(("done", name, fn(lambda msg: queue.put(("log", name, msg)))))
     except BaseException as e:                             # noqa: BLE001 -- re-raised by the parent
         import pickle
         import traceback
@@ -671,33 +670,22 @@ def _train_child(queue, job, cfg, tc, pool, threads):
         queue.put(("error", name, (e, traceback.format_exc())))
 
 
-def train_models(cfg, tc, pool, jobs, log=print):
-    """Train every (name, config overrides, checkpoint path) of `jobs` -> ({name: model}, total train s).
-
-    On a CPU, models are trained tc.procs at a time in forked processes with the threads split among
-    them (each a pure function of its seed, as in one process): small ops scale badly over OpenMP
-    threads, so two 1-thread trainings side by side beat two 2-thread trainings in turn on 2 cores.
-    Results come back through the checkpoints."""
-    rank, world, _ = dist_info()
-    procs = tc.procs or (2 if tc.device == "cpu" and world == 1 and torch.get_num_threads() >= 2 else 1)
-    procs = min(procs, len(jobs))
-    if procs <= 1 or world > 1 or tc.device != "cpu":
-        models, total = {}, 0.0
-        for name, row, path in jobs:
-            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, path, log)
-            total += s
-        return models, total
+def fork_map(tasks, procs, log=print):
+    """Run tasks [(name, fn)] with fn(log) -> small picklable result, `procs` at a time in forked
+    processes with the threads split among them -> {name: result}. Forked children share the rendered
+    pools copy-on-write; each task is a pure function of its seeds, as in one process. The one-line
+    errors of a run (CheckpointError, DivergedError, SystemExit) are re-raised in the parent."""
     import multiprocessing as mp
-    ctx = mp.get_context("fork")                      # the children share the rendered pool, copy-on-write
+    ctx = mp.get_context("fork")
     queue = ctx.Queue()
     threads = max(1, torch.get_num_threads() // procs)
-    log(f"training {len(jobs)} models {procs} at a time in forked processes, {threads} thread(s) each")
-    todo, running, total = list(jobs), {}, 0.0
+    log(f"running {len(tasks)} jobs {procs} at a time in forked processes, {threads} thread(s) each")
+    todo, running, results = list(tasks), {}, {}
     while todo or running:
         while todo and len(running) < procs:
-            job = todo.pop(0)
-            running[job[0]] = ctx.Process(target=_train_child, args=(queue, job, cfg, tc, pool, threads))
-            running[job[0]].start()
+            name, fn = todo.pop(0)
+            running[name] = ctx.Process(target=_fork_child, args=(queue, name, fn, threads))
+            running[name].start()
         kind, name, payload = queue.get()
         if kind == "log":
             log(payload)
@@ -709,10 +697,36 @@ def train_models(cfg, tc, pool, jobs, log=print):
             exc, tb = payload
             if isinstance(exc, (CheckpointError, DivergedError, SystemExit)):
                 raise exc                                  # the one-line errors of a run, as in one process
-            raise RuntimeError(f"training {name} failed in its process:\n{tb}")
-        total += payload
+            raise RuntimeError(f"job {name} failed in its process:\n{tb}")
+        results[name] = payload
+    return results
+
+
+def cpu_procs(tc, n_jobs):
+    """How many jobs run side by side: tc.procs, else 2 on a CPU with >= 2 threads in one process."""
+    procs = tc.procs or (2 if tc.device == "cpu" and dist_info()[1] == 1 and torch.get_num_threads() >= 2 else 1)
+    return max(1, min(procs, n_jobs))
+
+
+def train_models(cfg, tc, pool, jobs, log=print):
+    """Train every (name, config overrides, checkpoint path) of `jobs` -> ({name: model}, total train s).
+
+    On a CPU, models are trained tc.procs at a time in forked processes (fork_map): small ops scale badly
+    over OpenMP threads, so two 1-thread trainings side by side beat two 2-thread trainings in turn on
+    2 cores. Results come back through the checkpoints."""
+    procs = cpu_procs(tc, len(jobs))
+    if procs <= 1 or dist_info()[1] > 1 or tc.device != "cpu":
+        models, total = {}, 0.0
+        for name, row, path in jobs:
+            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, path, log)
+            total += s
+        return models, total
+
+    def task(row, name, path):
+        return lambda lg: train(replace(cfg, **row), tc, pool, name, path, lg)[1]
+    secs = fork_map([(name, task(row, name, path)) for name, row, path in jobs], procs, log)
     models = {name: load_model(path, tc.device)[0] for name, _, path in jobs if os.path.exists(path)}
-    return models, total
+    return models, sum(secs.values())
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -1068,16 +1082,26 @@ def run_table(cfg, tc, log, t_start):
     if tc.data == "nuscenes":
         det_pool, det_fraction = make_pool(base, tc.seed, tc.train_scenes, log, replace(tc, task="detect"), "train"), 1.0
     seeds = [tc.seed + k for k in range(tc.seeds)]
-    out_rows, preds = {}, {}
+    jobs = {}                                            # (name, seed) -> the arguments of run_row
     for name, sw in rows.items():
         row_cfg = replace(cfg, **sw)
         tr, va, de = pool, val_pool, det_pool
         if row_cfg.history != render_h:
             tr, va, de = (HistoryView(p, row_cfg.history) for p in (pool, val_pool, det_pool))
-        per_seed, preds[name] = [], []
         for s in seeds:
             d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
-            res, p = run_row(row_cfg, tc, s, tr, va, de, det_fraction, name, d, log, class_names)
+            jobs[name, s] = (row_cfg, tc, s, tr, va, de, det_fraction, name, d)
+    todo = [k for k, a in jobs.items() if not os.path.exists(os.path.join(a[-1], "row.json"))]
+    procs = cpu_procs(tc, len(todo))
+    if procs > 1 and tc.device == "cpu":                 # rows side by side, 1 thread each; results cached
+        def task(a):
+            return lambda lg: run_row(*a, lg, class_names) and None
+        fork_map([(f"{k[0]} s{k[1]}", task(jobs[k])) for k in todo], procs, log)
+    out_rows, preds = {}, {}
+    for name, sw in rows.items():
+        per_seed, preds[name] = [], []
+        for s in seeds:
+            res, p = run_row(*jobs[name, s], log, class_names)
             per_seed.append(res)
             preds[name].append(p["preds"])
             gts = p["gts"]                               # the same held-out scenes for every row
