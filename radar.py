@@ -44,7 +44,9 @@ def pillarize(points, pc_range, bev_hw, max_points=10):
         bad = ~torch.isfinite(p).all(1)
         if bad.any():
             raise ValueError(f"radar[{i}]: {int(bad.sum())} of {len(p)} points contain NaN/Inf")
-    pts = torch.cat([p.float() for p in points]) if points else torch.zeros(0, POINT_DIM)
+    # float64 input stays float64 (the reference tests run the encoder in float64)
+    dtype = torch.float64 if any(p.dtype == torch.float64 for p in points) else torch.float32
+    pts = torch.cat([p.to(dtype) for p in points]) if points else torch.zeros(0, POINT_DIM)
     bidx = torch.cat([torch.full((len(p),), i, dtype=torch.long, device=dev) for i, p in enumerate(points)]) \
         if points else torch.zeros(0, dtype=torch.long)
     dx, dy = (x_max - x_min) / W, (y_max - y_min) / H
@@ -65,11 +67,12 @@ def pillarize(points, pc_range, bev_hw, max_points=10):
     keep = rank < max_points
     n_full = int((~keep).sum())
     pts, pillar = pts[keep], pillar[keep]
-    n = torch.zeros(len(cells), device=pts.device).index_add_(0, pillar, torch.ones(len(pts), device=pts.device))
-    mean = torch.zeros(len(cells), 3, device=pts.device).index_add_(0, pillar, pts[:, :3]) / n.clamp(min=1)[:, None]
+    n = pts.new_zeros(len(cells)).index_add_(0, pillar, pts.new_ones(len(pts)))
+    mean = pts.new_zeros(len(cells), 3).index_add_(0, pillar, pts[:, :3]) / n.clamp(min=1)[:, None]
     hw = cells % (H * W)
-    centre = torch.stack([x_min + (hw % W + 0.5) * dx, y_min + (hw // W + 0.5) * dy,
-                          torch.full_like(hw, 0.5 * (z_min + z_max), dtype=torch.float32)], -1)
+    col, row = (hw % W).to(pts.dtype), (hw // W).to(pts.dtype)
+    centre = torch.stack([x_min + (col + 0.5) * dx, y_min + (row + 0.5) * dy,
+                          torch.full_like(col, 0.5 * (z_min + z_max))], -1)
     feats = torch.cat([pts, pts[:, :3] - mean[pillar], pts[:, :3] - centre[pillar]], -1)   # (P, 13)
     return {"feats": feats, "pillar": pillar, "cells": cells, "n_dropped_range": n_range,
             "n_dropped_full": n_full}
