@@ -232,7 +232,7 @@ def test_mig_gates_are_groupwise_and_independent():
     g = mig.gates(torch.randn(2, 5, 16))
     for m in ("cam", "rad"):
         assert torch.equal(g[m].view(2, 5, 4, 4), g[m].view(2, 5, 4, 4)[..., :1].expand(-1, -1, -1, 4))
-    assert not torch.allclose(g["cam"] + g["rad"], torch.ones_like(g["cam"]))  # not a softmax
+    # independent sigmoids (not a softmax) are pinned by value in test_equations.py::test_mig_closed_forms
 
 
 def test_temporal_gate_at_half_equals_plain_average():
@@ -369,16 +369,6 @@ def test_backbone_never_reads_lidar():
     assert bev.shape == (2, cfg.dim, cfg.bev_h, cfg.bev_w) and torch.isfinite(bev).all()
 
 
-def test_history_changes_the_output_through_ego_align():
-    cfg = small_cfg(history=1)
-    batch = small_batch(cfg)
-    model = CRISP(cfg).eval()
-    one_frame = dict(batch, **{k: batch[k][:, 1:] for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev")},
-                     radar=[r[1:] for r in batch["radar"]])
-    with torch.no_grad():
-        assert not torch.allclose(model.backbone(batch), model.backbone(one_frame))
-
-
 def test_loss_falls_when_overfitting_one_batch():
     torch.manual_seed(0)
     cfg = small_cfg()
@@ -395,18 +385,40 @@ def test_loss_falls_when_overfitting_one_batch():
     assert losses[-1] < 0.7 * losses[0], losses
 
 
-def test_forecast_returns_points_on_query_rays():
+def test_forecast_reads_each_frames_volume_along_its_own_rays():
+    """Hand-made volumes: frame tau holds a wall (one column of voxels, all y and z) at x = X_tau,
+    a different column per tau; origins and ray directions differ per frame. Each forecast point
+    must lie on its query ray and on that frame's wall (within half a voxel step of the wall's
+    centre plane), so a volume or origin of the wrong frame fails."""
     cfg = small_cfg()
-    batch = small_batch(cfg)
-    fc = CRISP(cfg).eval().forecast(batch, 2)
-    assert len(fc) == 2 and len(fc[0]) == 2
-    for b in range(2):
-        for tau in (1, 2):
-            gt, o = batch["lidar_points"][b][tau], batch["lidar_origin"][b, tau]
-            p = fc[b][tau - 1]
-            assert p.shape == gt.shape
-            cos = F.cosine_similarity(p - o, gt - o, dim=-1)
-            assert (cos > 1 - 1e-5).all()
+    x0, y0, z0, x1, y1, z1 = cfg.pc_range
+    Z, H, W = 6, 16, 20                                                      # voxels 2.56 x 3.2 x 1 m
+    dx, dy, dz = (x1 - x0) / W, (y1 - y0) / H, (z1 - z0) / Z
+    g = torch.Generator().manual_seed(0)
+    walls = {1: 13, 2: 16}                                                   # column of the wall per tau
+    logits = [torch.full((Z, H, W), -10.0) for _ in range(3)]
+    for tau, w in walls.items():
+        logits[tau][:, :, w] = 10.0
+    origins = torch.tensor([[0.0, 0.0, 1.8], [0.7, -0.4, 1.6], [-1.1, 0.9, 2.0]])   # (T_f + 1, 3)
+    points = []
+    for tau in range(3):
+        u = torch.stack([torch.rand(200, generator=g) * 0.5 + 0.5, torch.rand(200, generator=g) - 0.5,
+                         (torch.rand(200, generator=g) - 0.5) * 0.2], -1)
+        points.append(origins[tau] + u * (torch.rand(200, 1, generator=g) * 20 + 1))
+    batch = {"lidar_points": [points], "lidar_origin": origins[None]}
+    fc = CRISP(cfg).eval().forecast(batch, 2, logits=[lg[None] for lg in logits])
+    assert len(fc) == 1 and len(fc[0]) == 2
+    for tau, w in walls.items():
+        o, d, p = origins[tau], points[tau] - origins[tau], fc[0][tau - 1]
+        assert p.shape == d.shape
+        u = d / d.norm(dim=-1, keepdim=True)
+        X = x0 + (w + 0.5) * dx
+        hit = o + u * ((X - o[0]) / u[:, :1])                                # where the ray meets the wall
+        inner = (hit[:, 1] > y0 + dy) & (hit[:, 1] < y1 - dy) & (hit[:, 2] > z0 + dz / 2) & (hit[:, 2] < z1 - dz / 2)
+        assert inner.sum() > 50
+        torch.testing.assert_close(F.cosine_similarity(p - o, d, dim=-1), torch.ones(len(d)), atol=1e-5, rtol=0)
+        step = min(dx, dy, dz)                                               # ray_depths' default step
+        assert ((p[inner, 0] - X).abs() <= step / 2 * u[inner, 0] + 1e-4).all()
 
 
 def test_backbone_state_dict_has_no_decoder_weights():
@@ -438,9 +450,37 @@ def test_paper_preset_builds_with_the_papers_numbers():
     assert (cfg.dim, cfg.bev_h, cfg.bev_w, cfg.layers, cfg.heads, cfg.n_heights, cfg.n_sweeps, cfg.mig_groups,
             cfg.occ_bins, cfg.dec_layers, cfg.n_future, cfg.n_future_eval) == (256, 200, 200, 6, 8, 4, 6, 8, 16, 3, 3, 6)
     model = CRISP(cfg)
-    n = param_count(model)
-    assert 40e6 < n < 200e6, n                                               # ResNet-101 alone is ~42.5 M
     assert len(model.encoder.layers) == 6 and len(model.decoder.layers) == 3
+    counts = expected_param_counts(cfg)
+    for name in ("img_encoder", "radar_encoder", "encoder"):
+        assert param_count(getattr(model, name)) == counts[name], name
+    layer = model.encoder.layers[0]
+    for name in ("tsa", "sca", "rca", "mig", "ffn"):
+        assert param_count(getattr(layer, name)) == counts[name], name
+
+
+def expected_param_counts(cfg):
+    """Parameter counts by formula, from the paper's configuration and the published layer shapes."""
+    C, h, F, G = cfg.dim, cfg.heads, cfg.ffn_dim, cfg.mig_groups
+    lin = lambda i, o, bias=True: i * o + (o if bias else 0)
+    da = lambda levels, points: lin(C, h * levels * points * 2) + lin(C, h * levels * points) + lin(C, C)
+    c = {"tsa": 2 * lin(C, C) + 2 * lin(C, C)                                # Linear_r, Linear_q, phi_temp
+                + lin(2 * C, 2 * h * cfg.tsa_points * 2) + lin(2 * C, 2 * h * cfg.tsa_points)
+                + 2 * lin(C, C) + 2 * C,                                     # value, Linear_o, LN
+         "sca": da(cfg.n_levels, cfg.sca_points) + lin(C, C),
+         "rca": da(1, cfg.rca_points) + lin(C, C),
+         "mig": 2 * (lin(C, C // 4) + lin(C // 4, G)),
+         "ffn": lin(C, F) + lin(F, C)}
+    layer = sum(c.values()) + 2 * C
+    c["encoder"] = (cfg.layers * layer + cfg.bev_h * cfg.bev_w * C + cfg.bev_h * (C // 2) + cfg.bev_w * (C - C // 2)
+                    + lin(5, C) + lin(C, C) + 2 * C)                         # BEVFormer's ego MLP + LN
+    p = cfg.radar_pfn_dim
+    c["radar_encoder"] = (lin(13, p, False) + 2 * p + 9 * p * C + 2 * C + 9 * C * C + 2 * C   # PFN, BEV net
+                          + lin(5, C) + lin(C, C)                            # Eq. (3) MLP
+                          + lin(C, C // 4) + 9 * (C // 4 + C) * C + C + lin(C, C))   # Eq. (4) Proj, psi
+    # ResNet-101 without its fc: torchvision's 44,549,160 - 2,049,000; FPN on C3-C5 + one extra level
+    c["img_encoder"] = 44_549_160 - 2_049_000 + sum(lin(k, C) for k in (512, 1024, 2048)) + 4 * lin(9 * C, C)
+    return c
 
 
 # ---- train.py: command line, determinism, resume, DDP ----

@@ -52,6 +52,22 @@ def test_head_output_shapes_and_bias():
         head(torch.randn(16, 8, 10))
 
 
+def test_head_matches_naive_conv_reference():
+    """CenterPoint head: shared conv3x3-BN-ReLU, then per output conv3x3-BN-ReLU-conv1x1, in float64
+    with random weights and BatchNorm statistics on a non-square map (eval mode)."""
+    from test_equations import batch_norm_eval, randomize
+    head = randomize(CenterHead(6, 3, head_dim=5).double(), 0).eval()
+    x = torch.randn(2, 6, 5, 7, dtype=torch.float64)
+    conv = torch.nn.functional.conv2d
+
+    def cbr(t, m):
+        return torch.relu(batch_norm_eval(conv(t, m[0].weight, None, 1, 1), m[1], 1))
+    h = cbr(x, head.shared)
+    out = head(x)
+    for name, br in head.branches.items():
+        torch.testing.assert_close(out[name], conv(cbr(h, br[0]), br[1].weight, br[1].bias), rtol=1e-10, atol=1e-10)
+
+
 def test_gaussian_radius_meets_min_overlap():
     """At the returned radius the worst of the three CenterNet displacements has IoU = min_overlap."""
     h, w, o = torch.tensor([2.8, 5.0, 0.4, 10.0]), torch.tensor([1.2, 1.6, 0.4, 3.0]), 0.1
