@@ -351,6 +351,8 @@ SWITCHES = [dict(modality=m, rendering=r, fusion=f, radar_prime=rp, temporal_gat
 
 
 def test_every_switch_combination_runs_forward_and_backward():
+    """Smoke test only (finite loss and gradients for every switch); the formulas are pinned by value in
+    test_equations.py."""
     batch = small_batch(small_cfg())
     for sw in SWITCHES:
         torch.manual_seed(0)
@@ -363,6 +365,7 @@ def test_every_switch_combination_runs_forward_and_backward():
 
 
 def test_backbone_never_reads_lidar():
+    """Smoke test: no LiDAR key is needed; the backbone's values are pinned in test_equations.py."""
     cfg = small_cfg()
     batch = {k: v for k, v in small_batch(cfg).items() if not k.startswith("lidar_")}
     bev = CRISP(cfg).eval().backbone(batch)

@@ -444,6 +444,19 @@ def test_projection_matches_naive_pinhole():
     assert {0, 1, 2} <= set(hit.sum(1).flatten().tolist())
 
 
+def test_projection_behind_camera_is_invalid_even_inside_the_image():
+    """depth > eps is its own condition: a point 1 m behind a camera (camera frame = ego frame here)
+    whose clamped-depth pixel falls mid-image must still be invalid; the point 1 m in front is valid."""
+    K = torch.eye(4, dtype=DT)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 10.0, 10.0, 20.0, 12.0
+    eps = 1e-5
+    behind = [(20.0 + 0.5 * eps * IMG_HW[1]) / 10.0, (12.0 + 0.5 * eps * IMG_HW[0]) / 10.0, -1.0]
+    pts = torch.tensor([[behind], [[0.5, -0.4, 1.0]]], dtype=DT)             # (2, 1, 3)
+    uv, valid = project_to_cameras(pts, K[None, None], IMG_HW, eps)
+    assert ((uv[0, 0, 0, 0] > 0) & (uv[0, 0, 0, 0] < 1)).all()              # looks inside the image
+    assert valid[0, 0, :, 0].tolist() == [False, True]
+
+
 def test_sca_matches_naive_mean_over_hit_views():
     layer = make_layer(1)
     x = layer_inputs(2)
