@@ -6,6 +6,7 @@ independent reference written here (naive loops, brute force, hand-computed valu
 import itertools
 import math
 import os
+import socket
 import subprocess
 import sys
 
@@ -531,7 +532,10 @@ def test_torchrun_two_ranks_match_one_process(tmp_path):
     Dropout is off: its masks come from each rank's own random stream."""
     one = run_history(tmp_path / "one", "--steps", "2", "--dropout", "0")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+    with socket.socket() as sock:                                          # a free port: parallel runs collide
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
            "train.py", "--tiny", *SMALL_FLAGS, "--steps", "2", "--dropout", "0", "--out_dir", str(tmp_path / "two")]
     proc = subprocess.run(cmd, cwd=os.path.dirname(os.path.abspath(__file__)), env=env, capture_output=True,
                           text=True, timeout=240)
