@@ -409,7 +409,7 @@ def test_forecast_reads_each_frames_volume_along_its_own_rays():
         u = torch.stack([torch.rand(200, generator=g) * 0.5 + 0.5, torch.rand(200, generator=g) - 0.5,
                          (torch.rand(200, generator=g) - 0.5) * 0.2], -1)
         points.append(origins[tau] + u * (torch.rand(200, 1, generator=g) * 20 + 1))
-    batch = {"lidar_points": [points], "lidar_origin": origins[None]}
+    batch = {"lidar_points": [points], "lidar_origin": origins[None], "images": torch.zeros(1, 1)}   # B = 1; logits given
     fc = CRISP(cfg).eval().forecast(batch, 2, logits=[lg[None] for lg in logits])
     assert len(fc) == 1 and len(fc[0]) == 2
     for tau, w in walls.items():
@@ -484,6 +484,8 @@ def expected_param_counts(cfg):
                           + lin(C, C // 4) + 9 * (C // 4 + C) * C + C + lin(C, C))   # Eq. (4) Proj, psi
     # ResNet-101 without its fc: torchvision's 44,549,160 - 2,049,000; FPN on C3-C5 + one extra level
     c["img_encoder"] = 44_549_160 - 2_049_000 + sum(lin(k, C) for k in (512, 1024, 2048)) + 4 * lin(9 * C, C)
+    if cfg.img_dcn:    # DCNv2 in stages 3-4: a 3x3 conv per block predicting 2 offsets + 1 mask per tap
+        c["img_encoder"] += 23 * lin(9 * 256, 27) + 3 * lin(9 * 512, 27)
     return c
 
 
@@ -555,7 +557,7 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
     resnet = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
     torch.save({"state_dict": {**resnet, "backbone.fc.weight": torch.zeros(1000, 2048)}}, tmp_path / "r50.pth")
     dst = ResNetFPN(16, depth=50, n_levels=4)
-    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"))
+    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"), "pytorch")
     assert report["loaded"] == len(resnet) and report["unexpected"] == ["fc.weight"]
     assert report["missing"] and all(k.startswith("fpn_") for k in report["missing"])
     for k, v in src.state_dict().items():

@@ -471,13 +471,13 @@ def test_rca_zero_offsets_reads_own_cell():
     rca = randomize(RadarCrossAttention(16, heads=2, points=3).double(), 7).eval()
     g = torch.Generator().manual_seed(8)
     q, radar = rand(g, 2, BH * BW, 16), rand(g, 2, BH * BW, 16)
-    torch.testing.assert_close(rca(q, radar, (BH, BW), ref_2d(BH, BW)), rca_ref(rca, q, radar, BH, BW),
+    torch.testing.assert_close(rca(q, radar.transpose(1, 2).reshape(2, 16, BH, BW), ref_2d(BH, BW)), rca_ref(rca, q, radar, BH, BW),
                                rtol=1e-10, atol=1e-10)
     with torch.no_grad():
         rca.attn.sampling_offsets.weight.zero_()
         rca.attn.sampling_offsets.bias.zero_()
     expect = lin(lin(radar, rca.attn.value_proj), rca.output_proj)
-    torch.testing.assert_close(rca(q, radar, (BH, BW), ref_2d(BH, BW)), expect, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(rca(q, radar.transpose(1, 2).reshape(2, 16, BH, BW), ref_2d(BH, BW)), expect, rtol=1e-10, atol=1e-10)
 
 
 def test_mig_closed_forms():
@@ -533,7 +533,7 @@ def backbone_batch(seed, B=2, T=3):
             "lidar2img": cameras(B)[:, None].expand(-1, T, -1, -1, -1).clone(),
             "ego_state": rand(g, B, T, 5),
             "hist_cur_to_prev": torch.stack([torch.stack(steps)] * B).clone(),
-            "radar": [[radar_cloud(g, 30) for _ in range(T)] for _ in range(B)]}
+            "radar": [[radar_cloud(g, 30) for _ in range(T)] for _ in range(B)], "img_shape": IMG_HW}
 
 
 def backbone_ref(model, batch):
