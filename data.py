@@ -45,6 +45,8 @@ index -1 = frame t), T_f = n_future, N_cam cameras.
               centre is inside pc_range (x, y) at frame t, in frame t's ego frame
               (velocity = world velocity rotated into that frame, m/s).
 - labels      int64 (K,): index into CLASSES.
+- attributes  int64 (K,): index into ATTRIBUTE_NAMES of each box's nuScenes attribute, from the
+              agent's state (agent_attributes); -1 = the class has none (nuScenes barrier, cone).
 - scene_seed  int: seed * 2**32 + i (decode with divmod(scene_seed, 2**32)).
 
 `python data.py --preview out.png` draws the cameras and a BEV of LiDAR and radar.
@@ -58,6 +60,15 @@ import numpy as np
 import torch
 
 CLASSES = ("car", "truck", "pedestrian", "cyclist")
+# the devkit's 8 detection attributes (eval/detection/constants.py order) and the ones each class may
+# take; the synthetic "cyclist" takes the nuScenes bicycle's; barrier and traffic_cone take none
+ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
+                   "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
+_VEHICLE, _CYCLE = ("vehicle.moving", "vehicle.parked", "vehicle.stopped"), ("cycle.with_rider", "cycle.without_rider")
+CLASS_ATTRIBUTES = {"car": _VEHICLE, "truck": _VEHICLE, "bus": _VEHICLE, "trailer": _VEHICLE,
+                    "construction_vehicle": _VEHICLE, "motorcycle": _CYCLE, "bicycle": _CYCLE, "cyclist": _CYCLE,
+                    "pedestrian": ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing"),
+                    "barrier": (), "traffic_cone": ()}
 LANES_Y = (-5.25, -1.75, 1.75, 5.25)
 SIZES = np.array([[4.5, 1.9, 1.6], [8.0, 2.5, 3.0], [0.6, 0.6, 1.8], [1.8, 0.6, 1.7]])  # l, w, h
 PALETTE = (  # a few colours per class; an agent draws one (never from its speed)
@@ -265,6 +276,18 @@ class World:
         rot = np.array([[c, s], [-s, c]])                                # world -> ego
         xy = (cen[:, :2] - (ex, ey)) @ rot.T
         return np.concatenate([xy, cen[:, 2:]], 1), wrap_angle(yaw - eyaw), self.vel @ rot.T
+
+
+def agent_attributes(label, vel, moving_speed=0.1):
+    """nuScenes attribute index (ATTRIBUTE_NAMES) of agents label (K,) CLASSES index, world velocity
+    (K, 2): a vehicle is moving above moving_speed m/s, else parked (the world's still vehicles are
+    parked at the kerb, none stops in traffic); a pedestrian moving, else standing; a cyclist always
+    has its rider."""
+    moving = np.hypot(vel[:, 0], vel[:, 1]) > moving_speed
+    name = np.where(label <= 1, np.where(moving, "vehicle.moving", "vehicle.parked"),
+                    np.where(label == 2, np.where(moving, "pedestrian.moving", "pedestrian.standing"),
+                             "cycle.with_rider"))
+    return np.array([ATTRIBUTE_NAMES.index(n) for n in name], np.int64).reshape(len(label))
 
 
 def _structure_candidates(rng, n):
@@ -479,6 +502,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             "lidar_origin": torch.tensor([[0.0, 0.0, cfg.lidar_height]] * (T_f + 1), dtype=torch.float32),
             "boxes": torch.from_numpy(boxes.astype(F32)),
             "labels": torch.from_numpy(wd.label[keep].astype(np.int64)),
+            "attributes": torch.from_numpy(agent_attributes(wd.label[keep], wd.vel[keep])),
             "scene_seed": self.seed * 2 ** 32 + i,
         }
 
@@ -495,6 +519,10 @@ def ground_color(x, y):
     return np.where(stripe[:, None], F32(0.95), col).astype(F32)
 
 
+# keys some samples carry (detection GT extras; nuScenes: sample_token, ego_to_global): collated as lists
+OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "sample_token", "ego_to_global")
+
+
 def collate(samples):
     """List of samples -> batch: tensors stacked (leading B), per-sample lists kept as lists."""
     if not samples:
@@ -506,6 +534,9 @@ def collate(samples):
              ("images", "lidar2img", "ego_state", "hist_cur_to_prev", "fut_cur_to_prev", "lidar_origin")}
     for k in ("radar", "lidar_points", "boxes", "labels"):
         batch[k] = [s[k] for s in samples]
+    for k in OPTIONAL_PER_SAMPLE:                                   # per-box / per-sample extras, as lists
+        if all(k in s for s in samples):
+            batch[k] = [s[k] for s in samples]
     batch["img_shape"] = shapes.pop()
     batch["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples], dtype=torch.int64)
     return batch

@@ -1,28 +1,29 @@
-"""Downstream BEV 3D detection on B_t^fused: a CenterPoint-style head, its targets, loss, decoding,
-nuScenes-style metrics, finetuning from a CRISP pretraining checkpoint and the label-efficiency
-experiment in miniature.
+"""Downstream BEV 3D detection on B_t^fused: a CenterPoint-style head, its targets, loss and decoding,
+the official nuScenes detection metrics, and a nuScenes submission writer. What a user copies into
+another codebase; the finetuning loop and the label-efficiency experiment live in train.py.
 
     batch --> CRISP.backbone (camera + radar + BEV encoder; no decoder, never LiDAR) --> B_t^fused (B, C, H, W)
-          --> CenterHead --> heatmap (B, n_cls, H, W), offset 2, z 1, size 3 (log l, w, h), rot 2 (sin, cos), vel 2
-          --> decode: sigmoid, 3x3 max-pool peaks, top-k --> boxes (K, 9) = x, y, z, l, w, h, yaw, vx, vy
+          --> CenterHead --> heatmap (B, n_cls, H, W), offset 2, z 1, size 3 (log l, w, h), rot 2 (sin, cos), vel 2,
+                             attr 8 (logits over data.ATTRIBUTE_NAMES)
+          --> decode: sigmoid, 3x3 max-pool peaks, top-k --> boxes (K, 9) = x, y, z, l, w, h, yaw, vx, vy,
+                      attributes (K,) (the best of the class's allowed attributes, -1 for none)
 
 Frames and units follow data.py: boxes in the current ego frame (x forward, y left, z up), metres,
 radians, m/s (absolute velocity rotated into the ego frame). Grid convention of bev.py: column w along x,
 row h along y, cell centre x = x_min + (w + 0.5) * dx; a box centre is encoded as its cell (w, h) plus a
 sub-cell offset, x = x_min + (w + 0.5 + offset_x) * dx.
 
-Entry points for train.py: `train_detector`, `evaluate_detector`, `label_efficiency`.
+Entry points for train.py: `CRISPDetector`, `evaluate_detections`, `nuscenes_submission`.
 """
-import time
+import math
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from crisp import CRISP, CRISPConfig, param_count
-from data import CLASSES, collate
-from train import batch_indices, lr_at, to_device   # the same batch order and schedule as pretraining
+from crisp import CRISP, CRISPConfig
+from data import ATTRIBUTE_NAMES, CLASS_ATTRIBUTES, CLASSES
 
 HM_BIAS = -2.19          # CenterPoint: sigmoid(-2.19) ~ 0.1 initial foreground probability
 REG_DIMS = {"offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
@@ -30,6 +31,8 @@ REG_DIMS = {"offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
 # velocity is the noisiest target and would otherwise dominate early training), times an overall 0.25.
 REG_WEIGHTS = {"offset": 1.0, "z": 1.0, "size": 1.0, "rot": 1.0, "vel": 0.2}
 REG_LOSS_WEIGHT = 0.25
+# attribute cross-entropy at the GT centre cells, FCOS3D's attribute loss weight (mmdet3d fcos3d: 1.0)
+ATTR_LOSS_WEIGHT = 1.0
 # CRISPConfig fields that determine backbone weights or the meaning of the BEV grid: a checkpoint
 # that differs in any of them cannot initialise the detector. Input-side fields (image size, cameras,
 # history, radar sweeps) may differ, as in any finetuning; load_pretrained reports them.
@@ -51,14 +54,14 @@ class CenterHead(nn.Module):
 
     forward(x (B, dim, H, W)) -> dict: heatmap (B, n_classes, H, W) logits, offset (B, 2, H, W) sub-cell
     (x, y) in cells, z (B, 1, H, W) centre height (m), size (B, 3, H, W) log(l, w, h), rot (B, 2, H, W)
-    (sin, cos) of yaw, vel (B, 2, H, W) (vx, vy) m/s.
+    (sin, cos) of yaw, vel (B, 2, H, W) (vx, vy) m/s, attr (B, 8, H, W) logits over data.ATTRIBUTE_NAMES.
     """
 
     def __init__(self, dim, n_classes, head_dim=64, hm_bias=HM_BIAS):
         super().__init__()
         self.n_classes = n_classes
         self.shared = _conv_bn_relu(dim, head_dim)
-        outs = {"heatmap": n_classes, **REG_DIMS}
+        outs = {"heatmap": n_classes, **REG_DIMS, "attr": len(ATTRIBUTE_NAMES)}
         self.branches = nn.ModuleDict({name: nn.Sequential(_conv_bn_relu(head_dim, head_dim),
                                                            nn.Conv2d(head_dim, k, 1)) for name, k in outs.items()})
         nn.init.constant_(self.branches["heatmap"][-1].bias, hm_bias)
@@ -104,14 +107,15 @@ def encode_boxes(boxes, pc_range, bev_hw):
     return cw, ch, inside, reg
 
 
-def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, min_overlap=0.1):
+def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, min_overlap=0.1, attributes=None):
     """CenterPoint targets for a batch.
 
     boxes: list (B) of (K_b, 9) x, y, z, l, w, h, yaw, vx, vy in the ego frame; labels: list (B) of (K_b,).
     Returns dict: heatmap (B, n_classes, H, W) in [0, 1] (a Gaussian per box at its centre cell, peak 1,
     radius max(min_radius, floor(gaussian_radius(l, w in cells))), sigma = (2 r + 1) / 6, square window,
     max over boxes of a class); ind (B, M) flat centre index h * W + w; mask (B, M) bool (real box, centre
-    inside the grid); cls (B, M); and the regression targets of encode_boxes padded to (B, M, d).
+    inside the grid); cls (B, M); attr (B, M) attribute index, -1 = none / padding (attributes: list (B)
+    of (K_b,), None = none); and the regression targets of encode_boxes padded to (B, M, d).
     M = the largest K_b (at least 1)."""
     if len(boxes) != len(labels):
         raise ValueError(f"boxes and labels: expected lists of the same length B, got {len(boxes)} and {len(labels)}")
@@ -120,7 +124,8 @@ def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, 
     dev = boxes[0].device if B else torch.device("cpu")
     dx, dy = _cell_size(pc_range, bev_hw)
     out = {"heatmap": torch.zeros(B, n_classes, H, W, device=dev), "ind": torch.zeros(B, M, dtype=torch.long, device=dev),
-           "mask": torch.zeros(B, M, dtype=torch.bool, device=dev), "cls": torch.zeros(B, M, dtype=torch.long, device=dev)}
+           "mask": torch.zeros(B, M, dtype=torch.bool, device=dev), "cls": torch.zeros(B, M, dtype=torch.long, device=dev),
+           "attr": torch.full((B, M), -1, dtype=torch.long, device=dev)}
     out.update({k: torch.zeros(B, M, d, device=dev) for k, d in REG_DIMS.items()})
     ww, hh = torch.arange(W, device=dev).float(), torch.arange(H, device=dev).float()
     for b, (bx, lab) in enumerate(zip(boxes, labels)):
@@ -142,6 +147,12 @@ def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, 
         hm = out["heatmap"][b].view(n_classes, H * W)
         hm.scatter_reduce_(0, lab[:, None].expand(K, H * W), g.view(K, H * W), reduce="amax")
         out["ind"][b, :K], out["mask"][b, :K], out["cls"][b, :K] = ch * W + cw, inside, lab
+        if attributes is not None:
+            att = attributes[b]
+            if att.shape != lab.shape or (len(att) and (att.min() < -1 or att.max() >= len(ATTRIBUTE_NAMES))):
+                raise ValueError(f"sample {b}: expected attributes (K,) in [-1, {len(ATTRIBUTE_NAMES)}), got "
+                                 f"{tuple(att.shape)} {att.tolist()}")
+            out["attr"][b, :K] = att
         for k in REG_DIMS:
             out[k][b, :K] = reg[k]
     return out
@@ -167,9 +178,11 @@ def gather_at(maps, ind):
     return flat.gather(2, ind[:, None].expand(B, d, ind.shape[1])).transpose(1, 2)
 
 
-def detection_loss(pred, targets, reg_weights=None, reg_loss_weight=REG_LOSS_WEIGHT):
+def detection_loss(pred, targets, reg_weights=None, reg_loss_weight=REG_LOSS_WEIGHT, attr_loss_weight=ATTR_LOSS_WEIGHT):
     """Focal heatmap loss + weighted L1 regression at the centre cells, both normalised by the number of
-    objects in the batch. Returns dict(hm, reg, loss, and reg_<term> per regression term)."""
+    objects in the batch, + attribute cross-entropy at the centre cells of the objects that have one,
+    averaged over them (0 when none has). loss = hm + reg_loss_weight reg + attr_loss_weight attr.
+    Returns dict(hm, reg, attr, loss, and reg_<term> per regression term)."""
     reg_weights = reg_weights or REG_WEIGHTS
     if pred["heatmap"].shape != targets["heatmap"].shape:
         raise ValueError(f"heatmap: prediction {tuple(pred['heatmap'].shape)} and target "
@@ -183,17 +196,30 @@ def detection_loss(pred, targets, reg_weights=None, reg_loss_weight=REG_LOSS_WEI
         out[f"reg_{k}"] = err.sum() / n_obj
         reg = reg + w * out[f"reg_{k}"]
     out["reg"] = reg
-    out["loss"] = out["hm"] + reg_loss_weight * reg
+    has = targets["mask"] & (targets["attr"] >= 0)                        # (B, M)
+    logits = gather_at(pred["attr"], targets["ind"])[has]                  # (n_attr_obj, 8)
+    out["attr"] = F.cross_entropy(logits, targets["attr"][has], reduction="sum") / has.sum().clamp(min=1)
+    out["loss"] = out["hm"] + reg_loss_weight * reg + attr_loss_weight * out["attr"]
     return out
 
 
 # --------------------------------------------------------------------------- decoding
 
+def attribute_mask(class_names):
+    """(n_classes, 8) bool: the attributes (data.ATTRIBUTE_NAMES) each class may take; "cyclist" as "bicycle"."""
+    unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in CLASS_ATTRIBUTES]
+    if unknown:
+        raise ValueError(f"no attribute set for classes {unknown}; known: {sorted(CLASS_ATTRIBUTES)}")
+    return torch.tensor([[a in CLASS_ATTRIBUTES[NUSCENES_NAME.get(n, n)] for a in ATTRIBUTE_NAMES] for n in class_names])
+
+
 @torch.no_grad()
-def decode(pred, pc_range, score_thresh=0.1, top_k=100):
-    """Head outputs -> per sample dict(boxes (K, 9) x, y, z, l, w, h, yaw, vx, vy, scores (K,), labels (K,)),
-    sorted by score. Peaks = cells equal to the 3x3 max-pool of the sigmoid heatmap (CenterPoint's
-    NMS-free decoding), best top_k over classes and cells, then score >= score_thresh."""
+def decode(pred, pc_range, score_thresh=0.1, top_k=100, class_names=CLASSES):
+    """Head outputs -> per sample dict(boxes (K, 9) x, y, z, l, w, h, yaw, vx, vy, scores (K,), labels (K,),
+    attributes (K,)), sorted by score. Peaks = cells equal to the 3x3 max-pool of the sigmoid heatmap
+    (CenterPoint's NMS-free decoding), best top_k over classes and cells, then score >= score_thresh.
+    attributes: argmax of the attr logits over the box class's allowed attributes (attribute_mask), -1
+    for a class without any; 0 .. 7 when pred has no attr output and the class has some, its first."""
     hm = torch.sigmoid(pred["heatmap"])
     B, C, H, W = hm.shape
     dx, dy = _cell_size(pc_range, (H, W))
@@ -206,10 +232,15 @@ def decode(pred, pc_range, score_thresh=0.1, top_k=100):
     y = pc_range[1] + (ch + 0.5 + reg["offset"][..., 1]) * dy
     yaw = torch.atan2(reg["rot"][..., 0], reg["rot"][..., 1])
     boxes = torch.cat([x[..., None], y[..., None], reg["z"], reg["size"].exp(), yaw[..., None], reg["vel"]], -1)
+    allowed = attribute_mask(class_names).to(hm.device)[cls]                             # (B, k, 8)
+    logits = gather_at(pred["attr"], cell) if "attr" in pred else torch.zeros(allowed.shape, device=hm.device)
+    attr = logits.masked_fill(~allowed, float("-inf")).argmax(-1)
+    attr = torch.where(allowed.any(-1), attr, torch.full_like(attr, -1))
     out = []
     for b in range(B):
         keep = scores[b] >= score_thresh
-        out.append({"boxes": boxes[b, keep], "scores": scores[b, keep], "labels": cls[b, keep]})
+        out.append({"boxes": boxes[b, keep], "scores": scores[b, keep], "labels": cls[b, keep],
+                    "attributes": attr[b, keep]})
     return out
 
 
@@ -219,9 +250,13 @@ class CRISPDetector(nn.Module):
     """CRISP backbone (camera branch, radar encoder, BEV encoder; no decoder) + CenterHead.
     forward(batch) -> head outputs on B_t^fused; LiDAR is never read (the batch may omit it)."""
 
-    def __init__(self, cfg: CRISPConfig, n_classes=len(CLASSES), head_dim=64):
+    def __init__(self, cfg: CRISPConfig, n_classes=None, head_dim=64, class_names=CLASSES):
         super().__init__()
-        self.cfg = cfg
+        n_classes = len(class_names) if n_classes is None else n_classes
+        if n_classes != len(class_names):
+            raise ValueError(f"n_classes {n_classes} != len(class_names) {len(class_names)} ({class_names})")
+        attribute_mask(class_names)                                       # fail early on an unknown class
+        self.cfg, self.class_names = cfg, tuple(class_names)
         self.crisp = CRISP(cfg, with_decoder=False)
         self.head = CenterHead(cfg.dim, n_classes, head_dim)
 
@@ -231,12 +266,12 @@ class CRISPDetector(nn.Module):
     def loss(self, batch, pred=None):
         pred = self(batch) if pred is None else pred
         t = detection_targets(batch["boxes"], batch["labels"], self.cfg.pc_range, (self.cfg.bev_h, self.cfg.bev_w),
-                              self.head.n_classes)
+                              self.head.n_classes, attributes=batch.get("attributes"))
         return detection_loss(pred, t)
 
     @torch.no_grad()
     def predict(self, batch, score_thresh=0.05, top_k=100):
-        return decode(self(batch), self.cfg.pc_range, score_thresh, top_k)
+        return decode(self(batch), self.cfg.pc_range, score_thresh, top_k, self.class_names)
 
     def load_pretrained(self, path):
         """Initialise self.crisp from a pretraining checkpoint (train.py's save_checkpoint: key "model" =
@@ -271,257 +306,265 @@ class CRISPDetector(nn.Module):
                                       if getattr(pre, f) != getattr(self.cfg, f)}}
 
 
-# --------------------------------------------------------------------------- nuScenes-style metrics
+# --------------------------------------------------------------------------- nuScenes detection metrics
+# The official nuScenes detection evaluation (nuscenes-devkit 1.2.0, eval/detection: DetectionEval with
+# the detection_cvpr_2019 config; algo.accumulate / calc_ap / calc_tp), step by step in our own words.
+# Verified against the devkit to 1e-6 on random box sets (README, "Downstream").
+
+DIST_THS = (0.5, 1.0, 2.0, 4.0)  # centre-distance matching thresholds, m
+DIST_TH_TP = 2.0                 # true-positive errors are measured at this threshold
+MIN_RECALL = MIN_PRECISION = 0.1
+MEAN_AP_WEIGHT = 5
+N_RECALL = 101                   # recall sampled at 0, 0.01, ..., 1
+TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+TP_FLAT = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
+# evaluation range per class: boxes with BEV distance to the ego >= range are dropped, GT and predictions
+CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_vehicle": 50, "pedestrian": 40,
+               "motorcycle": 40, "bicycle": 40, "traffic_cone": 30, "barrier": 30}
+# TP errors the devkit does not define for a class (reported NaN, left out of the class means)
+UNDEFINED_TP = {"traffic_cone": ("orient_err", "vel_err", "attr_err"), "barrier": ("vel_err", "attr_err")}
+NUSCENES_NAME = {"cyclist": "bicycle"}   # the synthetic classes' nuScenes counterparts for the class rules
+
 
 def _np(x):
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
-def _yaw_diff(a, b):
-    """Smallest absolute angle between yaws, in [0, pi]."""
-    d = np.abs((a - b + np.pi) % (2 * np.pi) - np.pi)
-    return np.minimum(d, 2 * np.pi - d)
+def yaw_diff(a, b, period=2 * np.pi):
+    """|smallest angle from b to a| with the given period (the devkit's angle_diff):
+    d = (a - b + period / 2) mod period - period / 2, shifted by -2 pi where above pi; in [0, pi]."""
+    d = (a - b + period / 2) % period - period / 2
+    return np.abs(np.where(d > np.pi, d - 2 * np.pi, d))
 
 
-def _scale_iou(sa, sb):
-    """IoU of boxes with sizes sa, sb (N, 3) aligned at the same centre and orientation."""
+def scale_iou(sa, sb):
+    """IoU of boxes with sizes sa, sb (N, 3) aligned at one centre and orientation:
+    prod(min(sa, sb)) / (prod(sa) + prod(sb) - prod(min(sa, sb)))."""
     inter = np.prod(np.minimum(sa, sb), 1)
     return inter / (np.prod(sa, 1) + np.prod(sb, 1) - inter)
 
 
-N_RECALL = 101           # recall sampled at 0, 0.01, ..., 1 (nuScenes)
-MIN_RECALL = MIN_PRECISION = 0.1
-TP_THRESHOLD = 2.0       # true-positive errors are measured at the 2 m matching threshold (nuScenes)
+def cummean(x):
+    """NaN-aware running mean of x (T,): mean of the non-NaN values up to each position (0 before the
+    first one); all NaN -> ones (the devkit: an error never defined counts as 1)."""
+    if np.isnan(x).all():
+        return np.ones(len(x))
+    s, n = np.nancumsum(x.astype(np.float64)), np.cumsum(~np.isnan(x))
+    return np.divide(s, n, out=np.zeros_like(s), where=n != 0)
 
 
-def _match(pred_xy, gt_xy, order, thr):
-    """Greedy matching of one sample and class: predictions in score order take the nearest unmatched
-    GT with BEV centre distance < thr. Returns the matched GT index per prediction (-1 = false positive)."""
-    match = np.full(len(pred_xy), -1)
-    if len(gt_xy) == 0:
-        return match
-    dist = np.linalg.norm(pred_xy[:, None] - gt_xy[None], axis=-1)        # (P, G)
-    taken = np.zeros(len(gt_xy), bool)
-    for p in order:
-        d = np.where(taken, np.inf, dist[p])
-        j = int(d.argmin())
-        if d[j] < thr:
-            match[p], taken[j] = j, True
-    return match
+def devkit_order(scores):
+    """Processing order of predictions: descending score; among equal scores the later-listed first.
+    The devkit sorts (score, index) pairs ascending and reverses the list; a stable ascending argsort,
+    reversed, is the same permutation."""
+    return np.argsort(scores, kind="stable")[::-1]
 
 
-def _recall_curve(tp, n_gt):
-    """tp (P,) bool in score order -> precision, recall (P,)."""
-    ctp, cfp = np.cumsum(tp), np.cumsum(~tp)
-    return ctp / np.maximum(ctp + cfp, 1), ctp / n_gt
+def _no_predictions():
+    """The devkit's DetectionMetricData.no_predictions(): precision and confidence 0, every TP error 1."""
+    z, one = np.zeros(N_RECALL), np.ones(N_RECALL)
+    return {"precision": z, "confidence": z, **{k: one for k in TP_METRICS}}
 
 
-def _average_precision(tp, n_gt):
-    """Interpolated precision (the monotone envelope max_{r' >= r} p(r'), as VOC/COCO; nuScenes
-    interpolates linearly, which differs only where precision rises with recall) at recall
-    0, 0.01, ..., 1 (0 beyond the highest recall reached); nuScenes' convention then drops the recall
-    bins <= MIN_RECALL, subtracts MIN_PRECISION (floored at 0) and rescales by 1 / (1 - MIN_PRECISION)."""
-    if len(tp) == 0:
-        return 0.0
-    prec, rec = _recall_curve(tp, n_gt)
-    env = np.maximum.accumulate(prec[::-1])[::-1]
+def accumulate(P, G, c, dist_th, period=2 * np.pi):
+    """The devkit's accumulate for class c and one threshold, on samples P / G (evaluate_detections'
+    normalised form). All predictions of class c, pooled over samples in sample order, are visited in
+    devkit_order; each takes the nearest (BEV centre distance; the first GT in sample order on a tie) GT
+    of its sample and class not yet taken, and is a TP if that distance < dist_th. Then, in that order,
+    precision = cum TP / (cum TP + cum FP) and recall = cum TP / n_gt; precision and score (confidence)
+    are sampled at recall r = 0, 0.01, ..., 1 by linear interpolation (np.interp, 0 beyond the highest
+    recall). Each TP error: the cummean over the TPs in order, interpolated over the confidence,
+    err(r) = interp(conf(r); TP scores, running means). No GT of c, or no TP: _no_predictions().
+    Returns dict(precision, confidence, trans_err, scale_err, orient_err, vel_err, attr_err) of (101,)."""
+    n_gt = sum(int((g["labels"] == c).sum()) for g in G)
+    if n_gt == 0:
+        return _no_predictions()
+    scores, tp, err = [], [], {k: [] for k in TP_METRICS}
+    for p, g in zip(P, G):                                    # per sample: same matches as the global
+        pm, gm = np.flatnonzero(p["labels"] == c), np.flatnonzero(g["labels"] == c)   # visit, restricted
+        order = devkit_order(p["scores"][pm])                 # to the sample, keeps the global order
+        match = np.full(len(pm), -1)                          # matched GT (index into gm), -1 = FP
+        if len(gm) and len(pm):
+            dist = np.linalg.norm(p["boxes"][pm, None, :2] - g["boxes"][None, gm, :2], axis=-1)  # (P_c, G_c)
+            free = np.ones(len(gm), bool)
+            for n in order:
+                d = np.where(free, dist[n], np.inf)
+                j = int(np.argmin(d))                         # the first minimum, as the devkit's strict <
+                if d[j] < dist_th:
+                    match[n], free[j] = j, False
+        hit = match >= 0
+        q, gb = p["boxes"][pm], g["boxes"][gm][np.maximum(match, 0)] if len(gm) else p["boxes"][pm]
+        e = {"trans_err": np.linalg.norm(q[:, :2] - gb[:, :2], axis=1),
+             "scale_err": 1 - scale_iou(gb[:, 3:6], q[:, 3:6]),
+             "orient_err": yaw_diff(gb[:, 6], q[:, 6], period),
+             "vel_err": np.linalg.norm(q[:, 7:9] - gb[:, 7:9], axis=1)}
+        if len(gm):
+            e["vel_err"] = np.where(g["velocity_valid"][gm][np.maximum(match, 0)], e["vel_err"], np.nan)
+            ga = g["attributes"][gm][np.maximum(match, 0)]    # GT without attribute: NaN (devkit's '')
+            e["attr_err"] = np.where(ga < 0, np.nan, (ga != p["attributes"][pm]).astype(np.float64))
+        else:
+            e["attr_err"] = np.zeros(len(pm))
+        scores.append(p["scores"][pm])
+        tp.append(hit)
+        for k in TP_METRICS:
+            err[k].append(e[k])
+    scores = np.concatenate(scores).astype(np.float64)
+    order = devkit_order(scores)                              # pooled in sample order, then visited
+    tp, conf = np.concatenate(tp)[order], scores[order]
+    if not tp.any():
+        return _no_predictions()
+    ctp = np.cumsum(tp).astype(np.float64)
+    cfp = np.cumsum(~tp).astype(np.float64)
+    prec, rec = ctp / (ctp + cfp), ctp / n_gt
     r = np.linspace(0, 1, N_RECALL)
-    i = np.searchsorted(rec, r - 1e-12, side="left")                      # first prediction reaching recall r
-    p = np.where(i < len(rec), env[np.minimum(i, len(rec) - 1)], 0.0)
-    p = p[round(100 * MIN_RECALL) + 1:]
-    return float(np.clip(p - MIN_PRECISION, 0, None).mean() / (1 - MIN_PRECISION))
+    out = {"precision": np.interp(r, rec, prec, right=0), "confidence": np.interp(r, rec, conf, right=0)}
+    tp_conf = conf[tp]
+    for k in TP_METRICS:
+        run = cummean(np.concatenate(err[k])[order][tp])
+        # np.interp needs increasing x: both confidence axes reversed, and the result back
+        out[k] = np.interp(out["confidence"][::-1], tp_conf[::-1], run[::-1])[::-1]
+    return out
 
 
-def _tp_error(tp, err, n_gt):
-    """nuScenes-style TP error of one class: the running mean of the error over the true positives (score
-    order), read at each recall bin from MIN_RECALL to the highest recall reached, averaged; 1 when the
-    recall never exceeds MIN_RECALL (nuScenes' convention)."""
-    if tp.sum() == 0:
-        return 1.0
-    rec_tp = np.cumsum(tp)[tp] / n_gt                                      # recall at each TP
-    run = np.cumsum(err) / np.arange(1, len(err) + 1)                      # running mean over TPs
-    r = np.linspace(0, 1, N_RECALL)
-    first, last = round(100 * MIN_RECALL) + 1, int(np.floor(100 * rec_tp[-1] + 1e-9))
-    if last < first:
-        return 1.0
-    i = np.searchsorted(rec_tp, r[first:last + 1] - 1e-12, side="left")
-    return float(run[np.minimum(i, len(run) - 1)].mean())
+def calc_ap(md):
+    """AP = mean over the recall samples above MIN_RECALL (r = 0.11 ... 1: 90 of them) of
+    max(0, precision - MIN_PRECISION), divided by (1 - MIN_PRECISION)."""
+    prec = md["precision"][round(100 * MIN_RECALL) + 1:] - MIN_PRECISION
+    return float(np.mean(np.clip(prec, 0, None))) / (1.0 - MIN_PRECISION)
 
 
-def evaluate_detections(preds, gts, thresholds=(0.5, 1.0, 2.0, 4.0), class_names=CLASSES):
-    """nuScenes-style detection metrics.
+def calc_tp(md, metric):
+    """TP error = mean of the interpolated error over the recall samples from the first above
+    MIN_RECALL to the highest recall reached (the last sample with non-zero confidence); 1 when the
+    highest recall reached is not above MIN_RECALL."""
+    first = round(100 * MIN_RECALL) + 1
+    nz = np.flatnonzero(md["confidence"])
+    last = nz[-1] if len(nz) else 0
+    return 1.0 if last < first else float(np.mean(md[metric][first:last + 1]))
 
-    preds: list (N samples) of dict(boxes (K, 9), scores (K,), labels (K,)); gts: list (N) of
-    dict(boxes (G, 9), labels (G,)); boxes as in data.py (ego frame, m, rad, m/s).
-    Per class, predictions are matched to GT by BEV centre distance, greedily in score order (all
-    samples pooled for the PR curve). AP per class and threshold: see _average_precision; mAP = mean
-    over classes and thresholds. TP errors at the 2 m threshold (see _tp_error): ATE = BEV centre
-    distance (m), ASE = 1 - IoU of the sizes aligned at one centre and yaw, AOE = smallest yaw
-    difference (rad, full 2 pi period for every synthetic class), AVE = L2 velocity error (m/s).
-    NDS-style summary, without attribute error (no attributes in the synthetic world):
-        NDS = (5 mAP + sum over ATE, ASE, AOE, AVE of (1 - min(1, mTP))) / 9.
-    Classes without GT in the evaluation set are excluded from every mean (reported as None).
-    Returns dict(mAP, mATE, mASE, mAOE, mAVE, NDS, AP {class: {thr: AP}}, per_class {class: {...}}, n_gt)."""
+
+def _nanmean(v):
+    v = [x for x in v if not np.isnan(x)]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def _normalise(items, what, n_classes, keys):
+    out = []
+    for i, d in enumerate(items):
+        missing = [k for k in keys if k not in d]
+        if missing:
+            raise ValueError(f"{what}[{i}]: missing {missing} (expected keys {keys})")
+        b = _np(d["boxes"]).astype(np.float64).reshape(-1, 9) if _np(d["boxes"]).size else np.zeros((0, 9))
+        lab = _np(d["labels"]).astype(np.int64).reshape(-1)
+        if len(b) != len(lab) or (len(lab) and (lab.min() < 0 or lab.max() >= n_classes)):
+            raise ValueError(f"{what}[{i}]: expected boxes (K, 9) and labels (K,) in [0, {n_classes}), got "
+                             f"{tuple(_np(d['boxes']).shape)} and {lab.tolist()}")
+        if len(b) and not (b[:, 3:6] > 0).all():
+            raise ValueError(f"{what}[{i}]: box sizes (l, w, h) must be > 0 (the devkit asserts it)")
+        K = len(b)
+        e = {"boxes": b, "labels": lab,
+             "attributes": _np(d["attributes"]).astype(np.int64).reshape(K) if "attributes" in d else np.full(K, -1),
+             "velocity_valid": _np(d["velocity_valid"]).astype(bool).reshape(K) if "velocity_valid" in d
+             else np.ones(K, bool)}
+        if "scores" in keys:
+            e["scores"] = _np(d["scores"]).astype(np.float64).reshape(K)
+            if not np.isfinite(e["scores"]).all():
+                raise ValueError(f"{what}[{i}]: scores must be finite")
+        if "num_pts" in d:
+            e["num_pts"] = _np(d["num_pts"]).astype(np.int64).reshape(K)
+        out.append(e)
+    return out
+
+
+def _keep(d, m):
+    return {k: v[m] for k, v in d.items()}
+
+
+def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
+    """The nuScenes detection metrics (DetectionEval, detection_cvpr_2019 config).
+
+    preds: list (N samples) of dict(boxes (K, 9), scores (K,), labels (K,), attributes (K,) optional);
+    gts: list (N) of dict(boxes (G, 9), labels (G,), and optional attributes (G,), num_pts (G,),
+    velocity_valid (G,)); boxes as data.py's (ego frame x, y, z, l, w, h, yaw, vx, vy; m, rad, m/s),
+    labels index class_names, attributes index data.ATTRIBUTE_NAMES (-1 = none). Missing attributes
+    count as none (GT: no attribute error; prediction: wrong), missing velocity_valid as valid.
+    Before matching, as the devkit's filter_eval_boxes: GT and predictions at BEV distance from the ego
+    >= class_range[class] are dropped (default CLASS_RANGE, "cyclist" as "bicycle"), and where the GT
+    carries num_pts (LiDAR + radar points; the nuScenes reader does), GT boxes with num_pts == 0.
+    Per class: accumulate at each threshold in DIST_THS, AP = calc_ap; TP errors (calc_tp) at 2 m:
+    trans_err = BEV centre distance (m), scale_err = 1 - scale_iou, orient_err = yaw_diff (period pi
+    for barrier, else 2 pi; rad), vel_err = L2 of (vx, vy) (m/s), attr_err = 1 - attribute accuracy;
+    NaN where UNDEFINED_TP. A class without GT gets AP 0 and TP errors 1 (the devkit's no_predictions)
+    and enters every mean. mAP = mean over classes of the mean AP over thresholds; each mTP = mean over
+    classes, NaNs left out; tp_score = max(0, 1 - mTP);
+        NDS = (MEAN_AP_WEIGHT mAP + sum over the 5 TP metrics of tp_score) / (MEAN_AP_WEIGHT + 5).
+    Returns the devkit's metrics_summary (label_aps {class: {dist: AP}}, mean_dist_aps, mean_ap,
+    label_tp_errors, tp_errors, tp_scores, nd_score), flat mAP, mATE, mASE, mAOE, mAVE, mAAE, NDS, the
+    extra nd_score_without_attr / NDS_without_attr = (5 mAP + the 4 scores other than attr) / 9 (a
+    detector without attributes), and n_gt / n_pred {class: count after filtering}."""
     if len(preds) != len(gts):
         raise ValueError(f"preds and gts: expected one entry per sample, got {len(preds)} and {len(gts)}")
-    thresholds = tuple(float(t) for t in thresholds)
-    if TP_THRESHOLD not in thresholds:
-        raise ValueError(f"thresholds must include the TP-error threshold {TP_THRESHOLD} m, got {thresholds}")
-    P = [{k: _np(p[k]) for k in ("boxes", "scores", "labels")} for p in preds]
-    G = [{k: _np(g[k]) for k in ("boxes", "labels")} for g in gts]
-    res = {"AP": {}, "per_class": {}, "n_gt": {}}
+    C = len(class_names)
+    P = _normalise(preds, "preds", C, ("boxes", "scores", "labels"))
+    G = _normalise(gts, "gts", C, ("boxes", "labels"))
+    if class_range is None:
+        unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in CLASS_RANGE]
+        if unknown:
+            raise ValueError(f"no evaluation range for classes {unknown}: pass class_range {{name: metres}}")
+        class_range = {n: CLASS_RANGE[NUSCENES_NAME.get(n, n)] for n in class_names}
+    rng = np.array([float(class_range[n]) for n in class_names])
+    P = [_keep(p, np.hypot(p["boxes"][:, 0], p["boxes"][:, 1]) < rng[p["labels"]]) for p in P]
+    G = [_keep(g, (np.hypot(g["boxes"][:, 0], g["boxes"][:, 1]) < rng[g["labels"]]) &
+               (g["num_pts"] != 0 if "num_pts" in g else True)) for g in G]
+    label_aps, label_tp = {}, {}
     for c, name in enumerate(class_names):
-        n_gt = int(sum((g["labels"] == c).sum() for g in G))
-        res["n_gt"][name] = n_gt
-        if n_gt == 0:
-            res["AP"][name], res["per_class"][name] = None, None
-            continue
-        scores, tp = [], {t: [] for t in thresholds}
-        errs = {k: [] for k in ("ATE", "ASE", "AOE", "AVE")}
-        for p, g in zip(P, G):
-            pm, gm = p["labels"] == c, g["labels"] == c
-            pb, gb, ps = p["boxes"][pm].reshape(-1, 9), g["boxes"][gm].reshape(-1, 9), p["scores"][pm]
-            order = np.argsort(-ps, kind="stable")
-            scores.append(ps)
-            for t in thresholds:
-                m = _match(pb[:, :2], gb[:, :2], order, t)
-                tp[t].append(m >= 0)
-                if t == TP_THRESHOLD:                                       # errors per prediction (TPs only used)
-                    q, gg = pb, gb[np.maximum(m, 0)] if len(gb) else np.zeros_like(pb)
-                    errs["ATE"].append(np.linalg.norm(q[:, :2] - gg[:, :2], axis=1))
-                    errs["ASE"].append(1 - _scale_iou(q[:, 3:6], gg[:, 3:6]))
-                    errs["AOE"].append(_yaw_diff(q[:, 6], gg[:, 6]))
-                    errs["AVE"].append(np.linalg.norm(q[:, 7:9] - gg[:, 7:9], axis=1))
-        order = np.argsort(-np.concatenate(scores), kind="stable")         # pooled score order
-        ap = {t: _average_precision(np.concatenate(tp[t])[order], n_gt) for t in thresholds}
-        tp2 = np.concatenate(tp[TP_THRESHOLD])[order]
-        tp_err = {k: _tp_error(tp2, np.concatenate(v)[order][tp2], n_gt) for k, v in errs.items()}
-        res["AP"][name] = {str(t): ap[t] for t in thresholds}
-        res["per_class"][name] = {"AP": float(np.mean(list(ap.values()))), **tp_err}
-    present = [v for v in res["per_class"].values() if v is not None]
-    if not present:
-        raise ValueError("evaluate_detections: no ground-truth box of any class in the evaluation set")
-    res["mAP"] = float(np.mean([v["AP"] for v in present]))
-    for k in ("ATE", "ASE", "AOE", "AVE"):
-        res[f"m{k}"] = float(np.mean([v[k] for v in present]))
-    res["NDS"] = float((5 * res["mAP"] + sum(1 - min(1.0, res[f"m{k}"]) for k in ("ATE", "ASE", "AOE", "AVE"))) / 9)
+        rule = NUSCENES_NAME.get(name, name)
+        period = np.pi if rule == "barrier" else 2 * np.pi
+        mds = {t: accumulate(P, G, c, t, period) for t in DIST_THS}
+        label_aps[name] = {t: calc_ap(md) for t, md in mds.items()}
+        label_tp[name] = {k: float("nan") if k in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[DIST_TH_TP], k)
+                          for k in TP_METRICS}
+    mean_dist_aps = {n: float(np.mean(list(v.values()))) for n, v in label_aps.items()}
+    mean_ap = float(np.mean(list(mean_dist_aps.values())))
+    tp_errors = {k: _nanmean([label_tp[n][k] for n in class_names]) for k in TP_METRICS}
+    tp_scores = {k: max(0.0, 1.0 - e) for k, e in tp_errors.items()}     # a NaN error scores 0, as the devkit
+    nds = (MEAN_AP_WEIGHT * mean_ap + sum(tp_scores.values())) / (MEAN_AP_WEIGHT + len(tp_scores))
+    nds_na = (MEAN_AP_WEIGHT * mean_ap + sum(v for k, v in tp_scores.items() if k != "attr_err")) / (MEAN_AP_WEIGHT + 4)
+    res = {"label_aps": label_aps, "mean_dist_aps": mean_dist_aps, "mean_ap": mean_ap, "label_tp_errors": label_tp,
+           "tp_errors": tp_errors, "tp_scores": tp_scores, "nd_score": float(nds),
+           "nd_score_without_attr": float(nds_na),
+           "n_gt": {n: sum(int((g["labels"] == c).sum()) for g in G) for c, n in enumerate(class_names)},
+           "n_pred": {n: sum(int((p["labels"] == c).sum()) for p in P) for c, n in enumerate(class_names)}}
+    res.update(mAP=mean_ap, NDS=float(nds), NDS_without_attr=float(nds_na),
+               **{TP_FLAT[k]: v for k, v in tp_errors.items()})
     return res
 
 
-# --------------------------------------------------------------------------- finetuning
-
-def _without_lidar(batch):
-    """The detector's inputs: LiDAR and future poses are dropped, so finetuning and evaluation provably
-    never see them."""
-    return {k: v for k, v in batch.items() if k not in ("lidar_points", "lidar_origin", "fut_cur_to_prev")}
-
-
-def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=print, backbone_lr_mult=1.0,
-                   name=None, class_names=CLASSES):
-    """Finetune CRISPDetector for tc.steps steps (AdamW, tc.lr with train.py's warm-up + cosine schedule,
-    tc.weight_decay, tc.grad_clip, tc.batch_size), then evaluate on val_pool.
-
-    label_fraction f: only the first round(f * len(pool)) scenes are labelled and used, so smaller
-    fractions are subsets of larger ones; the step count is the same for every f. Batches come from
-    batch_indices over the labelled subset, and the model is built after torch.manual_seed(tc.seed), so a
-    run is deterministic and scratch / pretrained runs share the head's initialisation.
-    init: a pretraining checkpoint ("" = scratch). backbone_lr_mult: lr multiplier of the backbone
-    parameters (the new head always gets 1). pool / val_pool: anything indexable by int that yields
-    samples (a list of rendered scenes, a dataset). class_names: the label set (data.CLASSES).
-    Single process, fp32 (no DDP / autocast).
-    Returns (model, result) with result = dict(task, metrics (evaluate_detections), label_fraction, init,
-    labelled_scenes, steps, backbone_lr_mult, train_seconds, load)."""
-    if not 0 < label_fraction <= 1:
-        raise ValueError(f"label_fraction: expected 0 < f <= 1, got {label_fraction}")
-    n_lab = max(1, round(label_fraction * len(pool)))                  # scenes 0 .. n_lab - 1 are labelled
-    name = name or f"detect {'pretrained' if init else 'scratch'} f={label_fraction:g}"
-    device = torch.device(tc.device)
-    torch.manual_seed(tc.seed)
-    model = CRISPDetector(cfg, n_classes=len(class_names))
-    load = None
-    if init:
-        load = model.load_pretrained(init)
-        load.pop("loaded_keys")
-        log(f"[{name}] loaded {load['loaded']} backbone tensors from {init}; skipped {load['skipped_decoder']} "
-            f"decoder and {load['skipped_other']} other tensors"
-            + (f"; input settings differ: {load['input_differences']}" if load["input_differences"] else ""))
-    model.to(device)
-    groups = [{"params": list(model.crisp.parameters()), "lr_mult": backbone_lr_mult},
-              {"params": list(model.head.parameters()), "lr_mult": 1.0}]
-    opt = torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
-    log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size} "
-        f"on {n_lab}/{len(pool)} labelled scenes, backbone lr x {backbone_lr_mult:g}")
-    model.train()
-    t0 = time.time()
-    for step in range(tc.steps):
-        f = lr_at(step, tc) / tc.lr
-        for g in opt.param_groups:
-            g["lr"] = tc.lr * g["lr_mult"] * f
-        idx = batch_indices(n_lab, tc.batch_size, tc.seed, step)
-        terms = {}
-        for micro in range(tc.grad_accum):
-            batch = to_device(_without_lidar(collate([pool[i] for i in idx[micro::tc.grad_accum]])), device)
-            out = model.loss(batch)
-            (out["loss"] / tc.grad_accum).backward()
-            for k, v in out.items():
-                terms[k] = terms.get(k, 0.0) + float(v.detach()) / tc.grad_accum
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        if step % tc.log_every == 0 or step == tc.steps - 1:
-            ms = 1000 * (time.time() - t0) / (step + 1)
-            log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | hm {terms['hm']:.3f} reg {terms['reg']:.3f} "
-                f"(vel {terms['reg_vel']:.3f}) | lr {tc.lr * f:.2e} | {ms:.0f} ms/step")
-    train_s = time.time() - t0
-    metrics = evaluate_detector(model, val_pool, cfg, log, batch_size=tc.batch_size, class_names=class_names)
-    return model, {"task": "detect", "metrics": metrics, "label_fraction": label_fraction, "init": init or None,
-                   "labelled_scenes": n_lab, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
-                   "train_seconds": train_s, "load": load}
-
-
-@torch.no_grad()
-def evaluate_detector(model, val_pool, cfg, log=print, batch_size=4, score_thresh=0.05, top_k=100,
-                      class_names=CLASSES):
-    """Decode the detector on held-out scenes (score >= score_thresh, at most top_k per scene) and score
-    with evaluate_detections; logs a summary line and returns the metrics dict."""
-    model.eval()
-    device = next(model.parameters()).device
-    preds, gts = [], []
-    t0 = time.time()
-    for s in range(0, len(val_pool), batch_size):
-        batch = _without_lidar(collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))]))
-        preds += [{k: v.cpu() for k, v in p.items()} for p in
-                  model.predict(to_device(batch, device), score_thresh, top_k)]
-        gts += [{"boxes": b, "labels": l} for b, l in zip(batch["boxes"], batch["labels"])]
-    m = evaluate_detections(preds, gts, class_names=class_names)
-    log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {m['mAP']:.4f} "
-        f"mATE {m['mATE']:.3f} mASE {m['mASE']:.3f} mAOE {m['mAOE']:.3f} mAVE {m['mAVE']:.3f} NDS {m['NDS']:.4f}")
-    model.train()
-    return m
-
-
-def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 0.5, 1.0), backbone_lr_mult=1.0,
-                     class_names=CLASSES):
-    """Scratch vs CRISP-pretrained initialisation at each label fraction, tc.steps steps each (same seed,
-    same batches, same head initialisation). backbone_lr_mult applies to the pretrained runs only (a
-    randomly initialised backbone has nothing to preserve; scratch always uses 1). Prints the table and
-    returns dict(task, init, steps, backbone_lr_mult, fractions, rows {f: {scratch: ..., pretrained: ...}})."""
-    rows = {}
-    for f in fractions:
-        rows[f] = {}
-        for init_name, init, mult in (("scratch", "", 1.0), ("pretrained", ckpt, backbone_lr_mult)):
-            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult, class_names=class_names)
-            m = r["metrics"]
-            rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "NDS")}
-            rows[f][init_name]["labelled_scenes"] = r["labelled_scenes"]
-    head = f"{'labels':>14s} | {'scratch mAP':>11s} {'mAVE':>6s} {'NDS':>6s} | {'CRISP mAP':>11s} {'mAVE':>6s} {'NDS':>6s}"
-    log(f"Label efficiency: {tc.steps} finetuning steps x batch {tc.batch_size} each, {len(val_pool)} held-out "
-        f"scenes; CRISP = init from {ckpt}, backbone lr x {backbone_lr_mult:g}")
-    log(head)
-    log("-" * len(head))
-    for f, r in rows.items():
-        s, p = r["scratch"], r["pretrained"]
-        log(f"{f:>5g} ({s['labelled_scenes']:3d} sc) | {s['mAP']:11.4f} {s['mAVE']:6.3f} {s['NDS']:6.4f} | "
-            f"{p['mAP']:11.4f} {p['mAVE']:6.3f} {p['NDS']:6.4f}")
-    return {"task": "detect_label_efficiency", "init": ckpt, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
-            "fractions": list(fractions), "rows": {str(f): r for f, r in rows.items()}}
+def nuscenes_submission(preds, sample_tokens, ego_to_global, class_names, meta):
+    """Predictions (ego frame, as evaluate_detections') -> a nuScenes detection submission dict:
+    {"meta": meta, "results": {sample_token: [box, ...]}}, each box in the GLOBAL frame: translation
+    (x, y, z centre), size (w, l, h), rotation (w, x, y, z quaternion), velocity (vx, vy), detection_name,
+    detection_score, attribute_name (the predicted one; '' where there is none or the class has none: the
+    devkit then counts it wrong, as evaluate_detections). ego_to_global: per sample (4, 4) global_from_ego."""
+    from nuscenes_data import matrix_to_quat            # lazily: only for submissions
+    if not len(preds) == len(sample_tokens) == len(ego_to_global):
+        raise ValueError(f"preds, sample_tokens, ego_to_global: expected one per sample, got "
+                         f"{len(preds)}, {len(sample_tokens)}, {len(ego_to_global)}")
+    results = {}
+    for p, tok, T in zip(_normalise(preds, "preds", len(class_names), ("boxes", "scores", "labels")),
+                         sample_tokens, ego_to_global):
+        T = _np(T).astype(np.float64)
+        boxes = []
+        for b, s, c, a in zip(p["boxes"], p["scores"], p["labels"], p["attributes"]):
+            name = class_names[c]
+            allowed = CLASS_ATTRIBUTES[NUSCENES_NAME.get(name, name)]
+            attr = ATTRIBUTE_NAMES[a] if a >= 0 and ATTRIBUTE_NAMES[a] in allowed else ""
+            cy, sy = math.cos(b[6]), math.sin(b[6])
+            rot = T[:3, :3] @ np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+            boxes.append({"sample_token": tok, "translation": (T[:3, :3] @ b[:3] + T[:3, 3]).tolist(),
+                          "size": [float(b[4]), float(b[3]), float(b[5])],
+                          "rotation": [float(v) for v in matrix_to_quat(rot)],
+                          "velocity": (T[:3, :3] @ [b[7], b[8], 0.0])[:2].tolist(), "detection_name": NUSCENES_NAME.get(name, name),
+                          "detection_score": float(s), "attribute_name": attr})
+        results[tok] = boxes
+    return {"meta": meta, "results": results}

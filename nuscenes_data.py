@@ -36,6 +36,11 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
               quaternion; velocity as the devkit's box_velocity (centred difference of the prev /
               next annotations, one-sided at a track end, none if > 1.5 s apart, 3 s centred) rotated
               into the ego frame; no velocity -> (0, 0), as mmdet3d does.
+- attributes, num_pts, velocity_valid   per box: its attribute (data.ATTRIBUTE_NAMES index, -1 none),
+              num_lidar_pts + num_radar_pts, and whether box_velocity exists: what the devkit's
+              evaluation reads (detect.evaluate_detections).
+- sample_token, ego_to_global   the keyframe's sample token and (4, 4) float64 global_from_ego: what
+              a nuScenes submission needs (detect.nuscenes_submission).
 - scene_seed  the dataset index.
 
 Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyError) / ValueError
@@ -51,12 +56,12 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from data import F32, SceneConfig, SyntheticScenes, cast_rays, ego_pose, pose_matrix
+from data import ATTRIBUTE_NAMES, F32, SceneConfig, SyntheticScenes, cast_rays, ego_pose, pose_matrix
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 READ_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
-               "instance", "category")
+               "instance", "category", "attribute")
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
 NUSCENES_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
@@ -377,8 +382,10 @@ class NuScenesScenes(torch.utils.data.Dataset):
         return (np.asarray(last["translation"]) - np.asarray(first["translation"])) / (t1 - t0)
 
     def _boxes(self, sample, frame_pose):
-        """-> boxes (K, 9), labels (K,) of the sample's annotations in the frame's ego frame."""
-        inv, rows, labels = np.linalg.inv(frame_pose), [], []
+        """-> boxes (K, 9), labels (K,) of the sample's annotations in the frame's ego frame, and the
+        devkit's evaluation fields: attributes (K,) ATTRIBUTE_NAMES index (-1: none), num_pts (K,)
+        num_lidar_pts + num_radar_pts, velocity_valid (K,) (box_velocity was not NaN)."""
+        inv, rows, labels, extra = np.linalg.inv(frame_pose), [], [], []
         for tok in self.anns.get(sample, []):
             ann = self.db.t["sample_annotation"][tok]
             inst = self.db.get("instance", ann["instance_token"], f"sample_annotation {tok!r}")
@@ -391,10 +398,19 @@ class NuScenesScenes(torch.utils.data.Dataset):
             w, l, h = ann["size"]
             rows.append([*c, l, w, h, math.atan2(r[1, 0], r[0, 0]), v[0], v[1]])
             labels.append(NUSCENES_CLASSES.index(CATEGORY_TO_CLASS[name]))
+            attrs = [self.db.get("attribute", a, f"sample_annotation {tok!r}")["name"] for a in ann["attribute_tokens"]]
+            if len(attrs) > 1:                                          # as the devkit's load_gt
+                raise ValueError(f"sample_annotation {tok!r}: expected at most one attribute, got {attrs}")
+            extra.append((ATTRIBUTE_NAMES.index(attrs[0]) if attrs else -1,
+                          ann["num_lidar_pts"] + ann["num_radar_pts"], np.isfinite(self._velocity(ann)[:2]).all()))
         boxes, labels = np.asarray(rows, np.float64).reshape(-1, 9), np.asarray(labels, np.int64)
+        attr, num_pts, vel_ok = (np.asarray(v).reshape(len(labels)) for v in zip(*extra)) if extra else [np.zeros(0)] * 3
         x0, y0, _, x1, y1, _ = self.pc_range
         keep = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
-        return torch.from_numpy(boxes[keep].astype(F32)), torch.from_numpy(labels[keep])
+        return (torch.from_numpy(boxes[keep].astype(F32)), torch.from_numpy(labels[keep]),
+                {"attributes": torch.from_numpy(attr[keep].astype(np.int64)),
+                 "num_pts": torch.from_numpy(num_pts[keep].astype(np.int64)),
+                 "velocity_valid": torch.from_numpy(vel_ok[keep].astype(bool))})
 
     def __getitem__(self, i):
         if not 0 <= i < len(self.index):
@@ -411,7 +427,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             radar.append(self._radar(frames[j], P[j], lidar_sd[j]["timestamp"]))
             ego.append(self._ego_state(lidar_sd[j]))
         lidar = [self._lidar(sd) for sd in lidar_sd[T_in - 1:]]
-        boxes, labels = self._boxes(frames[T_in - 1], P[T_in - 1])
+        boxes, labels, box_eval = self._boxes(frames[T_in - 1], P[T_in - 1])
         return {
             "images": torch.from_numpy(images),                                         # (T_in, N_cam, 3, H, W)
             "lidar2img": torch.from_numpy(l2i.astype(F32)),                             # (T_in, N_cam, 4, 4)
@@ -424,6 +440,9 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "lidar_origin": torch.from_numpy(np.stack([o for _, o in lidar]).astype(F32)),  # (T_f + 1, 3)
             "boxes": boxes,
             "labels": labels,
+            **box_eval,                                                  # attributes, num_pts, velocity_valid
+            "sample_token": frames[T_in - 1],                            # for a nuScenes submission
+            "ego_to_global": torch.from_numpy(P[T_in - 1]),             # (4, 4) float64, LIDAR_TOP ego pose
             "scene_seed": i,
         }
 

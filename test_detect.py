@@ -1,16 +1,23 @@
-"""Tests of detect.py: the CenterPoint-style head, its targets, decoding, metrics and checkpoint loading."""
+"""Tests of detect.py: the CenterPoint-style head, its targets, decoding, the official nuScenes metrics
+(expected values computed by hand in each test), the submission writer and checkpoint loading; and
+train.py's detection finetuning loop."""
+import json
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import train as train_mod
 from crisp import CRISP
-from data import CLASSES
+from data import ATTRIBUTE_NAMES, CLASSES, SceneConfig, SyntheticScenes
 from detect import (CenterHead, CRISPDetector, REG_DIMS, decode, detection_loss, detection_targets,
-                    evaluate_detections, gaussian_radius, train_detector)
+                    evaluate_detections, gaussian_radius, nuscenes_submission)
+from nuscenes_data import NUSCENES_CLASSES, quat_to_matrix
 from test_crisp import small_batch, small_cfg
+from train import label_efficiency, train_detector
 
 
 DET_PC = [-25.6, -25.6, -2.0, 25.6, 25.6, 4.0]
@@ -39,13 +46,18 @@ def dense_pred_from_targets(t, hw):
             keep = t["mask"][b]
             m[b][:, t["ind"][b][keep]] = t[k][b][keep].T
         pred[k] = m.view(B, d, *hw)
+    a = torch.zeros(B, len(ATTRIBUTE_NAMES), hw[0] * hw[1])           # attribute logits: +20 on the target
+    for b in range(B):
+        keep = t["mask"][b] & (t["attr"][b] >= 0)
+        a[b, t["attr"][b][keep], t["ind"][b][keep]] = 20.0
+    pred["attr"] = a.view(B, -1, *hw)
     return pred
 
 
 def test_head_output_shapes_and_bias():
     head = CenterHead(16, 4, head_dim=8)
     out = head(torch.randn(2, 16, 8, 10))
-    want = {"heatmap": 4, "offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
+    want = {"heatmap": 4, "offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2, "attr": 8}
     assert {k: tuple(v.shape) for k, v in out.items()} == {k: (2, c, 8, 10) for k, c in want.items()}
     assert torch.allclose(head.branches["heatmap"][-1].bias, torch.full((4,), -2.19))
     with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
@@ -118,43 +130,230 @@ def _gt_set():
     boxes, labels = hand_boxes()
     other = boxes[:3].clone()
     other[:, 1] += 3.0
-    return [{"boxes": boxes, "labels": labels}, {"boxes": other, "labels": labels[:3]}]
+    attrs = torch.tensor([ATTRIBUTE_NAMES.index(a) for a in ("vehicle.moving", "vehicle.moving", "pedestrian.moving",
+                                                             "cycle.with_rider", "vehicle.parked")])
+    return [{"boxes": boxes, "labels": labels, "attributes": attrs},
+            {"boxes": other, "labels": labels[:3], "attributes": attrs[:3]}]
+
+
+def box(x, y, yaw=0.0, size=(4.5, 1.9, 1.6), vel=(0.0, 0.0)):
+    return [x, y, 0.8, *size, yaw, *vel]
+
+
+def sample(boxes, labels, scores=None, **extra):
+    d = {"boxes": torch.tensor(boxes, dtype=torch.float64).reshape(-1, 9), "labels": torch.tensor(labels).long()}
+    if scores is not None:
+        d["scores"] = torch.tensor(scores, dtype=torch.float64)
+    return {**d, **{k: torch.tensor(v) for k, v in extra.items()}}
 
 
 def test_metrics_perfect_and_shifted():
     gts = _gt_set()
-    perfect = [{"boxes": g["boxes"], "labels": g["labels"], "scores": torch.linspace(0.9, 0.5, len(g["boxes"]))}
-               for g in gts]
+    perfect = [{**g, "scores": torch.linspace(0.9, 0.5, len(g["boxes"]))} for g in gts]
     m = evaluate_detections(perfect, gts)
-    assert m["mAP"] == pytest.approx(1.0) and m["NDS"] == pytest.approx(1.0)
-    for k in ("mATE", "mASE", "mAOE", "mAVE"):
+    assert m["mAP"] == pytest.approx(1.0) and m["NDS"] == pytest.approx(1.0) and m["nd_score"] == m["NDS"]
+    for k in ("mATE", "mASE", "mAOE", "mAVE", "mAAE"):
         assert m[k] == pytest.approx(0.0, abs=1e-6)
     shifted = [{**p, "boxes": p["boxes"] + torch.tensor([1.5, 0, 0, 0, 0, 0, 0, 0, 0])} for p in perfect]
     m = evaluate_detections(shifted, gts)
     for name in CLASSES:
-        assert [m["AP"][name][t] for t in ("0.5", "1.0", "2.0", "4.0")] == pytest.approx([0, 0, 1, 1])
+        assert [m["label_aps"][name][t] for t in (0.5, 1.0, 2.0, 4.0)] == pytest.approx([0, 0, 1, 1])
+        assert m["mean_dist_aps"][name] == pytest.approx(0.5)
     assert m["mAP"] == pytest.approx(0.5) and m["mATE"] == pytest.approx(1.5, abs=1e-5)
+    assert set(m["tp_errors"]) == {"trans_err", "scale_err", "orient_err", "vel_err", "attr_err"}
 
 
-def test_metrics_hand_computed_ap_and_absent_class():
-    """3 GT cars; detections in score order TP, FP, FP, TP, TP: precision 1, 1/2, 1/3, 1/2, 3/5 at recall
-    1/3, 1/3, 1/3, 2/3, 1. Interpolated (envelope) precision: 1 up to recall 1/3, 3/5 above, so over the
-    recall bins 0.11 ... 1: 23 bins at 1, 67 at 3/5; AP = (23 * 0.9 + 67 * 0.5) / 90 / 0.9.
-    A pedestrian detected 10 m from its GT: AP 0 and TP errors 1 (no true positive)."""
-    gt = torch.zeros(4, 9)
-    gt[:, 3:6] = torch.tensor([4.5, 1.9, 1.6])
-    gt[:, 0] = torch.tensor([0.0, 20.0, -20.0, 5.0])
-    pred = gt[[0, 0, 0, 1, 2, 3]].clone()
-    pred[[1, 2], 1] = torch.tensor([10.0, -10.0])                      # far from any GT: FPs
-    pred[5, 1] = 10.0                                                   # the pedestrian, 10 m off
-    labels = torch.tensor([0, 0, 0, 0, 0, 2])
-    m = evaluate_detections([{"boxes": pred, "scores": torch.tensor([0.9, 0.8, 0.7, 0.6, 0.5, 0.9]), "labels": labels}],
-                            [{"boxes": gt, "labels": torch.tensor([0, 0, 0, 2])}])
-    want = (23 * 0.9 + 67 * 0.5) / 90 / 0.9
-    assert m["AP"]["car"]["2.0"] == pytest.approx(want)
-    assert m["per_class"]["pedestrian"]["AP"] == 0 and m["per_class"]["pedestrian"]["ATE"] == 1.0
-    assert m["AP"]["truck"] is None and m["n_gt"]["truck"] == 0       # no GT: excluded from the means
-    assert m["mAP"] == pytest.approx(want / 2) and m["mATE"] == pytest.approx(0.5)
+def test_ap_three_gt_four_predictions_with_a_tie():
+    """One class, GT cars A, B, C. Predictions, listed: p0 0.1 m from A (0.9), p1 0.5 m from B (0.6), p2 far
+    from any GT (0.6, a tie with p1), p3 far (0.3). The devkit visits equal scores later-listed first:
+    p0 TP, p2 FP, p1 TP, p3 FP -> precision 1, 1/2, 2/3, 1/2 at recall 1/3, 1/3, 2/3, 2/3.
+    Precision at r = k / 100 by linear interpolation: 1 for r < 1/3; on (1/3, 2/3) the segment from
+    (1/3, 1/2) to (2/3, 2/3), p = 1/2 + (r - 1/3) / 2; 0 beyond 2/3. AP keeps k = 11 .. 100 (90
+    samples) of max(0, p - 0.1) / 0.9: 23 samples of 0.9 (k = 11 .. 33) and k = 34 .. 66 on the segment:
+    sum = 33 * 0.4 + (1650 / 100 - 33 / 3) / 2 = 15.95; AP = (20.7 + 15.95) / 81.
+    At 0.5 m p1 is no match (0.5 is not < 0.5): only recall 1/3 is reached, AP = 23 * 0.9 / 81.
+    ATE (2 m): confidence is 0.9 for r < 1/3 and 0.6 up to r = 0.66 (the last reached sample); the
+    running mean of the TP errors is 0.1 at score 0.9 and (0.1 + 0.5) / 2 at 0.6, so
+    ATE = (23 * 0.1 + 33 * 0.3) / 56. Visiting p1 before p2 would give AP 56 / 90 instead."""
+    gt = sample([box(0, 0), box(10, 0), box(20, 0)], [0, 0, 0])
+    pred = sample([box(0.1, 0), box(10.5, 0), box(-30, 0), box(0, 30)], [0, 0, 0, 0], [0.9, 0.6, 0.6, 0.3])
+    m = evaluate_detections([pred], [gt], class_names=("car",))
+    ap1 = (23 * 0.9 + 33 * 0.4 + (1650 / 100 - 33 / 3) / 2) / 81
+    assert ap1 == pytest.approx(36.65 / 81)
+    assert m["label_aps"]["car"][1.0] == pytest.approx(ap1, abs=1e-12)
+    assert m["label_aps"]["car"][2.0] == m["label_aps"]["car"][4.0] == pytest.approx(ap1, abs=1e-12)
+    assert m["label_aps"]["car"][0.5] == pytest.approx(23 * 0.9 / 81, abs=1e-12)
+    assert m["label_aps"]["car"][1.0] != pytest.approx(56 / 90, abs=1e-3)        # the other tie order
+    assert m["mAP"] == pytest.approx((23 * 0.9 / 81 + 3 * ap1) / 4, abs=1e-12)
+    assert m["label_tp_errors"]["car"]["trans_err"] == pytest.approx((23 * 0.1 + 33 * 0.3) / 56, abs=1e-12)
+    assert m["label_tp_errors"]["car"]["scale_err"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ap_min_recall_and_min_precision():
+    """10 GT pedestrians. One TP: recall 0.1 only, which min_recall excludes: AP 0, TP errors 1.
+    Two TPs: precision 1 up to recall 0.2 -> AP = 10 samples (k = 11 .. 20) of 0.9 / 81 = 1 / 9, and the
+    TP errors average k = 11 .. 20. 2 GT, 8 FPs scored above one TP: precision 0 at recall 0, then
+    1/9 at recall 1/2; linear in between, p = 2 r / 9, which exceeds min_precision 0.1 only for
+    k = 46 .. 50: AP = sum (2 k / 900 - 0.1) / 81 = (480 / 900 - 0.5) / 81."""
+    gts = sample([box(3 * i, 0, size=(0.6, 0.6, 1.8)) for i in range(10)], [0] * 10)
+    one = sample([box(0.2, 0, size=(0.6, 0.6, 1.8))], [0], [0.9])
+    m = evaluate_detections([one], [gts], class_names=("pedestrian",))
+    assert m["mAP"] == 0 and m["label_tp_errors"]["pedestrian"]["trans_err"] == 1.0
+    two = sample([box(0.2, 0, size=(0.6, 0.6, 1.8)), box(3.4, 0, size=(0.6, 0.6, 1.8))], [0, 0], [0.9, 0.8])
+    m = evaluate_detections([two], [gts], class_names=("pedestrian",))
+    assert m["mAP"] == pytest.approx(1 / 9, abs=1e-12)
+    # errors 0.2 (score 0.9) then running mean 0.3; confidence falls linearly 0.9 -> 0.8 over r in [0.1, 0.2],
+    # so the error rises linearly 0.2 -> 0.3 with r: samples k = 11 .. 20 average 0.2 + 0.1 * (15.5 - 10) / 10
+    assert m["label_tp_errors"]["pedestrian"]["trans_err"] == pytest.approx(0.255, abs=1e-9)
+    gts2 = sample([box(0, 0), box(10, 0)], [0, 0])
+    fps = sample([box(-20, -20 + i) for i in range(8)] + [box(0, 0)], [0] * 9, [0.9 - 0.05 * i for i in range(8)] + [0.1])
+    m = evaluate_detections([fps], [gts2], class_names=("car",))
+    assert m["label_aps"]["car"][2.0] == pytest.approx((480 / 900 - 0.5) / 81, abs=1e-12)
+
+
+def test_barrier_pi_period_and_undefined_errors():
+    """A barrier and a car flipped by pi: barrier orientation error 0 (period pi), car pi. Traffic cones
+    have no orientation / velocity / attribute error, barriers no velocity / attribute error: NaN,
+    left out of the means. One TP per class reaching recall 1: each class error is that TP's error."""
+    names = ("car", "barrier", "traffic_cone")
+    car_attr = ATTRIBUTE_NAMES.index("vehicle.moving")
+    gt = sample([box(10, 5, 0.3), box(5, 0, 0.3, (2.0, 0.5, 1.0)), box(-5, 0, 0.3, (0.4, 0.4, 0.8))], [0, 1, 2],
+                attributes=[car_attr, -1, -1])
+    pred = sample([box(10.4, 5, 0.3 + math.pi, vel=(1, 0)), box(5, 0, 0.3 + math.pi, (2.0, 0.5, 1.0), (5, 0)),
+                   box(-5, 0.2, 2.0, (0.4, 0.4, 0.8), (3, 0))], [0, 1, 2], [0.9, 0.8, 0.7],
+                  attributes=[ATTRIBUTE_NAMES.index("vehicle.parked"), -1, -1])
+    m = evaluate_detections([pred], [gt], class_names=names)
+    e = m["label_tp_errors"]
+    assert e["barrier"]["orient_err"] == pytest.approx(0.0, abs=1e-9)
+    assert e["car"]["orient_err"] == pytest.approx(math.pi, abs=1e-9)
+    for k in ("orient_err", "vel_err", "attr_err"):
+        assert math.isnan(e["traffic_cone"][k])
+    assert math.isnan(e["barrier"]["vel_err"]) and math.isnan(e["barrier"]["attr_err"])
+    assert e["traffic_cone"]["trans_err"] == pytest.approx(0.2, abs=1e-9)
+    assert m["mAOE"] == pytest.approx(math.pi / 2, abs=1e-9)                   # car and barrier only
+    assert m["mAVE"] == pytest.approx(1.0, abs=1e-9) and m["mAAE"] == pytest.approx(1.0)   # the car only
+    assert m["mATE"] == pytest.approx((0.4 + 0 + 0.2) / 3, abs=1e-9)
+
+
+def test_nds_formula_and_a_class_without_gt():
+    """NDS = (5 mAP + sum over the 5 TP errors of (1 - min(1, err))) / 10. A class without GT (truck) gets
+    AP 0 and every TP error 1, and enters every mean (the devkit's no_predictions)."""
+    a = ATTRIBUTE_NAMES.index("vehicle.moving")
+    gt = sample([box(0, 0), box(20, 0)], [0, 0], attributes=[a, a])
+    pred = sample([box(0.3, 0, vel=(2.5, 0)), box(20.3, 0, vel=(2.5, 0)), box(-10, 0)], [0, 0, 1], [0.9, 0.8, 0.5],
+                  attributes=[a, a, a])
+    m = evaluate_detections([pred], [gt], class_names=("car", "truck"))
+    assert m["label_aps"]["truck"] == {0.5: 0.0, 1.0: 0.0, 2.0: 0.0, 4.0: 0.0}
+    assert all(v == 1.0 for v in m["label_tp_errors"]["truck"].values())
+    assert m["mAP"] == pytest.approx(0.5)
+    want = {"mATE": (0.3 + 1) / 2, "mASE": 0.5, "mAOE": 0.5, "mAVE": (2.5 + 1) / 2, "mAAE": 0.5}
+    for k, v in want.items():
+        assert m[k] == pytest.approx(v, abs=1e-9)
+    scores = [1 - min(1.0, v) for v in want.values()]
+    assert m["NDS"] == pytest.approx((5 * 0.5 + sum(scores)) / 10, abs=1e-12)
+    assert m["NDS_without_attr"] == pytest.approx((5 * 0.5 + sum(scores[:4])) / 9, abs=1e-12)
+    assert m["tp_scores"]["vel_err"] == 0.0
+
+
+def test_range_and_point_filters():
+    """Before matching: GT and predictions at >= the class range (car 50 m, pedestrian 40 m) from the ego
+    are dropped; with num_pts, GT boxes without LiDAR or radar point are dropped (their detection is a FP)."""
+    gt = sample([box(5, 0), box(55, 0), box(0, 10), box(30, 30, size=(0.6, 0.6, 1.8))], [0, 0, 0, 1],
+                num_pts=[10, 3, 0, 5])
+    pred = sample([box(5, 0), box(55, 0), box(0, 10), box(30, 30, size=(0.6, 0.6, 1.8))], [0, 0, 0, 1],
+                  [0.9, 0.8, 0.7, 0.6])
+    m = evaluate_detections([pred], [gt], class_names=("car", "pedestrian"))
+    assert m["n_gt"] == {"car": 1, "pedestrian": 0} and m["n_pred"] == {"car": 2, "pedestrian": 0}
+    kept = evaluate_detections([sample([box(5, 0), box(0, 10)], [0, 0], [0.9, 0.7])], [sample([box(5, 0)], [0])],
+                               class_names=("car", "pedestrian"))
+    assert m["label_aps"] == kept["label_aps"] and m["label_aps"]["car"][2.0] < 1
+    no_pts = {k: v for k, v in gt.items() if k != "num_pts"}                  # synthetic data: no point filter
+    assert evaluate_detections([pred], [no_pts], class_names=("car", "pedestrian"))["n_gt"]["car"] == 2
+    with pytest.raises(ValueError, match="range"):
+        evaluate_detections([pred], [gt], class_names=("car", "tram"))
+
+
+def test_attribute_error_interpolated_over_confidence():
+    """2 GT cars, TPs at 0.9 (right attribute) and 0.8 (wrong): running attribute error 0, 1/2. The
+    confidence falls linearly 0.9 -> 0.8 over recall 0.5 -> 1, so the interpolated error is r - 0.5 there
+    and 0 below: attr_err = sum_{k=51}^{100} (k / 100 - 0.5) / 90 = 12.75 / 90. GT without attribute:
+    NaN for every TP -> the devkit's all-NaN rule, error 1."""
+    mv, pk = ATTRIBUTE_NAMES.index("vehicle.moving"), ATTRIBUTE_NAMES.index("vehicle.parked")
+    gt = sample([box(0, 0), box(10, 0)], [0, 0], attributes=[mv, mv])
+    pred = sample([box(0, 0), box(10, 0)], [0, 0], [0.9, 0.8], attributes=[mv, pk])
+    m = evaluate_detections([pred], [gt], class_names=("car",))
+    assert m["mAAE"] == pytest.approx(12.75 / 90, abs=1e-12)
+    gt["attributes"] = torch.tensor([-1, -1])
+    assert evaluate_detections([pred], [gt], class_names=("car",))["mAAE"] == 1.0
+
+
+def test_metrics_reject_bad_input():
+    gt = sample([box(0, 0)], [0])
+    with pytest.raises(ValueError, match="one entry per sample"):
+        evaluate_detections([], [gt])
+    with pytest.raises(ValueError, match="scores"):
+        evaluate_detections([{"boxes": gt["boxes"], "labels": gt["labels"]}], [gt])
+    with pytest.raises(ValueError, match="sizes"):
+        evaluate_detections([sample([box(0, 0, size=(0, 1, 1))], [0], [0.5])], [gt])
+
+
+def test_nuscenes_submission_global_frame():
+    """One box in an ego frame yawed by 0.7 at (100, -50, 2): translation R p + t, size (w, l, h), rotation
+    the quaternion of yaw 0.7 + box yaw, velocity rotated, the class's attribute name ('' for a cone)."""
+    yaw_e, t = 0.7, np.array([100.0, -50.0, 2.0])
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw_e), -math.sin(yaw_e)], [math.sin(yaw_e), math.cos(yaw_e)]]
+    T[:3, 3] = t
+    car, cone = NUSCENES_CLASSES.index("car"), NUSCENES_CLASSES.index("traffic_cone")
+    pred = sample([box(3, 4, 0.2, (4.5, 1.9, 1.6), (2, 1)), box(1, 1, 0, (0.4, 0.3, 0.9))], [car, cone], [0.8, 0.4],
+                  attributes=[ATTRIBUTE_NAMES.index("vehicle.stopped"), -1])
+    sub = nuscenes_submission([pred], ["tok"], [T], NUSCENES_CLASSES, {"use_camera": True})
+    json.dumps(sub)                                                          # JSON-serialisable
+    b, c = sub["results"]["tok"]
+    x = 100 + 3 * math.cos(0.7) - 4 * math.sin(0.7)
+    y = -50 + 3 * math.sin(0.7) + 4 * math.cos(0.7)
+    assert b["translation"] == pytest.approx([x, y, 2.8]) and b["size"] == pytest.approx([1.9, 4.5, 1.6])
+    r = quat_to_matrix(b["rotation"])
+    assert math.atan2(r[1, 0], r[0, 0]) == pytest.approx(0.9) and r[2, 2] == pytest.approx(1.0)
+    assert b["velocity"] == pytest.approx([2 * math.cos(0.7) - math.sin(0.7), 2 * math.sin(0.7) + math.cos(0.7)])
+    assert (b["detection_name"], b["attribute_name"], b["detection_score"]) == ("car", "vehicle.stopped", 0.8)
+    assert (c["detection_name"], c["attribute_name"], b["sample_token"]) == ("traffic_cone", "", "tok")
+
+
+def test_attribute_loss_and_decode():
+    """Attribute CE at the centre cells, -log softmax of the target logit, averaged over the boxes that
+    have an attribute; decoding takes the best attribute the class allows, -1 for a class without any."""
+    torch.manual_seed(0)
+    boxes, labels = hand_boxes()
+    attrs = torch.tensor([5, 6, -1, 3, 7])
+    t = detection_targets([boxes], [labels], DET_PC, DET_HW, 4, attributes=[attrs])
+    pred = dense_pred_from_targets(t, DET_HW)
+    pred["attr"] = torch.randn(1, 8, *DET_HW, dtype=torch.float64).float()
+    got = float(detection_loss(pred, t)["attr"])
+    cw = ((boxes[:, 0] - DET_PC[0]) / 1.6).floor().long().clamp(max=31)
+    ch = ((boxes[:, 1] - DET_PC[1]) / 1.6).floor().long()
+    want = [-F.log_softmax(pred["attr"][0, :, ch[k], cw[k]].double(), 0)[attrs[k]] for k in (0, 1, 3, 4)]
+    assert got == pytest.approx(float(sum(want) / 4), rel=1e-5)
+    hm = torch.full((1, 10, 4, 4), -10.0)
+    hm[0, NUSCENES_CLASSES.index("pedestrian"), 1, 1] = hm[0, NUSCENES_CLASSES.index("barrier"), 2, 3] = 3.0
+    p = {"heatmap": hm, **{k: torch.zeros(1, d, 4, 4) for k, d in REG_DIMS.items()}, "attr": torch.zeros(1, 8, 4, 4)}
+    p["attr"][0, ATTRIBUTE_NAMES.index("vehicle.moving")] = 5.0                 # not a pedestrian attribute
+    p["attr"][0, ATTRIBUTE_NAMES.index("pedestrian.standing")] = 1.0
+    out = decode(p, [0, 0, -2, 4, 4, 4], 0.5, 10, NUSCENES_CLASSES)[0]
+    got = dict(zip(out["labels"].tolist(), out["attributes"].tolist()))
+    assert got == {NUSCENES_CLASSES.index("pedestrian"): ATTRIBUTE_NAMES.index("pedestrian.standing"),
+                   NUSCENES_CLASSES.index("barrier"): -1}
+
+
+def test_synthetic_attributes_follow_agent_state():
+    """A still vehicle is parked, a moving one moving; a pedestrian moving or standing; a cyclist has a rider."""
+    s = SyntheticScenes(SceneConfig(n_future=1), 3, 2)[0]
+    speed = s["boxes"][:, 7:9].norm(dim=1)
+    for lab, sp, a in zip(s["labels"].tolist(), speed.tolist(), s["attributes"].tolist()):
+        want = (("vehicle.moving" if sp > 0.1 else "vehicle.parked") if lab <= 1 else
+                ("pedestrian.moving" if sp > 0.1 else "pedestrian.standing") if lab == 2 else "cycle.with_rider")
+        assert ATTRIBUTE_NAMES[a] == want
+    assert "vehicle.parked" in [ATTRIBUTE_NAMES[a] for a in s["attributes"].tolist()]
 
 
 def test_focal_loss_against_the_formula():
@@ -163,7 +362,7 @@ def test_focal_loss_against_the_formula():
     boxes, labels = hand_boxes()
     t = detection_targets([boxes[:2]], [labels[:2]], DET_PC, DET_HW, 4)
     pred = {"heatmap": torch.randn(1, 4, *DET_HW) * 3}
-    pred.update({k: torch.zeros(1, d, *DET_HW) for k, d in REG_DIMS.items()})
+    pred.update({k: torch.zeros(1, d, *DET_HW) for k, d in {**REG_DIMS, "attr": 8}.items()})
     pos = t["heatmap"] == 1
     for logits in (pred["heatmap"], torch.where(pos, 0.0, -30.0)):    # random; then positives only (p = 1/2)
         pred["heatmap"] = logits
@@ -246,7 +445,6 @@ def test_label_efficiency_table(tmp_path):
                 for k, v in batch.items()} for i in range(2)]
     lines = []
     tc = train_mod.TrainConfig(steps=1, batch_size=2, warmup=1, log_every=100)
-    from detect import label_efficiency
     res = label_efficiency(cfg, tc, samples, samples, str(path), lines.append, fractions=(0.5, 1.0))
     assert list(res["rows"]) == ["0.5", "1.0"] and res["rows"]["0.5"]["scratch"]["labelled_scenes"] == 1
     assert any("loaded" in l for l in lines) and sum(l.lstrip().startswith(("0.5", "1 ")) for l in lines) == 2

@@ -29,8 +29,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from crisp import CRISP, CRISPConfig, param_count
-from data import SceneConfig, SyntheticScenes, collate
+from data import CLASSES, SceneConfig, SyntheticScenes, collate
 from decoder import occupancy_to_points, points_to_occupancy
+from detect import CRISPDetector, evaluate_detections, nuscenes_submission
 from losses import chamfer_distance, crop_to_range, in_range, ray_aee
 
 
@@ -514,14 +515,147 @@ def save_figure(example, horizons, path, pc_range, log=print):
 
 # --------------------------------------------------------------------------- entry points
 
+# --------------------------------------------------------------------------- detection finetuning (detect.py's head)
+
+def _without_lidar(batch):
+    """The detector's inputs: LiDAR and future poses are dropped, so finetuning and evaluation provably
+    never see them."""
+    return {k: v for k, v in batch.items() if k not in ("lidar_points", "lidar_origin", "fut_cur_to_prev")}
+
+
+def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=print, backbone_lr_mult=1.0,
+                   name=None, class_names=CLASSES):
+    """Finetune CRISPDetector for tc.steps steps (AdamW, tc.lr with train.py's warm-up + cosine schedule,
+    tc.weight_decay, tc.grad_clip, tc.batch_size), then evaluate on val_pool.
+
+    label_fraction f: only the first round(f * len(pool)) scenes are labelled and used, so smaller
+    fractions are subsets of larger ones; the step count is the same for every f. Batches come from
+    batch_indices over the labelled subset, and the model is built after torch.manual_seed(tc.seed), so a
+    run is deterministic and scratch / pretrained runs share the head's initialisation.
+    init: a pretraining checkpoint ("" = scratch). backbone_lr_mult: lr multiplier of the backbone
+    parameters (the new head always gets 1). pool / val_pool: anything indexable by int that yields
+    samples (a list of rendered scenes, a dataset). class_names: the label set (data.CLASSES).
+    Single process, fp32 (no DDP / autocast).
+    Returns (model, result) with result = dict(task, metrics (evaluate_detections), label_fraction, init,
+    labelled_scenes, steps, backbone_lr_mult, train_seconds, load)."""
+    if not 0 < label_fraction <= 1:
+        raise ValueError(f"label_fraction: expected 0 < f <= 1, got {label_fraction}")
+    n_lab = max(1, round(label_fraction * len(pool)))                  # scenes 0 .. n_lab - 1 are labelled
+    name = name or f"detect {'pretrained' if init else 'scratch'} f={label_fraction:g}"
+    device = torch.device(tc.device)
+    torch.manual_seed(tc.seed)
+    model = CRISPDetector(cfg, class_names=class_names)
+    load = None
+    if init:
+        load = model.load_pretrained(init)
+        load.pop("loaded_keys")
+        log(f"[{name}] loaded {load['loaded']} backbone tensors from {init}; skipped {load['skipped_decoder']} "
+            f"decoder and {load['skipped_other']} other tensors"
+            + (f"; input settings differ: {load['input_differences']}" if load["input_differences"] else ""))
+    model.to(device)
+    groups = [{"params": list(model.crisp.parameters()), "lr_mult": backbone_lr_mult},
+              {"params": list(model.head.parameters()), "lr_mult": 1.0}]
+    opt = torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
+    log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size} "
+        f"on {n_lab}/{len(pool)} labelled scenes, backbone lr x {backbone_lr_mult:g}")
+    model.train()
+    t0 = time.time()
+    for step in range(tc.steps):
+        f = lr_at(step, tc) / tc.lr
+        for g in opt.param_groups:
+            g["lr"] = tc.lr * g["lr_mult"] * f
+        idx = batch_indices(n_lab, tc.batch_size, tc.seed, step)
+        terms = {}
+        for micro in range(tc.grad_accum):
+            batch = to_device(_without_lidar(collate([pool[i] for i in idx[micro::tc.grad_accum]])), device)
+            out = model.loss(batch)
+            (out["loss"] / tc.grad_accum).backward()
+            for k, v in out.items():
+                terms[k] = terms.get(k, 0.0) + float(v.detach()) / tc.grad_accum
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if step % tc.log_every == 0 or step == tc.steps - 1:
+            ms = 1000 * (time.time() - t0) / (step + 1)
+            log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | hm {terms['hm']:.3f} reg {terms['reg']:.3f} "
+                f"(vel {terms['reg_vel']:.3f}) attr {terms['attr']:.3f} | lr {tc.lr * f:.2e} | {ms:.0f} ms/step")
+    train_s = time.time() - t0
+    metrics = evaluate_detector(model, val_pool, cfg, log, batch_size=tc.batch_size, class_names=class_names)
+    return model, {"task": "detect", "metrics": metrics, "label_fraction": label_fraction, "init": init or None,
+                   "labelled_scenes": n_lab, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
+                   "train_seconds": train_s, "load": load}
+
+
+@torch.no_grad()
+def predict_detections(model, val_pool, batch_size=4, score_thresh=0.05, top_k=100):
+    """Decode the detector on held-out scenes (score >= score_thresh, at most top_k per scene).
+    Returns (preds, gts, extras): per scene the decoded dict, the GT dict (boxes, labels and the
+    evaluation fields the samples carry) and dict(sample_token, ego_to_global) where the samples have them."""
+    model.eval()
+    device = next(model.parameters()).device
+    preds, gts, extras = [], [], []
+    for s in range(0, len(val_pool), batch_size):
+        batch = _without_lidar(collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))]))
+        preds += [{k: v.cpu() for k, v in p.items()} for p in model.predict(to_device(batch, device), score_thresh, top_k)]
+        for b in range(len(batch["boxes"])):
+            gts.append({k: batch[k][b] for k in ("boxes", "labels", "attributes", "num_pts", "velocity_valid")
+                        if k in batch})
+            extras.append({k: batch[k][b] for k in ("sample_token", "ego_to_global") if k in batch})
+    model.train()
+    return preds, gts, extras
+
+
+def evaluate_detector(model, val_pool, cfg, log=print, batch_size=4, score_thresh=0.05, top_k=100,
+                      class_names=CLASSES):
+    """predict_detections on held-out scenes, scored by detect.evaluate_detections (the official nuScenes
+    metrics); logs a summary line and returns the metrics dict."""
+    t0 = time.time()
+    preds, gts, _ = predict_detections(model, val_pool, batch_size, score_thresh, top_k)
+    m = evaluate_detections(preds, gts, class_names=class_names)
+    log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {m['mAP']:.4f} "
+        f"mATE {m['mATE']:.3f} mASE {m['mASE']:.3f} mAOE {m['mAOE']:.3f} mAVE {m['mAVE']:.3f} mAAE {m['mAAE']:.3f} "
+        f"NDS {m['NDS']:.4f} (without attributes {m['NDS_without_attr']:.4f})")
+    return m
+
+
+def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 0.5, 1.0), backbone_lr_mult=1.0,
+                     class_names=CLASSES):
+    """Scratch vs CRISP-pretrained initialisation at each label fraction, tc.steps steps each (same seed,
+    same batches, same head initialisation). backbone_lr_mult applies to the pretrained runs only (a
+    randomly initialised backbone has nothing to preserve; scratch always uses 1). Prints the table and
+    returns dict(task, init, steps, backbone_lr_mult, fractions, rows {f: {scratch: ..., pretrained: ...}})."""
+    rows = {}
+    for f in fractions:
+        rows[f] = {}
+        for init_name, init, mult in (("scratch", "", 1.0), ("pretrained", ckpt, backbone_lr_mult)):
+            _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult, class_names=class_names)
+            m = r["metrics"]
+            rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "NDS")}
+            rows[f][init_name]["labelled_scenes"] = r["labelled_scenes"]
+    head = f"{'labels':>14s} | {'scratch mAP':>11s} {'mAVE':>6s} {'NDS':>6s} | {'CRISP mAP':>11s} {'mAVE':>6s} {'NDS':>6s}"
+    log(f"Label efficiency: {tc.steps} finetuning steps x batch {tc.batch_size} each, {len(val_pool)} held-out "
+        f"scenes; CRISP = init from {ckpt}, backbone lr x {backbone_lr_mult:g}")
+    log(head)
+    log("-" * len(head))
+    for f, r in rows.items():
+        s, p = r["scratch"], r["pretrained"]
+        log(f"{f:>5g} ({s['labelled_scenes']:3d} sc) | {s['mAP']:11.4f} {s['mAVE']:6.3f} {s['NDS']:6.4f} | "
+            f"{p['mAP']:11.4f} {p['mAVE']:6.3f} {p['NDS']:6.4f}")
+    return {"task": "detect_label_efficiency", "init": ckpt, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
+            "fractions": list(fractions), "rows": {str(f): r for f, r in rows.items()}}
+
+
 def run_detect(cfg, tc, log, t_start):
     """--task detect: finetune CRISPDetector (detect.py) from scratch or from --init (backbone only, the
-    decoder is dropped; LiDAR is never read), evaluate on the held-out scenes, write results.json."""
-    from detect import label_efficiency, train_detector       # detect.py imports train's helpers
+    decoder is dropped; LiDAR is never read), evaluate on the held-out scenes, write results.json.
+    With --eval_only, --init is a detector checkpoint (ckpt_detect.pt): evaluate it only, and with
+    --data nuscenes also write its predictions as a nuScenes submission (nuscenes_submission.json)."""
     if tc.data == "nuscenes":
         from nuscenes_data import NUSCENES_CLASSES as names
     else:
-        from data import CLASSES as names
+        names = CLASSES
+    if tc.eval_only:
+        return eval_detector_only(tc, names, log, t_start)
     pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
     val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
     if tc.label_efficiency:
@@ -534,10 +668,48 @@ def run_detect(cfg, tc, log, t_start):
                                     tc.backbone_lr_mult, class_names=names)
         path = os.path.join(tc.out_dir, "ckpt_detect.pt")
         torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "train_config": asdict(tc),
-                    "task": "detect"}, path)
+                    "task": "detect", "class_names": list(names)}, path)
         log(f"detector -> {path}")
     out.update(config=cfg.to_dict(), train_config=asdict(tc), val_seed=tc.val_seed, val_scenes=len(val_pool),
                total_seconds=time.time() - t_start)
+    with open(os.path.join(tc.out_dir, "results.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, 'results.json')}")
+
+
+def eval_detector_only(tc, names, log, t_start):
+    """--task detect --eval_only --init ckpt_detect.pt: score the detector on the held-out scenes; with
+    --data nuscenes also write nuscenes_submission.json (global frame, keyed by sample token), which the
+    official devkit scores as it is (its DetectionEval also needs every sample of the split present)."""
+    if not tc.init:
+        raise SystemExit("--task detect --eval_only needs --init CKPT (a ckpt_detect.pt)")
+    ckpt = torch.load(tc.init, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("task") != "detect":
+        raise SystemExit(f"{tc.init}: expected a detector checkpoint (ckpt_detect.pt, task 'detect')")
+    cfg = CRISPConfig.from_dict(ckpt["config"])
+    names = tuple(ckpt.get("class_names", names))
+    model = CRISPDetector(cfg, class_names=names)
+    model.load_state_dict(ckpt["model"])
+    model.to(torch.device(tc.device))
+    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
+    t0 = time.time()
+    preds, gts, extras = predict_detections(model, val_pool, tc.batch_size)
+    metrics = evaluate_detections(preds, gts, class_names=names)
+    log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {metrics['mAP']:.4f} "
+        f"NDS {metrics['NDS']:.4f} mATE {metrics['mATE']:.3f} mASE {metrics['mASE']:.3f} mAOE {metrics['mAOE']:.3f} "
+        f"mAVE {metrics['mAVE']:.3f} mAAE {metrics['mAAE']:.3f}")
+    out = {"task": "detect_eval", "init": tc.init, "metrics": metrics, "config": cfg.to_dict(),
+           "train_config": asdict(tc), "val_scenes": len(val_pool), "total_seconds": time.time() - t_start}
+    if tc.data == "nuscenes":
+        meta = {"use_camera": True, "use_lidar": False, "use_radar": bool(cfg.use_radar), "use_map": False,
+                "use_external": False}
+        sub = nuscenes_submission(preds, [e["sample_token"] for e in extras], [e["ego_to_global"] for e in extras],
+                                  names, meta)
+        path = os.path.join(tc.out_dir, "nuscenes_submission.json")
+        with open(path, "w") as f:
+            json.dump(sub, f)
+        out["submission"] = path
+        log(f"nuScenes submission ({len(sub['results'])} samples) -> {path}")
     with open(os.path.join(tc.out_dir, "results.json"), "w") as f:
         json.dump(out, f, indent=1)
     log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, 'results.json')}")
@@ -571,9 +743,8 @@ def main(argv=None):
     if tc.task not in ("pretrain", "detect"):
         raise SystemExit(f"--task: expected pretrain or detect, got {tc.task!r}")
     if tc.task == "detect":
-        if world > 1 or tc.eval_only:
-            raise SystemExit("--task detect runs in one process and trains before it evaluates "
-                             "(no torchrun, no --eval_only)")
+        if world > 1:
+            raise SystemExit("--task detect runs in one process (no torchrun)")
         cfg = CRISPConfig.preset(preset, **over)
         log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
         log(f"train config: {json.dumps(asdict(tc))}")
