@@ -297,3 +297,49 @@ def test_two_training_steps_on_the_nuscenes_fixture(nus_root, tmp_path):
                     "--out_dir", str(tmp_path)])
     ckpt = torch.load(tmp_path / "ckpt.pt", weights_only=True)
     assert ckpt["step"] == 2 and all(math.isfinite(h["loss"]) for h in ckpt["history"])
+
+
+def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_synth):
+    """Per box: the annotation's attribute (the fixture's, from the agent's state as data.agent_attributes),
+    num_lidar_pts + num_radar_pts, velocity_valid; per sample: its token and global_from_ego."""
+    from data import agent_attributes
+    ds = nus_reader(nus_root)
+    anns = {a["sample_token"]: [] for a in ds.db.t["sample_annotation"].values()}
+    for a in ds.db.t["sample_annotation"].values():
+        anns[a["sample_token"]].append(a)
+    for i in (0, len(ds) - 1):
+        sample, tok = ds[i], ds.index[i][1]
+        s, t = nus_world_time(ds, tok)
+        wd = nus_synth.world(s)
+        cen, _, _ = wd.boxes_in_ego(t)
+        keep = (wd.label >= 0) & (np.abs(cen[:, 0]) <= 25.6) & (np.abs(cen[:, 1]) <= 25.6)
+        want = agent_attributes(wd.label[keep], wd.vel[keep])
+        o, r = np.argsort(sample["boxes"][:, 0].numpy()), np.argsort(cen[keep][:, 0])
+        assert (sample["attributes"].numpy()[o] == want[r]).all()
+        pts = sorted(a["num_lidar_pts"] + a["num_radar_pts"] for a in anns[tok]
+                     if np.abs(np.linalg.inv(sample["ego_to_global"].numpy()) @ [*a["translation"], 1])[:2].max() <= 25.6)
+        assert sorted(sample["num_pts"].tolist()) == pts and sample["velocity_valid"].all()
+        assert sample["sample_token"] == tok and sample["ego_to_global"].dtype == torch.float64
+        assert torch.allclose(sample["ego_to_global"], torch.from_numpy(ds._pose(ds._key_sd(tok, "LIDAR_TOP"))))
+
+
+def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
+    """--task detect on the fixture (one step), then --eval_only: results.json with the official metrics
+    and nuscenes_submission.json keyed by the held-out sample tokens, boxes in the global frame."""
+    import train as train_mod
+    flags = ["--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32",
+             "--mig_groups", "2", "--occ_bins", "4", "--radar_pfn_dim", "8", "--img_h", "90", "--img_w", "160",
+             "--n_cam", "6", "--n_sweeps", "2", "--n_future", "1", "--n_future_eval", "1", "--steps", "1",
+             "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
+             "--version", NUS_VERSION, "--out_dir", str(tmp_path), "--task", "detect"]
+    train_mod.main(["--tiny", *flags])
+    train_mod.main(["--tiny", *flags, "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt")])
+    res = json.load(open(tmp_path / "results.json"))
+    assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
+    sub = json.load(open(tmp_path / "nuscenes_submission.json"))
+    assert set(sub["meta"]) == {"use_camera", "use_lidar", "use_radar", "use_map", "use_external"}
+    assert len(sub["results"]) == 2 and all(t in nus_reader(nus_root).db.t["sample"] for t in sub["results"])
+    keys = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name", "detection_score",
+            "attribute_name"}
+    assert sum(map(len, sub["results"].values())) > 0
+    assert all(set(b) == keys for boxes in sub["results"].values() for b in boxes)
