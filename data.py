@@ -520,7 +520,7 @@ def ground_color(x, y):
 
 
 # keys some samples carry (detection GT extras; nuScenes: sample_token, ego_to_global): collated as lists
-OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "sample_token", "ego_to_global")
+OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global")
 
 
 def collate(samples):

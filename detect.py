@@ -448,8 +448,8 @@ def _nanmean(v):
     return float(np.mean(v)) if v else float("nan")
 
 
-def _normalise(items, what, n_classes, keys):
-    out = []
+def _normalise(items, what, n_classes, keys, racks=None):
+    out, racks = [], [] if racks is None else racks
     for i, d in enumerate(items):
         missing = [k for k in keys if k not in d]
         if missing:
@@ -473,11 +473,25 @@ def _normalise(items, what, n_classes, keys):
         if "num_pts" in d:
             e["num_pts"] = _np(d["num_pts"]).astype(np.int64).reshape(K)
         out.append(e)
+        if "bike_racks" in d:                                   # per sample, not per box: kept aside
+            racks.append(_np(d["bike_racks"]).astype(np.float64).reshape(-1, 7))
     return out
 
 
 def _keep(d, m):
     return {k: v[m] for k, v in d.items()}
+
+
+def in_boxes(xyz, boxes):
+    """(N,) bool: point xyz (N, 3) inside (boundary included) any box (R, 7) x, y, z, l, w, h, yaw: in the
+    box frame |dx| <= l / 2, |dy| <= w / 2, |dz| <= h / 2 (the devkit's points_in_box for a yaw-only box)."""
+    if len(boxes) == 0 or len(xyz) == 0:
+        return np.zeros(len(xyz), bool)
+    d = xyz[:, None] - boxes[None, :, :3]                                  # (N, R, 3)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    lx, ly = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    inside = (np.abs(lx) <= boxes[:, 3] / 2) & (np.abs(ly) <= boxes[:, 4] / 2) & (np.abs(d[..., 2]) <= boxes[:, 5] / 2)
+    return inside.any(1)
 
 
 def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
@@ -490,7 +504,9 @@ def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
     count as none (GT: no attribute error; prediction: wrong), missing velocity_valid as valid.
     Before matching, as the devkit's filter_eval_boxes: GT and predictions at BEV distance from the ego
     >= class_range[class] are dropped (default CLASS_RANGE, "cyclist" as "bicycle"), and where the GT
-    carries num_pts (LiDAR + radar points; the nuScenes reader does), GT boxes with num_pts == 0.
+    carries num_pts (LiDAR + radar points; the nuScenes reader does), GT boxes with num_pts == 0, and
+    where it carries bike_racks (per sample (R, 7), boxes as above without velocity), bicycle and
+    motorcycle GT and predictions whose centre lies in a rack (in_boxes).
     Per class: accumulate at each threshold in DIST_THS, AP = calc_ap; TP errors (calc_tp) at 2 m:
     trans_err = BEV centre distance (m), scale_err = 1 - scale_iou, orient_err = yaw_diff (period pi
     for barrier, else 2 pi; rad), vel_err = L2 of (vx, vy) (m/s), attr_err = 1 - attribute accuracy;
@@ -506,7 +522,10 @@ def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
         raise ValueError(f"preds and gts: expected one entry per sample, got {len(preds)} and {len(gts)}")
     C = len(class_names)
     P = _normalise(preds, "preds", C, ("boxes", "scores", "labels"))
-    G = _normalise(gts, "gts", C, ("boxes", "labels"))
+    racks = []
+    G = _normalise(gts, "gts", C, ("boxes", "labels"), racks)
+    if racks and len(racks) != len(G):
+        raise ValueError(f"gts: bike_racks given for {len(racks)} of {len(G)} samples (all or none)")
     if class_range is None:
         unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in CLASS_RANGE]
         if unknown:
@@ -516,6 +535,10 @@ def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
     P = [_keep(p, np.hypot(p["boxes"][:, 0], p["boxes"][:, 1]) < rng[p["labels"]]) for p in P]
     G = [_keep(g, (np.hypot(g["boxes"][:, 0], g["boxes"][:, 1]) < rng[g["labels"]]) &
                (g["num_pts"] != 0 if "num_pts" in g else True)) for g in G]
+    if racks:                                           # bicycles / motorcycles centred in a bike rack
+        cyc = np.array([NUSCENES_NAME.get(n, n) in ("bicycle", "motorcycle") for n in class_names])
+        P = [_keep(p, ~(cyc[p["labels"]] & in_boxes(p["boxes"][:, :3], r))) for p, r in zip(P, racks)]
+        G = [_keep(g, ~(cyc[g["labels"]] & in_boxes(g["boxes"][:, :3], r))) for g, r in zip(G, racks)]
     label_aps, label_tp = {}, {}
     for c, name in enumerate(class_names):
         rule = NUSCENES_NAME.get(name, name)

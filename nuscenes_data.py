@@ -37,8 +37,9 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
               next annotations, one-sided at a track end, none if > 1.5 s apart, 3 s centred) rotated
               into the ego frame; no velocity -> (0, 0), as mmdet3d does.
 - attributes, num_pts, velocity_valid   per box: its attribute (data.ATTRIBUTE_NAMES index, -1 none),
-              num_lidar_pts + num_radar_pts, and whether box_velocity exists: what the devkit's
-              evaluation reads (detect.evaluate_detections).
+              num_lidar_pts + num_radar_pts, and whether box_velocity exists; bike_racks (R, 7) the
+              sample's bicycle racks (x, y, z, l, w, h, yaw): what the devkit's evaluation reads
+              (detect.evaluate_detections).
 - sample_token, ego_to_global   the keyframe's sample token and (4, 4) float64 global_from_ego: what
               a nuScenes submission needs (detect.nuscenes_submission).
 - scene_seed  the dataset index.
@@ -384,16 +385,21 @@ class NuScenesScenes(torch.utils.data.Dataset):
     def _boxes(self, sample, frame_pose):
         """-> boxes (K, 9), labels (K,) of the sample's annotations in the frame's ego frame, and the
         devkit's evaluation fields: attributes (K,) ATTRIBUTE_NAMES index (-1: none), num_pts (K,)
-        num_lidar_pts + num_radar_pts, velocity_valid (K,) (box_velocity was not NaN)."""
-        inv, rows, labels, extra = np.linalg.inv(frame_pose), [], [], []
+        num_lidar_pts + num_radar_pts, velocity_valid (K,) (box_velocity was not NaN); and bike_racks
+        (R, 7) x, y, z, l, w, h, yaw of the sample's static_object.bicycle_rack annotations (all, uncropped)."""
+        inv, rows, labels, extra, racks = np.linalg.inv(frame_pose), [], [], [], []
         for tok in self.anns.get(sample, []):
             ann = self.db.t["sample_annotation"][tok]
             inst = self.db.get("instance", ann["instance_token"], f"sample_annotation {tok!r}")
             name = self.db.get("category", inst["category_token"], f"instance {inst['token']!r}")["name"]
-            if name not in CATEGORY_TO_CLASS:
+            if name not in CATEGORY_TO_CLASS and name != "static_object.bicycle_rack":
                 continue
             c = inv[:3, :3] @ ann["translation"] + inv[:3, 3]
             r = inv[:3, :3] @ quat_to_matrix(ann["rotation"])
+            if name == "static_object.bicycle_rack":                    # for the devkit's bike-rack filter
+                w, l, h = ann["size"]
+                racks.append([*c, l, w, h, math.atan2(r[1, 0], r[0, 0])])
+                continue
             v = inv[:3, :3] @ np.nan_to_num(self._velocity(ann))       # no velocity -> 0
             w, l, h = ann["size"]
             rows.append([*c, l, w, h, math.atan2(r[1, 0], r[0, 0]), v[0], v[1]])
@@ -410,7 +416,8 @@ class NuScenesScenes(torch.utils.data.Dataset):
         return (torch.from_numpy(boxes[keep].astype(F32)), torch.from_numpy(labels[keep]),
                 {"attributes": torch.from_numpy(attr[keep].astype(np.int64)),
                  "num_pts": torch.from_numpy(num_pts[keep].astype(np.int64)),
-                 "velocity_valid": torch.from_numpy(vel_ok[keep].astype(bool))})
+                 "velocity_valid": torch.from_numpy(vel_ok[keep].astype(bool)),
+                 "bike_racks": torch.from_numpy(np.asarray(racks, np.float64).reshape(-1, 7).astype(F32))})
 
     def __getitem__(self, i):
         if not 0 <= i < len(self.index):
@@ -440,7 +447,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "lidar_origin": torch.from_numpy(np.stack([o for _, o in lidar]).astype(F32)),  # (T_f + 1, 3)
             "boxes": boxes,
             "labels": labels,
-            **box_eval,                                                  # attributes, num_pts, velocity_valid
+            **box_eval,                                 # attributes, num_pts, velocity_valid, bike_racks
             "sample_token": frames[T_in - 1],                            # for a nuScenes submission
             "ego_to_global": torch.from_numpy(P[T_in - 1]),             # (4, 4) float64, LIDAR_TOP ego pose
             "scene_seed": i,

@@ -448,3 +448,15 @@ def test_label_efficiency_table(tmp_path):
     res = label_efficiency(cfg, tc, samples, samples, str(path), lines.append, fractions=(0.5, 1.0))
     assert list(res["rows"]) == ["0.5", "1.0"] and res["rows"]["0.5"]["scratch"]["labelled_scenes"] == 1
     assert any("loaded" in l for l in lines) and sum(l.lstrip().startswith(("0.5", "1 ")) for l in lines) == 2
+
+
+def test_bike_rack_filter():
+    """With bike_racks, bicycle / motorcycle GT and predictions centred in a rack (in the rack's yawed frame)
+    are dropped; other classes in a rack are kept. The rack is yawed by pi / 2: 4 m along y, 1 m along x."""
+    names = ("car", "bicycle", "motorcycle")
+    rack = [[10.0, 0.0, 0.5, 4.0, 1.0, 2.0, math.pi / 2]]
+    gt = sample([box(10, 1.9), box(10, 1.9, size=(1.8, 0.6, 1.7)), box(10.6, 0, size=(1.8, 0.6, 1.7)),
+                 box(10.4, -1.9, size=(2.0, 0.8, 1.5))], [0, 1, 1, 2], bike_racks=rack)
+    pred = sample([box(10, 1.9), box(10, 1.9, size=(1.8, 0.6, 1.7))], [0, 1], [0.9, 0.8], bike_racks=rack)
+    m = evaluate_detections([pred], [gt], class_names=names)
+    assert m["n_gt"] == {"car": 1, "bicycle": 1, "motorcycle": 0} and m["n_pred"] == {"car": 1, "bicycle": 0, "motorcycle": 0}

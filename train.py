@@ -598,8 +598,8 @@ def predict_detections(model, val_pool, batch_size=4, score_thresh=0.05, top_k=1
         batch = _without_lidar(collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))]))
         preds += [{k: v.cpu() for k, v in p.items()} for p in model.predict(to_device(batch, device), score_thresh, top_k)]
         for b in range(len(batch["boxes"])):
-            gts.append({k: batch[k][b] for k in ("boxes", "labels", "attributes", "num_pts", "velocity_valid")
-                        if k in batch})
+            gts.append({k: batch[k][b] for k in ("boxes", "labels", "attributes", "num_pts", "velocity_valid",
+                                                 "bike_racks") if k in batch})
             extras.append({k: batch[k][b] for k in ("sample_token", "ego_to_global") if k in batch})
     model.train()
     return preds, gts, extras
