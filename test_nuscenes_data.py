@@ -73,12 +73,13 @@ def test_fields_and_shapes_equal_synthetic_scenes_and_collate(nus_root):
     assert len(ds) == 2 * (NUS_N_KF - 7)                                   # windows of 8 keyframes per scene
     ref = SyntheticScenes(SceneConfig(history=1, n_future=6, n_cam=6, img_hw=NUS_HW, n_sweeps=6), 0, 1)[0]
     got = ds[1]
-    assert got.keys() == ref.keys()
+    # plus what only a nuScenes evaluation / submission needs
+    assert got.keys() == ref.keys() | {"num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global"}
     for k, r in ref.items():
         g = got[k]
         if torch.is_tensor(r):
             assert g.dtype == r.dtype and g.shape[1:] == r.shape[1:], k
-            assert k == "boxes" or k == "labels" or g.shape == r.shape, k
+            assert k in ("boxes", "labels", "attributes") or g.shape == r.shape, k
             assert torch.isfinite(g.float()).all(), k
         elif isinstance(r, list):
             assert len(g) == len(r) and all(a.dtype == b.dtype and a.shape[1:] == b.shape[1:] for a, b in zip(g, r)), k
