@@ -325,16 +325,21 @@ def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_
 
 
 def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
-    """--task detect on the fixture (one step), then --eval_only: results.json with the official metrics
-    and nuscenes_submission.json keyed by the held-out sample tokens, boxes in the global frame."""
+    """--task detect --eval_only on the fixture with a (randomly initialised) detector checkpoint in
+    train.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
+    held-out sample tokens."""
     import train as train_mod
-    flags = ["--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32",
-             "--mig_groups", "2", "--occ_bins", "4", "--radar_pfn_dim", "8", "--img_h", "90", "--img_w", "160",
-             "--n_cam", "6", "--n_sweeps", "2", "--n_future", "1", "--n_future_eval", "1", "--steps", "1",
-             "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
-             "--version", NUS_VERSION, "--out_dir", str(tmp_path), "--task", "detect"]
-    train_mod.main(["--tiny", *flags])
-    train_mod.main(["--tiny", *flags, "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt")])
+    from crisp import CRISPConfig
+    from detect import CRISPDetector
+    cfg = CRISPConfig.preset("tiny", bev_h=8, bev_w=8, dim=16, heads=2, layers=1, ffn_dim=32, mig_groups=2, occ_bins=4,
+                             radar_pfn_dim=8, img_h=90, img_w=160, n_cam=6, n_sweeps=2, n_future=1, n_future_eval=1,
+                             w_tau=[1.0, 1.0])
+    torch.manual_seed(0)
+    torch.save({"model": CRISPDetector(cfg, class_names=nus.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
+                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES)}, tmp_path / "ckpt_detect.pt")
+    train_mod.main(["--tiny", "--task", "detect", "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt"),
+                    "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
+                    "--version", NUS_VERSION, "--out_dir", str(tmp_path)])
     res = json.load(open(tmp_path / "results.json"))
     assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
     sub = json.load(open(tmp_path / "nuscenes_submission.json"))
