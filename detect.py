@@ -393,6 +393,8 @@ def accumulate(P, G, c, dist_th, period=2 * np.pi):
                 if d[j] < dist_th:
                     match[n], free[j] = j, False
         hit = match >= 0
+        # errors against the matched GT; a FP gets a placeholder partner (its errors are never read: only
+        # the TPs enter the running means below)
         q, gb = p["boxes"][pm], g["boxes"][gm][np.maximum(match, 0)] if len(gm) else p["boxes"][pm]
         e = {"trans_err": np.linalg.norm(q[:, :2] - gb[:, :2], axis=1),
              "scale_err": 1 - scale_iou(gb[:, 3:6], q[:, 3:6]),
