@@ -45,8 +45,8 @@ index -1 = frame t), T_f = n_future, N_cam cameras.
               centre is inside pc_range (x, y) at frame t, in frame t's ego frame
               (velocity = world velocity rotated into that frame, m/s).
 - labels      int64 (K,): index into CLASSES.
-- attributes  int64 (K,): index into ATTRIBUTE_NAMES of each box's nuScenes attribute, from the
-              agent's state (agent_attributes); -1 = the class has none (nuScenes barrier, cone).
+- attributes  int64 (K,): index into ATTRIBUTE_NAMES of each box's attribute, from the agent's
+              state (agent_attributes); -1 would mean none (every synthetic class has one).
 - scene_seed  int: seed * 2**32 + i (decode with divmod(scene_seed, 2**32)).
 
 `python data.py --preview out.png` draws the cameras and a BEV of LiDAR and radar.
@@ -60,15 +60,9 @@ import numpy as np
 import torch
 
 CLASSES = ("car", "truck", "pedestrian", "cyclist")
-# the devkit's 8 detection attributes (eval/detection/constants.py order) and the ones each class may
-# take; the synthetic "cyclist" takes the nuScenes bicycle's; barrier and traffic_cone take none
+# the 8 detection attribute names (the detection devkit's order); agent_attributes gives each agent one
 ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
                    "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
-_VEHICLE, _CYCLE = ("vehicle.moving", "vehicle.parked", "vehicle.stopped"), ("cycle.with_rider", "cycle.without_rider")
-CLASS_ATTRIBUTES = {"car": _VEHICLE, "truck": _VEHICLE, "bus": _VEHICLE, "trailer": _VEHICLE,
-                    "construction_vehicle": _VEHICLE, "motorcycle": _CYCLE, "bicycle": _CYCLE, "cyclist": _CYCLE,
-                    "pedestrian": ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing"),
-                    "barrier": (), "traffic_cone": ()}
 LANES_Y = (-5.25, -1.75, 1.75, 5.25)
 SIZES = np.array([[4.5, 1.9, 1.6], [8.0, 2.5, 3.0], [0.6, 0.6, 1.8], [1.8, 0.6, 1.7]])  # l, w, h
 PALETTE = (  # a few colours per class; an agent draws one (never from its speed)
@@ -279,7 +273,7 @@ class World:
 
 
 def agent_attributes(label, vel, moving_speed=0.1):
-    """nuScenes attribute index (ATTRIBUTE_NAMES) of agents label (K,) CLASSES index, world velocity
+    """Attribute index (ATTRIBUTE_NAMES) of agents label (K,) CLASSES index, world velocity
     (K, 2): a vehicle is moving above moving_speed m/s, else parked (the world's still vehicles are
     parked at the kerb, none stops in traffic); a pedestrian moving, else standing; a cyclist always
     has its rider."""
@@ -519,7 +513,7 @@ def ground_color(x, y):
     return np.where(stripe[:, None], F32(0.95), col).astype(F32)
 
 
-# keys some samples carry (detection GT extras; nuScenes: sample_token, ego_to_global): collated as lists
+# keys some datasets' samples carry (detection GT extras, sample_token, ego_to_global): collated as lists
 OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global")
 
 

@@ -23,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from crisp import CRISP, CRISPConfig
-from data import ATTRIBUTE_NAMES, CLASS_ATTRIBUTES, CLASSES
+from data import ATTRIBUTE_NAMES, CLASSES
 
 HM_BIAS = -2.19          # CenterPoint: sigmoid(-2.19) ~ 0.1 initial foreground probability
 REG_DIMS = {"offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
@@ -324,6 +324,13 @@ CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_v
 # TP errors the devkit does not define for a class (reported NaN, left out of the class means)
 UNDEFINED_TP = {"traffic_cone": ("orient_err", "vel_err", "attr_err"), "barrier": ("vel_err", "attr_err")}
 NUSCENES_NAME = {"cyclist": "bicycle"}   # the synthetic classes' nuScenes counterparts for the class rules
+# the attributes (data.ATTRIBUTE_NAMES) each detection class may take (the devkit's detection README);
+# barrier and traffic_cone take none
+_VEHICLE, _CYCLE = ("vehicle.moving", "vehicle.parked", "vehicle.stopped"), ("cycle.with_rider", "cycle.without_rider")
+CLASS_ATTRIBUTES = {"car": _VEHICLE, "truck": _VEHICLE, "bus": _VEHICLE, "trailer": _VEHICLE,
+                    "construction_vehicle": _VEHICLE, "motorcycle": _CYCLE, "bicycle": _CYCLE,
+                    "pedestrian": ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing"),
+                    "barrier": (), "traffic_cone": ()}
 
 
 def _np(x):
