@@ -1,7 +1,8 @@
 """Pretrain CRISP by forecasting future LiDAR, and evaluate the forecasts.
 
     python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~5 min
-    python train.py --tiny --component_ablation     # the paper's component ablation in miniature
+    python train.py --tiny --table component        # an ablation table of the paper (component, radar_encoder,
+                                                    # tsa, rendering, history), 2 seeds, ~15 min
     python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
     python train.py --tiny --task detect --init out/tiny/ckpt.pt --label_fraction 0.25   # finetune detection
     python train.py --tiny --task detect --label_efficiency true --init out/tiny/ckpt.pt --steps 60 --warmup 10 \
@@ -56,12 +57,17 @@ class TrainConfig:
     val_scenes: int = 24             # held-out scenes (seed = --val_seed, disjoint from training)
     val_seed: int = 1000
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
-    component_ablation: bool = False
+    component_ablation: bool = False  # alias of --table component
+    table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering, history
+    seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
+    det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
+    det_boot: int = 200              # --table: bootstrap resamples of the detection differences
     eval_only: bool = False
     init: str = ""
     epochs: float = 0.0              # > 0: steps = ceil(epochs * training samples / batch_size)
     ckpt_every: int = 0              # 0 = only at the end
     img_ckpt: str = ""               # torchvision / FCOS3D-style ResNet checkpoint for the image encoder
+    img_ckpt_style: str = ""         # its style, stated (the weights cannot tell): "pytorch" | "caffe" (FCOS3D)
     workers: int = 0                 # DataLoader worker processes that prefetch batches (nuScenes: 4+)
     resume: bool = False             # continue from the checkpoint in out_dir
     stop_at: int = 0                 # stop after this many steps, as if interrupted (0 = run to the end)
@@ -73,16 +79,24 @@ class TrainConfig:
     backbone_lr_mult: float = 1.0    # detect: lr multiplier of a pretrained backbone (the new head gets 1)
     data: str = "synthetic"          # "synthetic" | "nuscenes"
     dataroot: str = ""               # nuScenes: the folder holding <version>/, samples/, sweeps/
-    version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini
-    val_scene_list: str = ""         # nuScenes: file of held-out scene names ("" = every 10th scene by name)
+    version: str = "v1.0-trainval"   # nuScenes: v1.0-trainval | v1.0-mini (official splits) | other + val_scene_list
+    val_scene_list: str = ""         # nuScenes: file of val scene names ("" = the official split, nuscenes_splits.json)
+    pretrain_interval: int = 1       # nuScenes pretraining: every k-th train sample (ViDAR's load_frame_interval)
+    detect_interval: int = 1         # nuScenes detection finetuning: every k-th train sample
+    lidar_sweeps: int = 2            # nuScenes training targets: keyframe + k previous LiDAR sweeps (ViDAR: 2)
+    procs: int = 0                   # models trained at once in forked processes, threads split among them
+                                     # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
 
 
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
                   grad_clip=35.0, data="nuscenes", out_dir="out/paper", val_scenes=6019, workers=4),
+    # the paper's ablation setting: pretraining on a fixed 1/8 of the train split (every 8th sample, as
+    # ViDAR's 1/8 configs), detection finetuning on a fixed 1/4 (every 4th), evaluation on all of val
     "ablation": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
-                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4),
+                     grad_clip=35.0, data="nuscenes", out_dir="out/ablation_preset", val_scenes=6019, workers=4,
+                     pretrain_interval=8, detect_interval=4),
 }
 
 
@@ -120,7 +134,10 @@ def parse_args(argv=None):
     if "n_future" in over and "w_tau" not in over:
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
-    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **tover})
+    if tover.get("component_ablation") and not tover.get("table"):
+        tover["table"] = "component"                  # the old flag is an alias
+    table = TABLE_TRAIN if tover.get("table") and preset == "tiny" else {}
+    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **table, **tover})
 
 
 POSITIVE_TRAIN = ("steps", "batch_size", "train_scenes", "val_scenes", "log_every", "grad_accum")
@@ -190,6 +207,27 @@ def to_device(batch, device):
     return {k: move(v) for k, v in batch.items()}
 
 
+class TrainCollate:
+    """collate + the model's sample-only training targets (thinned LiDAR, occupancy targets of Eq. (18)),
+    built the first time a sample is drawn and kept in the sample (a pool of dicts keeps them for the
+    run; worker processes and lazily read datasets rebuild them): ray traversal once per sample, not
+    every step. Same values as building them in the step."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, samples):
+        key = self.model.target_key()
+        for s in samples:
+            if s.get("_target_key") != key:
+                s["_targets"], s["_target_key"] = self.model.sample_targets(s), key
+        batch = collate(samples)
+        batch["target_key"] = key
+        batch["target_lidar"] = [s["_targets"][0] for s in samples]
+        batch["target_occ"] = [s["_targets"][1] for s in samples]
+        return batch
+
+
 def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
     """Render `n` synthetic scenes once (shared by every model trained in this run); with --data nuscenes
     the keyframes of the split instead, read lazily (val: at most n, evenly spaced)."""
@@ -207,38 +245,56 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
 _NUSCENES = {}
 
 
+class SplitSamples(torch.utils.data.Subset):
+    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets."""
+
+    def __init__(self, dataset, indices, lidar_sweeps=0):
+        super().__init__(dataset, indices)
+        self.lidar_sweeps = lidar_sweeps
+
+    def __getitem__(self, i):
+        return self.dataset.sample(self.indices[i], self.lidar_sweeps)
+
+    def __getitems__(self, indices):
+        return [self[i] for i in indices]
+
+
 def nuscenes_pool(cfg, tc, split, n, log=print):
-    """The keyframes of one split of a nuScenes download, read lazily. Held-out scenes: the official
-    val split when the devkit is installed (its scene lists only), else the names listed in
-    --val_scene_list, else every 10th scene by name."""
-    from nuscenes_data import CAMERAS, NuScenesScenes
+    """The keyframes of one split of a nuScenes download, read lazily. Scenes: the official train / val
+    lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json), or --val_scene_list (val; train is
+    every other scene), required for other versions. train: every --pretrain_interval-th sample
+    (--detect_interval-th for --task detect), targets with --lidar_sweeps sweeps (ViDAR's training
+    pipeline); val: at most n samples, evenly spaced, keyframe LiDAR alone (ViDAR's test pipeline)."""
+    from nuscenes_data import CAMERAS, NuScenesScenes, split_scenes
     if not tc.dataroot or cfg.n_cam != len(CAMERAS):
         raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
     t0 = time.time()
-    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps)
+    names, val = split_scenes(tc.version, split, tc.val_scene_list)   # refuses unknown versions before reading
+    if min(tc.pretrain_interval, tc.detect_interval) < 1 or tc.lidar_sweeps < 0:
+        raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
+                         f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
+    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps,
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe")
     if key not in _NUSCENES:                             # train and val share one reader
+        # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
+        norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
+            if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
         _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
                                         n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
-                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range)
+                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range, **norm)
     ds = _NUSCENES[key]
-    names = sorted(set(ds.index_scene))
-    if tc.val_scene_list:
-        val = set(open(tc.val_scene_list).read().split())
-    else:
-        try:
-            from nuscenes.utils import splits          # optional: the official split lists
-            val = set(splits.mini_val if "mini" in tc.version else splits.val)
-        except ImportError:
-            val = set(names[::10])
-    idx = [i for i, s in enumerate(ds.index_scene) if (s in val) == (split == "val")]
+    idx = [i for i, s in enumerate(ds.index_scene) if (s in names if names is not None else s not in val)]
     if split == "val" and n < len(idx):
         idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
+    interval = tc.detect_interval if tc.task == "detect" else tc.pretrain_interval
+    if split == "train" and interval > 1:
+        idx = idx[::interval]                           # fixed subset: every k-th sample in scene order
     if not idx:
         raise ValueError(f"nuScenes {tc.version}: the {split} split has no keyframes with {cfg.history} history "
                          f"and {max(cfg.n_future, cfg.n_future_eval)} future frames")
     log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
         f"({time.time() - t0:.1f} s to index)")
-    return torch.utils.data.Subset(ds, idx)
+    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0)
 
 
 def batch_indices(n_pool, batch_size, seed, step):
@@ -428,23 +484,55 @@ def restore_rng(rng):
 IMG_CKPT_PREFIXES = ("module.", "backbone.", "img_backbone.", "model.")
 
 
-def load_image_backbone(img_encoder, path):
+def load_image_backbone(img_encoder, path, style=""):
     """Load a torchvision ResNet (or an FCOS3D / mmdet-style `img_backbone.` / `backbone.` checkpoint)
-    into the image encoder, whose ResNet parameters carry torchvision's names. Keys are matched by
-    name after stripping those prefixes and by shape; returns what matched, for the log."""
+    into the ResNet of the image encoder (crisp.ResNetFPN; torchvision's / mmdet's names). Keys are
+    matched by name after stripping those prefixes; returns what matched, for the log.
+
+    Refused (ValueError), so that a checkpoint never loads silently into the wrong network:
+    - `style` not stated or not the encoder's: caffe- and pytorch-style bottlenecks differ only in
+      which conv carries the stride, so their weights have the same names and shapes and the file
+      cannot tell (FCOS3D's R101-DCN is caffe; torchvision's ResNets are pytorch style, and a file with
+      torchvision's classifier `fc.weight` stated "caffe" is refused);
+    - DCN layout: the stages whose conv2 has `conv_offset` (mmcv's DCNv2) differ from the encoder's;
+    - a ResNet tensor of the encoder missing from the file, or present with another shape.
+    The FPN is not read (FCOS3D's neck is not BEVFormer's)."""
+    from crisp import ResNetFPN
+    if not isinstance(img_encoder, ResNetFPN):
+        raise ValueError(f"--img_ckpt: expected a ResNet image encoder (--img_backbone resnet50|resnet101), got "
+                         f"{type(img_encoder).__name__}")
+    if style not in ("pytorch", "caffe"):
+        raise ValueError(f"--img_ckpt needs --img_ckpt_style pytorch|caffe (got {style!r}): caffe- and "
+                         f"pytorch-style ResNet weights have the same names and shapes, so the file cannot tell")
+    if style != img_encoder.style:
+        raise ValueError(f"--img_ckpt {path}: a {style}-style checkpoint for a {img_encoder.style}-style encoder "
+                         f"(--img_style {style} builds the matching network)")
     state = torch.load(path, map_location="cpu", weights_only=True)
     state = state.get("state_dict", state.get("model", state)) if isinstance(state, dict) else state
-    own = img_encoder.state_dict()
-    picked, unexpected = {}, []
+    stripped = {}
     for k, v in state.items():
         for p in IMG_CKPT_PREFIXES:
             k = k[len(p):] if k.startswith(p) else k
-        if k in own and own[k].shape == v.shape:
-            picked[k] = v
-        else:
-            unexpected.append(k)
+        stripped[k] = v
+    if style == "caffe" and "fc.weight" in stripped:
+        raise ValueError(f"--img_ckpt {path}: has torchvision's classifier fc.weight, so it is a torchvision "
+                         f"(pytorch-style) ResNet, but --img_ckpt_style caffe was stated")
+    def dcn_stages(keys):
+        return sorted({k.split(".")[0] for k in keys if k.startswith("layer") and ".conv2.conv_offset." in k})
+    own = img_encoder.state_dict()
+    if dcn_stages(stripped) != dcn_stages(own):
+        raise ValueError(f"--img_ckpt {path}: DCNv2 (conv2.conv_offset) in {dcn_stages(stripped) or 'no stage'}, "
+                         f"the encoder has it in {dcn_stages(own) or 'no stage'} (--img_dcn)")
+    picked = {k: v for k, v in stripped.items() if k in own and own[k].shape == v.shape}
+    resnet = [k for k in own if not k.startswith("fpn_") and not k.endswith("num_batches_tracked")]
+    bad = [k for k in resnet if k not in picked]
+    if bad:
+        shapes = [f"{k} {tuple(stripped[k].shape)} vs {tuple(own[k].shape)}" for k in bad if k in stripped]
+        raise ValueError(f"--img_ckpt {path}: {len(bad)} ResNet tensors of the encoder are missing or differ in "
+                         f"shape (e.g. {(shapes or bad)[:3]}); another depth or architecture?")
     img_encoder.load_state_dict(picked, strict=False)
-    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "unexpected": unexpected}
+    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "style": style,
+            "unexpected": [k for k in stripped if k not in picked]}
 
 
 def load_model(path, device="cpu"):
@@ -488,8 +576,8 @@ def train(cfg, tc, pool, name, out_path, log=print):
     torch.manual_seed(tc.seed)
     model = CRISP(cfg).to(device)
     if tc.img_ckpt and not tc.resume:
-        report = load_image_backbone(model.img_encoder, tc.img_ckpt)
-        log(f"[{name}] --img_ckpt {tc.img_ckpt}: {report['loaded']} tensors loaded, "
+        report = load_image_backbone(model.img_encoder, tc.img_ckpt, tc.img_ckpt_style)
+        log(f"[{name}] --img_ckpt {tc.img_ckpt} ({report['style']} style): {report['loaded']} tensors loaded, "
             f"{len(report['missing'])} missing (e.g. {report['missing'][:3]}), {len(report['unexpected'])} unused")
     if tc.epochs > 0:
         tc = replace(tc, steps=math.ceil(tc.epochs * len(pool) / tc.batch_size))
@@ -528,7 +616,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
                      for idx in [batch_indices(len(pool), tc.batch_size, tc.seed, step)[rank::world]]
                      for m in range(tc.grad_accum)]
     # its own generator: creating the iterator must not advance the global RNG (exact resume)
-    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=collate,
+    loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=TrainCollate(model),
                                               num_workers=tc.workers, generator=torch.Generator()))
     for step in range(start, stop):
         lr = lr_at(step, tc)
@@ -567,6 +655,67 @@ def train(cfg, tc, pool, name, out_path, log=print):
         save_checkpoint(out_path, model, opt, stop, cfg, tc, history)
         log(f"[{name}] trained {stop - start} steps in {train_s:.1f} s -> {out_path}")
     return model, train_s, history
+
+
+def _train_child(queue, job, cfg, tc, pool, threads):
+    """Forked worker of train_models: one model, `threads` threads; log lines and the result go to the parent."""
+    name, row, path = job
+    try:
+        torch.set_num_threads(threads)
+        _, s, _ = train(replace(cfg, **row), tc, pool, name, path, log=lambda msg: queue.put(("log", name, msg)))
+        queue.put(("done", name, s))
+    except BaseException as e:                             # noqa: BLE001 -- re-raised by the parent
+        import pickle
+        import traceback
+        try:
+            pickle.dumps(e)
+        except Exception:                                  # noqa: BLE001
+            e = None
+        queue.put(("error", name, (e, traceback.format_exc())))
+
+
+def train_models(cfg, tc, pool, jobs, log=print):
+    """Train every (name, config overrides, checkpoint path) of `jobs` -> ({name: model}, total train s).
+
+    On a CPU, models are trained tc.procs at a time in forked processes with the threads split among
+    them (each a pure function of its seed, as in one process): small ops scale badly over OpenMP
+    threads, so two 1-thread trainings side by side beat two 2-thread trainings in turn on 2 cores.
+    Results come back through the checkpoints."""
+    rank, world, _ = dist_info()
+    procs = tc.procs or (2 if tc.device == "cpu" and world == 1 and torch.get_num_threads() >= 2 else 1)
+    procs = min(procs, len(jobs))
+    if procs <= 1 or world > 1 or tc.device != "cpu":
+        models, total = {}, 0.0
+        for name, row, path in jobs:
+            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, path, log)
+            total += s
+        return models, total
+    import multiprocessing as mp
+    ctx = mp.get_context("fork")                      # the children share the rendered pool, copy-on-write
+    queue = ctx.Queue()
+    threads = max(1, torch.get_num_threads() // procs)
+    log(f"training {len(jobs)} models {procs} at a time in forked processes, {threads} thread(s) each")
+    todo, running, total = list(jobs), {}, 0.0
+    while todo or running:
+        while todo and len(running) < procs:
+            job = todo.pop(0)
+            running[job[0]] = ctx.Process(target=_train_child, args=(queue, job, cfg, tc, pool, threads))
+            running[job[0]].start()
+        kind, name, payload = queue.get()
+        if kind == "log":
+            log(payload)
+            continue
+        running.pop(name).join()
+        if kind == "error":
+            for p in running.values():
+                p.terminate()
+            exc, tb = payload
+            if isinstance(exc, (CheckpointError, DivergedError, SystemExit)):
+                raise exc                                  # the one-line errors of a run, as in one process
+            raise RuntimeError(f"training {name} failed in its process:\n{tb}")
+        total += payload
+    models = {name: load_model(path, tc.device)[0] for name, _, path in jobs if os.path.exists(path)}
+    return models, total
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -635,8 +784,8 @@ def evaluate(models, val_pool, cfg, batch_size=4, log=print):
                 example[name] = fc[0]
         if s == 0:
             example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
-    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee]}
-           for name, (cd, aee) in sums.items()}
+    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee],
+                  "cd_per_scene": cd, "aee_per_scene": aee} for name, (cd, aee) in sums.items()}
     return res, example
 
 
@@ -893,13 +1042,278 @@ def eval_detector_only(tc, names, log, t_start):
     log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, 'results.json')}")
 
 
-ABLATION_ROWS = {   # the component ablation of the paper, cumulative rows (Table "ablation_main")
-    "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
-    "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
-    "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
-    "+ enhanced radar encoder": dict(),
+# --------------------------------------------------------------------------- ablation tables
+
+# The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
+# in order; the paired differences compare each row with the one above it.
+ABLATION_TABLES = {
+    "component": {      # Table "ablation_main": cumulative
+        "ViDAR (camera-only)": dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False),
+        "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
+        "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
+        "+ enhanced radar encoder": dict(),
+    },
+    "radar_encoder": {  # Table "ablation_radar_encoder": cumulative, the rest of CRISP as is
+        "PointPillars": dict(ego_aware=False, calibrate=False),
+        "+ ego-motion awareness": dict(calibrate=False),
+        "+ residual spatial calibration": dict(),
+    },
+    "tsa": {            # Table "ablation_tsa": cumulative
+        "standard TSA": dict(radar_prime=False, temporal_gate=False),
+        "+ gated radar conditioning": dict(temporal_gate=False),
+        "+ temporal gating": dict(),
+    },
+    "rendering": {      # Table "ablation_rendering": alternatives for the fusion in multimodal rendering
+        "adaptive scalar weight": dict(fusion="scalar"),
+        "full gating": dict(fusion="full"),
+        "innovation gating": dict(),
+    },
+    "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
+        "0 s": dict(history=0),
+        "1 s": dict(history=2),
+        "3 s": dict(history=6),
+    },
 }
+ABLATION_ROWS = ABLATION_TABLES["component"]
 CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
+# --table on the tiny preset: a smaller per-row budget so that one table fits ~15 min of 2 CPU cores
+TABLE_TRAIN = dict(steps=100, warmup=10, train_scenes=120, det_steps=40, out_dir="out/ablation")
+TABLE_HORIZONS = (1.0, 2.0, 3.0)                     # the paper's CD / AEE columns, s
+
+
+def mean_std(values):
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) of a list of numbers."""
+    v = np.asarray(values, np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95):
+    """Percentile bootstrap interval of stat(seed_idx, scene_idx) (a number, or an array of numbers:
+    one interval each): each resample draws n_seeds training seeds and n_scenes validation scenes with
+    replacement (numpy default_rng(seed): deterministic)."""
+    rng = np.random.default_rng(seed)
+    vals = np.array([stat(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes))
+                     for _ in range(n_boot)])
+    lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
+
+
+def paired_difference(a, b, n_boot=2000, seed=0, level=0.95):
+    """Paired difference b - a of two rows' per-scene metrics a, b (n_seeds, n_scenes) (same seeds, same
+    scenes): (mean, lo, hi), the interval from bootstrap_interval over seeds and scenes jointly."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"paired_difference: expected (n_seeds, n_scenes) arrays, got shape {d.shape}")
+    return (float(d.mean()),) + bootstrap_interval(lambda si, ni: d[np.ix_(si, ni)].mean(), *d.shape, n_boot,
+                                                   seed, level)
+
+
+DET_COLUMNS = ("mAP", "NDS", "mAVE")
+
+
+def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95):
+    """Paired differences b - a of the detection columns (mAP, NDS, mAVE are not means over scenes, so
+    they are recomputed on every resample of seeds and scenes). preds_a / preds_b: per seed, a list of
+    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}."""
+    from detect import evaluate_detections
+
+    def metrics(preds, ni):
+        m = evaluate_detections([preds[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
+        return np.array([m[k] for k in DET_COLUMNS])
+
+    def stat(si, ni):
+        return np.mean([metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in si], 0)
+    full = stat(range(len(preds_a)), range(len(gts)))
+    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level)
+    return {k: (float(full[j]), float(lo[j]), float(hi[j])) for j, k in enumerate(DET_COLUMNS)}
+
+
+def with_history(sample, h):
+    """The sample with only its last h + 1 input frames (h history frames); the oldest kept frame's
+    hist_cur_to_prev becomes the identity, as for a sample rendered with history h."""
+    T = sample["images"].shape[0]
+    if not 0 <= h < T:
+        raise ValueError(f"with_history: expected 0 <= h < {T} input frames, got {h}")
+    out = dict(sample)
+    for k in ("images", "lidar2img", "ego_state"):
+        out[k] = sample[k][T - h - 1:]
+    out["radar"] = sample["radar"][T - h - 1:]
+    hc = sample["hist_cur_to_prev"][T - h - 1:].clone()
+    hc[0] = torch.eye(4)
+    out["hist_cur_to_prev"] = hc
+    return out
+
+
+class HistoryView(torch.utils.data.Dataset):
+    """A pool whose samples keep only h history frames (with_history), for the history table."""
+
+    def __init__(self, pool, h):
+        self.pool, self.h = pool, h
+
+    def __len__(self):
+        return len(self.pool)
+
+    def __getitem__(self, i):
+        return with_history(self.pool[i], self.h)
+
+
+def _det_metrics(metrics):
+    """The detection columns of the ablation tables from evaluate_detector's result."""
+    return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
+
+
+@torch.no_grad()
+def detection_predictions(model, val_pool, batch_size=4):
+    """Per-scene decoded detections (evaluate_detector's decoding) and ground truth with its attributes
+    (predict_detections), for the bootstrap."""
+    preds, gts, _ = predict_detections(model, val_pool, batch_size)
+    return preds, gts
+
+
+def _row_key(cfg, tc, seed, render_history):
+    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once."""
+    keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
+            "val_scenes", "val_seed", "epochs", "img_ckpt", "data", "dataroot", "version", "val_scene_list",
+            "det_steps", "backbone_lr_mult", "pretrain_interval", "detect_interval", "lidar_sweeps")
+    blob = json.dumps({"cfg": cfg.to_dict(), "tc": {k: getattr(tc, k) for k in keys}, "seed": seed,
+                       "base_seed": tc.seed, "render_history": render_history}, sort_keys=True)
+    import hashlib
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir, log, class_names):
+    """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
+    for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir."""
+    path = os.path.join(row_dir, "row.json")
+    if os.path.exists(path):
+        log(f"[{name} seed {seed}] cached: {path}")
+        with open(path) as f:
+            res = json.load(f)
+        return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
+    os.makedirs(row_dir, exist_ok=True)
+    t0, c0 = time.time(), time.process_time()
+    ckpt = os.path.join(row_dir, "ckpt.pt")
+    model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
+    t1 = time.time()
+    fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
+    del model
+    t2 = time.time()
+    det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
+    tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
+    det, r = train_detector(cfg, tc_det, det_pool, val_pool, ckpt, det_fraction, log, tc.backbone_lr_mult,
+                            name=f"{name} s{seed} detect", class_names=class_names)
+    preds, gts = detection_predictions(det, val_pool, tc.batch_size)
+    res = {"seed": seed, "cd": fc[name]["cd"], "aee": fc[name]["aee"], "cd_per_scene": fc[name]["cd_per_scene"],
+           "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
+           **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
+           "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
+    torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
+    with open(path, "w") as f:
+        json.dump(res, f)
+    return res, {"preds": preds, "gts": gts}
+
+
+def run_table(cfg, tc, log, t_start):
+    """--table NAME: every row of ABLATION_TABLES[NAME] x --seeds training seeds, same data and budget;
+    prints the paper's columns (mean +- std over seeds) and each row's paired difference from the row
+    above with a 95% bootstrap interval over validation scenes and seeds; writes ablation_<NAME>.json."""
+    if tc.table not in ABLATION_TABLES:
+        raise SystemExit(f"--table: expected one of {sorted(ABLATION_TABLES)}, got {tc.table!r}")
+    if tc.seeds < 1 or dist_info()[1] > 1:
+        raise SystemExit("--table needs --seeds >= 1 and runs in one process (no torchrun)")
+    if tc.data == "nuscenes":
+        from nuscenes_data import NUSCENES_CLASSES as class_names
+    else:
+        from data import CLASSES as class_names
+    rows = ABLATION_TABLES[tc.table]
+    horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
+    cols = [horizons.index(h) for h in TABLE_HORIZONS if h in horizons]
+    # one rendering for every row: at the largest history of the table, sliced per row
+    render_h = max(replace(cfg, **sw).history for sw in rows.values())
+    base = replace(cfg, history=render_h)
+    pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train")
+    val_pool = make_pool(base, tc.val_seed, tc.val_scenes, log, tc, "val")
+    # detection finetuning on a fixed 1/4 of the labels: synthetic, the first 1/4 of the pool's scenes;
+    # nuScenes, every --detect_interval-th train sample (the ablation preset: 4), all of them labelled
+    det_pool, det_fraction = pool, 0.25
+    if tc.data == "nuscenes":
+        det_pool, det_fraction = make_pool(base, tc.seed, tc.train_scenes, log, replace(tc, task="detect"), "train"), 1.0
+    seeds = [tc.seed + k for k in range(tc.seeds)]
+    out_rows, preds = {}, {}
+    for name, sw in rows.items():
+        row_cfg = replace(cfg, **sw)
+        tr, va, de = pool, val_pool, det_pool
+        if row_cfg.history != render_h:
+            tr, va, de = (HistoryView(p, row_cfg.history) for p in (pool, val_pool, det_pool))
+        per_seed, preds[name] = [], []
+        for s in seeds:
+            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
+            res, p = run_row(row_cfg, tc, s, tr, va, de, det_fraction, name, d, log, class_names)
+            per_seed.append(res)
+            preds[name].append(p["preds"])
+            gts = p["gts"]                               # the same held-out scenes for every row
+        out_rows[name] = {"switches": sw, "seeds": per_seed}
+    # mean +- std over seeds, and the paired difference from the previous row
+    names = list(rows)
+    for j, name in enumerate(names):
+        r = out_rows[name]
+        per = r["seeds"]
+        summ = {}
+        for k in cols:
+            summ[f"CD@{horizons[k]:g}s"] = mean_std([p["cd"][k] for p in per])
+            summ[f"AEE@{horizons[k]:g}s"] = mean_std([p["aee"][k] for p in per])
+        for m in ("mAP", "NDS", "mAVE"):
+            summ[m] = mean_std([p[m] for p in per])
+        r["mean_std"] = summ
+        if j == 0:
+            continue
+        prev = out_rows[names[j - 1]]["seeds"]
+        diff = {}
+        for k in cols:
+            for metric in ("cd", "aee"):
+                a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
+                b = np.array([p[f"{metric}_per_scene"][k] for p in per])
+                diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
+        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j))
+        r["diff_vs_previous"] = diff
+    print_ablation_table(tc.table, out_rows, cols, horizons, log)
+    out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
+           "static_cd": out_rows[names[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
+           "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
+           "train_scenes": len(pool), "total_seconds": time.time() - t_start,
+           "interval": "95% percentile bootstrap over validation scenes and training seeds, paired"}
+    path = os.path.join(tc.out_dir, f"ablation_{tc.table}.json")
+    with open(path, "w") as f:
+        json.dump(out, f, indent=1)
+    log(f"total time {time.time() - t_start:.1f} s -> {path}")
+    return out
+
+
+def print_ablation_table(name, rows, cols, horizons, log=print):
+    """Mean +- std over seeds (mAP, NDS in %), then each row minus the row above with its 95% interval;
+    `*` marks an interval that excludes 0 (a resolved effect)."""
+    keys = [f"CD@{horizons[k]:g}s" for k in cols] + [f"AEE@{horizons[k]:g}s" for k in cols] + ["mAP", "NDS", "mAVE"]
+    scale = {"mAP": 100, "NDS": 100}
+    n = len(next(iter(rows.values()))["seeds"])
+    log(f"Ablation '{name}': mean +- std over {n} seed(s); CD m^2, AEE m (lower is better), mAP / NDS % "
+        f"(higher), mAVE m/s (lower)")
+    head = f"{'variant':<32s}" + "".join(f"{k:>15s}" for k in keys)
+    log(head)
+    log("-" * len(head))
+    for row, r in rows.items():
+        log(f"{row:<32s}" + "".join(f"{r['mean_std'][k][0] * scale.get(k, 1):8.3f}"
+                                    f"+-{r['mean_std'][k][1] * scale.get(k, 1):5.3f}" for k in keys))
+    log("Paired difference from the row above, [95% interval]; * = interval excludes 0")
+    log(f"{'variant':<32s}" + "".join(f"{k:>27s}" for k in keys))
+    for row, r in rows.items():
+        if "diff_vs_previous" not in r:
+            continue
+        cells = []
+        for k in keys:
+            d, lo, hi = (v * scale.get(k, 1) for v in r["diff_vs_previous"][k])
+            cells.append(f"{d:+8.3f} [{lo:+7.3f},{hi:+7.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
+        log(f"{row:<32s}" + "".join(cells))
 
 
 def main(argv=None):
@@ -934,6 +1348,12 @@ def main(argv=None):
         for note in notes:
             log(note)
         return run_detect(cfg, tc, log, t_start)
+    if tc.table:
+        log(f"config ({preset}): {json.dumps(cfg.to_dict())}")
+        log(f"train config: {json.dumps(asdict(tc))}")
+        for note in notes:
+            log(note)
+        return run_table(cfg, tc, log, t_start)
     if tc.eval_only:
         if not tc.init:
             raise SystemExit("--eval_only needs --init CKPT")
@@ -957,14 +1377,13 @@ def main(argv=None):
 
     if not tc.eval_only:
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
-        rows = ABLATION_ROWS if tc.component_ablation else (
-            {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}})
-        models, train_s = {}, 0.0
+        rows = {"CRISP": {}, "camera-only": CAMERA_ONLY} if tc.camera_baseline else {"CRISP": {}}
+        jobs = []
         for i, (name, row) in enumerate(rows.items()):
             fname = "ckpt.pt" if name in ("CRISP", "+ enhanced radar encoder") else \
                 "ckpt_camera.pt" if name in ("camera-only", "ViDAR (camera-only)") else f"ckpt_row{i + 1}.pt"
-            models[name], s, _ = train(replace(cfg, **row), tc, pool, name, os.path.join(tc.out_dir, fname), log)
-            train_s += s
+            jobs.append((name, row, os.path.join(tc.out_dir, fname)))
+        models, train_s = train_models(cfg, tc, pool, jobs, log)
         if tc.stop_at and tc.stop_at < tc.steps:
             log(f"stopped at step {tc.stop_at} (--stop_at); continue with --resume true")
             models = {}
@@ -979,11 +1398,10 @@ def main(argv=None):
         out = {"horizons_s": horizons, "methods": res, "config": cfg.to_dict(), "train_config": asdict(tc),
                "train_seconds": train_s, "total_seconds": time.time() - t_start,
                "val_seed": tc.val_seed, "val_scenes": len(val_pool)}
-        name = "ablation.json" if tc.component_ablation else "results.json"
+        name = "results.json"
         with open(os.path.join(tc.out_dir, name), "w") as f:
             json.dump(out, f, indent=1)
-        if not tc.component_ablation:
-            save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
+        save_figure(example, horizons, os.path.join(tc.out_dir, "forecast.png"), cfg.pc_range, log)
         log(f"total time {time.time() - t_start:.1f} s -> {os.path.join(tc.out_dir, name)}")
     if world > 1:
         dist.destroy_process_group()
