@@ -923,6 +923,7 @@ def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=pri
 
 
 @torch.no_grad()
+@torch.no_grad()
 def predict_detections(model, val_pool, batch_size=4, score_thresh=0.05, top_k=100):
     """Decode the detector on held-out scenes (score >= score_thresh, at most top_k per scene).
     Returns (preds, gts, extras): per scene the decoded dict, the GT dict (boxes, labels and the
@@ -1176,14 +1177,6 @@ def _det_metrics(metrics):
     return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
 
 
-@torch.no_grad()
-def detection_predictions(model, val_pool, batch_size=4):
-    """Per-scene decoded detections (evaluate_detector's decoding) and ground truth with its attributes
-    (predict_detections), for the bootstrap."""
-    preds, gts, _ = predict_detections(model, val_pool, batch_size)
-    return preds, gts
-
-
 def _row_key(cfg, tc, seed, render_history):
     """Everything a row's numbers depend on: rows with the same key (in any table) are trained once."""
     keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
@@ -1216,7 +1209,7 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
     tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
     det, r = train_detector(cfg, tc_det, det_pool, val_pool, ckpt, det_fraction, log, tc.backbone_lr_mult,
                             name=f"{name} s{seed} detect", class_names=class_names)
-    preds, gts = detection_predictions(det, val_pool, tc.batch_size)
+    preds, gts, _ = predict_detections(det, val_pool, tc.batch_size)
     res = {"seed": seed, "cd": fc[name]["cd"], "aee": fc[name]["aee"], "cd_per_scene": fc[name]["cd_per_scene"],
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
