@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
+import torch.utils.checkpoint
 
 from bev import BEVEncoder, ego_align
 from decoder import FutureDecoder, occupancy_to_points
@@ -82,7 +82,8 @@ class CRISPConfig:
     n_sweeps: int = 3                # radar sweeps aggregated per frame
     history_grad: bool = False       # BEVFormer/ViDAR: history frames run without gradient
     grad_checkpoint: bool = False    # activation checkpointing (BEVFormer's with_cp) of the image backbone
-                                     # stages and the encoder layers: recompute in backward, same gradients
+                                     # blocks, the encoder layers and the decoder layers: recompute in
+                                     # backward, same gradients
 
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
@@ -161,7 +162,7 @@ def run_stage(stage, x, grad_checkpoint):
     activations are recomputed in backward instead of stored. The RNG state is replayed, so the
     recomputation matches; BatchNorm running statistics are updated by both passes (as mmcv's with_cp)."""
     if grad_checkpoint and torch.is_grad_enabled():
-        return checkpoint(stage, x, use_reentrant=False)
+        return torch.utils.checkpoint.checkpoint(stage, x, use_reentrant=False)
     return stage(x)
 
 
@@ -344,7 +345,11 @@ class ResNetFPN(nn.Module):
         x = run_stage(self._stem, x, self.grad_checkpoint)
         c = []
         for i in range(self.out_indices[-1] + 1):
-            x = run_stage(getattr(self, f"layer{i + 1}"), x, self.grad_checkpoint)
+            # with_cp as mmdet's ResNet: each bottleneck block is checkpointed on its own, so the
+            # backward recomputes one block at a time (a whole stage of ResNet-101, 23 DCNv2 blocks
+            # at once, does not fit a 24 GiB paper step)
+            for block in getattr(self, f"layer{i + 1}"):
+                x = run_stage(block, x, self.grad_checkpoint)
             c.append(x)                                                      # C2, C3, C4, C5
         lat = [l(c[i]) for l, i in zip(self.fpn_lateral, self.out_indices)]
         for i in range(len(lat) - 2, -1, -1):                               # top-down
@@ -388,6 +393,8 @@ class CRISP(nn.Module):
         self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
                                      cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None
         self.img_encoder.grad_checkpoint = self.encoder.grad_checkpoint = cfg.grad_checkpoint
+        if self.decoder is not None:
+            self.decoder.grad_checkpoint = cfg.grad_checkpoint
 
     # ---- inputs
     def _check_batch(self, batch):

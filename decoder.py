@@ -8,6 +8,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import torch.utils.checkpoint
 
 from bev import DeformAttn, bev_cell_centres, bev_ref_points
 
@@ -215,6 +216,8 @@ class FutureDecoder(nn.Module):
                                      for _ in range(layers)])
         self.occ_head = nn.Linear(dim, n_bins)                              # every frame, tau = 0..T
         self.register_buffer("ref_2d", bev_ref_points(H, W), persistent=False)
+        self.grad_checkpoint = False      # recompute each layer in backward (the paper preset's 40k queries
+                                          # x 3 layers x 3 steps of attention samples are GBs of activations)
         # float64 (cast at use): the reference points of a float64 model are exact, not float32-rounded
         self.register_buffer("centres", bev_cell_centres(pc_range, H, W, dtype=torch.float64).view(H * W, 2),
                              persistent=False)
@@ -263,7 +266,11 @@ class FutureDecoder(nn.Module):
             query = self.query_embed.weight[None] + self.ego_mlp(ego_motion_vector(cum))[:, None]
             prev = state + self.prev_embed
             for layer in self.layers:
-                query = layer(query, prev, pos, shapes, ref_self, ref_cross)
+                if self.grad_checkpoint and torch.is_grad_enabled():         # CRISPConfig.grad_checkpoint
+                    query = torch.utils.checkpoint.checkpoint(layer, query, prev, pos, shapes, ref_self,
+                                                              ref_cross, use_reentrant=False)
+                else:
+                    query = layer(query, prev, pos, shapes, ref_self, ref_cross)
             state = query                                                    # Eq. (16): B^_{t+tau}
             logits.append(self._to_logits(state))                           # Eq. (17)
         return logits

@@ -566,8 +566,8 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
 
 
 def test_grad_checkpoint_gives_the_plain_steps_gradients(backbone="tiny"):
-    """--grad_checkpoint (BEVFormer's with_cp) recomputes the image backbone stages and the encoder layers
-    in backward: same loss and gradients (float64, dropout on: the RNG state is replayed), fewer saved
+    """--grad_checkpoint (BEVFormer's with_cp) recomputes the image backbone blocks, the encoder layers and
+    the decoder layers in backward: same loss and gradients (float64, dropout on: the RNG state is replayed), fewer saved
     activations. Camera-only: radar.py's pillarisation computes in float32."""
     kw = dict(img_backbone=backbone, dropout=0.1, history=1, history_grad=True, modality="camera",
               radar_prime=False, ego_aware=False, calibrate=False)
@@ -593,6 +593,29 @@ def test_grad_checkpoint_gives_the_plain_steps_gradients(backbone="tiny"):
         if g0[n] is not None:
             assert torch.allclose(g0[n], g1[n], rtol=1e-9, atol=1e-12), n
     assert s1 < 0.7 * s0, (s0, s1)                                           # the activations are not kept
+
+
+def test_grad_checkpoint_covers_every_resnet_block_and_decoder_layer():
+    """with_cp as mmdet: each bottleneck block (not a whole stage) and each decoder layer application is
+    a checkpoint of its own, so the backward recomputes one block at a time."""
+    import torch.utils.checkpoint as cp_mod
+    cfg = small_cfg(img_backbone="resnet50", img_out_indices=[2, 3], img_h=64, img_w=64, grad_checkpoint=True,
+                    modality="camera", radar_prime=False, ego_aware=False, calibrate=False)
+    model = CRISP(cfg).train()
+    calls, real = [], cp_mod.checkpoint
+    def spy(fn, *a, **k):
+        calls.append(fn)
+        return real(fn, *a, **k)
+    cp_mod.checkpoint = spy
+    try:
+        model(small_batch(cfg))["loss"].backward()
+    finally:
+        cp_mod.checkpoint = real
+    blocks = [b for i in range(4) for b in getattr(model.img_encoder, f"layer{i + 1}")]
+    assert all(b in calls for b in blocks)
+    assert not any(getattr(model.img_encoder, f"layer{i + 1}") in calls for i in range(4))   # not per stage
+    assert sum(c in list(model.decoder.layers) for c in calls) == cfg.dec_layers * cfg.n_future
+    assert sum(c in list(model.encoder.layers) for c in calls) == cfg.layers
 
 
 def test_grad_checkpoint_of_the_resnet_stages_gives_the_same_gradients():
