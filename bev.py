@@ -50,6 +50,27 @@ def check_shape(name, t, shape):
         raise ValueError(f"{name}: expected shape {want}, got {got}")
 
 
+def softmax_last(x):
+    """softmax over the last dim, for the short rows of attention weights (4-16 points). Same value as
+    x.softmax(-1) (to float rounding); on CPU torch's softmax takes a slow scalar path for rows shorter
+    than a vector register, about 2x the time of these three vectorised ops, forward and backward."""
+    e = (x - x.detach().amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
+
+
+def offset_locations(ref, offsets, scale):
+    """Sampling locations ref + offsets / scale of deformable attention, with the broadcasting done over
+    contiguous trailing blocks (one 7-D broadcast with a last dim of 2 runs ~8x slower on CPU).
+
+    ref (B, Nq, A, 2); offsets (B, Nq, G, L, A, P_a, 2) for G groups (heads, queue entries) broadcasting
+    ref; scale (L, 2) as (x, y), e.g. each level's (W_l, H_l). Returns (B, Nq, G, L, A, P_a, 2)."""
+    B, Nq, G, L, A, Pa, _ = offsets.shape
+    scale = scale[:, None, None, :].expand(L, A, Pa, 2).reshape(-1)          # (L*A*Pa*2,)
+    # (B, Nq, A, 2) -> (B*Nq, 1, L*A*Pa*2), broadcast over G
+    ref = ref[:, :, None, :, None, :].expand(B, Nq, L, A, Pa, 2).reshape(B * Nq, 1, -1)
+    return (offsets.reshape(B * Nq, G, -1) / scale + ref).view(offsets.shape)
+
+
 # --------------------------------------------------------------------------- deformable attention core
 
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
@@ -138,11 +159,10 @@ class DeformAttn(nn.Module):
             v = v.masked_fill(value_mask[..., None], 0.0)
         v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
         off = self.sampling_offsets(query).view(B, Nq, h, L, A, P // A, 2)
-        attn = self.attention_weights(query).view(B, Nq, h, L * P).softmax(-1).view(B, Nq, h, L, P)
+        attn = softmax_last(self.attention_weights(query).view(B, Nq, h, L * P)).view(B, Nq, h, L, P)
         norm = spatial_shapes.flip(-1).to(query.dtype)                      # (L, 2) as (W_l, H_l)
-        # ref (B, Nq, A, 2) -> (B, Nq, 1, 1, A, 1, 2) broadcast over heads, levels, points per anchor
-        loc = ref[:, :, None, None, :, None, :] + off / norm[None, None, None, :, None, None, :]
-        loc = loc.view(B, Nq, h, L, P, 2)
+        # loc = ref + off / (W_l, H_l), ref broadcast over heads, levels and the points of each anchor
+        loc = offset_locations(ref, off, norm).view(B, Nq, h, L, P, 2)
         return ms_deform_attn(v, spatial_shapes, loc, attn)
 
 
@@ -241,9 +261,11 @@ class TemporalSelfAttention(nn.Module):
         z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
         # (B, N, 2*heads*P*2) -> (B, N, queue=2, heads, 1 level, P, 2)
         off = self.sampling_offsets(z).view(B, N, 2, h, 1, P, 2)
-        attn = self.attention_weights(z).view(B, N, 2, h, 1, P).softmax(-1)  # softmax per entry
+        attn = softmax_last(self.attention_weights(z).view(B, N, 2, h, 1, P))  # softmax per entry
         H, W = bev_hw
-        loc = ref_2d.view(1, N, 1, 1, 1, 1, 2) + off / off.new_tensor([W, H])
+        # loc = ref + off / (W, H): (B, N, queue, heads, 1, P, 2), ref broadcast over queue, heads, points
+        loc = offset_locations(ref_2d.view(1, N, 1, 2).expand(B, -1, -1, -1), off.view(B, N, 2 * h, 1, 1, P, 2),
+                               off.new_tensor([[W, H]])).view(B, N, 2, h, 1, P, 2)
         shapes = torch.tensor([[H, W]], device=query.device)
         # the two queue entries run as one batch of 2B: (2, B, N, C) -> (2B, N, heads, d)
         cur = query if cur_value is None else cur_value

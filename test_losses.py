@@ -48,6 +48,15 @@ def test_chamfer_chunks_not_dividing():
         assert torch.allclose(chamfer_distance(a, b, chunk=chunk), brute_chamfer(a, b), rtol=1e-6, atol=0)
 
 
+def test_chamfer_gradient_matches_finite_differences():
+    """chamfer_distance says it is differentiable: gradcheck in float64 with chunks dividing neither set
+    (the running minima over blocks must not break the graph)."""
+    p = rand_points(23, 8).requires_grad_()
+    g = rand_points(31, 9)
+    assert torch.autograd.gradcheck(lambda x: chamfer_distance(x, g, chunk=7), (p,))
+    assert torch.autograd.gradcheck(lambda x: chamfer_distance(g, x, chunk=7), (p,))
+
+
 def test_chamfer_identical_hand_example_and_float32():
     a = rand_points(200, 3)
     assert chamfer_distance(a, a, chunk=64).abs() < 1e-10
