@@ -80,6 +80,9 @@ class CRISPConfig:
     n_future: int = 3                # supervised future frames
     n_future_eval: int = 6           # rolled out at evaluation (0.5 s ... 3.0 s)
     n_sweeps: int = 3                # radar sweeps aggregated per frame
+    radar_doppler: str = "compensated"  # radar velocity fields fed to the encoder: "compensated" (vx_comp,
+                                     # vy_comp, the usual choice) | "raw" (vx, vy, relative to the moving
+                                     # sensor: only the ego state c_t of Eq. (3) can explain them)
     history_grad: bool = False       # BEVFormer/ViDAR: history frames run without gradient
     grad_checkpoint: bool = False    # activation checkpointing (BEVFormer's with_cp) of the image backbone
                                      # blocks, the encoder layers and the decoder layers: recompute in
@@ -88,7 +91,7 @@ class CRISPConfig:
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
                   "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101"),
-                  "img_style": ("pytorch", "caffe")}
+                  "img_style": ("pytorch", "caffe"), "radar_doppler": ("compensated", "raw")}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")

@@ -107,6 +107,8 @@ class SceneConfig:
     radar_range: float = 70.0    # per sensor, from its mount
     radar_fov_deg: float = 120.0  # per sensor, centred on its boresight (our choice, not a datasheet fit)
     radar_dropout: float = 0.05  # probability that one sensor's sweep is lost
+    radar_doppler: str = "compensated"  # velocity fields of the samples: "compensated" (v_comp, what
+                                 # nuScenes' vx_comp / vy_comp give) | "raw" (relative to the moving mount)
     lidar_elev_deg: Tuple[float, float] = (-25.0, 3.0)  # lowest / highest beam
     lidar_n_beams: int = 16
     lidar_n_azimuth: int = 360
@@ -122,6 +124,8 @@ class SceneConfig:
             raise ValueError("need history >= 0, n_future >= 1, n_cam >= 1, n_sweeps >= 1")
         if len(self.img_hw) != 2 or min(self.img_hw) < 1 or not 0 < self.cam_hfov_deg < 180:
             raise ValueError(f"img_hw must be (H, W) >= 1 and 0 < cam_hfov_deg < 180, got {self.img_hw}")
+        if self.radar_doppler not in ("compensated", "raw"):
+            raise ValueError(f"radar_doppler: expected 'compensated' or 'raw', got {self.radar_doppler!r}")
         for name in ("n_agents", "n_structures"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
@@ -584,7 +588,10 @@ class SyntheticScenes(torch.utils.data.Dataset):
             sweeps = []
             for s in range(cfg.n_sweeps):
                 tau = times[j] - s * cfg.sweep_dt
-                pts = self._radar_sweep(wd, tau, rng)[:, :6]           # the fields the encoder reads
+                sweep = self._radar_sweep(wd, tau, rng)
+                pts = sweep[:, :6]                                     # the fields the encoder reads
+                if cfg.radar_doppler == "raw":
+                    pts[:, 4:6] = sweep[:, 6:8]                        # Doppler relative to the mount
                 # ego(tau) -> world -> ego(t_j): positions and velocities
                 a = np.linalg.inv(m[j]) @ pose_matrix(wd.ego_pose(tau))
                 pts[:, :3] = pts[:, :3] @ a[:3, :3].T + a[:3, 3]

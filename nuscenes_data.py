@@ -244,7 +244,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
     def __init__(self, dataroot, version="v1.0-trainval", history=1, n_future=6, img_hw=(256, 704), n_sweeps=6,
                  pc_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), radar_filters=True, cameras=CAMERAS,
                  radars=RADARS, ego_box=EGO_BOX, img_mean=IMAGENET_MEAN, img_std=IMAGENET_STD, scenes=None,
-                 lidar_sweeps=0, img_bgr=False):
+                 lidar_sweeps=0, img_bgr=False, radar_doppler="compensated"):
         if history < 0 or n_future < 1 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras \
                 or lidar_sweeps < 0:
             raise ValueError(f"need history >= 0, n_future >= 1, n_sweeps >= 1, img_hw (H, W) >= 1, a camera and "
@@ -258,6 +258,10 @@ class NuScenesScenes(torch.utils.data.Dataset):
         self.radar_filters, self.cameras, self.radars = radar_filters, tuple(cameras), tuple(radars)
         self.mean, self.std = np.asarray(img_mean, F32), np.asarray(img_std, F32)
         self.lidar_sweeps, self.img_bgr = lidar_sweeps, img_bgr
+        if radar_doppler not in ("compensated", "raw"):
+            raise ValueError(f"radar_doppler: expected 'compensated' or 'raw', got {radar_doppler!r}")
+        # the velocity fields read: vx_comp / vy_comp, or the raw Doppler vx / vy (relative to the sensor)
+        self.radar_vel = ("vx_comp", "vy_comp") if radar_doppler == "compensated" else ("vx", "vy")
         self.db = db = Tables(dataroot, version)
         channel, self.key = {}, defaultdict(dict)                    # sample -> channel -> keyframe sample_data
         for sd in db.t["sample_data"].values():
@@ -339,7 +343,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
     def _radar(self, sample, frame_pose, t_frame):
         """-> (N, 7) x, y, z, rcs, vx_comp, vy_comp, dt of all radars x n_sweeps in the frame's ego frame."""
         to_frame, out = np.linalg.inv(frame_pose), []
-        need = RADAR_USED + (FILTER_FIELDS if self.radar_filters else ())
+        need = RADAR_USED[:4] + self.radar_vel + (FILTER_FIELDS if self.radar_filters else ())
         for ch in self.radars:
             sd = self._key_sd(sample, ch)
             for _ in range(self.n_sweeps):
@@ -349,7 +353,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
                           & (p["ambig_state"] == 3)]
                 a = to_frame @ self._pose(sd) @ record_matrix(self._calib(sd))   # sensor -> ego(t_frame)
                 xyz = np.stack([p["x"], p["y"], p["z"]], 1).astype(np.float64) @ a[:3, :3].T + a[:3, 3]
-                vel = np.stack([p["vx_comp"], p["vy_comp"]], 1).astype(np.float64) @ a[:2, :2].T  # (vx, vy, 0) rotated
+                vel = np.stack([p[f] for f in self.radar_vel], 1).astype(np.float64) @ a[:2, :2].T  # (vx, vy, 0) rotated
                 dt = max(0.0, (t_frame - sd["timestamp"]) * 1e-6)
                 out.append(np.concatenate([xyz, p["rcs"][:, None], vel, np.full((len(p), 1), dt)], 1))
                 sd = self._step(sd, "prev")

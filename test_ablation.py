@@ -156,6 +156,10 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
         for p in r["seeds"]:
             assert len(p["cd_per_scene"]) == 2 and all(len(v) == 2 for v in p["cd_per_scene"])
             assert all(np.isfinite(p[k]) for k in ("mAP", "NDS", "mAVE")) and p["labelled_scenes"] == 1
+    # the ego-state probe runs for the rows with Eq. (3) only, per seed and scene
+    assert "probe_ego_cd" not in out["rows"]["PointPillars"]["seeds"][0]
+    assert all(len(p["probe_ego_cd_per_scene"][0]) == 2 for p in out["rows"]["+ ego"]["seeds"])
+    assert set(out["rows"]["+ ego"]["probe_ego_vs_own"]) == {"CD@1s"}
     d = out["rows"]["+ ego"]["diff_vs_previous"]
     assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"}
     assert all(lo <= hi for _, lo, hi in d.values())
@@ -192,3 +196,22 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     ref = evaluate_detections(good, gts, class_names=classes)["mAP"] - evaluate_detections(bad, gts, class_names=classes)["mAP"]
     assert d["mAP"][0] == pytest.approx(ref) and d["mAP"][1] > 0 and d["mAVE"][2] < 0
     assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)
+
+
+def test_ego_state_probe_feeds_the_radar_encoder_another_scenes_ego_state():
+    """The probe swaps c_t (the next scene's in the batch) in the radar encoder only: the encoder sees
+    the batch's ego states rolled by one, the BEV encoder its own."""
+    from train import ego_state_probe, make_pool
+    cfg = CRISPConfig.preset("tiny", **{k: v for k, v in SMALL.items()})
+    model = CRISP(cfg).eval()
+    pool = make_pool(cfg, 3, 3, log=lambda *a: None, split="val")
+    seen = {"radar": [], "bev": []}
+    h1 = model.radar_encoder.register_forward_hook(lambda m, a, o: seen["radar"].append(a[1].clone()))
+    h2 = model.encoder.register_forward_hook(lambda m, a, o: seen["bev"].append(a[3].clone()))
+    ego_state_probe(model, pool, cfg, log=lambda *a: None)
+    h1.remove(), h2.remove()
+    own = torch.stack([pool[i]["ego_state"] for i in range(3)])            # (3, T_in, 5)
+    T = own.shape[1]
+    for i in range(T):
+        assert torch.equal(seen["radar"][i], own[:, i].roll(1, 0)) and torch.equal(seen["bev"][i], own[:, i])
+    assert not torch.equal(own[:, -1].roll(1, 0), own[:, -1])

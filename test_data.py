@@ -382,6 +382,34 @@ def test_radar_doppler_of_a_turning_ego_hand_computed():
     assert np.abs(comp_r[static]).max() < 0.5
 
 
+def test_raw_doppler_option_differs_from_compensated_by_the_mount_velocity():
+    """radar_doppler="raw" feeds (vx, vy) relative to the moving mount instead of v_comp, nothing else
+    changes: same points, rcs and dt; in the newest sweep of frame t (dt = 0, the ego frame of frame t)
+    v_comp - v_raw = (v_s . r_hat) r_hat with r_hat the line of sight from one of the mounts and
+    v_s = (v_x - w y_m, v_y + w x_m) that mount's velocity, computed here from the sample's ego state."""
+    from dataclasses import replace
+    raw_ds = SyntheticScenes(replace(CFG, radar_doppler="raw"), SEED, 8)
+    n_fit = n_all = 0
+    for i in range(4):
+        comp, raw = sample(i)["radar"][-1].double().numpy(), raw_ds[i]["radar"][-1].double().numpy()
+        np.testing.assert_array_equal(comp[:, [0, 1, 2, 3, 6]], raw[:, [0, 1, 2, 3, 6]])
+        vx, vy, _, _, w = sample(i)["ego_state"][-1].double().numpy()
+        now = comp[:, 6] == 0
+        diff = (comp[:, 4:6] - raw[:, 4:6])[now]
+        best = np.full(now.sum(), np.inf)
+        for mx, my, _, _ in RADAR_MOUNTS:
+            rel = comp[now, :2] - (mx, my)
+            los = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+            expect = (los @ np.array([vx - w * my, vy + w * mx]))[:, None] * los
+            best = np.minimum(best, np.abs(diff - expect).max(1))
+        n_fit, n_all = n_fit + (best < 1e-3).sum(), n_all + len(best)
+        moving = np.hypot(vx, vy) > 1
+        assert not moving or np.abs(diff).max() > 0.5           # a moving ego: the two fields differ
+    assert n_all > 50 and n_fit == n_all, (n_fit, n_all)
+    with pytest.raises(ValueError, match="radar_doppler"):
+        SceneConfig(radar_doppler="absolute")
+
+
 def test_radar_fields_of_view_and_dropout():
     """Every return of sensor s lies within radar_fov_deg / 2 of its boresight (+ azimuth noise) and
     radar_range of its mount; a car right behind is seen by the back radars only; dropout 1 gives none."""

@@ -127,6 +127,7 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
         pts["ambig_state"], pts["invalid_state"][1] = 3, 1              # point 1 fails the default filters
         pts["x"], pts["y"], pts["z"], pts["rcs"] = (12.0, 5.0), (-3.0, 1.0), (0.25, 0.0), (41.5, -41.5)
         pts["vx_comp"], pts["vy_comp"] = (2.5, 0.0), (-1.0, 0.0)
+        pts["vx"], pts["vy"] = (-4.0, 0.0), (0.5, 0.0)                 # the raw Doppler (radar_doppler="raw")
         nus.write_radar_pcd(new / "probe" / "one.pcd", pts)
         sweep["filename"] = "probe/one.pcd"
         probe["us"] = sweep["timestamp"]
@@ -147,6 +148,10 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
     assert np.allclose(hit[0, 4:6], a[:2, :2] @ [2.5, -1.0], atol=1e-5)
     assert math.isclose(hit[0, 6], (key_us - probe["us"]) * 1e-6, abs_tol=1e-6)
     assert not (radar[-1][:, 3] == -41.5).any()
+    raw = nus_reader(ds.root, radar_doppler="raw")[0]["radar"][-1]
+    hit_raw = raw[raw[:, 3] == 41.5]
+    assert torch.equal(hit_raw[0, [0, 1, 2, 3, 6]], hit[0, [0, 1, 2, 3, 6]])
+    assert np.allclose(hit_raw[0, 4:6], a[:2, :2] @ [-4.0, 0.5], atol=1e-5)
     unfiltered = nus_reader(ds.root, radar_filters=False)[0]["radar"][-1]
     assert (unfiltered[:, 3] == -41.5).sum() == 1 and len(unfiltered) > len(radar[-1])
 

@@ -58,7 +58,8 @@ class TrainConfig:
     val_seed: int = 1000
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
     component_ablation: bool = False  # alias of --table component
-    table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering, history
+    table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering,
+                                     # history (and radar_encoder_raw: the raw Doppler fed)
     seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
     det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
     det_boot: int = 200              # --table: bootstrap resamples of the detection differences
@@ -194,7 +195,7 @@ def validate_args(tc, cfg, over=()):
 def scene_config(cfg: CRISPConfig):
     return SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history,
                        n_future=max(cfg.n_future, cfg.n_future_eval), n_cam=cfg.n_cam,
-                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps)
+                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, radar_doppler=cfg.radar_doppler)
 
 
 def to_device(batch, device):
@@ -274,14 +275,15 @@ def nuscenes_pool(cfg, tc, split, n, log=print):
         raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
                          f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
     key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps,
-           cfg.img_backbone != "tiny" and cfg.img_style == "caffe")
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler)
     if key not in _NUSCENES:                             # train and val share one reader
         # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
         norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
             if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
         _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
                                         n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
-                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range, **norm)
+                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
+                                        radar_doppler=cfg.radar_doppler, **norm)
     ds = _NUSCENES[key]
     idx = [i for i, s in enumerate(ds.index_scene) if (s in names if names is not None else s not in val)]
     if split == "val" and n < len(idx):
@@ -1083,6 +1085,13 @@ ABLATION_TABLES = {
         "full gating": dict(fusion="full"),
         "innovation gating": dict(),
     },
+    # not a table of the paper: the radar-encoder table with the raw Doppler (relative to the moving sensor)
+    # fed instead of the ego-compensated one, so that the ego state c_t of Eq. (3) has something to explain
+    "radar_encoder_raw": {
+        "PointPillars": dict(ego_aware=False, calibrate=False, radar_doppler="raw"),
+        "+ ego-motion awareness": dict(calibrate=False, radar_doppler="raw"),
+        "+ residual spatial calibration": dict(radar_doppler="raw"),
+    },
     "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
         "0 s": dict(history=0),
         "1 s": dict(history=2),
@@ -1188,6 +1197,29 @@ def _row_key(cfg, tc, seed, render_history):
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
+@torch.no_grad()
+def ego_state_probe(model, val_pool, cfg, log=print):
+    """Forecasts with the radar encoder's ego state c_t (Eq. 3) taken from another held-out scene (the
+    next one in its batch of 4), everything else unchanged: if CD does not move, the pathway carries
+    nothing the model uses. Returns evaluate()'s result for the model (key "probe")."""
+    def swap(module, args):
+        points, ego_state, *rest = args
+        return (points, ego_state.roll(1, 0), *rest)
+    hook = model.radar_encoder.register_forward_pre_hook(swap)
+    try:
+        res, _ = evaluate({"probe": model}, val_pool, cfg, log=log)
+    finally:
+        hook.remove()
+    return res["probe"]
+
+
+def _probe_fields(model, val_pool, cfg, log):
+    if not (cfg.use_radar and cfg.ego_aware):
+        return {}
+    r = ego_state_probe(model, val_pool, cfg, log)
+    return {"probe_ego_cd": r["cd"], "probe_ego_cd_per_scene": r["cd_per_scene"]}
+
+
 def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir, log, class_names):
     """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
     for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir."""
@@ -1196,6 +1228,10 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
         log(f"[{name} seed {seed}] cached: {path}")
         with open(path) as f:
             res = json.load(f)
+        if cfg.use_radar and cfg.ego_aware and "probe_ego_cd" not in res:   # rows cached before the probe
+            res.update(_probe_fields(load_model(os.path.join(row_dir, "ckpt.pt"))[0], val_pool, cfg, log))
+            with open(path, "w") as f:
+                json.dump(res, f)
         return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
     os.makedirs(row_dir, exist_ok=True)
     t0, c0 = time.time(), time.process_time()
@@ -1203,6 +1239,7 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
     model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
     t1 = time.time()
     fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
+    probe = _probe_fields(model, val_pool, cfg, log)
     del model
     t2 = time.time()
     det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
@@ -1214,7 +1251,7 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
-           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0, **probe}
     torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
     with open(path, "w") as f:
         json.dump(res, f)
@@ -1295,6 +1332,15 @@ def run_table(cfg, tc, log, t_start):
         diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j))
         r["diff_vs_previous"] = diff
     print_ablation_table(tc.table, out_rows, cols, horizons, log)
+    for name in names:                                   # the ego-state probe of Eq. (3)'s pathway
+        per = out_rows[name]["seeds"]
+        if "probe_ego_cd" in per[0]:
+            probe = {f"CD@{horizons[k]:g}s": paired_difference(
+                np.array([p["cd_per_scene"][k] for p in per]), np.array([p["probe_ego_cd_per_scene"][k] for p in per]),
+                seed=7) for k in cols}
+            out_rows[name]["probe_ego_vs_own"] = probe
+            log(f"ego-state probe, {name}: CD with another scene's c_t in the radar encoder minus CD with its own: "
+                + ", ".join(f"{k} {m:+.3f} [{lo:+.3f}, {hi:+.3f}]" for k, (m, lo, hi) in probe.items()))
     out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
            "static_cd": out_rows[names[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
            "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
