@@ -677,3 +677,28 @@ def test_prebuilt_training_targets_give_the_same_losses():
     other = CRISP(small_cfg(occ_bins=2)).eval()                              # another Z: targets rebuilt
     assert other.target_key() != model.target_key()
     assert torch.equal(other(cached(samples))["loss"], other(collate(samples))["loss"])
+
+
+def test_rendering_and_evaluation_in_processes_equal_one_process():
+    """make_pool and evaluate share their work out to forked processes on a CPU: same samples, same
+    per-scene scores in scene order, same figure example, as in one process."""
+    from dataclasses import replace as dc_replace
+    cfg = small_cfg(n_future_eval=2)
+    tc = train_mod.TrainConfig(procs=2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        one = train_mod.make_pool(cfg, 4, 16, log=lambda *a: None)
+        two = train_mod.make_pool(cfg, 4, 16, log=lambda *a: None, tc=tc)
+        assert len(two) == 16 and all(torch.equal(a["images"], b["images"]) and
+                                      all(torch.equal(p, q) for p, q in zip(a["lidar_points"], b["lidar_points"]))
+                                      for a, b in zip(one, two))
+        torch.manual_seed(0)
+        models = {"a": CRISP(cfg), "b": CRISP(dc_replace(cfg, modality="camera", radar_prime=False, ego_aware=False,
+                                                          calibrate=False))}
+        r1, e1 = train_mod.evaluate(models, one[:10], cfg, log=lambda *a: None)
+        r2, e2 = train_mod.evaluate(models, one[:10], cfg, log=lambda *a: None, procs=2)
+    finally:
+        torch.set_num_threads(threads)
+    assert r1 == r2 and len(r1["a"]["cd_per_scene"][0]) == 10
+    assert e1.keys() == e2.keys() and all(torch.equal(p, q) for k in e1 for p, q in zip(e1[k], e2[k]))

@@ -20,6 +20,7 @@ import glob
 import json
 import math
 import os
+import pickle
 import random
 import time
 import zipfile
@@ -238,7 +239,17 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")
     t0 = time.time()
     ds = SyntheticScenes(scene_config(cfg), seed=seed, length=n)
-    pool = [ds[i] for i in range(n)]
+    procs = cpu_procs(tc, n // 8) if tc is not None else 1
+    if procs > 1:           # numpy rendering is single-threaded: halves of the pool in forked processes
+        parts = [range(k, n, procs) for k in range(procs)]
+        done = fork_map([(f"render {k}", lambda lg, r=r: [ds[i] for i in r]) for k, r in enumerate(parts)],
+                        procs, log=lambda *_: None)
+        pool = [None] * n
+        for k, r in enumerate(parts):
+            for i, sample in zip(r, done[f"render {k}"]):
+                pool[i] = sample
+    else:
+        pool = [ds[i] for i in range(n)]
     log(f"rendered {n} synthetic scenes (seed {seed}) in {time.time() - t0:.1f} s")
     return pool
 
@@ -664,9 +675,11 @@ def _fork_child(queue, name, fn, threads):
     parent through the queue."""
     try:
         torch.set_num_threads(threads)
-        queue.put(("done", name, fn(lambda msg: queue.put(("log", name, msg)))))
+        result = fn(lambda msg: queue.put(("log", name, msg)))
+        # plain pickle bytes: the queue's pickler would pass tensors as file descriptors of shared
+        # memory, which die with this process before the parent reads them
+        queue.put(("done", name, pickle.dumps(result)))
     except BaseException as e:                             # noqa: BLE001 -- re-raised by the parent
-        import pickle
         import traceback
         try:
             pickle.dumps(e)
@@ -676,7 +689,7 @@ def _fork_child(queue, name, fn, threads):
 
 
 def fork_map(tasks, procs, log=print):
-    """Run tasks [(name, fn)] with fn(log) -> small picklable result, `procs` at a time in forked
+    """Run tasks [(name, fn)] with fn(log) -> picklable result, `procs` at a time in forked
     processes with the threads split among them -> {name: result}. Forked children share the rendered
     pools copy-on-write; each task is a pure function of its seeds, as in one process. The one-line
     errors of a run (CheckpointError, DivergedError, SystemExit) are re-raised in the parent."""
@@ -703,7 +716,7 @@ def fork_map(tasks, procs, log=print):
             if isinstance(exc, (CheckpointError, DivergedError, SystemExit)):
                 raise exc                                  # the one-line errors of a run, as in one process
             raise RuntimeError(f"job {name} failed in its process:\n{tb}")
-        results[name] = payload
+        results[name] = pickle.loads(payload)
     return results
 
 
@@ -778,31 +791,55 @@ def score(forecasts, batch, pc_range):
 
 
 @torch.no_grad()
-def evaluate(models, val_pool, cfg, batch_size=4, log=print):
-    """CD / AEE per horizon for each named model plus the static baseline, on the held-out pool."""
+def evaluate(models, val_pool, cfg, batch_size=4, log=print, procs=1):
+    """CD / AEE per horizon for each named model plus the static baseline, on the held-out pool. With
+    procs > 1 the batches are shared out to forked 1-thread processes (same numbers, in scene order)."""
     n_future = cfg.n_future_eval
-    sums = {name: ([[] for _ in range(n_future)], [[] for _ in range(n_future)]) for name in [*models, "static"]}
-    example = {}
     for m in models.values():
         m.eval()
-    for s in range(0, len(val_pool), batch_size):
+    starts = list(range(0, len(val_pool), batch_size))
+    procs = max(1, min(procs, len(starts)))
+    if procs > 1:
+        parts = [starts[k::procs] for k in range(procs)]
+        done = fork_map([(f"eval {k}", lambda lg, p=p: _evaluate_batches(models, val_pool, cfg, p, batch_size))
+                         for k, p in enumerate(parts)], procs, log=lambda *_: None)
+        by_start = {}
+        for k, p in enumerate(parts):
+            by_start.update(zip(p, done[f"eval {k}"][0]))
+        per_batch, example = [by_start[s] for s in starts], done["eval 0"][1]   # part 0 holds batch 0
+    else:
+        per_batch, example = _evaluate_batches(models, val_pool, cfg, starts, batch_size)
+    sums = {name: ([[] for _ in range(n_future)], [[] for _ in range(n_future)]) for name in [*models, "static"]}
+    for batch_scores in per_batch:
+        for name, (cd, aee) in batch_scores.items():
+            for tau in range(n_future):
+                sums[name][0][tau] += cd[tau]
+                sums[name][1][tau] += aee[tau]
+    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee],
+                  "cd_per_scene": cd, "aee_per_scene": aee} for name, (cd, aee) in sums.items()}
+    return res, example
+
+
+def _evaluate_batches(models, val_pool, cfg, starts, batch_size):
+    """evaluate() on the batches starting at `starts`: per batch {name: (cd, aee) per horizon and scene},
+    and the first scene's forecasts (for the figure) if batch 0 is among them."""
+    n_future = cfg.n_future_eval
+    per_batch, example = [], {}
+    for s in starts:
         batch = collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))])
         runs = {name: m.forecast(to_device(batch, next(m.parameters()).device), n_future)
                 for name, m in models.items()}
         runs["static"] = static_forecast(batch, n_future, cfg)
+        scores = {}
         for name, fc in runs.items():
             fc = [[p.cpu() for p in per] for per in fc]
-            cd, aee = score(fc, batch, cfg.pc_range)
-            for tau in range(n_future):
-                sums[name][0][tau] += cd[tau]
-                sums[name][1][tau] += aee[tau]
+            scores[name] = score(fc, batch, cfg.pc_range)
             if s == 0:
                 example[name] = fc[0]
         if s == 0:
             example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
-    res = {name: {"cd": [float(np.mean(v)) for v in cd], "aee": [float(np.mean(v)) for v in aee],
-                  "cd_per_scene": cd, "aee_per_scene": aee} for name, (cd, aee) in sums.items()}
-    return res, example
+        per_batch.append(scores)
+    return per_batch, example
 
 
 def print_table(res, horizons, log=print, title=""):
@@ -1454,7 +1491,7 @@ def main(argv=None):
     if rank == 0 and models and tc.evaluate:
         val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
         t_eval = time.time()
-        res, example = evaluate(models, val_pool, cfg, log=log)
+        res, example = evaluate(models, val_pool, cfg, log=log, procs=cpu_procs(tc, 2))
         what = f"scenes (seed {tc.val_seed})" if tc.data == "synthetic" else f"nuScenes {tc.version} keyframes"
         log(f"evaluated {len(val_pool)} held-out {what} in {time.time() - t_eval:.1f} s")
         print_table(res, horizons, log, title="Forecasting on held-out scenes (CD m^2, AEE m; lower is better)")
