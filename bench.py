@@ -2,8 +2,9 @@
 
     python bench.py --quick                 # < 2 min on 2 CPU cores; reduced shapes where stated
                                             # (on a busy CPU it runs 1 thread; --threads N overrides)
-    python bench.py                         # the paper's shapes (slow on a CPU: see the notes)
-    python bench.py --device cuda           # the same on a GPU
+    python bench.py                         # the kernels at the paper's shapes; on a CPU the model-level
+                                            # sections at quick's shapes (FULL_CPU, < 10 min on 2 cores)
+    python bench.py --device cuda           # everything at the paper's shapes on a GPU
     python bench.py --quick --only msda,sca # a subset: matmul, msda, sca, train, stages, paper, paper_step
     python bench.py --only paper_step [--grad_checkpoint] --threads 1   # one full paper training step
                                             # on this machine: seconds and peak RSS (not in the default set)
@@ -94,6 +95,11 @@ QUICK = dict(
 FULL = dict(bev_queries=None, sca_queries=None, sca_bev=None, ablation={}, paper_forward={},
             repeats=3, first_timed=False, min_s=5.0, train_repeats=2, tiny_repeats=5,
             stage_repeats=3, procs_steps=10)
+# full mode on a CPU (< 10 min on 2 cores): the kernels of section 1 at the paper's shapes, the rebatching
+# comparison on a 100 x 100 BEV (200 x 200 computes 240k dense queries per call), and the model-level
+# sections at quick's reduced shapes: a full-resolution ablation or paper step is minutes and 13+ GiB on a
+# CPU, which `--only paper_step` measures in a process of its own
+FULL_CPU = dict(FULL, sca_bev=(100, 100), ablation=QUICK["ablation"], paper_forward=QUICK["paper_forward"])
 
 
 # --------------------------------------------------------------------------- measurement
@@ -849,7 +855,8 @@ def print_report(r):
     if env.get("busy_warning"):
         print(f"WARNING: {env['busy_warning']}")
     if env["reduced_shapes"]:
-        print(f"QUICK MODE, reduced shapes: {json.dumps(env['reduced_shapes'])}")
+        print(f"{'QUICK MODE' if env['quick'] else 'FULL MODE ON A CPU'}, reduced shapes: "
+              f"{json.dumps(env['reduced_shapes'])}")
     if "matmul" in r:
         mm = r["matmul"]
         print(f"matmul {mm['n']}^3 float32: {mm['flops_per_s'] / 1e9:.1f} GFLOP/s")
@@ -956,7 +963,7 @@ def main(argv=None):
         # a busy machine (other processes on every core): OpenMP barriers of several threads then wait
         # for descheduled threads on every op, which made the tiny step 20x slower here; one thread does not
         torch.set_num_threads(args.threads or 1)
-    P = QUICK if args.quick else FULL
+    P = QUICK if args.quick else FULL if device.cuda else FULL_CPU
     if args.msda != "ours":
         bev.ms_deform_attn = MSDA_IMPLS[args.msda]           # DeformAttn / TSA look it up at call time
     t_start = time.perf_counter()
@@ -974,7 +981,7 @@ def main(argv=None):
            "flops": "torch.utils.flop_counter.FlopCounterMode (matmul/conv/attention ops only, 2 per MAC)",
            "reduced_shapes": {k: v for k, v in P.items() if k in ("bev_queries", "sca_queries", "sca_bev",
                                                                      "ablation", "paper_forward")}
-           if args.quick else None}
+           if P is not FULL else None}
     if busy:
         env["busy_warning"] = (f"load average {load:.1f} on {os.cpu_count()} CPUs at start: if other work is "
                                f"running, timings are noisy, and with more threads than free cores OpenMP waits can "
