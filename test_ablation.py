@@ -65,6 +65,10 @@ def test_every_row_builds_the_switches_it_claims():
     enc = [radar_flags(rows["radar_encoder", r]) for r in ABLATION_TABLES["radar_encoder"]]
     assert enc == [{"ego_mlp": False, "calibrator": False}, {"ego_mlp": True, "calibrator": False},
                    {"ego_mlp": True, "calibrator": True}]
+    # the raw-Doppler table: the radar-encoder table's switches, every row fed the raw Doppler
+    raw = [rows["radar_encoder_raw", r] for r in ABLATION_TABLES["radar_encoder_raw"]]
+    assert [radar_flags(m) for m in raw] == enc and all(m.cfg.radar_doppler == "raw" for m in raw)
+    assert all(rows["radar_encoder", r].cfg.radar_doppler == "compensated" for r in ABLATION_TABLES["radar_encoder"])
     tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
     assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
     ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]
