@@ -200,6 +200,10 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     ref = evaluate_detections(good, gts, class_names=classes)["mAP"] - evaluate_detections(bad, gts, class_names=classes)["mAP"]
     assert d["mAP"][0] == pytest.approx(ref) and d["mAP"][1] > 0 and d["mAVE"][2] < 0
     assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)
+    # the same resamples evaluated in two forked processes give the same interval
+    assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3, procs=2)
+    two = detection_difference([bad, good], [good, bad], gts, classes, n_boot=30, seed=4)
+    assert two == detection_difference([bad, good], [good, bad], gts, classes, n_boot=30, seed=4, procs=2)
 
 
 def test_ego_state_probe_feeds_the_radar_encoder_another_scenes_ego_state():

@@ -1148,13 +1148,23 @@ def mean_std(values):
     return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
 
 
-def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95):
+def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95, procs=1):
     """Percentile bootstrap interval of stat(seed_idx, scene_idx) (a number, or an array of numbers:
     one interval each): each resample draws n_seeds training seeds and n_scenes validation scenes with
-    replacement (numpy default_rng(seed): deterministic)."""
+    replacement (numpy default_rng(seed): deterministic). procs > 1 evaluates the same resamples in
+    forked processes (for a costly stat): the same interval."""
     rng = np.random.default_rng(seed)
-    vals = np.array([stat(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes))
-                     for _ in range(n_boot)])
+    draws = [(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes)) for _ in range(n_boot)]
+    if procs > 1:
+        parts = [draws[k::procs] for k in range(procs)]
+        done = fork_map([(f"bootstrap {k}", lambda lg, p=p: [stat(si, ni) for si, ni in p])
+                         for k, p in enumerate(parts)], procs, log=lambda *_: None)
+        vals = [None] * n_boot
+        for k in range(procs):
+            vals[k::procs] = done[f"bootstrap {k}"]
+        vals = np.array(vals)
+    else:
+        vals = np.array([stat(si, ni) for si, ni in draws])
     lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
     return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
 
@@ -1172,10 +1182,11 @@ def paired_difference(a, b, n_boot=2000, seed=0, level=0.95):
 DET_COLUMNS = ("mAP", "NDS", "mAVE")
 
 
-def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95):
+def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95, procs=1):
     """Paired differences b - a of the detection columns (mAP, NDS, mAVE are not means over scenes, so
     they are recomputed on every resample of seeds and scenes). preds_a / preds_b: per seed, a list of
-    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}."""
+    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}.
+    A seed drawn twice in a resample is evaluated once; procs: see bootstrap_interval."""
     from detect import evaluate_detections
 
     def metrics(preds, ni):
@@ -1183,9 +1194,10 @@ def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0,
         return np.array([m[k] for k in DET_COLUMNS])
 
     def stat(si, ni):
-        return np.mean([metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in si], 0)
+        diff = {s: metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in set(int(s) for s in si)}
+        return np.mean([diff[int(s)] for s in si], 0)
     full = stat(range(len(preds_a)), range(len(gts)))
-    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level)
+    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level, procs)
     return {k: (float(full[j]), float(lo[j]), float(hi[j])) for j, k in enumerate(DET_COLUMNS)}
 
 
@@ -1366,7 +1378,8 @@ def run_table(cfg, tc, log, t_start):
                 a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
                 b = np.array([p[f"{metric}_per_scene"][k] for p in per])
                 diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
-        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j))
+        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j,
+                                         procs=cpu_procs(tc, 2)))
         r["diff_vs_previous"] = diff
     print_ablation_table(tc.table, out_rows, cols, horizons, log)
     for name in names:                                   # the ego-state probe of Eq. (3)'s pathway
