@@ -69,6 +69,9 @@ def test_every_row_builds_the_switches_it_claims():
     raw = [rows["radar_encoder_raw", r] for r in ABLATION_TABLES["radar_encoder_raw"]]
     assert [radar_flags(m) for m in raw] == enc and all(m.cfg.radar_doppler == "raw" for m in raw)
     assert all(rows["radar_encoder", r].cfg.radar_doppler == "compensated" for r in ABLATION_TABLES["radar_encoder"])
+    occ = [rows["radar_encoder_occupied", r] for r in ABLATION_TABLES["radar_encoder_occupied"]]
+    assert [radar_flags(m) for m in occ] == enc
+    assert [m.radar_encoder.ego_broadcast for m in occ] == ["all", "occupied", "occupied"]
     tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
     assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
     ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]

@@ -572,3 +572,34 @@ def test_backbone_matches_naive_reference_over_history():
         out = model.backbone(batch)
         ref = backbone_ref(model, batch)
     torch.testing.assert_close(out, ref, rtol=1e-9, atol=1e-9)
+
+
+
+def test_ego_broadcast_to_occupied_pillars_only():
+    """ego_broadcast="occupied" (an investigation, not the paper): F~_rad - F_pill is MLP(c_t) exactly at
+    the cells that hold a radar pillar and 0 at every other cell; "all" adds MLP(c_t) everywhere (Eq. 3)."""
+    from radar import RadarEncoder, pillarize
+    torch.manual_seed(3)
+    pts = [torch.tensor([[3.0, -2.0, 0.5, 1.0, 0.5, 0.0, 0.0], [3.1, -2.1, 0.4, 2.0, 0.0, 0.1, 0.05],
+                         [-7.0, 5.0, 0.2, 0.0, 1.0, 1.0, 0.0]], dtype=torch.float64),
+           torch.tensor([[1.0, 1.0, 0.0, 3.0, -1.0, 0.0, 0.1]], dtype=torch.float64)]
+    ego = torch.randn(2, 5, dtype=torch.float64)
+    out = {}
+    for mode in ("all", "occupied"):
+        enc = RadarEncoder(6, PC, (BH, BW), pfn_dim=4, calibrate=False, ego_broadcast=mode).double().eval()
+        plain = RadarEncoder(6, PC, (BH, BW), pfn_dim=4, ego_aware=False, calibrate=False).double().eval()
+        enc.load_state_dict(randomize(enc, 4).state_dict())
+        plain.load_state_dict({k: v for k, v in enc.state_dict().items() if not k.startswith("ego_mlp")})
+        with torch.no_grad():
+            out[mode] = (enc(pts, ego) - plain(pts, ego), enc.ego_mlp(ego))
+    cells = pillarize(pts, PC, (BH, BW))["cells"]
+    occupied = torch.zeros(2 * BH * BW, dtype=torch.bool)
+    occupied[cells] = True
+    occupied = occupied.view(2, 1, BH, BW)
+    diff, mlp = out["all"]
+    assert torch.allclose(diff, mlp[:, :, None, None].expand_as(diff), atol=1e-12)
+    diff, mlp = out["occupied"]
+    assert torch.allclose(diff, torch.where(occupied, mlp[:, :, None, None], 0.0), atol=1e-12)
+    assert 0 < occupied.sum() < occupied.numel()
+    with pytest.raises(ValueError, match="ego_broadcast"):
+        RadarEncoder(6, PC, (BH, BW), ego_broadcast="empty")

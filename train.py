@@ -1129,6 +1129,13 @@ ABLATION_TABLES = {
         "+ ego-motion awareness": dict(calibrate=False, radar_doppler="raw"),
         "+ residual spatial calibration": dict(radar_doppler="raw"),
     },
+    # not a table of the paper: the radar-encoder table with Eq. (3)'s MLP(c_t) broadcast to the cells that
+    # hold a radar pillar only (empty cells stay as PointPillars leaves them)
+    "radar_encoder_occupied": {
+        "PointPillars": dict(ego_aware=False, calibrate=False),
+        "+ ego-motion awareness (occupied cells)": dict(calibrate=False, ego_broadcast="occupied"),
+        "+ residual spatial calibration (occupied cells)": dict(ego_broadcast="occupied"),
+    },
     "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
         "0 s": dict(history=0),
         "1 s": dict(history=2),
