@@ -226,3 +226,24 @@ def test_ego_state_probe_feeds_the_radar_encoder_another_scenes_ego_state():
     for i in range(T):
         assert torch.equal(seen["radar"][i], own[:, i].roll(1, 0)) and torch.equal(seen["bev"][i], own[:, i])
     assert not torch.equal(own[:, -1].roll(1, 0), own[:, -1])
+
+
+def test_a_table_renders_its_rows_data_settings(monkeypatch):
+    """The pool is rendered with the data settings the rows switch (the raw-Doppler table's radar_doppler),
+    not the preset's; rows that disagree on data (history aside) are refused."""
+    seen = []
+
+    def fake_pool(cfg, *a, **k):
+        seen.append(cfg)
+        raise RuntimeError("stop after the pool")
+    monkeypatch.setattr(train_mod, "make_pool", fake_pool)
+    flags = ["--tiny", "--steps", "1", "--out_dir", "/nonexistent/never-written"]
+    with pytest.raises(RuntimeError, match="stop after the pool"):
+        train_mod.main(flags + ["--table", "radar_encoder_raw"])
+    assert seen[-1].radar_doppler == "raw"
+    with pytest.raises(RuntimeError, match="stop after the pool"):
+        train_mod.main(flags + ["--table", "history"])
+    assert seen[-1].history == 6 and seen[-1].radar_doppler == "compensated"
+    monkeypatch.setitem(ABLATION_TABLES, "mixed", {"a": dict(radar_doppler="raw"), "b": dict()})
+    with pytest.raises(SystemExit, match="radar_doppler"):
+        train_mod.main(flags + ["--table", "mixed"])

@@ -193,6 +193,11 @@ def validate_args(tc, cfg, over=()):
 
 # --------------------------------------------------------------------------- data
 
+# the CRISPConfig fields that shape the data (scene_config, the nuScenes reader), not only the model
+DATA_FIELDS = ("pc_range", "history", "n_future", "n_future_eval", "n_cam", "img_h", "img_w", "n_sweeps",
+               "radar_doppler")
+
+
 def scene_config(cfg: CRISPConfig):
     return SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history,
                        n_future=max(cfg.n_future, cfg.n_future_eval), n_cam=cfg.n_cam,
@@ -1329,9 +1334,15 @@ def run_table(cfg, tc, log, t_start):
     rows = ABLATION_TABLES[tc.table]
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
     cols = [horizons.index(h) for h in TABLE_HORIZONS if h in horizons]
-    # one rendering for every row: at the largest history of the table, sliced per row
-    render_h = max(replace(cfg, **sw).history for sw in rows.values())
-    base = replace(cfg, history=render_h)
+    # one rendering for every row, with the rows' data settings (they must agree), at the largest history
+    # of the table, sliced per row
+    row_cfgs = [replace(cfg, **sw) for sw in rows.values()]
+    mixed = [f for f in DATA_FIELDS if f != "history" and len({json.dumps(getattr(c, f)) for c in row_cfgs}) > 1]
+    if mixed:
+        raise SystemExit(f"--table {tc.table}: its rows must share the data settings {mixed} (only history may "
+                         f"differ: the rows are trained and scored on one rendering)")
+    render_h = max(c.history for c in row_cfgs)
+    base = replace(cfg, **{**{f: getattr(row_cfgs[0], f) for f in DATA_FIELDS}, "history": render_h})
     pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train")
     val_pool = make_pool(base, tc.val_seed, tc.val_scenes, log, tc, "val")
     # detection finetuning on a fixed 1/4 of the labels: synthetic, the first 1/4 of the pool's scenes;
