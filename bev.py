@@ -86,11 +86,11 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     returns              (B, Nq, heads * d)
 
     Bilinear sampling uses grid = 2 * loc - 1, zeros padding, align_corners=False (pixel centres at
-    (i + 0.5) / size), exactly as the reference. Three layout changes, same values (to float rounding
-    of the sum over levels): levels are accumulated one by one instead of stacking (B*heads, d, Nq,
-    L*P) samples for every level, which halves peak memory; the value is viewed channels-last; and
-    the points are the outer, the queries the inner sampling dimension, so that weighting and summing
-    over points run along contiguous rows of queries (10-25% faster on CPU, forward and backward).
+    (i + 0.5) / size), exactly as the reference. Unlike the reference, levels are accumulated one by
+    one instead of stacking (B*heads, d, Nq, L*P) samples for every level, which halves peak memory.
+    Queries stay the outer sampling dimension, as in mmcv: a points-outer layout sums faster over
+    small maps, but scatters the backward's value gradient with poor locality over large ones (24%
+    slower than mmcv's algorithm at the paper's RCA, forward + backward).
     """
     B, S, heads, d = value.shape
     _, Nq, _, L, P, _ = sampling_locations.shape
@@ -99,21 +99,21 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
     if sum(sizes) != S:
         raise ValueError(f"value: expected S = sum(H_l * W_l) = {sum(sizes)}, got {S}")
-    # (B, Nq, heads, L, P, 2) -> (B*heads, L, P, Nq, 2): one grid row of queries per point
-    grids = (2 * sampling_locations - 1).permute(0, 2, 3, 4, 1, 5).reshape(B * heads, L, P, Nq, 2)
-    # (B, Nq, heads, L, P) -> (B*heads, 1, L, P, Nq), broadcast over the d channels
-    weights = attention_weights.permute(0, 2, 3, 4, 1).reshape(B * heads, 1, L, P, Nq)
+    grids = 2 * sampling_locations - 1                                      # (B, Nq, heads, L, P, 2)
+    # (B, Nq, heads, L, P) -> (B * heads, 1, Nq, L, P): one weight row per sampled point
+    weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L, P)
     # (B, S, heads, d) -> (B*heads, S, d): one copy, so that each level below is a channels-last view
     # and grid_sample reads a pixel's d channels from one cache line (about 2x faster on CPU)
     value = value.transpose(1, 2).reshape(B * heads, S, d)
-    out = None
+    out = value.new_zeros(B * heads, d, Nq)
     for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
         # (B*heads, H_l*W_l, d) -> (B*heads, d, H_l, W_l), a view with channels-last strides
         value_l = value_l.unflatten(1, (H_l, W_l)).permute(0, 3, 1, 2)
-        sampled = F.grid_sample(value_l, grids[:, lvl], mode="bilinear", padding_mode="zeros",
-                                align_corners=False)                        # (B*heads, d, P, Nq)
-        o = (sampled * weights[:, :, lvl]).sum(2)                           # (B*heads, d, Nq)
-        out = o if out is None else out + o
+        # (B, Nq, heads, P, 2) -> (B*heads, Nq, P, 2)
+        grid_l = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)
+        sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)                        # (B*heads, d, Nq, P)
+        out = out + (sampled * weights[:, :, :, lvl]).sum(-1)
     return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()          # (B, Nq, heads*d)
 
 
