@@ -60,7 +60,7 @@ class TrainConfig:
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
     component_ablation: bool = False  # alias of --table component
     table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering,
-                                     # history (and radar_encoder_raw: the raw Doppler fed)
+                                     # history (and radar_encoder_raw / _occupied: investigations of Eq. 3)
     seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
     det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
     det_boot: int = 200              # --table: bootstrap resamples of the detection differences
