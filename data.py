@@ -107,8 +107,8 @@ class SceneConfig:
     radar_range: float = 70.0    # per sensor, from its mount
     radar_fov_deg: float = 120.0  # per sensor, centred on its boresight (our choice, not a datasheet fit)
     radar_dropout: float = 0.05  # probability that one sensor's sweep is lost
-    radar_doppler: str = "compensated"  # velocity fields of the samples: "compensated" (v_comp, what
-                                 # nuScenes' vx_comp / vy_comp give) | "raw" (relative to the moving mount)
+    radar_doppler: str = "compensated"  # velocity fields of the samples: "compensated" (v_comp, the usual
+                                 # radar point feature) | "raw" (relative to the moving mount)
     lidar_elev_deg: Tuple[float, float] = (-25.0, 3.0)  # lowest / highest beam
     lidar_n_beams: int = 16
     lidar_n_azimuth: int = 360
