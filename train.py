@@ -244,17 +244,8 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train"):
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")
     t0 = time.time()
     ds = SyntheticScenes(scene_config(cfg), seed=seed, length=n)
-    procs = cpu_procs(tc, n // 8) if tc is not None else 1
-    if procs > 1:           # numpy rendering is single-threaded: halves of the pool in forked processes
-        parts = [range(k, n, procs) for k in range(procs)]
-        done = fork_map([(f"render {k}", lambda lg, r=r: [ds[i] for i in r]) for k, r in enumerate(parts)],
-                        procs, log=lambda *_: None)
-        pool = [None] * n
-        for k, r in enumerate(parts):
-            for i, sample in zip(r, done[f"render {k}"]):
-                pool[i] = sample
-    else:
-        pool = [ds[i] for i in range(n)]
+    # numpy rendering is single-threaded: share the scenes out to forked processes on a CPU
+    pool = fork_list_map(ds.__getitem__, list(range(n)), cpu_procs(tc, n // 8) if tc is not None else 1, "render")
     log(f"rendered {n} synthetic scenes (seed {seed}) in {time.time() - t0:.1f} s")
     return pool
 
@@ -725,6 +716,21 @@ def fork_map(tasks, procs, log=print):
     return results
 
 
+def fork_list_map(fn, items, procs, name="job"):
+    """[fn(x) for x in items], the items dealt round-robin to `procs` forked processes (fork_map):
+    the same list, in the same order."""
+    procs = max(1, min(procs, len(items)))
+    if procs == 1:
+        return [fn(x) for x in items]
+    parts = [items[k::procs] for k in range(procs)]
+    done = fork_map([(f"{name} {k}", lambda lg, p=p: [fn(x) for x in p]) for k, p in enumerate(parts)],
+                    procs, log=lambda *_: None)
+    out = [None] * len(items)
+    for k in range(procs):
+        out[k::procs] = done[f"{name} {k}"]
+    return out
+
+
 def cpu_procs(tc, n_jobs):
     """How many jobs run side by side: tc.procs, else 2 on a CPU with >= 2 threads in one process."""
     procs = tc.procs or (2 if tc.device == "cpu" and dist_info()[1] == 1 and torch.get_num_threads() >= 2 else 1)
@@ -803,19 +809,10 @@ def evaluate(models, val_pool, cfg, batch_size=4, log=print, procs=1):
     for m in models.values():
         m.eval()
     starts = list(range(0, len(val_pool), batch_size))
-    procs = max(1, min(procs, len(starts)))
-    if procs > 1:
-        parts = [starts[k::procs] for k in range(procs)]
-        done = fork_map([(f"eval {k}", lambda lg, p=p: _evaluate_batches(models, val_pool, cfg, p, batch_size))
-                         for k, p in enumerate(parts)], procs, log=lambda *_: None)
-        by_start = {}
-        for k, p in enumerate(parts):
-            by_start.update(zip(p, done[f"eval {k}"][0]))
-        per_batch, example = [by_start[s] for s in starts], done["eval 0"][1]   # part 0 holds batch 0
-    else:
-        per_batch, example = _evaluate_batches(models, val_pool, cfg, starts, batch_size)
+    per_batch = fork_list_map(lambda s: _evaluate_batch(models, val_pool, cfg, s, batch_size), starts, procs, "eval")
+    example = per_batch[0][1]
     sums = {name: ([[] for _ in range(n_future)], [[] for _ in range(n_future)]) for name in [*models, "static"]}
-    for batch_scores in per_batch:
+    for batch_scores, _ in per_batch:
         for name, (cd, aee) in batch_scores.items():
             for tau in range(n_future):
                 sums[name][0][tau] += cd[tau]
@@ -825,26 +822,22 @@ def evaluate(models, val_pool, cfg, batch_size=4, log=print, procs=1):
     return res, example
 
 
-def _evaluate_batches(models, val_pool, cfg, starts, batch_size):
-    """evaluate() on the batches starting at `starts`: per batch {name: (cd, aee) per horizon and scene},
-    and the first scene's forecasts (for the figure) if batch 0 is among them."""
+def _evaluate_batch(models, val_pool, cfg, s, batch_size):
+    """evaluate() on the batch starting at scene s: ({name: (cd, aee) per horizon and scene}, and for
+    batch 0 the first scene's forecasts, for the figure; else {})."""
     n_future = cfg.n_future_eval
-    per_batch, example = [], {}
-    for s in starts:
-        batch = collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))])
-        runs = {name: m.forecast(to_device(batch, next(m.parameters()).device), n_future)
-                for name, m in models.items()}
-        runs["static"] = static_forecast(batch, n_future, cfg)
-        scores = {}
-        for name, fc in runs.items():
-            fc = [[p.cpu() for p in per] for per in fc]
-            scores[name] = score(fc, batch, cfg.pc_range)
-            if s == 0:
-                example[name] = fc[0]
+    batch = collate([val_pool[i] for i in range(s, min(s + batch_size, len(val_pool)))])
+    runs = {name: m.forecast(to_device(batch, next(m.parameters()).device), n_future) for name, m in models.items()}
+    runs["static"] = static_forecast(batch, n_future, cfg)
+    scores, example = {}, {}
+    for name, fc in runs.items():
+        fc = [[p.cpu() for p in per] for per in fc]
+        scores[name] = score(fc, batch, cfg.pc_range)
         if s == 0:
-            example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
-        per_batch.append(scores)
-    return per_batch, example
+            example[name] = fc[0]
+    if s == 0:
+        example["ground truth"] = batch["lidar_points"][0][1:n_future + 1]
+    return scores, example
 
 
 def print_table(res, horizons, log=print, title=""):
@@ -1167,16 +1160,7 @@ def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95,
     forked processes (for a costly stat): the same interval."""
     rng = np.random.default_rng(seed)
     draws = [(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes)) for _ in range(n_boot)]
-    if procs > 1:
-        parts = [draws[k::procs] for k in range(procs)]
-        done = fork_map([(f"bootstrap {k}", lambda lg, p=p: [stat(si, ni) for si, ni in p])
-                         for k, p in enumerate(parts)], procs, log=lambda *_: None)
-        vals = [None] * n_boot
-        for k in range(procs):
-            vals[k::procs] = done[f"bootstrap {k}"]
-        vals = np.array(vals)
-    else:
-        vals = np.array([stat(si, ni) for si, ni in draws])
+    vals = np.array(fork_list_map(lambda d: stat(*d), draws, procs, "bootstrap"))
     lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
     return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
 
