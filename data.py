@@ -296,21 +296,29 @@ def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
 
 def _pairwise_overlap(cen, yaw, half):
     """Do rectangles overlap at any time? cen (N, T, 2), yaw (N, T), half extents (N, 2)
-    -> (N, N) bool. Circle test first, separating-axis test on the close pairs only."""
-    d = cen[:, None] - cen[None]                                          # (N, N, T, 2)
+    -> (N, N) bool, symmetric. Circle test first, separating-axis test on the close pairs only.
+    Each unordered pair is tested once (i < j) and mirrored; dot products over x, y are written out
+    (numpy's reduction over an axis of length 2 is slow, and a + b is the same float either way)."""
+    n = len(cen)
+    iu, ju = np.triu_indices(n, 1)                                        # (Q,) pairs i < j
+    dx = cen[iu, :, 0] - cen[ju, :, 0]                                    # (Q, T)
+    dy = cen[iu, :, 1] - cen[ju, :, 1]
     rad = np.hypot(half[:, 0], half[:, 1])
-    i, j, t = np.nonzero((d ** 2).sum(-1) < (rad[:, None, None] + rad[None, :, None]) ** 2)
-    dd = d[i, j, t]                                                       # (P, 2)
-    unit = lambda k, q: np.stack([np.cos(yaw[k, t] + q * np.pi / 2), np.sin(yaw[k, t] + q * np.pi / 2)], -1)
-    ui, uj = (unit(i, 0), unit(i, 1)), (unit(j, 0), unit(j, 1))          # box axes (P, 2) each
+    q, t = np.nonzero(dx * dx + dy * dy < ((rad[iu] + rad[ju]) ** 2)[:, None])
+    i, j, ddx, ddy = iu[q], ju[q], dx[q, t], dy[q, t]                     # (P,) close pairs and times
+    axes = []                                                             # the 4 box axes (cos, sin)
+    for k in (i, j):
+        a = yaw[k, t]
+        axes += [(np.cos(a), np.sin(a)), (np.cos(a + np.pi / 2), np.sin(a + np.pi / 2))]
+    (i0x, i0y), (i1x, i1y), (j0x, j0y), (j1x, j1y) = axes
     separated = np.zeros(len(i), bool)
-    for u in ui + uj:
-        r_i = half[i, 0] * np.abs((ui[0] * u).sum(-1)) + half[i, 1] * np.abs((ui[1] * u).sum(-1))
-        r_j = half[j, 0] * np.abs((uj[0] * u).sum(-1)) + half[j, 1] * np.abs((uj[1] * u).sum(-1))
-        separated |= np.abs((dd * u).sum(-1)) > r_i + r_j
-    clash = np.zeros(cen.shape[:1] * 2, bool)
+    for ux, uy in axes:
+        r_i = half[i, 0] * np.abs(i0x * ux + i0y * uy) + half[i, 1] * np.abs(i1x * ux + i1y * uy)
+        r_j = half[j, 0] * np.abs(j0x * ux + j0y * uy) + half[j, 1] * np.abs(j1x * ux + j1y * uy)
+        separated |= np.abs(ddx * ux + ddy * uy) > r_i + r_j
+    clash = np.zeros((n, n), bool)
     clash[i[~separated], j[~separated]] = True
-    return clash
+    return clash | clash.T
 
 
 # ----------------------------------------------------------------------------- world

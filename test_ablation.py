@@ -142,8 +142,13 @@ def test_table_flags_and_component_alias():
     assert (tc.table, tc.steps) == ("component", 7)
     _, _, tc = parse_args(["--ablation", "--table", "history"])
     assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
-    _, _, tc = parse_args(["--tiny"])
-    assert tc.table == "" and tc.steps == 200
+    _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget
+    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 3e-3)
+    _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
+    assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
+    for argv in (["--tiny", "--table", "tsa"], ["--tiny", "--task", "detect"]):   # they keep TrainConfig's
+        tc = parse_args(argv)[2]
+        assert (tc.batch_size, tc.lr) == (4, 1e-3) and tc.steps == (100 if "--table" in argv else 200)
 
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):

@@ -482,3 +482,47 @@ def test_worlds_have_varied_ego_motion_and_consistent_ego_state():
         s = ds[i]
         np.testing.assert_allclose(s["ego_state"].numpy(), wd.ego_state(CFG.frame_dt * np.arange(CFG.history + 1)),
                                    atol=1e-5)
+
+
+def _rect_corners(c, yaw, half):
+    u, v = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+    return [c + sx * half[0] * u + sy * half[1] * v for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+
+
+def _rects_overlap_naive(ca, ya, ha, cb, yb, hb):
+    """Two rectangles overlap iff a corner of one lies inside the other or two edges cross (no
+    separating-axis theorem here)."""
+    def inside(p, c, yaw, half):
+        d = p - c
+        return abs(d[0] * math.cos(yaw) + d[1] * math.sin(yaw)) <= half[0] and \
+            abs(-d[0] * math.sin(yaw) + d[1] * math.cos(yaw)) <= half[1]
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    pa, pb = _rect_corners(ca, ya, ha), _rect_corners(cb, yb, hb)
+    if any(inside(p, cb, yb, hb) for p in pa) or any(inside(p, ca, ya, ha) for p in pb):
+        return True
+    for k in range(4):
+        p1, p2 = pa[k], pa[(k + 1) % 4]
+        for m in range(4):
+            q1, q2 = pb[m], pb[(m + 1) % 4]
+            if cross(p1, p2, q1) * cross(p1, p2, q2) < 0 and cross(q1, q2, p1) * cross(q1, q2, p2) < 0:
+                return True
+    return False
+
+
+def test_pairwise_overlap_matches_naive_geometry():
+    """make_world's clash matrix (rectangles overlapping at any time) against corner-in-box and
+    edge-crossing tests pair by pair: symmetric, nothing clashes with itself."""
+    from data import _pairwise_overlap
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        N, T = 14, 3
+        cen = rng.uniform(-8, 8, (N, T, 2))
+        yaw, half = rng.uniform(-4, 4, (N, T)), rng.uniform(0.2, 3, (N, 2))
+        got = _pairwise_overlap(cen, yaw, half)
+        want = np.array([[i != j and any(_rects_overlap_naive(cen[i, t], yaw[i, t], half[i], cen[j, t], yaw[j, t],
+                                                              half[j]) for t in range(T))
+                          for j in range(N)] for i in range(N)])
+        assert 10 < want.sum() < N * (N - 1)                                # both outcomes occur
+        np.testing.assert_array_equal(got, want)

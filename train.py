@@ -90,6 +90,10 @@ class TrainConfig:
                                      # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
 
 
+# the quick start, `python train.py --tiny` (pretraining, no --table): half the batch of TrainConfig's default
+# and fewer steps, so that it runs in about 150 s on 2 CPU cores (issue 14; README, What --tiny shows).
+# `--batch_size 4 --steps 200` is the budget of earlier rounds. --table and --task detect keep TrainConfig's.
+TINY_PRETRAIN = dict(batch_size=2, steps=120, lr=3e-3)
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
@@ -139,7 +143,10 @@ def parse_args(argv=None):
     if tover.get("component_ablation") and not tover.get("table"):
         tover["table"] = "component"                  # the old flag is an alias
     table = TABLE_TRAIN if tover.get("table") and preset == "tiny" else {}
-    return preset, over, replace(TrainConfig(), **{**PRESET_TRAIN.get(preset, {}), **table, **tover})
+    preset_train = PRESET_TRAIN.get(preset, {})
+    if preset == "tiny" and not table and tover.get("task", "pretrain") == "pretrain":
+        preset_train = TINY_PRETRAIN
+    return preset, over, replace(TrainConfig(), **{**preset_train, **table, **tover})
 
 
 POSITIVE_TRAIN = ("steps", "batch_size", "train_scenes", "val_scenes", "log_every", "grad_accum")
