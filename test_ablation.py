@@ -143,7 +143,7 @@ def test_table_flags_and_component_alias():
     _, _, tc = parse_args(["--ablation", "--table", "history"])
     assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
     _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget
-    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 3e-3)
+    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 6e-3)
     _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
     assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
     for argv in (["--tiny", "--table", "tsa"], ["--tiny", "--task", "detect"]):   # they keep TrainConfig's

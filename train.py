@@ -1,6 +1,6 @@
 """Pretrain CRISP by forecasting future LiDAR, and evaluate the forecasts.
 
-    python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~5 min
+    python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~2 min
     python train.py --tiny --table component        # an ablation table of the paper (component, radar_encoder,
                                                     # tsa, rendering, history), 2 seeds, ~15 min
     python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
@@ -90,10 +90,11 @@ class TrainConfig:
                                      # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
 
 
-# the quick start, `python train.py --tiny` (pretraining, no --table): half the batch of TrainConfig's default
-# and fewer steps, so that it runs in about 150 s on 2 CPU cores (issue 14; README, What --tiny shows).
-# `--batch_size 4 --steps 200` is the budget of earlier rounds. --table and --task detect keep TrainConfig's.
-TINY_PRETRAIN = dict(batch_size=2, steps=120, lr=3e-3)
+# the quick start, `python train.py --tiny` (pretraining, no --table): batch 2 x 120 steps at lr 6e-3, about
+# 2 minutes on 2 CPU cores (issue 14). The lr was picked from 1e-3 ... 1e-2 by the mean held-out CD@1s of CRISP
+# and camera-only on validation seed 555 (README, Performance); seeds 1000 and 7 are the ones the README reports.
+# Earlier rounds ran TrainConfig's 200 x batch 4 at lr 1e-3. --table and --task detect keep TrainConfig's.
+TINY_PRETRAIN = dict(batch_size=2, steps=120, lr=6e-3)
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
     "paper": dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50, ckpt_every=1000,
