@@ -137,7 +137,7 @@ def test_paired_bootstrap_covers_the_true_difference_and_is_deterministic():
 
 def test_table_flags_and_component_alias():
     _, _, tc = parse_args(["--tiny", "--table", "tsa"])
-    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes) == ("tsa", 2, 100, 40, 120)
+    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 2, 100, 40, 120, 6e-3)
     _, _, tc = parse_args(["--tiny", "--component_ablation", "--steps", "7"])
     assert (tc.table, tc.steps) == ("component", 7)
     _, _, tc = parse_args(["--ablation", "--table", "history"])
@@ -146,9 +146,9 @@ def test_table_flags_and_component_alias():
     assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 6e-3)
     _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
     assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
-    for argv in (["--tiny", "--table", "tsa"], ["--tiny", "--task", "detect"]):   # they keep TrainConfig's
+    for argv in (["--tiny", "--table", "tsa"], ["--tiny", "--task", "detect"]):   # TrainConfig's batch
         tc = parse_args(argv)[2]
-        assert (tc.batch_size, tc.lr) == (4, 1e-3) and tc.steps == (100 if "--table" in argv else 200)
+        assert tc.batch_size == 4 and (tc.steps, tc.lr) == ((100, 6e-3) if "--table" in argv else (200, 1e-3))
 
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):

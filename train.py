@@ -93,7 +93,7 @@ class TrainConfig:
 # the quick start, `python train.py --tiny` (pretraining, no --table): batch 2 x 120 steps at lr 6e-3, about
 # 2 minutes on 2 CPU cores (issue 14). The lr was picked from 1e-3 ... 1e-2 by the mean held-out CD@1s of CRISP
 # and camera-only on validation seed 555 (README, Performance); seeds 1000 and 7 are the ones the README reports.
-# Earlier rounds ran TrainConfig's 200 x batch 4 at lr 1e-3. --table and --task detect keep TrainConfig's.
+# Earlier rounds ran TrainConfig's 200 x batch 4 at lr 1e-3. --task detect keeps TrainConfig's, --table has TABLE_TRAIN.
 TINY_PRETRAIN = dict(batch_size=2, steps=120, lr=6e-3)
 # the paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; flags still override
 PRESET_TRAIN = {
@@ -1150,8 +1150,10 @@ ABLATION_TABLES = {
 }
 ABLATION_ROWS = ABLATION_TABLES["component"]
 CAMERA_ONLY = ABLATION_ROWS["ViDAR (camera-only)"]
-# --table on the tiny preset: a smaller per-row budget so that one table fits ~15 min of 2 CPU cores
-TABLE_TRAIN = dict(steps=100, warmup=10, train_scenes=120, det_steps=40, out_dir="out/ablation")
+# --table on the tiny preset: a smaller per-row budget so that one table fits ~15 min of 2 CPU cores. lr 6e-3
+# since issue 14's sweep (README): at TrainConfig's 1e-3 these short runs are undertrained, and the tables
+# measured at 1e-3 (README, reproduced with --lr 1e-3) partly differ from those at 6e-3
+TABLE_TRAIN = dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, out_dir="out/ablation")
 TABLE_HORIZONS = (1.0, 2.0, 3.0)                     # the paper's CD / AEE columns, s
 
 
