@@ -58,6 +58,7 @@ class CRISPConfig:
     ego_aware: bool = True           # Eq. (3)
     calibrate: bool = True           # Eq. (4)
     ego_broadcast: str = "all"       # Eq. (3) to "all" cells (the paper) | "occupied" pillars only (not the paper)
+    ego_init: str = "default"        # Eq. (3)'s MLP: "default" init | "zero" last layer (starts as identity; not the paper)
     radar_pfn_dim: int = 32
     radar_max_points: int = 10
     radar_pillar: float = 0.0        # radar pillar size in m (x and y); 0 = one pillar per BEV cell
@@ -93,7 +94,7 @@ class CRISPConfig:
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
                   "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101"),
                   "img_style": ("pytorch", "caffe"), "radar_doppler": ("compensated", "raw"),
-                  "ego_broadcast": ("all", "occupied")}
+                  "ego_broadcast": ("all", "occupied"), "ego_init": ("default", "zero")}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
@@ -388,7 +389,7 @@ class CRISP(nn.Module):
                                          (False, False, cfg.img_dcn, cfg.img_dcn), cfg.img_out_indices)
         self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, cfg.radar_hw, cfg.radar_pfn_dim, cfg.radar_max_points,
                                           cfg.ego_aware, cfg.calibrate,
-                                          ego_broadcast=cfg.ego_broadcast) if cfg.use_radar else None
+                                          ego_broadcast=cfg.ego_broadcast, ego_init=cfg.ego_init) if cfg.use_radar else None
         self.encoder = BEVEncoder(
             cfg.dim, cfg.heads, cfg.layers, cfg.pc_range, hw, cfg.n_levels, cfg.n_heights,
             rendering=cfg.rendering, tsa_points=cfg.tsa_points, sca_points=cfg.sca_points,

@@ -112,13 +112,17 @@ class RadarEncoder(nn.Module):
     ego_broadcast: "all" broadcasts MLP(c_t) to every cell (the paper's Broadcast); "occupied" only to
     the cells that hold a radar pillar, leaving empty cells as PointPillars makes them (an
     investigation of the ablation, not the paper: see README).
+    ego_init: "default" (PyTorch's Linear init; the paper gives none) or "zero": the MLP's last layer
+    starts at zero, so Eq. (3) starts as the identity, as Eq. (4)'s psi does (an investigation: README).
     """
 
     def __init__(self, dim, pc_range, bev_hw, pfn_dim=64, max_points=10, ego_aware=True,
-                 calibrate=True, calib_dim=None, pos_dim=None, ego_broadcast="all"):
+                 calibrate=True, calib_dim=None, pos_dim=None, ego_broadcast="all", ego_init="default"):
         super().__init__()
         if ego_broadcast not in ("all", "occupied"):
             raise ValueError(f"ego_broadcast: expected 'all' or 'occupied', got {ego_broadcast!r}")
+        if ego_init not in ("default", "zero"):
+            raise ValueError(f"ego_init: expected 'default' or 'zero', got {ego_init!r}")
         self.pc_range, self.bev_hw, self.max_points = list(pc_range), tuple(bev_hw), max_points
         self.ego_aware, self.calibrate, self.ego_broadcast = ego_aware, calibrate, ego_broadcast
         self.pfn = PillarFeatureNet(POINT_DIM + 6, pfn_dim)
@@ -128,6 +132,9 @@ class RadarEncoder(nn.Module):
             nn.Conv2d(dim, dim, 3, padding=1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True))
         if ego_aware:
             self.ego_mlp = nn.Sequential(nn.Linear(EGO_DIM, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
+            if ego_init == "zero":                                           # Eq. (3) starts as the identity
+                nn.init.zeros_(self.ego_mlp[-1].weight)
+                nn.init.zeros_(self.ego_mlp[-1].bias)
         if calibrate:
             calib_dim = calib_dim or dim // 4
             pos_dim = pos_dim or dim

@@ -72,6 +72,9 @@ def test_every_row_builds_the_switches_it_claims():
     occ = [rows["radar_encoder_occupied", r] for r in ABLATION_TABLES["radar_encoder_occupied"]]
     assert [radar_flags(m) for m in occ] == enc
     assert [m.radar_encoder.ego_broadcast for m in occ] == ["all", "occupied", "occupied"]
+    zi = [rows["radar_encoder_zero_init", r] for r in ABLATION_TABLES["radar_encoder_zero_init"]]
+    assert [radar_flags(m) for m in zi] == enc and [m.cfg.ego_init for m in zi] == ["default", "zero", "zero"]
+    assert all(not m.radar_encoder.ego_mlp[-1].weight.detach().any() for m in zi[1:])
     tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
     assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
     ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]

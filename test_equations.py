@@ -603,3 +603,27 @@ def test_ego_broadcast_to_occupied_pillars_only():
     assert 0 < occupied.sum() < occupied.numel()
     with pytest.raises(ValueError, match="ego_broadcast"):
         RadarEncoder(6, PC, (BH, BW), ego_broadcast="empty")
+
+
+def test_ego_init_zero_starts_eq3_as_identity_and_still_learns():
+    """ego_init="zero" (an investigation, not the paper): at init F~_rad = F_pill whatever c_t is (Eq. 3
+    adds MLP(c_t) = 0), yet the last layer gets a gradient, so Eq. (3) can still learn; the default init
+    makes F~_rad depend on c_t from the start."""
+    from radar import RadarEncoder
+    torch.manual_seed(4)
+    pts = [torch.tensor([[3.0, -2.0, 0.5, 1.0, 0.5, 0.0, 0.0], [-7.0, 5.0, 0.2, 0.0, 1.0, 1.0, 0.0]],
+                        dtype=torch.float64),
+           torch.tensor([[1.0, 1.0, 0.0, 3.0, -1.0, 0.0, 0.1]], dtype=torch.float64)]
+    ego_a, ego_b = torch.randn(2, 5, dtype=torch.float64), torch.randn(2, 5, dtype=torch.float64)
+    zero = RadarEncoder(6, PC, (BH, BW), pfn_dim=4, calibrate=False, ego_init="zero").double().eval()
+    plain = RadarEncoder(6, PC, (BH, BW), pfn_dim=4, ego_aware=False, calibrate=False).double().eval()
+    plain.load_state_dict({k: v for k, v in zero.state_dict().items() if not k.startswith("ego_mlp")})
+    out = zero(pts, ego_a)
+    assert torch.equal(out, zero(pts, ego_b)) and torch.allclose(out, plain(pts, ego_a), atol=1e-12)
+    (out * torch.randn_like(out)).sum().backward()
+    assert zero.ego_mlp[-1].weight.grad.abs().sum() > 0 and zero.ego_mlp[-1].bias.grad.abs().sum() > 0
+    default = RadarEncoder(6, PC, (BH, BW), pfn_dim=4, calibrate=False).double().eval()
+    with torch.no_grad():
+        assert (default(pts, ego_a) - default(pts, ego_b)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="ego_init"):
+        RadarEncoder(6, PC, (BH, BW), ego_init="small")

@@ -60,7 +60,7 @@ class TrainConfig:
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
     component_ablation: bool = False  # alias of --table component
     table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering,
-                                     # history (and radar_encoder_raw / _occupied: investigations of Eq. 3)
+                                     # history (and radar_encoder_raw / _occupied / _zero_init: investigations of Eq. 3)
     seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
     det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
     det_boot: int = 200              # --table: bootstrap resamples of the detection differences
@@ -1141,6 +1141,13 @@ ABLATION_TABLES = {
         "PointPillars": dict(ego_aware=False, calibrate=False),
         "+ ego-motion awareness (occupied cells)": dict(calibrate=False, ego_broadcast="occupied"),
         "+ residual spatial calibration (occupied cells)": dict(ego_broadcast="occupied"),
+    },
+    # not a table of the paper: the radar-encoder table with Eq. (3)'s last layer zero-initialised, so that
+    # MLP(c_t) starts at zero as Eq. (4)'s psi does, instead of adding a random vector to every cell at step 0
+    "radar_encoder_zero_init": {
+        "PointPillars": dict(ego_aware=False, calibrate=False),
+        "+ ego-motion awareness (zero init)": dict(calibrate=False, ego_init="zero"),
+        "+ residual spatial calibration (zero init)": dict(ego_init="zero"),
     },
     "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
         "0 s": dict(history=0),
