@@ -68,7 +68,8 @@ import crisp
 import losses
 from bev import SpatialCrossAttention, _direction_grid_bias, flatten_levels, ms_deform_attn, pillar_points, \
     project_to_cameras
-from crisp import CRISP, CRISPConfig, ResNetFPN, param_count
+from backbone import ResNetFPN
+from crisp import CRISP, CRISPConfig, param_count
 from data import SyntheticScenes, collate
 from train import make_pool, scene_config, to_device
 

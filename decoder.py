@@ -1,151 +1,15 @@
-"""CRISP's future prediction decoder (ViDAR's, Eq. (16)-(17)) and occupancy-volume ray utilities.
+"""CRISP's future prediction decoder (ViDAR's, Eq. (16)-(17)).
 
-The ray utilities turn an occupancy volume into a forecast point set (ViDAR's protocol) and back;
-the decoder rolls the backbone's B_t^fused forward in time, one future frame per step.
+The decoder rolls the backbone's B_t^fused forward in time, one future frame per step, and predicts
+the occupancy logits O^_{t+tau} (Z, H, W) of each frame. Reading points from them along rays
+(ViDAR's protocol) is losses.occupancy_to_points. Depends on torch and bev.py.
 """
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.utils.checkpoint
 
 from bev import DeformAttn, bev_cell_centres, bev_ref_points
-
-
-# ---- occupancy volume <-> rays ----
-# An occupancy volume holds the logits O of Eq. (17) for one sample, stored as (Z, H, W):
-# bin k along z, row h along y, column w along x, over
-# pc_range = [x_min, y_min, z_min, x_max, y_max, z_max] (metres, ego frame).
-# Rays are origin + t * unit direction, t in metres.
-
-_CHUNK_SAMPLES = 1 << 22  # ray samples evaluated at once (~50 MB of float32 xyz)
-
-
-def _occ_shape(occ_shape):
-    if len(occ_shape) != 3:
-        raise ValueError(f"occ_shape must be (Z, H, W), got {tuple(occ_shape)}")
-    return tuple(int(s) for s in occ_shape)
-
-
-def _range(pc_range):
-    r = [float(v) for v in torch.as_tensor(pc_range).flatten().tolist()]
-    if len(r) != 6 or not all(r[i + 3] > r[i] for i in range(3)):
-        raise ValueError(f"pc_range must be [x_min, y_min, z_min, x_max, y_max, z_max] with max > min, got {r}")
-    return r
-
-
-def _check_volume(logits):
-    if logits.dim() != 3:
-        raise ValueError(f"logits must be (Z, H, W), got {tuple(logits.shape)}")
-
-
-def _check_xyz(points, name="points"):
-    if points.dim() < 1 or points.shape[-1] != 3:
-        raise ValueError(f"{name} must be (N, 3), got {tuple(points.shape)}")
-
-
-def voxel_size(pc_range, occ_shape):
-    """Voxel edges (dx, dy, dz) in metres of a (Z, H, W) volume over pc_range."""
-    x0, y0, z0, x1, y1, z1 = _range(pc_range)
-    Z, H, W = _occ_shape(occ_shape)
-    return (x1 - x0) / W, (y1 - y0) / H, (z1 - z0) / Z
-
-
-def voxel_index(points, pc_range, occ_shape):
-    """Flat voxel index k * H * W + h * W + w of points (..., 3) -> (index (...,) int64, inside (...,) bool).
-
-    Inside is the closed box [x_min, x_max] x [y_min, y_max] x [z_min, z_max]; points on a max face
-    go to the last voxel. The index of an outside point is clamped and meaningless.
-    """
-    _check_xyz(points)
-    Z, H, W = _occ_shape(occ_shape)
-    r = _range(pc_range)
-    lo = points.new_tensor(r[:3])
-    hi = points.new_tensor(r[3:])
-    inside = ((points >= lo) & (points <= hi)).all(-1)
-    n = points.new_tensor([W, H, Z])
-    ijk = ((points - lo) / (hi - lo) * n).floor().long()             # (..., 3) as (w, h, k)
-    ijk = torch.minimum(ijk.clamp_min(0), n.long() - 1)
-    return (ijk[..., 2] * H + ijk[..., 1]) * W + ijk[..., 0], inside
-
-
-def sample_volume(logits, points, pc_range):
-    """Trilinear logit at points (..., 3) (ego frame, metres) of a (Z, H, W) volume -> (...,).
-
-    F.grid_sample, align_corners=False, zero padding; points outside the volume (any normalised
-    |g| > 1) get -inf. masked_fill keeps values and gradients finite (no inf * 0).
-    """
-    _check_volume(logits)
-    _check_xyz(points)
-    r = _range(pc_range)
-    lo = logits.new_tensor(r[:3])
-    hi = logits.new_tensor(r[3:])
-    g = 2 * (points.to(logits.dtype) - lo) / (hi - lo) - 1           # (..., 3) ordered (x, y, z)
-    vals = F.grid_sample(logits[None, None], g.reshape(1, 1, 1, -1, 3), mode="bilinear",
-                         padding_mode="zeros", align_corners=False)  # (1, 1, 1, 1, N)
-    outside = (g.abs() > 1).any(-1)
-    return vals.reshape(points.shape[:-1]).masked_fill(outside, float("-inf"))
-
-
-def ray_depths(pc_range, occ_shape, step=None, n_samples=None, device=None, dtype=torch.float32):
-    """Fixed sample depths t_k = (k + 0.5) * step, k = 0..K-1 -> (K,) metres.
-
-    Defaults: step = the smallest voxel edge; K = ceil(distance from the ego origin to the farthest
-    corner of the volume / step): sensors sit near the ego origin, so every ray is sampled until it
-    has left the volume, and no samples are wasted beyond it.
-    """
-    if step is None:
-        step = min(voxel_size(pc_range, occ_shape))
-    if step <= 0:
-        raise ValueError(f"step must be > 0, got {step}")
-    if n_samples is None:
-        x0, y0, z0, x1, y1, z1 = _range(pc_range)
-        far = math.sqrt(max(x0 * x0, x1 * x1) + max(y0 * y0, y1 * y1) + max(z0 * z0, z1 * z1))
-        n_samples = math.ceil(far / step)
-    return ((torch.arange(n_samples, dtype=torch.float64) + 0.5) * step).to(device=device, dtype=dtype)
-
-
-@torch.no_grad()
-def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samples=None):
-    """ViDAR's occupancy -> point set conversion (not differentiable: argmax).
-
-    logits (Z, H, W); origins (3,) or (N, 3) and directions (N, 3) in the ego frame (directions
-    are normalised here). Each ray is sampled at the fixed depths of ray_depths; depth = t at the
-    argmax of the sampled logits; point = origin + unit direction * depth.
-    Returns points (N, 3) and depths (N,). A ray that never enters the volume gets t_0.
-    """
-    _check_volume(logits)
-    if directions.dim() != 2 or directions.shape[1] != 3:
-        raise ValueError(f"directions must be (N, 3), got {tuple(directions.shape)}")
-    N = directions.shape[0]
-    if origins.shape not in ((3,), (N, 3)):
-        raise ValueError(f"origins must be (3,) or (N, 3) = ({N}, 3), got {tuple(origins.shape)}")
-    t = ray_depths(pc_range, logits.shape, step, n_samples, logits.device, logits.dtype)  # (K,)
-    o = origins.to(logits.dtype).expand(N, 3)
-    u = F.normalize(directions.to(logits.dtype), dim=-1)
-    depths = logits.new_empty(N)
-    chunk = max(1, _CHUNK_SAMPLES // t.numel())
-    for s in range(0, N, chunk):
-        pts = o[s:s + chunk, None] + u[s:s + chunk, None] * t[:, None]  # (n, K, 3)
-        depths[s:s + chunk] = t[sample_volume(logits, pts, pc_range).argmax(-1)]
-    return o + u * depths[:, None], depths
-
-
-def points_to_occupancy(points, pc_range, occ_shape, occupied_logit=10.0, free_logit=-10.0):
-    """Voxelise points (N, 3) into an occupancy-logit volume (Z, H, W).
-
-    Voxels holding at least one point get occupied_logit, all others free_logit; points outside
-    pc_range are dropped. Used by the static-world baseline.
-    """
-    if points.dim() != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be (N, 3), got {tuple(points.shape)}")
-    Z, H, W = _occ_shape(occ_shape)
-    dtype = points.dtype if points.is_floating_point() else torch.float32
-    idx, inside = voxel_index(points.to(dtype), pc_range, occ_shape)
-    vol = torch.full((Z * H * W,), free_logit, dtype=dtype, device=points.device)
-    vol[idx[inside]] = occupied_logit
-    return vol.view(Z, H, W)
 
 
 # ---- future prediction decoder (Eq. 16-17) ----

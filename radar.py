@@ -109,22 +109,15 @@ class RadarEncoder(nn.Module):
     Eq. (3)  F~_rad = F_pill + Broadcast(MLP(c_t))
     Eq. (4)  F_rad  = F~_rad + psi(Proj(F~_rad) (+) P_bev)     ((+) = channel concatenation)
 
-    ego_broadcast: "all" broadcasts MLP(c_t) to every cell (the paper's Broadcast); "occupied" only to
-    the cells that hold a radar pillar, leaving empty cells as PointPillars makes them (an
-    investigation of the ablation, not the paper: see README).
-    ego_init: "default" (PyTorch's Linear init; the paper gives none) or "zero": the MLP's last layer
-    starts at zero, so Eq. (3) starts as the identity, as Eq. (4)'s psi does (an investigation: README).
+    Broadcast adds MLP(c_t) to every cell of the radar map, the empty ones included (the paper). The
+    MLP has PyTorch's default init (the paper gives none).
     """
 
     def __init__(self, dim, pc_range, bev_hw, pfn_dim=64, max_points=10, ego_aware=True,
-                 calibrate=True, calib_dim=None, pos_dim=None, ego_broadcast="all", ego_init="default"):
+                 calibrate=True, calib_dim=None, pos_dim=None):
         super().__init__()
-        if ego_broadcast not in ("all", "occupied"):
-            raise ValueError(f"ego_broadcast: expected 'all' or 'occupied', got {ego_broadcast!r}")
-        if ego_init not in ("default", "zero"):
-            raise ValueError(f"ego_init: expected 'default' or 'zero', got {ego_init!r}")
         self.pc_range, self.bev_hw, self.max_points = list(pc_range), tuple(bev_hw), max_points
-        self.ego_aware, self.calibrate, self.ego_broadcast = ego_aware, calibrate, ego_broadcast
+        self.ego_aware, self.calibrate = ego_aware, calibrate
         self.pfn = PillarFeatureNet(POINT_DIM + 6, pfn_dim)
         # a small 2-D BEV backbone after the scatter (PointPillars has one), to spread sparse returns
         self.bev_net = nn.Sequential(
@@ -132,9 +125,6 @@ class RadarEncoder(nn.Module):
             nn.Conv2d(dim, dim, 3, padding=1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True))
         if ego_aware:
             self.ego_mlp = nn.Sequential(nn.Linear(EGO_DIM, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
-            if ego_init == "zero":                                           # Eq. (3) starts as the identity
-                nn.init.zeros_(self.ego_mlp[-1].weight)
-                nn.init.zeros_(self.ego_mlp[-1].bias)
         if calibrate:
             calib_dim = calib_dim or dim // 4
             pos_dim = pos_dim or dim
@@ -157,11 +147,7 @@ class RadarEncoder(nn.Module):
         if self.ego_aware:
             if ego_state is None or ego_state.shape != (B, EGO_DIM):
                 raise ValueError(f"ego_aware=True needs ego_state c_t of shape ({B}, {EGO_DIM})")
-            ego = self.ego_mlp(ego_state)[:, :, None, None]                  # (B, C, 1, 1)
-            if self.ego_broadcast == "occupied":      # not the paper: only cells that hold a radar pillar
-                occupied = canvas.new_zeros(B * H * W).index_fill_(0, g["cells"], 1.0).view(B, 1, H, W)
-                ego = ego * occupied
-            f = f + ego                                                      # Eq. (3)
+            f = f + self.ego_mlp(ego_state)[:, :, None, None]               # Eq. (3), (B, C, 1, 1) broadcast
         if self.calibrate:
             if bev_pos is None or bev_pos.dim() != 4 or bev_pos.shape[-2:] != (H, W):
                 raise ValueError(f"calibrate=True needs bev_pos P_bev of shape (1|B, C_pos, {H}, {W})")

@@ -65,16 +65,6 @@ def test_every_row_builds_the_switches_it_claims():
     enc = [radar_flags(rows["radar_encoder", r]) for r in ABLATION_TABLES["radar_encoder"]]
     assert enc == [{"ego_mlp": False, "calibrator": False}, {"ego_mlp": True, "calibrator": False},
                    {"ego_mlp": True, "calibrator": True}]
-    # the raw-Doppler table: the radar-encoder table's switches, every row fed the raw Doppler
-    raw = [rows["radar_encoder_raw", r] for r in ABLATION_TABLES["radar_encoder_raw"]]
-    assert [radar_flags(m) for m in raw] == enc and all(m.cfg.radar_doppler == "raw" for m in raw)
-    assert all(rows["radar_encoder", r].cfg.radar_doppler == "compensated" for r in ABLATION_TABLES["radar_encoder"])
-    occ = [rows["radar_encoder_occupied", r] for r in ABLATION_TABLES["radar_encoder_occupied"]]
-    assert [radar_flags(m) for m in occ] == enc
-    assert [m.radar_encoder.ego_broadcast for m in occ] == ["all", "occupied", "occupied"]
-    zi = [rows["radar_encoder_zero_init", r] for r in ABLATION_TABLES["radar_encoder_zero_init"]]
-    assert [radar_flags(m) for m in zi] == enc and [m.cfg.ego_init for m in zi] == ["default", "zero", "zero"]
-    assert all(not m.radar_encoder.ego_mlp[-1].weight.detach().any() for m in zi[1:])
     tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
     assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
     ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]
@@ -138,10 +128,10 @@ def test_paired_bootstrap_covers_the_true_difference_and_is_deterministic():
         paired_difference(np.zeros(3), np.zeros(3))
 
 
-def test_table_flags_and_component_alias():
+def test_table_flags():
     _, _, tc = parse_args(["--tiny", "--table", "tsa"])
     assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 2, 100, 40, 120, 6e-3)
-    _, _, tc = parse_args(["--tiny", "--component_ablation", "--steps", "7"])
+    _, _, tc = parse_args(["--tiny", "--table", "component", "--steps", "7"])
     assert (tc.table, tc.steps) == ("component", 7)
     _, _, tc = parse_args(["--ablation", "--table", "history"])
     assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
@@ -171,10 +161,6 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
         for p in r["seeds"]:
             assert len(p["cd_per_scene"]) == 2 and all(len(v) == 2 for v in p["cd_per_scene"])
             assert all(np.isfinite(p[k]) for k in ("mAP", "NDS", "mAVE")) and p["labelled_scenes"] == 1
-    # the ego-state probe runs for the rows with Eq. (3) only, per seed and scene
-    assert "probe_ego_cd" not in out["rows"]["PointPillars"]["seeds"][0]
-    assert all(len(p["probe_ego_cd_per_scene"][0]) == 2 for p in out["rows"]["+ ego"]["seeds"])
-    assert set(out["rows"]["+ ego"]["probe_ego_vs_own"]) == {"CD@1s"}
     d = out["rows"]["+ ego"]["diff_vs_previous"]
     assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"}
     assert all(lo <= hi for _, lo, hi in d.values())
@@ -217,28 +203,9 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     assert two == detection_difference([bad, good], [good, bad], gts, classes, n_boot=30, seed=4, procs=2)
 
 
-def test_ego_state_probe_feeds_the_radar_encoder_another_scenes_ego_state():
-    """The probe swaps c_t (the next scene's in the batch) in the radar encoder only: the encoder sees
-    the batch's ego states rolled by one, the BEV encoder its own."""
-    from train import ego_state_probe, make_pool
-    cfg = CRISPConfig.preset("tiny", **{k: v for k, v in SMALL.items()})
-    model = CRISP(cfg).eval()
-    pool = make_pool(cfg, 3, 3, log=lambda *a: None, split="val")
-    seen = {"radar": [], "bev": []}
-    h1 = model.radar_encoder.register_forward_hook(lambda m, a, o: seen["radar"].append(a[1].clone()))
-    h2 = model.encoder.register_forward_hook(lambda m, a, o: seen["bev"].append(a[3].clone()))
-    ego_state_probe(model, pool, cfg, log=lambda *a: None)
-    h1.remove(), h2.remove()
-    own = torch.stack([pool[i]["ego_state"] for i in range(3)])            # (3, T_in, 5)
-    T = own.shape[1]
-    for i in range(T):
-        assert torch.equal(seen["radar"][i], own[:, i].roll(1, 0)) and torch.equal(seen["bev"][i], own[:, i])
-    assert not torch.equal(own[:, -1].roll(1, 0), own[:, -1])
-
-
 def test_a_table_renders_its_rows_data_settings(monkeypatch):
-    """The pool is rendered with the data settings the rows switch (the raw-Doppler table's radar_doppler),
-    not the preset's; rows that disagree on data (history aside) are refused."""
+    """The pool is rendered with the data settings the rows switch (here radar_doppler), not the preset's;
+    rows that disagree on data (history aside) are refused."""
     seen = []
 
     def fake_pool(cfg, *a, **k):
@@ -246,8 +213,10 @@ def test_a_table_renders_its_rows_data_settings(monkeypatch):
         raise RuntimeError("stop after the pool")
     monkeypatch.setattr(train_mod, "make_pool", fake_pool)
     flags = ["--tiny", "--steps", "1", "--out_dir", "/nonexistent/never-written"]
+    monkeypatch.setitem(ABLATION_TABLES, "raw", {"a": dict(radar_doppler="raw", calibrate=False),
+                                                 "b": dict(radar_doppler="raw")})
     with pytest.raises(RuntimeError, match="stop after the pool"):
-        train_mod.main(flags + ["--table", "radar_encoder_raw"])
+        train_mod.main(flags + ["--table", "raw"])
     assert seen[-1].radar_doppler == "raw"
     with pytest.raises(RuntimeError, match="stop after the pool"):
         train_mod.main(flags + ["--table", "history"])

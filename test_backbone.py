@@ -1,4 +1,4 @@
-"""Tests of the image backbone (crisp.py: DCNv2, caffe / pytorch bottlenecks, ResNetFPN out_indices),
+"""Tests of the image backbone (backbone.py: DCNv2, caffe / pytorch bottlenecks, ResNetFPN out_indices),
 of --img_ckpt's refusals (train.load_image_backbone), and of a radar pillar grid that differs from
 the BEV grid (the ablation preset: 0.512 m pillars, 0.64 m BEV cells)."""
 import math
@@ -10,7 +10,9 @@ import torch.nn.functional as F
 
 import train as train_mod
 from bev import RadarCrossAttention, bev_ref_points, radar_on_bev_grid
-from crisp import CRISP, Bottleneck, CRISPConfig, ModulatedDeformConv2d, ResNetFPN, deform_conv2d
+import backbone
+from backbone import Bottleneck, ModulatedDeformConv2d, ResNetFPN, deform_conv2d
+from crisp import CRISP, CRISPConfig
 from radar import pillarize
 
 
@@ -221,7 +223,7 @@ def test_img_ckpt_loads_an_fcos3d_style_caffe_dcn_checkpoint_by_name(tmp_path):
     state["neck.lateral_convs.0.conv.weight"] = torch.zeros(256, 512, 1, 1)   # FCOS3D's neck: not read
     path = _save(tmp_path, "fcos3d.pth", state)
     dst = ResNetFPN(16, style="caffe", dcn_stages=dcn, **small)
-    report = train_mod.load_image_backbone(dst, path, "caffe")
+    report = backbone.load_image_backbone(dst, path, "caffe")
     assert report["style"] == "caffe" and report["loaded"] == len(state) - 1
     assert report["unexpected"] == ["neck.lateral_convs.0.conv.weight"]
     for k, v in src.state_dict().items():
@@ -229,21 +231,21 @@ def test_img_ckpt_loads_an_fcos3d_style_caffe_dcn_checkpoint_by_name(tmp_path):
             assert torch.equal(dst.state_dict()[k], v), k
     # refusals: style not stated, style of another network, DCN layout, torchvision file stated caffe
     with pytest.raises(ValueError, match="img_ckpt_style"):
-        train_mod.load_image_backbone(dst, path, "")
+        backbone.load_image_backbone(dst, path, "")
     with pytest.raises(ValueError, match="caffe-style checkpoint for a pytorch-style encoder"):
-        train_mod.load_image_backbone(ResNetFPN(16, dcn_stages=dcn, **small), path, "caffe")
+        backbone.load_image_backbone(ResNetFPN(16, dcn_stages=dcn, **small), path, "caffe")
     plain_net = ResNetFPN(16, style="caffe", **small)
     with pytest.raises(ValueError, match="DCNv2"):                         # conv_offset into a plain encoder
-        train_mod.load_image_backbone(plain_net, path, "caffe")
+        backbone.load_image_backbone(plain_net, path, "caffe")
     plain = {k: v for k, v in plain_net.state_dict().items() if not k.startswith("fpn_")}
     no_dcn = _save(tmp_path, "caffe_plain.pth", plain)
     with pytest.raises(ValueError, match="DCNv2"):                         # no conv_offset into a DCN encoder
-        train_mod.load_image_backbone(dst, no_dcn, "caffe")
+        backbone.load_image_backbone(dst, no_dcn, "caffe")
     tv = _save(tmp_path, "tv.pth", {**plain, "fc.weight": torch.zeros(1000, 2048)})
     with pytest.raises(ValueError, match="fc.weight"):
-        train_mod.load_image_backbone(plain_net, tv, "caffe")
+        backbone.load_image_backbone(plain_net, tv, "caffe")
     with pytest.raises(ValueError, match="missing or differ"):              # a shallower file into a deeper net
-        train_mod.load_image_backbone(ResNetFPN(16, n_levels=4, blocks=(2, 1, 3, 1)), tv, "pytorch")
+        backbone.load_image_backbone(ResNetFPN(16, n_levels=4, blocks=(2, 1, 3, 1)), tv, "pytorch")
 
 
 # --------------------------------------------------------------------------- radar grid != BEV grid

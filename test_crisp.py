@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
+import backbone
 import train as train_mod
 from bev import (ModalityInnovationGate, SpatialCrossAttention, TemporalSelfAttention, bev_ref_points,
                  ego_align, flatten_levels, ms_deform_attn, pillar_points, project_to_cameras)
@@ -557,7 +558,7 @@ def test_img_ckpt_loads_torchvision_style_resnet_weights_by_name(tmp_path):
     resnet = {f"backbone.{k}": v for k, v in src.state_dict().items() if not k.startswith("fpn_")}
     torch.save({"state_dict": {**resnet, "backbone.fc.weight": torch.zeros(1000, 2048)}}, tmp_path / "r50.pth")
     dst = ResNetFPN(16, depth=50, n_levels=4)
-    report = train_mod.load_image_backbone(dst, str(tmp_path / "r50.pth"), "pytorch")
+    report = backbone.load_image_backbone(dst, str(tmp_path / "r50.pth"), "pytorch")
     assert report["loaded"] == len(resnet) and report["unexpected"] == ["fc.weight"]
     assert report["missing"] and all(k.startswith("fpn_") for k in report["missing"])
     for k, v in src.state_dict().items():

@@ -5,9 +5,8 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from decoder import occupancy_to_points, points_to_occupancy, ray_depths, sample_volume
-from losses import (chamfer_distance, crop_to_range, dense_occupancy_loss, occupancy_targets, pretrain_loss,
-                    ray_aee, sparse_ray_loss)
+from losses import (chamfer_distance, crop_to_range, dense_occupancy_loss, occupancy_targets, occupancy_to_points,
+                    points_to_occupancy, pretrain_loss, ray_aee, ray_depths, sample_volume, sparse_ray_loss)
 
 
 PC = [-10.0, -10.0, -2.0, 10.0, 10.0, 2.0]

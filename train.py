@@ -33,11 +33,11 @@ import torch.distributed.nn as dist_nn
 import torch.nn as nn
 import torch.nn.functional as F
 
+from backbone import load_image_backbone
 from crisp import CRISP, CRISPConfig, param_count
 from data import CLASSES, SceneConfig, SyntheticScenes, collate
-from decoder import occupancy_to_points, points_to_occupancy
 from detect import CRISPDetector, evaluate_detections, nuscenes_submission
-from losses import chamfer_distance, crop_to_range, in_range, ray_aee
+from losses import chamfer_distance, crop_to_range, in_range, occupancy_to_points, points_to_occupancy, ray_aee
 
 
 @dataclass
@@ -52,15 +52,13 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     out_dir: str = "out/tiny"
-    compile: bool = False
     log_every: int = 25
     train_scenes: int = 240          # synthetic: size of the training pool (seed = --seed)
     val_scenes: int = 24             # held-out scenes (seed = --val_seed, disjoint from training)
     val_seed: int = 1000
     camera_baseline: bool = True     # also train the camera-only (ViDAR) model with the same budget
-    component_ablation: bool = False  # alias of --table component
     table: str = ""                  # an ablation table of ABLATION_TABLES: component, radar_encoder, tsa, rendering,
-                                     # history (and radar_encoder_raw / _occupied / _zero_init: investigations of Eq. 3)
+                                     # history
     seeds: int = 2                   # --table: training seeds per row (--seed, --seed + 1, ...)
     det_steps: int = 0               # --table: detection finetuning steps per row (0 = as many as pretraining)
     det_boot: int = 200              # --table: bootstrap resamples of the detection differences
@@ -141,8 +139,6 @@ def parse_args(argv=None):
     if "n_future" in over and "w_tau" not in over:
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
-    if tover.get("component_ablation") and not tover.get("table"):
-        tover["table"] = "component"                  # the old flag is an alias
     table = TABLE_TRAIN if tover.get("table") and preset == "tiny" else {}
     preset_train = PRESET_TRAIN.get(preset, {})
     if preset == "tiny" and not table and tover.get("task", "pretrain") == "pretrain":
@@ -498,60 +494,6 @@ def restore_rng(rng):
     random.setstate((3, tuple(int(v) for v in rng["python"].tolist()), None))
 
 
-IMG_CKPT_PREFIXES = ("module.", "backbone.", "img_backbone.", "model.")
-
-
-def load_image_backbone(img_encoder, path, style=""):
-    """Load a torchvision ResNet (or an FCOS3D / mmdet-style `img_backbone.` / `backbone.` checkpoint)
-    into the ResNet of the image encoder (crisp.ResNetFPN; torchvision's / mmdet's names). Keys are
-    matched by name after stripping those prefixes; returns what matched, for the log.
-
-    Refused (ValueError), so that a checkpoint never loads silently into the wrong network:
-    - `style` not stated or not the encoder's: caffe- and pytorch-style bottlenecks differ only in
-      which conv carries the stride, so their weights have the same names and shapes and the file
-      cannot tell (FCOS3D's R101-DCN is caffe; torchvision's ResNets are pytorch style, and a file with
-      torchvision's classifier `fc.weight` stated "caffe" is refused);
-    - DCN layout: the stages whose conv2 has `conv_offset` (mmcv's DCNv2) differ from the encoder's;
-    - a ResNet tensor of the encoder missing from the file, or present with another shape.
-    The FPN is not read (FCOS3D's neck is not BEVFormer's)."""
-    from crisp import ResNetFPN
-    if not isinstance(img_encoder, ResNetFPN):
-        raise ValueError(f"--img_ckpt: expected a ResNet image encoder (--img_backbone resnet50|resnet101), got "
-                         f"{type(img_encoder).__name__}")
-    if style not in ("pytorch", "caffe"):
-        raise ValueError(f"--img_ckpt needs --img_ckpt_style pytorch|caffe (got {style!r}): caffe- and "
-                         f"pytorch-style ResNet weights have the same names and shapes, so the file cannot tell")
-    if style != img_encoder.style:
-        raise ValueError(f"--img_ckpt {path}: a {style}-style checkpoint for a {img_encoder.style}-style encoder "
-                         f"(--img_style {style} builds the matching network)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    state = state.get("state_dict", state.get("model", state)) if isinstance(state, dict) else state
-    stripped = {}
-    for k, v in state.items():
-        for p in IMG_CKPT_PREFIXES:
-            k = k[len(p):] if k.startswith(p) else k
-        stripped[k] = v
-    if style == "caffe" and "fc.weight" in stripped:
-        raise ValueError(f"--img_ckpt {path}: has torchvision's classifier fc.weight, so it is a torchvision "
-                         f"(pytorch-style) ResNet, but --img_ckpt_style caffe was stated")
-    def dcn_stages(keys):
-        return sorted({k.split(".")[0] for k in keys if k.startswith("layer") and ".conv2.conv_offset." in k})
-    own = img_encoder.state_dict()
-    if dcn_stages(stripped) != dcn_stages(own):
-        raise ValueError(f"--img_ckpt {path}: DCNv2 (conv2.conv_offset) in {dcn_stages(stripped) or 'no stage'}, "
-                         f"the encoder has it in {dcn_stages(own) or 'no stage'} (--img_dcn)")
-    picked = {k: v for k, v in stripped.items() if k in own and own[k].shape == v.shape}
-    resnet = [k for k in own if not k.startswith("fpn_") and not k.endswith("num_batches_tracked")]
-    bad = [k for k in resnet if k not in picked]
-    if bad:
-        shapes = [f"{k} {tuple(stripped[k].shape)} vs {tuple(own[k].shape)}" for k in bad if k in stripped]
-        raise ValueError(f"--img_ckpt {path}: {len(bad)} ResNet tensors of the encoder are missing or differ in "
-                         f"shape (e.g. {(shapes or bad)[:3]}); another depth or architecture?")
-    img_encoder.load_state_dict(picked, strict=False)
-    return {"loaded": len(picked), "missing": sorted(set(own) - set(picked)), "style": style,
-            "unexpected": [k for k in stripped if k not in picked]}
-
-
 def load_model(path, device="cpu"):
     ckpt = load_checkpoint(path, device)
     try:
@@ -620,7 +562,6 @@ def train(cfg, tc, pool, name, out_path, log=print):
         log(f"[{name}] resumed from {out_path} at step {start}")
     ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) \
         if world > 1 else model
-    step_fn = torch.compile(ddp) if tc.compile else ddp
     if start == 0:
         log(f"[{name}] {param_count(model) / 1e6:.2f} M parameters, {tc.steps} steps x batch {tc.batch_size}"
             f"{f' on {world} ranks' if world > 1 else ''}")
@@ -644,7 +585,7 @@ def train(cfg, tc, pool, name, out_path, log=print):
             batch = to_device(next(loader), device)
             sync = micro == tc.grad_accum - 1 or world == 1
             with amp, (ddp.no_sync() if not sync else contextlib.nullcontext()):
-                out = step_fn(batch)
+                out = ddp(batch)
                 (out["loss"] / tc.grad_accum).backward()
             for k, v in out.items():
                 terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
@@ -968,7 +909,6 @@ def train_detector(cfg, tc, pool, val_pool, init="", label_fraction=1.0, log=pri
 
 
 @torch.no_grad()
-@torch.no_grad()
 def predict_detections(model, val_pool, batch_size=4, score_thresh=0.05, top_k=100):
     """Decode the detector on held-out scenes (score >= score_thresh, at most top_k per scene).
     Returns (preds, gts, extras): per scene the decoded dict, the GT dict (boxes, labels and the
@@ -1128,27 +1068,6 @@ ABLATION_TABLES = {
         "full gating": dict(fusion="full"),
         "innovation gating": dict(),
     },
-    # not a table of the paper: the radar-encoder table with the raw Doppler (relative to the moving sensor)
-    # fed instead of the ego-compensated one, so that the ego state c_t of Eq. (3) has something to explain
-    "radar_encoder_raw": {
-        "PointPillars": dict(ego_aware=False, calibrate=False, radar_doppler="raw"),
-        "+ ego-motion awareness": dict(calibrate=False, radar_doppler="raw"),
-        "+ residual spatial calibration": dict(radar_doppler="raw"),
-    },
-    # not a table of the paper: the radar-encoder table with Eq. (3)'s MLP(c_t) broadcast to the cells that
-    # hold a radar pillar only (empty cells stay as PointPillars leaves them)
-    "radar_encoder_occupied": {
-        "PointPillars": dict(ego_aware=False, calibrate=False),
-        "+ ego-motion awareness (occupied cells)": dict(calibrate=False, ego_broadcast="occupied"),
-        "+ residual spatial calibration (occupied cells)": dict(ego_broadcast="occupied"),
-    },
-    # not a table of the paper: the radar-encoder table with Eq. (3)'s last layer zero-initialised, so that
-    # MLP(c_t) starts at zero as Eq. (4)'s psi does, instead of adding a random vector to every cell at step 0
-    "radar_encoder_zero_init": {
-        "PointPillars": dict(ego_aware=False, calibrate=False),
-        "+ ego-motion awareness (zero init)": dict(calibrate=False, ego_init="zero"),
-        "+ residual spatial calibration (zero init)": dict(ego_init="zero"),
-    },
     "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
         "0 s": dict(history=0),
         "1 s": dict(history=2),
@@ -1259,29 +1178,6 @@ def _row_key(cfg, tc, seed, render_history):
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-@torch.no_grad()
-def ego_state_probe(model, val_pool, cfg, log=print):
-    """Forecasts with the radar encoder's ego state c_t (Eq. 3) taken from another held-out scene (the
-    next one in its batch of 4), everything else unchanged: if CD does not move, the pathway carries
-    nothing the model uses. Returns evaluate()'s result for the model (key "probe")."""
-    def swap(module, args):
-        points, ego_state, *rest = args
-        return (points, ego_state.roll(1, 0), *rest)
-    hook = model.radar_encoder.register_forward_pre_hook(swap)
-    try:
-        res, _ = evaluate({"probe": model}, val_pool, cfg, log=log)
-    finally:
-        hook.remove()
-    return res["probe"]
-
-
-def _probe_fields(model, val_pool, cfg, log):
-    if not (cfg.use_radar and cfg.ego_aware):
-        return {}
-    r = ego_state_probe(model, val_pool, cfg, log)
-    return {"probe_ego_cd": r["cd"], "probe_ego_cd_per_scene": r["cd_per_scene"]}
-
-
 def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir, log, class_names):
     """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
     for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir."""
@@ -1290,10 +1186,6 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
         log(f"[{name} seed {seed}] cached: {path}")
         with open(path) as f:
             res = json.load(f)
-        if cfg.use_radar and cfg.ego_aware and "probe_ego_cd" not in res:   # rows cached before the probe
-            res.update(_probe_fields(load_model(os.path.join(row_dir, "ckpt.pt"))[0], val_pool, cfg, log))
-            with open(path, "w") as f:
-                json.dump(res, f)
         return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
     os.makedirs(row_dir, exist_ok=True)
     t0, c0 = time.time(), time.process_time()
@@ -1301,7 +1193,6 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
     model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
     t1 = time.time()
     fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
-    probe = _probe_fields(model, val_pool, cfg, log)
     del model
     t2 = time.time()
     det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
@@ -1313,7 +1204,7 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
-           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0, **probe}
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
     torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
     with open(path, "w") as f:
         json.dump(res, f)
@@ -1401,15 +1292,6 @@ def run_table(cfg, tc, log, t_start):
                                          procs=cpu_procs(tc, 2)))
         r["diff_vs_previous"] = diff
     print_ablation_table(tc.table, out_rows, cols, horizons, log)
-    for name in names:                                   # the ego-state probe of Eq. (3)'s pathway
-        per = out_rows[name]["seeds"]
-        if "probe_ego_cd" in per[0]:
-            probe = {f"CD@{horizons[k]:g}s": paired_difference(
-                np.array([p["cd_per_scene"][k] for p in per]), np.array([p["probe_ego_cd_per_scene"][k] for p in per]),
-                seed=7) for k in cols}
-            out_rows[name]["probe_ego_vs_own"] = probe
-            log(f"ego-state probe, {name}: CD with another scene's c_t in the radar encoder minus CD with its own: "
-                + ", ".join(f"{k} {m:+.3f} [{lo:+.3f}, {hi:+.3f}]" for k, (m, lo, hi) in probe.items()))
     out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
            "static_cd": out_rows[names[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
            "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
