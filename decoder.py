@@ -6,7 +6,6 @@ the occupancy logits O^_{t+tau} (Z, H, W) of each frame. Reading points from the
 """
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 import torch.utils.checkpoint
 
 from bev import DeformAttn, bev_cell_centres, bev_ref_points

@@ -1,19 +1,20 @@
 """Downstream BEV 3D detection on B_t^fused: a CenterPoint-style head, its targets, loss and decoding,
 the official nuScenes detection metrics, and a nuScenes submission writer. What a user copies into
-another codebase; the finetuning loop and the label-efficiency experiment live in train.py.
+another codebase (it imports torch, numpy and crisp.py); the finetuning loop is finetune.py.
 
     batch --> CRISP.backbone (camera + radar + BEV encoder; no decoder, never LiDAR) --> B_t^fused (B, C, H, W)
           --> CenterHead --> heatmap (B, n_cls, H, W), offset 2, z 1, size 3 (log l, w, h), rot 2 (sin, cos), vel 2,
-                             attr 8 (logits over data.ATTRIBUTE_NAMES)
+                             attr 8 (logits over ATTRIBUTE_NAMES)
           --> decode: sigmoid, 3x3 max-pool peaks, top-k --> boxes (K, 9) = x, y, z, l, w, h, yaw, vx, vy,
                       attributes (K,) (the best of the class's allowed attributes, -1 for none)
 
-Frames and units follow data.py: boxes in the current ego frame (x forward, y left, z up), metres,
+Frames and units (as data.py's batches): boxes in the current ego frame (x forward, y left, z up), metres,
 radians, m/s (absolute velocity rotated into the ego frame). Grid convention of bev.py: column w along x,
 row h along y, cell centre x = x_min + (w + 0.5) * dx; a box centre is encoded as its cell (w, h) plus a
 sub-cell offset, x = x_min + (w + 0.5 + offset_x) * dx.
 
-Entry points for train.py: `CRISPDetector`, `evaluate_detections`, `nuscenes_submission`.
+Entry points: `CRISPDetector`, `evaluate_detections`, `nuscenes_submission`. The label set is an argument
+(`class_names`, default the 10 nuScenes detection classes); labels index into it.
 """
 import math
 
@@ -23,7 +24,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from crisp import CRISP, CRISPConfig
-from data import ATTRIBUTE_NAMES, CLASSES
+
+# the nuScenes detection classes and attributes, in the devkit's order (eval/detection)
+NUSCENES_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
+                    "pedestrian", "traffic_cone")
+ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
+                   "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
 
 HM_BIAS = -2.19          # CenterPoint: sigmoid(-2.19) ~ 0.1 initial foreground probability
 REG_DIMS = {"offset": 2, "z": 1, "size": 3, "rot": 2, "vel": 2}
@@ -54,7 +60,7 @@ class CenterHead(nn.Module):
 
     forward(x (B, dim, H, W)) -> dict: heatmap (B, n_classes, H, W) logits, offset (B, 2, H, W) sub-cell
     (x, y) in cells, z (B, 1, H, W) centre height (m), size (B, 3, H, W) log(l, w, h), rot (B, 2, H, W)
-    (sin, cos) of yaw, vel (B, 2, H, W) (vx, vy) m/s, attr (B, 8, H, W) logits over data.ATTRIBUTE_NAMES.
+    (sin, cos) of yaw, vel (B, 2, H, W) (vx, vy) m/s, attr (B, 8, H, W) logits over ATTRIBUTE_NAMES.
     """
 
     def __init__(self, dim, n_classes, head_dim=64, hm_bias=HM_BIAS):
@@ -206,7 +212,7 @@ def detection_loss(pred, targets, reg_weights=None, reg_loss_weight=REG_LOSS_WEI
 # --------------------------------------------------------------------------- decoding
 
 def attribute_mask(class_names):
-    """(n_classes, 8) bool: the attributes (data.ATTRIBUTE_NAMES) each class may take; "cyclist" as "bicycle"."""
+    """(n_classes, 8) bool: the attributes (ATTRIBUTE_NAMES) each class may take; "cyclist" as "bicycle"."""
     unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in CLASS_ATTRIBUTES]
     if unknown:
         raise ValueError(f"no attribute set for classes {unknown}; known: {sorted(CLASS_ATTRIBUTES)}")
@@ -214,7 +220,7 @@ def attribute_mask(class_names):
 
 
 @torch.no_grad()
-def decode(pred, pc_range, score_thresh=0.1, top_k=100, class_names=CLASSES):
+def decode(pred, pc_range, score_thresh=0.1, top_k=100, class_names=NUSCENES_CLASSES):
     """Head outputs -> per sample dict(boxes (K, 9) x, y, z, l, w, h, yaw, vx, vy, scores (K,), labels (K,),
     attributes (K,)), sorted by score. Peaks = cells equal to the 3x3 max-pool of the sigmoid heatmap
     (CenterPoint's NMS-free decoding), best top_k over classes and cells, then score >= score_thresh.
@@ -250,7 +256,7 @@ class CRISPDetector(nn.Module):
     """CRISP backbone (camera branch, radar encoder, BEV encoder; no decoder) + CenterHead.
     forward(batch) -> head outputs on B_t^fused; LiDAR is never read (the batch may omit it)."""
 
-    def __init__(self, cfg: CRISPConfig, n_classes=None, head_dim=64, class_names=CLASSES):
+    def __init__(self, cfg: CRISPConfig, n_classes=None, head_dim=64, class_names=NUSCENES_CLASSES):
         super().__init__()
         n_classes = len(class_names) if n_classes is None else n_classes
         if n_classes != len(class_names):
@@ -324,7 +330,7 @@ CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_v
 # TP errors the devkit does not define for a class (reported NaN, left out of the class means)
 UNDEFINED_TP = {"traffic_cone": ("orient_err", "vel_err", "attr_err"), "barrier": ("vel_err", "attr_err")}
 NUSCENES_NAME = {"cyclist": "bicycle"}   # the synthetic classes' nuScenes counterparts for the class rules
-# the attributes (data.ATTRIBUTE_NAMES) each detection class may take (the devkit's detection README);
+# the attributes (ATTRIBUTE_NAMES) each detection class may take (the devkit's detection README);
 # barrier and traffic_cone take none
 _VEHICLE, _CYCLE = ("vehicle.moving", "vehicle.parked", "vehicle.stopped"), ("cycle.with_rider", "cycle.without_rider")
 CLASS_ATTRIBUTES = {"car": _VEHICLE, "truck": _VEHICLE, "bus": _VEHICLE, "trailer": _VEHICLE,
@@ -503,13 +509,13 @@ def in_boxes(xyz, boxes):
     return inside.any(1)
 
 
-def evaluate_detections(preds, gts, class_names=CLASSES, class_range=None):
+def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=None):
     """The nuScenes detection metrics (DetectionEval, detection_cvpr_2019 config).
 
     preds: list (N samples) of dict(boxes (K, 9), scores (K,), labels (K,), attributes (K,) optional);
     gts: list (N) of dict(boxes (G, 9), labels (G,), and optional attributes (G,), num_pts (G,),
     velocity_valid (G,)); boxes as data.py's (ego frame x, y, z, l, w, h, yaw, vx, vy; m, rad, m/s),
-    labels index class_names, attributes index data.ATTRIBUTE_NAMES (-1 = none). Missing attributes
+    labels index class_names, attributes index ATTRIBUTE_NAMES (-1 = none). Missing attributes
     count as none (GT: no attribute error; prediction: wrong), missing velocity_valid as valid.
     Before matching, as the devkit's filter_eval_boxes: GT and predictions at BEV distance from the ego
     >= class_range[class] are dropped (default CLASS_RANGE, "cyclist" as "bicycle"), and where the GT

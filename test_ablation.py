@@ -1,4 +1,4 @@
-"""Tests of the ablation tables (train.py --table): every row builds the switches it claims, the
+"""Tests of the ablation tables (ablate.py): every row builds the switches it claims, the
 statistics (mean +- std, paired bootstrap intervals) behave as their definitions say, history slicing,
 and one whole table on a very small config (JSON with every row and per-seed numbers, rows cached)."""
 import json
@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-import train as train_mod
+import ablate
+import finetune
+from ablate import TABLE_BUDGET, TABLES, bootstrap_interval, mean_std, paired_difference, with_history
 from crisp import CRISP, CRISPConfig
 from data import SyntheticScenes, collate
-from train import (ABLATION_TABLES, bootstrap_interval, mean_std, paired_difference, parse_args, scene_config,
-                   with_history)
+from train import parse_args, scene_config
 
 SMALL = dict(bev_h=8, bev_w=10, dim=16, heads=2, layers=2, ffn_dim=32, mig_groups=4, radar_pfn_dim=8,
              img_h=16, img_w=32, occ_bins=4, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
@@ -46,9 +47,9 @@ def radar_flags(model):
 
 
 def test_every_row_builds_the_switches_it_claims():
-    rows = {(t, r): built(**sw) for t, tab in ABLATION_TABLES.items() for r, sw in tab.items()
+    rows = {(t, r): built(**sw) for t, tab in TABLES.items() for r, sw in tab.items()
             if "history" not in sw}
-    comp = [rows["component", r] for r in ABLATION_TABLES["component"]]
+    comp = [rows["component", r] for r in TABLES["component"]]
     # ViDAR: camera only (no radar encoder, no radar gate, no RCA), standard TSA, latent rendering in one layer
     assert radar_flags(comp[0]) is None
     assert not any(f["radar_gate"] or f["temporal_gate"] or f["rca"] for f in layer_flags(comp[0]))
@@ -62,23 +63,23 @@ def test_every_row_builds_the_switches_it_claims():
     assert radar_flags(comp[2]) == {"ego_mlp": False, "calibrator": False}
     # + enhanced radar encoder = full CRISP
     assert radar_flags(comp[3]) == {"ego_mlp": True, "calibrator": True}
-    enc = [radar_flags(rows["radar_encoder", r]) for r in ABLATION_TABLES["radar_encoder"]]
+    enc = [radar_flags(rows["radar_encoder", r]) for r in TABLES["radar_encoder"]]
     assert enc == [{"ego_mlp": False, "calibrator": False}, {"ego_mlp": True, "calibrator": False},
                    {"ego_mlp": True, "calibrator": True}]
-    tsa = [layer_flags(rows["tsa", r])[0] for r in ABLATION_TABLES["tsa"]]
+    tsa = [layer_flags(rows["tsa", r])[0] for r in TABLES["tsa"]]
     assert [(f["radar_gate"], f["temporal_gate"]) for f in tsa] == [(False, False), (True, False), (True, True)]
-    ren = [layer_flags(rows["rendering", r])[0] for r in ABLATION_TABLES["rendering"]]
+    ren = [layer_flags(rows["rendering", r])[0] for r in TABLES["rendering"]]
     assert [(f["fusion"], f["mig_group_gates"], f["mig_scalar"]) for f in ren] == \
         [("scalar", False, True), ("full", True, False), ("innovation", True, False)]
     # the rows that are full CRISP really are: same parameter names as the default config
     full = set(dict(built().named_parameters()))
     for t in ("radar_encoder", "tsa", "rendering"):
-        assert set(dict(rows[t, list(ABLATION_TABLES[t])[-1]].named_parameters())) == full
+        assert set(dict(rows[t, list(TABLES[t])[-1]].named_parameters())) == full
     assert set(dict(comp[3].named_parameters())) == full
 
 
 def test_history_rows_and_slicing():
-    assert [sw["history"] for sw in ABLATION_TABLES["history"].values()] == [0, 2, 6]
+    assert [sw["history"] for sw in TABLES["history"].values()] == [0, 2, 6]
     cfg = CRISPConfig.preset("tiny", **{**SMALL, "history": 2})
     s = SyntheticScenes(scene_config(cfg), 3, 1)[0]
     for h in (0, 1, 2):
@@ -128,32 +129,42 @@ def test_paired_bootstrap_covers_the_true_difference_and_is_deterministic():
         paired_difference(np.zeros(3), np.zeros(3))
 
 
-def test_table_flags():
-    _, _, tc = parse_args(["--tiny", "--table", "tsa"])
+def table_args(argv):
+    return parse_args(argv, TABLE_BUDGET, "ablate.py")
+
+
+def test_each_script_has_its_budget_and_its_flags():
+    _, _, tc = table_args(["--tiny", "--table", "tsa"])
     assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 2, 100, 40, 120, 6e-3)
-    _, _, tc = parse_args(["--tiny", "--table", "component", "--steps", "7"])
+    _, _, tc = table_args(["--tiny", "--table", "component", "--steps", "7"])
     assert (tc.table, tc.steps) == ("component", 7)
-    _, _, tc = parse_args(["--ablation", "--table", "history"])
+    _, _, tc = table_args(["--ablation", "--table", "history"])
     assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
     _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget
     assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 6e-3)
     _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
     assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
-    for argv in (["--tiny", "--table", "tsa"], ["--tiny", "--task", "detect"]):   # TrainConfig's batch
-        tc = parse_args(argv)[2]
-        assert tc.batch_size == 4 and (tc.steps, tc.lr) == ((100, 6e-3) if "--table" in argv else (200, 1e-3))
+    tc = table_args(["--tiny", "--table", "tsa"])[2]
+    assert tc.batch_size == 4 and (tc.steps, tc.lr) == (100, 6e-3)
+    tc = parse_args(["--tiny"], finetune.FINETUNE_BUDGET, "finetune.py")[2]     # TrainConfig's budget
+    assert (tc.batch_size, tc.steps, tc.lr) == (4, 200, 1e-3)
+    # a flag of another script is refused with the script that reads it
+    with pytest.raises(SystemExit, match="--table belong to ablate.py"):
+        parse_args(["--tiny", "--table", "tsa"])
+    with pytest.raises(SystemExit, match="--label_fraction belong to finetune.py"):
+        table_args(["--tiny", "--label_fraction", "0.5"])
 
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     """Two rows x two seeds at 1 step each: the JSON holds every row with per-seed numbers, the rows'
     differences have intervals, and a second table reuses the row it shares with the first."""
-    monkeypatch.setitem(ABLATION_TABLES, "tiny_a", {"PointPillars": dict(ego_aware=False, calibrate=False),
+    monkeypatch.setitem(TABLES, "tiny_a", {"PointPillars": dict(ego_aware=False, calibrate=False),
                                                     "+ ego": dict(calibrate=False)})
-    monkeypatch.setitem(ABLATION_TABLES, "tiny_b", {"+ ego": dict(calibrate=False)})
+    monkeypatch.setitem(TABLES, "tiny_b", {"+ ego": dict(calibrate=False)})
     flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
              "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100"]
     flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
-    train_mod.main(flags + ["--table", "tiny_a"])
+    ablate.main(flags + ["--table", "tiny_a"])
     out = json.load(open(tmp_path / "ablation_tiny_a.json"))
     assert list(out["rows"]) == ["PointPillars", "+ ego"] and out["seeds"] == [0, 1]
     for r in out["rows"].values():
@@ -166,7 +177,7 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     assert all(lo <= hi for _, lo, hi in d.values())
     n_rows = len(os.listdir(tmp_path / "rows"))
     assert n_rows == 4                                                 # 2 rows x 2 seeds
-    train_mod.main(flags + ["--table", "tiny_b"])
+    ablate.main(flags + ["--table", "tiny_b"])
     assert len(os.listdir(tmp_path / "rows")) == n_rows                # "+ ego" reused for both seeds
     out_b = json.load(open(tmp_path / "ablation_tiny_b.json"))
     assert out_b["rows"]["+ ego"]["seeds"] == out["rows"]["+ ego"]["seeds"]
@@ -176,7 +187,7 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     """Identical predictions differ by exactly 0; predictions equal to the ground truth beat noisy
     ones on mAP by an interval that excludes 0; the full-sample difference is evaluate_detections'."""
     from detect import evaluate_detections
-    from train import detection_difference
+    from ablate import detection_difference
     rng = np.random.default_rng(0)
     gts, good, bad = [], [], []
     for i in range(12):
@@ -211,16 +222,16 @@ def test_a_table_renders_its_rows_data_settings(monkeypatch):
     def fake_pool(cfg, *a, **k):
         seen.append(cfg)
         raise RuntimeError("stop after the pool")
-    monkeypatch.setattr(train_mod, "make_pool", fake_pool)
+    monkeypatch.setattr(ablate, "make_pool", fake_pool)
     flags = ["--tiny", "--steps", "1", "--out_dir", "/nonexistent/never-written"]
-    monkeypatch.setitem(ABLATION_TABLES, "raw", {"a": dict(radar_doppler="raw", calibrate=False),
+    monkeypatch.setitem(TABLES, "raw", {"a": dict(radar_doppler="raw", calibrate=False),
                                                  "b": dict(radar_doppler="raw")})
     with pytest.raises(RuntimeError, match="stop after the pool"):
-        train_mod.main(flags + ["--table", "raw"])
+        ablate.main(flags + ["--table", "raw"])
     assert seen[-1].radar_doppler == "raw"
     with pytest.raises(RuntimeError, match="stop after the pool"):
-        train_mod.main(flags + ["--table", "history"])
+        ablate.main(flags + ["--table", "history"])
     assert seen[-1].history == 6 and seen[-1].radar_doppler == "compensated"
-    monkeypatch.setitem(ABLATION_TABLES, "mixed", {"a": dict(radar_doppler="raw"), "b": dict()})
+    monkeypatch.setitem(TABLES, "mixed", {"a": dict(radar_doppler="raw"), "b": dict()})
     with pytest.raises(SystemExit, match="radar_doppler"):
-        train_mod.main(flags + ["--table", "mixed"])
+        ablate.main(flags + ["--table", "mixed"])

@@ -437,7 +437,8 @@ def test_radar_fields_of_view_and_dropout():
 
 def test_radar_mounts_are_the_nuscenes_fixture_mounts():
     import nuscenes_data as nus
-    assert [nus.RADAR_MOUNT[ch] for ch in nus.RADARS] == list(RADAR_MOUNTS)
+    import nuscenes_fixture as fx
+    assert [fx.RADAR_MOUNT[ch] for ch in nus.RADARS] == list(RADAR_MOUNTS)
 
 
 def test_ego_profile_braking_stopping_turning():

@@ -1,6 +1,6 @@
 """Tests of detect.py: the CenterPoint-style head, its targets, decoding, the official nuScenes metrics
 (expected values computed by hand in each test), the submission writer and checkpoint loading; and
-train.py's detection finetuning loop."""
+finetune.py's detection finetuning."""
 import json
 import math
 from dataclasses import replace
@@ -10,14 +10,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import checkpoint
 import train as train_mod
 from crisp import CRISP
 from data import ATTRIBUTE_NAMES, CLASSES, SceneConfig, SyntheticScenes
 from detect import (CenterHead, CRISPDetector, REG_DIMS, decode, detection_loss, detection_targets,
                     evaluate_detections, gaussian_radius, nuscenes_submission)
 from nuscenes_data import NUSCENES_CLASSES, quat_to_matrix
+from finetune import label_efficiency, train_detector
 from test_crisp import small_batch, small_cfg
-from train import label_efficiency, train_detector
 
 
 DET_PC = [-25.6, -25.6, -2.0, 25.6, 25.6, 4.0]
@@ -102,7 +103,7 @@ def test_targets_peak_at_centre_and_round_trip_through_decode():
         assert t["heatmap"][0, labels[k], ch[k], cw[k]] == 1.0
     assert int((t["heatmap"] == 1).sum()) == len(boxes)                # one peak per box, nowhere else
     assert 0 < t["heatmap"][0, 0, ch[0], cw[0] + 1] < 1                  # a Gaussian, not a single cell
-    det = decode(dense_pred_from_targets(t, DET_HW), DET_PC, score_thresh=0.5, top_k=50)[0]
+    det = decode(dense_pred_from_targets(t, DET_HW), DET_PC, score_thresh=0.5, top_k=50, class_names=CLASSES)[0]
     assert len(det["boxes"]) == len(boxes)
     order = torch.tensor([int(torch.cdist(b[None, :2], det["boxes"][:, :2]).argmin()) for b in boxes])
     got = det["boxes"][order]
@@ -123,7 +124,7 @@ def test_decode_hand_made_heatmap_two_peaks():
     pred.update({k: torch.zeros(B, d, H, W) for k, d in REG_DIMS.items()})
     pred["rot"][:, 1] = 1.0                                             # yaw 0
     pred = {k: v.contiguous(memory_format=torch.channels_last) for k, v in pred.items()}   # as convs may return
-    out = decode(pred, pc, score_thresh=0.3, top_k=10)[0]
+    out = decode(pred, pc, score_thresh=0.3, top_k=10, class_names=CLASSES)[0]
     assert out["labels"].tolist() == [2, 0]
     assert torch.allclose(out["scores"], torch.sigmoid(torch.tensor([2.0, 1.0])))
     assert torch.allclose(out["boxes"][:, :2], torch.tensor([[5.5, 7.0], [1.5, 13.0]]))
@@ -166,12 +167,12 @@ def sample(boxes, labels, scores=None, **extra):
 def test_metrics_perfect_and_shifted():
     gts = _gt_set()
     perfect = [{**g, "scores": torch.linspace(0.9, 0.5, len(g["boxes"]))} for g in gts]
-    m = evaluate_detections(perfect, gts)
+    m = evaluate_detections(perfect, gts, CLASSES)
     assert m["mAP"] == pytest.approx(1.0) and m["NDS"] == pytest.approx(1.0) and m["nd_score"] == m["NDS"]
     for k in ("mATE", "mASE", "mAOE", "mAVE", "mAAE"):
         assert m[k] == pytest.approx(0.0, abs=1e-6)
     shifted = [{**p, "boxes": p["boxes"] + torch.tensor([1.5, 0, 0, 0, 0, 0, 0, 0, 0])} for p in perfect]
-    m = evaluate_detections(shifted, gts)
+    m = evaluate_detections(shifted, gts, CLASSES)
     for name in CLASSES:
         assert [m["label_aps"][name][t] for t in (0.5, 1.0, 2.0, 4.0)] == pytest.approx([0, 0, 1, 1])
         assert m["mean_dist_aps"][name] == pytest.approx(0.5)
@@ -306,11 +307,11 @@ def test_attribute_error_interpolated_over_confidence():
 def test_metrics_reject_bad_input():
     gt = sample([box(0, 0)], [0])
     with pytest.raises(ValueError, match="one entry per sample"):
-        evaluate_detections([], [gt])
+        evaluate_detections([], [gt], CLASSES)
     with pytest.raises(ValueError, match="scores"):
-        evaluate_detections([{"boxes": gt["boxes"], "labels": gt["labels"]}], [gt])
+        evaluate_detections([{"boxes": gt["boxes"], "labels": gt["labels"]}], [gt], CLASSES)
     with pytest.raises(ValueError, match="sizes"):
-        evaluate_detections([sample([box(0, 0, size=(0, 1, 1))], [0], [0.5])], [gt])
+        evaluate_detections([sample([box(0, 0, size=(0, 1, 1))], [0], [0.5])], [gt], CLASSES)
 
 
 def test_nuscenes_submission_global_frame():
@@ -394,7 +395,7 @@ def _save_pretraining_ckpt(path, cfg):
     torch.manual_seed(3)
     model = CRISP(cfg)
     opt = torch.optim.AdamW(model.parameters())
-    train_mod.save_checkpoint(str(path), model, opt, 1, cfg, train_mod.TrainConfig())
+    checkpoint.save_checkpoint(str(path), model, opt, 1, cfg, train_mod.TrainConfig())
     return model
 
 
@@ -404,7 +405,7 @@ def test_load_pretrained_backbone_only(tmp_path):
     _save_pretraining_ckpt(path, cfg)
     state = torch.load(path, weights_only=True)["model"]
     torch.manual_seed(4)                                                # a different random init
-    det = CRISPDetector(cfg)
+    det = CRISPDetector(cfg, class_names=CLASSES)
     info = det.load_pretrained(str(path))
     own = det.crisp.state_dict()
     assert own and all(k.startswith(CRISP.BACKBONE_PREFIXES) for k in own)
@@ -420,20 +421,20 @@ def test_load_pretrained_refuses_mismatch(tmp_path):
     path = tmp_path / "ckpt.pt"
     _save_pretraining_ckpt(path, replace(cfg, dim=24, ffn_dim=32))
     with pytest.raises(ValueError, match="dim"):
-        CRISPDetector(cfg).load_pretrained(str(path))
+        CRISPDetector(cfg, class_names=CLASSES).load_pretrained(str(path))
     _save_pretraining_ckpt(path, cfg)                                   # right config, a weight missing
     ckpt = torch.load(path, weights_only=True)
     ckpt["model"].pop(next(k for k in ckpt["model"] if k.startswith("encoder.")))
     torch.save(ckpt, path)
     with pytest.raises(ValueError, match="missing"):
-        CRISPDetector(cfg).load_pretrained(str(path))
+        CRISPDetector(cfg, class_names=CLASSES).load_pretrained(str(path))
 
 
 def test_detector_runs_without_lidar_and_trains_the_backbone():
     cfg = small_cfg()
     batch = {k: v for k, v in small_batch(cfg).items() if k not in ("lidar_points", "lidar_origin", "fut_cur_to_prev")}
     torch.manual_seed(0)
-    det = CRISPDetector(cfg)
+    det = CRISPDetector(cfg, class_names=CLASSES)
     out = det.loss(batch)
     assert torch.isfinite(out["loss"])
     out["loss"].backward()

@@ -1,4 +1,4 @@
-"""Tests of the nuScenes reader (nuscenes_data.py) on a fixture that nuscenes_data.write_fixture renders
+"""Tests of the nuScenes reader (nuscenes_data.py) on a fixture that nuscenes_fixture.write_fixture renders
 from SyntheticScenes: the ground truth is the synthetic world (poses, boxes, ray-cast LiDAR), never
 the reader's own transforms."""
 import json
@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import nuscenes_data as nus
+import nuscenes_fixture as fx
 import train as train_mod
 from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
 
@@ -23,13 +24,13 @@ SYNTH_TO_NUS = [nus.NUSCENES_CLASSES.index(c) for c in ("car", "truck", "pedestr
 @pytest.fixture(scope="module")
 def nus_root(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("nuscenes"))
-    nus.write_fixture(path, NUS_VERSION, n_scenes=2, n_keyframes=NUS_N_KF, seed=NUS_SEED, img_hw=NUS_HW)
+    fx.write_fixture(path, NUS_VERSION, n_scenes=2, n_keyframes=NUS_N_KF, seed=NUS_SEED, img_hw=NUS_HW)
     return path
 
 
 @pytest.fixture(scope="module")
 def nus_synth():
-    return SyntheticScenes(nus.fixture_config(NUS_N_KF, NUS_HW), NUS_SEED, 2)
+    return SyntheticScenes(fx.fixture_config(NUS_N_KF, NUS_HW), NUS_SEED, 2)
 
 
 def nus_reader(nus_root, **kw):
@@ -43,7 +44,7 @@ def nus_world_time(ds, sample_token, us=None):
     sample = ds.db.t["sample"][sample_token]
     scene = ds.db.t["scene"][sample["scene_token"]]
     t0 = ds.db.t["sample"][scene["first_sample_token"]]["timestamp"]
-    s = nus.fixture_scene_names(NUS_VERSION, 2).index(scene["name"])   # fixture scene s has the s-th name
+    s = fx.fixture_scene_names(NUS_VERSION, 2).index(scene["name"])   # fixture scene s has the s-th name
     return s, ((sample["timestamp"] if us is None else us) - t0) * 1e-6
 
 
@@ -100,11 +101,11 @@ def test_lidar_points_are_the_synthetic_scan_in_the_ego_frame_without_ego_points
     assert np.allclose(cs["rotation"], [math.cos(-math.pi / 4), 0, 0, math.sin(-math.pi / 4)])  # (w, x, y, z)
     sample = ds[0]
     for j, tok in enumerate(ds.index[0][1:]):                          # frames t .. t + T_f
-        truth, _, _ = nus.fixture_lidar(nus_synth, wd, nus_world_time(ds, tok)[1])
+        truth, _, _ = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, tok)[1])
         assert torch.allclose(sample["lidar_points"][j], torch.from_numpy(truth), atol=1e-4)
         assert torch.allclose(sample["lidar_origin"][j], torch.tensor([0.94, 0.0, 1.84]))
     raw = nus.read_lidar_bin(ds._path(ds._key_sd(ds.index[0][1], "LIDAR_TOP")))
-    truth = nus.fixture_lidar(nus_synth, wd, nus_world_time(ds, ds.index[0][1])[1])[0]
+    truth = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, ds.index[0][1])[1])[0]
     # sensor frame by hand: x to the right (-y_ego), y forward (x_ego - 0.94), z up (z_ego - 1.84)
     assert np.allclose(raw[:len(truth), :3], np.stack([-truth[:, 1], truth[:, 0] - 0.94, truth[:, 2] - 1.84], 1),
                        atol=1e-4)
@@ -128,7 +129,7 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
         pts["x"], pts["y"], pts["z"], pts["rcs"] = (12.0, 5.0), (-3.0, 1.0), (0.25, 0.0), (41.5, -41.5)
         pts["vx_comp"], pts["vy_comp"] = (2.5, 0.0), (-1.0, 0.0)
         pts["vx"], pts["vy"] = (-4.0, 0.0), (0.5, 0.0)                 # the raw Doppler (radar_doppler="raw")
-        nus.write_radar_pcd(new / "probe" / "one.pcd", pts)
+        fx.write_radar_pcd(new / "probe" / "one.pcd", pts)
         sweep["filename"] = "probe/one.pcd"
         probe["us"] = sweep["timestamp"]
 
@@ -136,7 +137,7 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
     s, t_key = nus_world_time(ds, ds.index[0][1])
     t_sweep = nus_world_time(ds, ds.index[0][1], probe["us"])[1]
     wd = nus_synth.world(s)
-    x, y, z, yaw = nus.RADAR_MOUNT[ch]
+    x, y, z, yaw = fx.RADAR_MOUNT[ch]
     mount = np.eye(4)
     mount[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
     mount[:3, 3] = x, y, z
@@ -159,7 +160,7 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
 def test_radar_sweeps_and_time_lags(nus_root):
     ds = nus_reader(nus_root)
     radar = ds[0]["radar"]
-    expect = sorted({round((-nus.RADAR_OFFSET_US[r] + round(j * 1e6 / 13)) * 1e-6, 6)
+    expect = sorted({round((-fx.RADAR_OFFSET_US[r] + round(j * 1e6 / 13)) * 1e-6, 6)
                      for r in nus.RADARS for j in range(6)})           # 5 radars x 6 sweeps, key first
     for frame in radar:
         dts = sorted({round(float(d), 6) for d in frame[:, 6].double()})
@@ -167,7 +168,7 @@ def test_radar_sweeps_and_time_lags(nus_root):
         assert (frame[:, 6] >= 0).all() and len(dts) >= 25
     short = nus_reader(nus_root, n_sweeps=1)[0]["radar"][-1]
     assert torch.allclose(short[:, 6].double().unique(), torch.tensor(sorted(-v * 1e-6 for v in
-                                                                          nus.RADAR_OFFSET_US.values()),
+                                                                          fx.RADAR_OFFSET_US.values()),
                                                                    dtype=torch.float64), atol=1e-6)
 
 
@@ -227,11 +228,11 @@ def test_images_and_lidar2img_match_the_synthetic_cameras(nus_root, nus_synth):
         s, t = nus_world_time(ds, tok)
         wd = nus_synth.world(s)
         for n, ch in enumerate(nus.CAMERAS):                           # each camera at its own time
-            t_cam = t + nus.CAM_OFFSET_US[ch] * 1e-6
-            truth = torch.from_numpy(nus_synth._camera(wd, t_cam)[nus.CAM_SYNTH[ch]])
+            t_cam = t + fx.CAM_OFFSET_US[ch] * 1e-6
+            truth = torch.from_numpy(nus_synth._camera(wd, t_cam)[fx.CAM_SYNTH[ch]])
             assert (sample["images"][j, n] - truth).abs().mean() < 0.05    # JPEG error only (~3 / 255)
             # ego(t) -> world -> ego(t_cam) -> pixels, from the world's poses
-            ref = nus_synth.lidar2img[nus.CAM_SYNTH[ch]] @ np.linalg.inv(nus_world_pose(wd, t_cam)) @ nus_world_pose(wd, t)
+            ref = nus_synth.lidar2img[fx.CAM_SYNTH[ch]] @ np.linalg.inv(nus_world_pose(wd, t_cam)) @ nus_world_pose(wd, t)
             assert np.allclose(sample["lidar2img"][j, n], ref, rtol=1e-4, atol=1e-3), (j, ch)
     half = nus_reader(nus_root, img_hw=(45, 80))[0]
     assert half["images"].shape[-2:] == (45, 80) and half["img_shape"] == (45, 80)
@@ -262,13 +263,13 @@ def test_radar_pcd_round_trip_and_empty_file(tmp_path):
     for k, name in enumerate(nus.RADAR_FIELDS):
         pts[name] = np.arange(5) + k
     path = tmp_path / "r.pcd"
-    nus.write_radar_pcd(path, pts)
+    fx.write_radar_pcd(path, pts)
     back = nus.read_radar_pcd(path)
     assert back.dtype == nus.RADAR_DTYPE and (back == pts).all() and nus.RADAR_DTYPE.itemsize == 43
     with open(path, "rb") as f:
         body = f.read().split(b"DATA binary\n", 1)[1]
     assert len(body) == 5 * 43 + 1                                     # one trailing byte, as official files
-    nus.write_radar_pcd(path, pts[:0])                                 # empty: one NaN point
+    fx.write_radar_pcd(path, pts[:0])                                 # empty: one NaN point
     assert b"POINTS 1\n" in path.read_bytes() and len(nus.read_radar_pcd(path)) == 0
 
 
@@ -347,8 +348,8 @@ def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_
 
 
 def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
-    """--task detect --eval_only on the fixture with a (randomly initialised) detector checkpoint in
-    train.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
+    """finetune.py --eval_only on the fixture with a (randomly initialised) detector checkpoint in
+    finetune.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
     held-out sample tokens."""
     import train as train_mod
     from crisp import CRISPConfig
@@ -359,9 +360,10 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
     torch.manual_seed(0)
     torch.save({"model": CRISPDetector(cfg, class_names=nus.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
                 "task": "detect", "class_names": list(nus.NUSCENES_CLASSES)}, tmp_path / "ckpt_detect.pt")
-    train_mod.main(["--tiny", "--task", "detect", "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt"),
-                    "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
-                    "--version", NUS_VERSION, "--out_dir", str(tmp_path)])
+    import finetune
+    finetune.main(["--tiny", "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt"),
+                   "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
+                   "--version", NUS_VERSION, "--out_dir", str(tmp_path)])
     res = json.load(open(tmp_path / "results.json"))
     assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
     sub = json.load(open(tmp_path / "nuscenes_submission.json"))
@@ -422,11 +424,13 @@ def test_split_file_selects_the_official_val_scenes(nus_root, tmp_path):
 
 def test_train_subset_is_every_kth_sample_and_targets_carry_sweeps_only_in_train(nus_root):
     full = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
-    for task, kw in (("pretrain", dict(pretrain_interval=3)), ("detect", dict(detect_interval=2))):
-        sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, task=task, **kw), "train", 0, log=lambda *a: None)
-        assert sub.indices == full.indices[::next(iter(kw.values()))]
-    assert train_mod.PRESET_TRAIN["ablation"]["pretrain_interval"] == 8
-    assert train_mod.PRESET_TRAIN["ablation"]["detect_interval"] == 4
+    sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None)
+    assert sub.indices == full.indices[::3]                          # pretraining: --pretrain_interval
+    sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None,
+                                  interval=2)                        # finetune.py passes --detect_interval
+    assert sub.indices == full.indices[::2]
+    assert train_mod.ABLATION_RECIPE["pretrain_interval"] == 8
+    assert train_mod.ABLATION_RECIPE["detect_interval"] == 4
     val = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
     assert full.lidar_sweeps == train_mod.TrainConfig().lidar_sweeps == 2 and val.lidar_sweeps == 0
     i = full.indices[0]
@@ -446,7 +450,7 @@ def test_lidar_sweeps_are_the_previous_scans_in_the_keyframe_ego_frame(nus_root,
         key_from_world = np.linalg.inv(nus_world_pose(wd, t))
         parts = []
         for dt in (0.0, 0.1, 0.2):
-            scan = nus.fixture_lidar(nus_synth, wd, t - dt)[0].astype(np.float64)   # ego(t - dt), no body points
+            scan = fx.fixture_lidar(nus_synth, wd, t - dt)[0].astype(np.float64)   # ego(t - dt), no body points
             a = key_from_world @ nus_world_pose(wd, t - dt)
             parts.append(scan @ a[:3, :3].T + a[:3, 3])
         truth = np.concatenate(parts)

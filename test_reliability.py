@@ -14,6 +14,9 @@ import pytest
 import torch
 
 import nuscenes_data as nus
+import nuscenes_fixture as fx
+import checkpoint
+import finetune
 import train as train_mod
 from crisp import CRISP, CRISPConfig
 from data import SceneConfig, SyntheticScenes, collate
@@ -136,7 +139,7 @@ def test_lidar_reader_drops_non_finite_points_like_the_radar_reader(tmp_path):
     np.testing.assert_array_equal(out[:, :3], pts[[0, 1, 3, 4, 7], :3])
     radar = np.zeros(3, nus.RADAR_DTYPE)
     radar["x"] = [1.0, np.nan, 2.0]
-    nus.write_radar_pcd(str(tmp_path / "r.pcd"), radar)
+    fx.write_radar_pcd(str(tmp_path / "r.pcd"), radar)
     assert len(nus.read_radar_pcd(str(tmp_path / "r.pcd"))) == 2   # the same rule for both readers
 
 
@@ -163,17 +166,17 @@ def test_non_positive_counts_are_refused_before_anything_runs(tmp_path, flag, va
 def test_resume_without_a_checkpoint_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match=rf"--resume: no checkpoint \(ckpt\*\.pt\) in {tmp_path}"):
         train_mod.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
-    with pytest.raises(SystemExit, match="--resume continues a pretraining run; --task detect"):
-        train_mod.main([*FLAGS, "--task", "detect", "--resume", "--out_dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--resume continues a pretraining run; finetune.py always trains"):
+        finetune.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
 
 
 def test_init_during_pretraining_is_refused_and_a_missing_file_named(tmp_path):
     ckpt = _checkpoint(tmp_path / "a")
     with pytest.raises(SystemExit, match="--init: pretraining starts from scratch and does not read --init"):
         train_mod.main([*FLAGS, "--init", ckpt, "--out_dir", str(tmp_path / "b")])
-    for extra in ([], ["--eval_only"], ["--task", "detect"]):
+    for main, extra in ((train_mod.main, []), (train_mod.main, ["--eval_only"]), (finetune.main, [])):
         with pytest.raises(SystemExit, match=rf"--init {tmp_path}/nope.pt: no such file"):
-            train_mod.main([*FLAGS, *extra, "--init", str(tmp_path / "nope.pt"), "--out_dir", str(tmp_path / "b")])
+            main([*FLAGS, *extra, "--init", str(tmp_path / "nope.pt"), "--out_dir", str(tmp_path / "b")])
 
 
 def _checkpoint(out_dir, **kw):
@@ -182,7 +185,7 @@ def _checkpoint(out_dir, **kw):
     model = CRISP(cfg)
     tc = train_mod.TrainConfig(out_dir=str(out_dir))
     path = os.path.join(out_dir, "ckpt.pt")
-    train_mod.save_checkpoint(path, model, torch.optim.AdamW(model.parameters()), 0, cfg, tc)
+    checkpoint.save_checkpoint(path, model, torch.optim.AdamW(model.parameters()), 0, cfg, tc)
     return path
 
 
@@ -210,10 +213,10 @@ def _foreign_files(d):
 
 @pytest.mark.parametrize("mode", ["eval_only", "detect"])
 def test_init_with_a_file_that_is_not_a_checkpoint_says_what_it_is(tmp_path, mode):
-    extra = ["--eval_only"] if mode == "eval_only" else ["--task", "detect"]
+    main, extra = (train_mod.main, ["--eval_only"]) if mode == "eval_only" else (finetune.main, [])
     for name, (path, what) in _foreign_files(tmp_path).items():
-        with pytest.raises(train_mod.CheckpointError) as e:
-            train_mod.main([*FLAGS, *extra, "--init", path, "--out_dir", str(tmp_path / "run")])
+        with pytest.raises(checkpoint.CheckpointError) as e:
+            main([*FLAGS, *extra, "--init", path, "--out_dir", str(tmp_path / "run")])
         msg = one_line(e)
         assert msg.startswith(f"--init {path}: {what}") and "expected a pretraining checkpoint" in msg, (name, msg)
 
@@ -221,8 +224,8 @@ def test_init_with_a_file_that_is_not_a_checkpoint_says_what_it_is(tmp_path, mod
 def test_detection_checkpoint_to_eval_only_gets_one_line(tmp_path):
     cfg = cfg_()
     torch.save({"model": {"crisp.x": torch.ones(1)}, "config": cfg.to_dict(), "task": "detect"}, tmp_path / "d.pt")
-    with pytest.raises(train_mod.CheckpointError,
-                       match=r"a detection checkpoint \(written by --task detect.*expected a pretraining") as e:
+    with pytest.raises(checkpoint.CheckpointError,
+                       match=r"a detection checkpoint \(written by finetune.py.*expected a pretraining") as e:
         train_mod.main([*FLAGS, "--eval_only", "--init", str(tmp_path / "d.pt"), "--out_dir", str(tmp_path)])
     assert "Missing key" not in one_line(e)
 
@@ -250,7 +253,7 @@ def test_nuscenes_takes_n_cam_from_the_rig_and_refuses_only_an_explicit_conflict
 
 def test_nuscenes_end_to_end_without_n_cam_and_no_synthetic_seed_in_the_log(tmp_path):
     root = str(tmp_path / "nus")
-    nus.main(["--write_fixture", root, "--n_keyframes", "5", "--n_scenes", "2"])   # the fixture command
+    fx.main(["--write_fixture", root, "--n_keyframes", "5", "--n_scenes", "2"])   # the fixture command
     flags = [f for f in FLAGS]
     i = flags.index("--n_cam")
     del flags[i:i + 2]
@@ -267,10 +270,10 @@ def test_nuscenes_end_to_end_without_n_cam_and_no_synthetic_seed_in_the_log(tmp_
 
 def test_nan_guard_unit():
     one = torch.tensor(1.0)
-    train_mod.check_step_finite(one, one, 3, "m")
+    checkpoint.check_step_finite(one, one, 3, "m")
     for loss, g in ((math.nan, 1.0), (1.0, math.inf), (1.0, math.nan)):
-        with pytest.raises(train_mod.DivergedError, match=r"^\[m\] step 3: non-finite .*out/ckpt.pt \(step 2\)"):
-            train_mod.check_step_finite(torch.tensor(loss), torch.tensor(g), 3, "m", ("out/ckpt.pt", 2))
+        with pytest.raises(checkpoint.DivergedError, match=r"^\[m\] step 3: non-finite .*out/ckpt.pt \(step 2\)"):
+            checkpoint.check_step_finite(torch.tensor(loss), torch.tensor(g), 3, "m", ("out/ckpt.pt", 2))
 
 
 def test_diverging_run_stops_keeps_the_last_good_checkpoint_and_writes_no_results(tmp_path):
@@ -293,25 +296,25 @@ def test_diverging_run_stops_keeps_the_last_good_checkpoint_and_writes_no_result
 
 def test_full_disk_while_saving_names_the_path_and_removes_the_partial_file(tmp_path):
     path = str(tmp_path / "ckpt.pt")
-    train_mod.atomic_save({"w": torch.ones(3)}, path)                    # the previous checkpoint
+    checkpoint.atomic_save({"w": torch.ones(3)}, path)                    # the previous checkpoint
     os.symlink("/dev/full", path + ".tmp")                                # every write: ENOSPC
-    with pytest.raises(train_mod.CheckpointError) as e:
-        train_mod.atomic_save({"w": torch.zeros(100_000)}, path)
+    with pytest.raises(checkpoint.CheckpointError) as e:
+        checkpoint.atomic_save({"w": torch.zeros(100_000)}, path)
     assert one_line(e) == f"could not save the checkpoint {path}: no space left on device (ENOSPC)"
     assert not os.path.lexists(path + ".tmp")
     assert torch.equal(torch.load(path, weights_only=True)["w"], torch.ones(3))   # previous one intact
     with open(tmp_path / "file", "w"):
         pass
-    with pytest.raises(train_mod.CheckpointError, match=r"file/ckpt.pt: file exists \(EEXIST\)"):
-        train_mod.atomic_save({"w": torch.ones(1)}, str(tmp_path / "file" / "ckpt.pt"))
+    with pytest.raises(checkpoint.CheckpointError, match=r"file/ckpt.pt: file exists \(EEXIST\)"):
+        checkpoint.atomic_save({"w": torch.ones(1)}, str(tmp_path / "file" / "ckpt.pt"))
 
 
 def test_file_size_limit_while_saving_names_the_path(tmp_path):
     """RLIMIT_FSIZE (EFBIG) in a subprocess, SIGXFSZ ignored as a shell's `ulimit -f` user would see it."""
-    code = ("import resource, signal, torch, train\n"
+    code = ("import resource, signal, torch, checkpoint\n"
             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
             "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))\n"
-            f"train.atomic_save({{'w': torch.zeros(100000)}}, {str(tmp_path / 'ckpt.pt')!r})\n")
+            f"checkpoint.atomic_save({{'w': torch.zeros(100000)}}, {str(tmp_path / 'ckpt.pt')!r})\n")
     proc = subprocess.run([sys.executable, "-c", f"exec({code!r})"], cwd=HERE, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode != 0
@@ -342,14 +345,14 @@ def test_resume_from_a_damaged_checkpoint_names_the_path(tmp_path, damage):
     raw = open(path, "rb").read()
     with open(path, "wb") as f:
         f.write(b"" if damage == "empty" else raw[:len(raw) // 3])
-    with pytest.raises(train_mod.CheckpointError, match=rf"^--resume {path}: an? (empty|truncated)") as e:
+    with pytest.raises(checkpoint.CheckpointError, match=rf"^--resume {path}: an? (empty|truncated)") as e:
         train_mod.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
     one_line(e)
 
 
 def test_resume_with_another_config_names_the_fields(tmp_path):
     _checkpoint(tmp_path, bev_h=16)
-    with pytest.raises(train_mod.CheckpointError, match=r"saved with another config .*'bev_h': \(16, 8\)"):
+    with pytest.raises(checkpoint.CheckpointError, match=r"saved with another config .*'bev_h': \(16, 8\)"):
         train_mod.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
 
 

@@ -1,0 +1,325 @@
+"""The paper's ablation tables in miniature: every row x several training seeds, with paired intervals.
+
+    python ablate.py --tiny --table component      # ViDAR -> + radar-enhanced TSA -> + multimodal rendering
+                                                   # -> + enhanced radar encoder (= CRISP), 2 seeds, ~16 min
+    python ablate.py --tiny --table radar_encoder  # PointPillars -> + Eq. (3) -> + Eq. (4)
+    python ablate.py --tiny --table tsa            # standard TSA -> + gated radar conditioning -> + temporal gating
+    python ablate.py --tiny --table rendering      # adaptive scalar weight / full gating / innovation gating
+    python ablate.py --tiny --table history        # 0 s / 1 s / 3 s of history
+    python ablate.py --ablation --data nuscenes --dataroot /data/nuscenes --table component   # at scale
+
+Each row and seed is pretrained (train.train) on the same pool with the same budget, scored per held-out
+scene (CD, AEE), and its backbone finetuned for detection on a fixed 1/4 of the labels (finetune.train_detector)
+and scored (mAP, NDS, mAVE). The table prints mean +- std over seeds and each row's paired difference from
+the row above with a 95% percentile bootstrap interval over held-out scenes and training seeds jointly.
+Rows are cached under out_dir/rows/<key>, so tables that share a row train it once.
+"""
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+import torch
+
+from detect import evaluate_detections
+from finetune import class_names_for, predict_detections, train_detector
+from parallel import cpu_procs, fork_list_map, fork_map
+from train import (ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, make_pool, run_main, setup_run,
+                   train, write_json)
+
+# The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
+# in order; the paired differences compare each row with the one above it.
+TABLES = {
+    "component": {      # Table "ablation_main": cumulative
+        "ViDAR (camera-only)": CAMERA_ONLY,
+        "+ radar-enhanced TSA": dict(rendering="latent", ego_aware=False, calibrate=False),
+        "+ multimodal feature rendering": dict(ego_aware=False, calibrate=False),
+        "+ enhanced radar encoder": dict(),
+    },
+    "radar_encoder": {  # Table "ablation_radar_encoder": cumulative, the rest of CRISP as is
+        "PointPillars": dict(ego_aware=False, calibrate=False),
+        "+ ego-motion awareness": dict(calibrate=False),
+        "+ residual spatial calibration": dict(),
+    },
+    "tsa": {            # Table "ablation_tsa": cumulative
+        "standard TSA": dict(radar_prime=False, temporal_gate=False),
+        "+ gated radar conditioning": dict(temporal_gate=False),
+        "+ temporal gating": dict(),
+    },
+    "rendering": {      # Table "ablation_rendering": alternatives for the fusion in multimodal rendering
+        "adaptive scalar weight": dict(fusion="scalar"),
+        "full gating": dict(fusion="full"),
+        "innovation gating": dict(),
+    },
+    "history": {        # the history horizons of Table "pc_forecasting" (frames 0.5 s apart)
+        "0 s": dict(history=0),
+        "1 s": dict(history=2),
+        "3 s": dict(history=6),
+    },
+}
+# Budget per preset (flags override). tiny: 100 pretraining steps x batch 4 at lr 6e-3 and 40 detection steps
+# per row on 120 scenes, so that a table fits about 15 minutes of 2 CPU cores
+TABLE_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, out_dir="out/ablation"),
+                "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}
+HORIZONS = (1.0, 2.0, 3.0)                           # the paper's CD / AEE columns, s
+
+
+def mean_std(values):
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) of a list of numbers."""
+    v = np.asarray(values, np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95, procs=1):
+    """Percentile bootstrap interval of stat(seed_idx, scene_idx) (a number, or an array of numbers:
+    one interval each): each resample draws n_seeds training seeds and n_scenes validation scenes with
+    replacement (numpy default_rng(seed): deterministic). procs > 1 evaluates the same resamples in
+    forked processes (for a costly stat): the same interval."""
+    rng = np.random.default_rng(seed)
+    draws = [(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes)) for _ in range(n_boot)]
+    vals = np.array(fork_list_map(lambda d: stat(*d), draws, procs, "bootstrap"))
+    lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
+
+
+def paired_difference(a, b, n_boot=2000, seed=0, level=0.95):
+    """Paired difference b - a of two rows' per-scene metrics a, b (n_seeds, n_scenes) (same seeds, same
+    scenes): (mean, lo, hi), the interval from bootstrap_interval over seeds and scenes jointly."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"paired_difference: expected (n_seeds, n_scenes) arrays, got shape {d.shape}")
+    return (float(d.mean()),) + bootstrap_interval(lambda si, ni: d[np.ix_(si, ni)].mean(), *d.shape, n_boot,
+                                                   seed, level)
+
+
+DET_COLUMNS = ("mAP", "NDS", "mAVE")
+
+
+def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95, procs=1):
+    """Paired differences b - a of the detection columns (mAP, NDS, mAVE are not means over scenes, so
+    they are recomputed on every resample of seeds and scenes). preds_a / preds_b: per seed, a list of
+    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}.
+    A seed drawn twice in a resample is evaluated once; procs: see bootstrap_interval."""
+
+    def metrics(preds, ni):
+        m = evaluate_detections([preds[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
+        return np.array([m[k] for k in DET_COLUMNS])
+
+    def stat(si, ni):
+        diff = {s: metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in set(int(s) for s in si)}
+        return np.mean([diff[int(s)] for s in si], 0)
+    full = stat(range(len(preds_a)), range(len(gts)))
+    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level, procs)
+    return {k: (float(full[j]), float(lo[j]), float(hi[j])) for j, k in enumerate(DET_COLUMNS)}
+
+
+def with_history(sample, h):
+    """The sample with only its last h + 1 input frames (h history frames); the oldest kept frame's
+    hist_cur_to_prev becomes the identity, as for a sample rendered with history h."""
+    T = sample["images"].shape[0]
+    if not 0 <= h < T:
+        raise ValueError(f"with_history: expected 0 <= h < {T} input frames, got {h}")
+    out = dict(sample)
+    for k in ("images", "lidar2img", "ego_state"):
+        out[k] = sample[k][T - h - 1:]
+    out["radar"] = sample["radar"][T - h - 1:]
+    hc = sample["hist_cur_to_prev"][T - h - 1:].clone()
+    hc[0] = torch.eye(4)
+    out["hist_cur_to_prev"] = hc
+    return out
+
+
+class HistoryView(torch.utils.data.Dataset):
+    """A pool whose samples keep only h history frames (with_history), for the history table."""
+
+    def __init__(self, pool, h):
+        self.pool, self.h = pool, h
+
+    def __len__(self):
+        return len(self.pool)
+
+    def __getitem__(self, i):
+        return with_history(self.pool[i], self.h)
+
+
+def _det_metrics(metrics):
+    """The detection columns of the ablation tables from evaluate_detector's result."""
+    return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
+
+
+def _row_key(cfg, tc, seed, render_history):
+    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once."""
+    keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
+            "val_scenes", "val_seed", "epochs", "img_ckpt", "data", "dataroot", "version", "val_scene_list",
+            "det_steps", "backbone_lr_mult", "pretrain_interval", "detect_interval", "lidar_sweeps")
+    blob = json.dumps({"cfg": cfg.to_dict(), "tc": {k: getattr(tc, k) for k in keys}, "seed": seed,
+                       "base_seed": tc.seed, "render_history": render_history}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir, log, class_names):
+    """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
+    for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir (row.json is
+    written last, so a row without it is trained again)."""
+    path = os.path.join(row_dir, "row.json")
+    if os.path.exists(path):
+        log(f"[{name} seed {seed}] cached: {path}")
+        with open(path) as f:
+            res = json.load(f)
+        return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
+    os.makedirs(row_dir, exist_ok=True)
+    t0, c0 = time.time(), time.process_time()
+    ckpt = os.path.join(row_dir, "ckpt.pt")
+    model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
+    t1 = time.time()
+    fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
+    del model
+    t2 = time.time()
+    det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
+    tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
+    det, r = train_detector(cfg, tc_det, det_pool, val_pool, ckpt, det_fraction, log, tc.backbone_lr_mult,
+                            name=f"{name} s{seed} detect", class_names=class_names)
+    preds, gts, _ = predict_detections(det, val_pool, tc.batch_size)
+    res = {"seed": seed, "cd": fc[name]["cd"], "aee": fc[name]["aee"], "cd_per_scene": fc[name]["cd_per_scene"],
+           "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
+           **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
+           "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
+    torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
+    with open(path, "w") as f:
+        json.dump(res, f)
+    return res, {"preds": preds, "gts": gts}
+
+
+def table_pools(cfg, tc, rows, log):
+    """One rendering for every row, with the rows' data settings (they must agree), at the largest history
+    of the table (the history rows slice it: HistoryView). -> (render_history, pool, val_pool, det_pool,
+    det_fraction). Detection finetunes on a fixed 1/4 of the labels: synthetic, the first 1/4 of the pool's
+    scenes; nuScenes, every --detect_interval-th train sample (the ablation preset: 4), all labelled."""
+    row_cfgs = [replace(cfg, **sw) for sw in rows.values()]
+    mixed = [f for f in DATA_FIELDS if f != "history" and len({json.dumps(getattr(c, f)) for c in row_cfgs}) > 1]
+    if mixed:
+        raise SystemExit(f"--table {tc.table}: its rows must share the data settings {mixed} (only history may "
+                         f"differ: the rows are trained and scored on one rendering)")
+    render_h = max(c.history for c in row_cfgs)
+    base = replace(cfg, **{**{f: getattr(row_cfgs[0], f) for f in DATA_FIELDS}, "history": render_h})
+    pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train")
+    val_pool = make_pool(base, tc.val_seed, tc.val_scenes, log, tc, "val")
+    det_pool, det_fraction = pool, 0.25
+    if tc.data == "nuscenes":
+        det_pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train", interval=tc.detect_interval)
+        det_fraction = 1.0
+    return render_h, pool, val_pool, det_pool, det_fraction
+
+
+def summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names):
+    """Per row: mean +- std over seeds of the paper's columns, and the paired difference from the row above."""
+    names = list(rows)
+    for j, name in enumerate(names):
+        r, per = out_rows[name], out_rows[name]["seeds"]
+        summ = {}
+        for k in cols:
+            summ[f"CD@{horizons[k]:g}s"] = mean_std([p["cd"][k] for p in per])
+            summ[f"AEE@{horizons[k]:g}s"] = mean_std([p["aee"][k] for p in per])
+        for m in DET_COLUMNS:
+            summ[m] = mean_std([p[m] for p in per])
+        r["mean_std"] = summ
+        if j == 0:
+            continue
+        prev = out_rows[names[j - 1]]["seeds"]
+        diff = {}
+        for k in cols:
+            for metric in ("cd", "aee"):
+                a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
+                b = np.array([p[f"{metric}_per_scene"][k] for p in per])
+                diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
+        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j,
+                                         procs=cpu_procs(tc, 2)))
+        r["diff_vs_previous"] = diff
+
+
+def run_table(cfg, tc, log, t_start):
+    """--table NAME: every row of TABLES[NAME] x --seeds training seeds, same data and budget; prints the
+    paper's columns and the paired differences; writes ablation_<NAME>.json."""
+    if tc.table not in TABLES:
+        raise SystemExit(f"--table: expected one of {sorted(TABLES)}, got {tc.table!r}")
+    if tc.seeds < 1:
+        raise SystemExit(f"--seeds: expected >= 1, got {tc.seeds}")
+    class_names = class_names_for(tc)
+    rows = TABLES[tc.table]
+    horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
+    cols = [horizons.index(h) for h in HORIZONS if h in horizons]
+    render_h, pool, val_pool, det_pool, det_fraction = table_pools(cfg, tc, rows, log)
+    seeds = [tc.seed + k for k in range(tc.seeds)]
+    jobs = {}                                            # (name, seed) -> the arguments of run_row
+    for name, sw in rows.items():
+        row_cfg = replace(cfg, **sw)
+        tr, va, de = pool, val_pool, det_pool
+        if row_cfg.history != render_h:
+            tr, va, de = (HistoryView(p, row_cfg.history) for p in (pool, val_pool, det_pool))
+        for s in seeds:
+            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
+            jobs[name, s] = (row_cfg, tc, s, tr, va, de, det_fraction, name, d)
+    todo = [k for k, a in jobs.items() if not os.path.exists(os.path.join(a[-1], "row.json"))]
+    procs = cpu_procs(tc, len(todo))
+    if procs > 1 and tc.device == "cpu":                 # rows side by side, 1 thread each; results cached
+        def task(a):
+            return lambda lg: run_row(*a, lg, class_names) and None
+        fork_map([(f"{k[0]} s{k[1]}", task(jobs[k])) for k in todo], procs, log)
+    out_rows, preds = {}, {}
+    for name, sw in rows.items():
+        per_seed, preds[name] = [], []
+        for s in seeds:
+            res, p = run_row(*jobs[name, s], log, class_names)
+            per_seed.append(res)
+            preds[name].append(p["preds"])
+            gts = p["gts"]                               # the same held-out scenes for every row
+        out_rows[name] = {"switches": sw, "seeds": per_seed}
+    summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names)
+    print_ablation_table(tc.table, out_rows, cols, horizons, log)
+    out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
+           "static_cd": out_rows[list(rows)[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
+           "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
+           "train_scenes": len(pool), "interval": "95% percentile bootstrap over validation scenes and training "
+                                                  "seeds, paired"}
+    write_json(out, os.path.join(tc.out_dir, f"ablation_{tc.table}.json"), log, t_start)
+    return out
+
+
+def print_ablation_table(name, rows, cols, horizons, log=print):
+    """Mean +- std over seeds (mAP, NDS in %), then each row minus the row above with its 95% interval;
+    `*` marks an interval that excludes 0 (a resolved effect)."""
+    keys = [f"CD@{horizons[k]:g}s" for k in cols] + [f"AEE@{horizons[k]:g}s" for k in cols] + ["mAP", "NDS", "mAVE"]
+    scale = {"mAP": 100, "NDS": 100}
+    n = len(next(iter(rows.values()))["seeds"])
+    log(f"Ablation '{name}': mean +- std over {n} seed(s); CD m^2, AEE m (lower is better), mAP / NDS % "
+        f"(higher), mAVE m/s (lower)")
+    head = f"{'variant':<32s}" + "".join(f"{k:>15s}" for k in keys)
+    log(head)
+    log("-" * len(head))
+    for row, r in rows.items():
+        log(f"{row:<32s}" + "".join(f"{r['mean_std'][k][0] * scale.get(k, 1):8.3f}"
+                                    f"+-{r['mean_std'][k][1] * scale.get(k, 1):5.3f}" for k in keys))
+    log("Paired difference from the row above, [95% interval]; * = interval excludes 0")
+    log(f"{'variant':<32s}" + "".join(f"{k:>27s}" for k in keys))
+    for row, r in rows.items():
+        if "diff_vs_previous" not in r:
+            continue
+        cells = []
+        for k in keys:
+            d, lo, hi = (v * scale.get(k, 1) for v in r["diff_vs_previous"][k])
+            cells.append(f"{d:+8.3f} [{lo:+7.3f},{hi:+7.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
+        log(f"{row:<32s}" + "".join(cells))
+
+
+def main(argv=None):
+    t_start = time.time()
+    cfg, tc, _, _, log = setup_run(argv, TABLE_BUDGET, "ablate.py", __doc__)
+    return run_table(cfg, tc, log, t_start)
+
+
+if __name__ == "__main__":
+    run_main(main, "ablate.py")

@@ -1,0 +1,145 @@
+"""Checkpoints that survive crashes and full disks, loading with errors that name the file, and the NaN guard.
+
+    atomic_save / save_checkpoint   write to PATH.tmp, fsync, rename: the previous checkpoint survives
+    load_checkpoint                 torch.load(weights_only=True) with a one-line error for a wrong file
+    check_step_finite               the NaN guard, called before every optimizer step
+
+Used by train.py, finetune.py and ablate.py.
+"""
+import contextlib
+import errno
+import os
+import random
+import zipfile
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or written; the message names the path (one line)."""
+
+
+class DivergedError(RuntimeError):
+    """A non-finite loss or gradient: the run stopped before the optimizer step (one-line message)."""
+
+
+def _os_reason(e):
+    """'no space left on device (ENOSPC)' for an OSError anywhere in e's chain, else e's first line."""
+    for x in (e, e.__cause__, e.__context__):
+        if isinstance(x, OSError) and x.errno:
+            return f"{os.strerror(x.errno).lower()} ({errno.errorcode.get(x.errno, x.errno)})"
+    return (str(e).splitlines() or [type(e).__name__])[0]
+
+
+def atomic_save(obj, path):
+    """torch.save(obj) to path.tmp, flush + fsync it, rename it over path, fsync the folder: neither a
+    crash nor a power loss while saving costs the previous file. On a failed write (disk full, file
+    too large, read-only disk) the partial .tmp is removed and CheckpointError names path and reason."""
+    tmp = path + ".tmp"
+    try:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)     # make the rename itself durable
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except (OSError, RuntimeError) as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise CheckpointError(f"could not save the checkpoint {path}: {_os_reason(e)}") from None
+
+
+def _describe_file(path):
+    """What a file that torch.load(weights_only=True) refused looks like, for the error message."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if size == 0:
+        return "an empty file (0 bytes)"
+    if head.startswith(b"PK\x03\x04"):
+        if not zipfile.is_zipfile(path):
+            return f"a truncated or damaged torch archive ({size} bytes)"
+        with zipfile.ZipFile(path) as z:
+            if any(n.endswith("data.pkl") for n in z.namelist()):
+                return "a torch archive holding objects other than tensors (refused: weights_only loading)"
+        return "a zip archive that is not a torch checkpoint"
+    if head.startswith(b"\x93NUMPY"):
+        return "a NumPy .npy file"
+    if head.startswith(b"\x80"):
+        return "a pickle file (refused: only torch.save archives of tensors are loaded)"
+    try:
+        head.decode("utf-8")
+        return f"a text file ({size} bytes)"
+    except UnicodeDecodeError:
+        return f"not a torch.save file ({size} bytes)"
+
+
+def _describe_loaded(ckpt):
+    """None for a pretraining checkpoint (a dict with 'model' and 'config'), else what it is."""
+    if not isinstance(ckpt, dict):
+        return f"a {type(ckpt).__name__}, not a dict"
+    if ckpt.get("task") == "detect":
+        return ("a detection checkpoint (written by finetune.py: CRISPDetector weights, no forecasting "
+                "decoder; evaluate it with finetune.py --eval_only --init PATH)")
+    if "model" in ckpt and "config" in ckpt:
+        return None
+    if ckpt and all(torch.is_tensor(v) for v in ckpt.values()):
+        return f"a bare state dict of {len(ckpt)} tensors, without the 'config' it was trained with"
+    if "state_dict" in ckpt:
+        return "an mmdet / torchvision-style checkpoint ('state_dict'; an image encoder goes to --img_ckpt)"
+    return f"a dict with keys {sorted(map(str, ckpt))[:8]}"
+
+
+def load_checkpoint(path, device="cpu", flag="--init"):
+    """torch.load(weights_only=True) of a train.py pretraining checkpoint. CheckpointError, one line naming
+    `flag`, the path, what the file is and what was expected, for a missing, empty, truncated or
+    foreign file, a bare state dict or a detection checkpoint."""
+    expected = "expected a pretraining checkpoint written by train.py (ckpt.pt: a dict with 'model' and 'config')"
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{flag} {path}: no such file; {expected}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception:                                    # torch raises EOFError, KeyError, RuntimeError, ...
+        raise CheckpointError(f"{flag} {path}: {_describe_file(path)}; {expected}") from None
+    what = _describe_loaded(ckpt)
+    if what:
+        raise CheckpointError(f"{flag} {path}: {what}; {expected}")
+    return ckpt
+
+
+def save_checkpoint(path, model, opt, step, cfg, tc, history=()):
+    """Atomic and durable (atomic_save): a crash, a power loss or a full disk while saving leaves the
+    previous checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
+    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+             "config": cfg.to_dict(), "train_config": asdict(tc), "history": list(history),
+             "rng": {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].copy()),
+                     "python": torch.tensor(random.getstate()[1], dtype=torch.int64)}}
+    atomic_save(state, path)
+    return path
+
+
+def restore_rng(rng):
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(("MT19937", rng["numpy"].numpy().astype(np.uint32), 624, 0, 0.0))
+    random.setstate((3, tuple(int(v) for v in rng["python"].tolist()), None))
+
+
+def check_step_finite(loss, grad_norm, step, name, last_ckpt=None, log=None):
+    """The NaN guard: DivergedError naming the step (also logged) unless the loss and the gradient norm
+    are finite. Called before the optimizer step, so no non-finite value reaches the weights or a checkpoint."""
+    if bool(torch.isfinite(loss) & torch.isfinite(grad_norm)):
+        return
+    kept = f"{last_ckpt[0]} (step {last_ckpt[1]}) is the last good checkpoint" if last_ckpt else \
+        "no checkpoint was saved before it (--ckpt_every N saves every N steps)"
+    msg = (f"[{name}] step {step}: non-finite loss {float(loss)} / gradient norm {float(grad_norm)}, "
+           f"stopped before the optimizer step; {kept}; try a lower --lr or a longer --warmup")
+    if log is not None:
+        log(msg)
+    raise DivergedError(msg)
