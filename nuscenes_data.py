@@ -63,6 +63,7 @@ mini_val 2); any other version needs a file of val scene names (one per line or 
 import json
 import math
 import os
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -502,3 +503,61 @@ def split_scenes(version, split, val_scene_list=""):
                          f"{[v for v in table if not v.startswith('_')]}); give a file of val scene names "
                          f"(--val_scene_list)")
     return set(table[version][split]), set(table[version]["val"])
+
+
+# ----------------------------------------------------------------------------- the pools of train.py
+
+_NUSCENES = {}
+
+
+class SplitSamples(torch.utils.data.Subset):
+    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets."""
+
+    def __init__(self, dataset, indices, lidar_sweeps=0):
+        super().__init__(dataset, indices)
+        self.lidar_sweeps = lidar_sweeps
+
+    def __getitem__(self, i):
+        return self.dataset.sample(self.indices[i], self.lidar_sweeps)
+
+    def __getitems__(self, indices):
+        return [self[i] for i in indices]
+
+
+def nuscenes_pool(cfg, tc, split, n, log=print, interval=None):
+    """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: a TrainConfig): the keyframes of one split,
+    read lazily. Scenes: the official train / val lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json),
+    or --val_scene_list (val; train is every other scene), required for other versions. train: every
+    `interval`-th sample (default --pretrain_interval; finetune.py passes --detect_interval), targets with
+    --lidar_sweeps sweeps (ViDAR's training pipeline); val: at most n samples, evenly spaced, keyframe LiDAR
+    alone (ViDAR's test pipeline)."""
+    if not tc.dataroot or cfg.n_cam != len(CAMERAS):
+        raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
+    t0 = time.time()
+    names, val = split_scenes(tc.version, split, tc.val_scene_list)   # refuses unknown versions before reading
+    if min(tc.pretrain_interval, tc.detect_interval) < 1 or tc.lidar_sweeps < 0:
+        raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
+                         f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
+    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps,
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler)
+    if key not in _NUSCENES:                             # train and val share one reader
+        # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
+        norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
+            if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
+        _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
+                                        n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
+                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
+                                        radar_doppler=cfg.radar_doppler, **norm)
+    ds = _NUSCENES[key]
+    idx = [i for i, s in enumerate(ds.index_scene) if (s in names if names is not None else s not in val)]
+    if split == "val" and n < len(idx):
+        idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
+    interval = tc.pretrain_interval if interval is None else interval
+    if split == "train" and interval > 1:
+        idx = idx[::interval]                           # fixed subset: every k-th sample in scene order
+    if not idx:
+        raise ValueError(f"nuScenes {tc.version}: the {split} split has no keyframes with {cfg.history} history "
+                         f"and {max(cfg.n_future, cfg.n_future_eval)} future frames")
+    log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
+        f"({time.time() - t0:.1f} s to index)")
+    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0)

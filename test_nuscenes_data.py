@@ -407,31 +407,31 @@ def test_split_file_selects_the_official_val_scenes(nus_root, tmp_path):
     """The fixture's scenes carry official mini names: scene-0061 (mini_train), scene-0103 (mini_val)."""
     ds = nus_reader(nus_root)
     assert sorted(set(ds.index_scene)) == ["scene-0061", "scene-0103"]
-    val = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
-    train = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    val = nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    train = nus.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
     reader = val.dataset
     assert {reader.index_scene[i] for i in val.indices} == {"scene-0103"}
     assert {reader.index_scene[i] for i in train.indices} == {"scene-0061"}
     assert len(val) + len(train) == len(reader)
     # another version is refused without a list; a list overrides (val = the listed scenes)
     with pytest.raises(ValueError, match="val_scene_list"):
-        train_mod.nuscenes_pool(_cfg(), _tc(nus_root, version="v1.0-custom"), "val", 10, log=lambda *a: None)
+        nus.nuscenes_pool(_cfg(), _tc(nus_root, version="v1.0-custom"), "val", 10, log=lambda *a: None)
     lst = tmp_path / "val.txt"
     lst.write_text("scene-0061\n")
-    val2 = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, val_scene_list=str(lst)), "val", 1000, log=lambda *a: None)
+    val2 = nus.nuscenes_pool(_cfg(), _tc(nus_root, val_scene_list=str(lst)), "val", 1000, log=lambda *a: None)
     assert {val2.dataset.index_scene[i] for i in val2.indices} == {"scene-0061"}
 
 
 def test_train_subset_is_every_kth_sample_and_targets_carry_sweeps_only_in_train(nus_root):
-    full = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
-    sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None)
+    full = nus.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    sub = nus.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None)
     assert sub.indices == full.indices[::3]                          # pretraining: --pretrain_interval
-    sub = train_mod.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None,
+    sub = nus.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None,
                                   interval=2)                        # finetune.py passes --detect_interval
     assert sub.indices == full.indices[::2]
     assert train_mod.ABLATION_RECIPE["pretrain_interval"] == 8
     assert train_mod.ABLATION_RECIPE["detect_interval"] == 4
-    val = train_mod.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    val = nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
     assert full.lidar_sweeps == train_mod.TrainConfig().lidar_sweeps == 2 and val.lidar_sweeps == 0
     i = full.indices[0]
     assert len(full[0]["lidar_points"][0]) > len(full.dataset.sample(i, 0)["lidar_points"][0])
