@@ -578,13 +578,24 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
     return res
 
 
+def matrix_to_quat(r):
+    """(3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0. P[i, j] = 4 q_i q_j; the row of
+    the largest diagonal entry gives q without cancellation."""
+    p = np.array([[1 + r[0, 0] + r[1, 1] + r[2, 2], r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]],
+                  [r[2, 1] - r[1, 2], 1 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]],
+                  [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 - r[0, 0] + r[1, 1] - r[2, 2], r[1, 2] + r[2, 1]],
+                  [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 - r[0, 0] - r[1, 1] + r[2, 2]]])
+    k = int(np.argmax(np.diag(p)))
+    q = p[k] / (2 * math.sqrt(p[k, k]))
+    return q if q[0] >= 0 else -q
+
+
 def nuscenes_submission(preds, sample_tokens, ego_to_global, class_names, meta):
     """Predictions (ego frame, as evaluate_detections') -> a nuScenes detection submission dict:
     {"meta": meta, "results": {sample_token: [box, ...]}}, each box in the GLOBAL frame: translation
     (x, y, z centre), size (w, l, h), rotation (w, x, y, z quaternion), velocity (vx, vy), detection_name,
     detection_score, attribute_name (the predicted one; '' where there is none or the class has none: the
     devkit then counts it wrong, as evaluate_detections). ego_to_global: per sample (4, 4) global_from_ego."""
-    from nuscenes_data import matrix_to_quat            # lazily: only for submissions
     if not len(preds) == len(sample_tokens) == len(ego_to_global):
         raise ValueError(f"preds, sample_tokens, ego_to_global: expected one per sample, got "
                          f"{len(preds)}, {len(sample_tokens)}, {len(ego_to_global)}")

@@ -115,18 +115,6 @@ def quat_to_matrix(q):
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-def matrix_to_quat(r):
-    """(3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0. P[i, j] = 4 q_i q_j; the row of
-    the largest diagonal entry gives q without cancellation."""
-    p = np.array([[1 + r[0, 0] + r[1, 1] + r[2, 2], r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]],
-                  [r[2, 1] - r[1, 2], 1 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]],
-                  [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 - r[0, 0] + r[1, 1] - r[2, 2], r[1, 2] + r[2, 1]],
-                  [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 - r[0, 0] - r[1, 1] + r[2, 2]]])
-    k = int(np.argmax(np.diag(p)))
-    q = p[k] / (2 * math.sqrt(p[k, k]))
-    return q if q[0] >= 0 else -q
-
-
 def record_matrix(rec):
     """calibrated_sensor (sensor -> ego) or ego_pose (ego -> global) record -> (4, 4) float64."""
     m = np.eye(4)

@@ -15,8 +15,10 @@ from collections import defaultdict
 import numpy as np
 
 from data import F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
+from detect import matrix_to_quat
 from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
-                           TABLES, matrix_to_quat, yaw_matrix)
+                           TABLES, yaw_matrix)
+
 
 def write_radar_pcd(path, pts):
     """Structured array (N,) of RADAR_DTYPE -> official binary PCD: the 11-line header, 43 bytes per

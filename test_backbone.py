@@ -8,7 +8,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import train as train_mod
 from bev import RadarCrossAttention, bev_ref_points, radar_on_bev_grid
 import backbone
 from backbone import Bottleneck, ModulatedDeformConv2d, ResNetFPN, deform_conv2d

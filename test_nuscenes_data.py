@@ -351,7 +351,6 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
     """finetune.py --eval_only on the fixture with a (randomly initialised) detector checkpoint in
     finetune.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
     held-out sample tokens."""
-    import train as train_mod
     from crisp import CRISPConfig
     from detect import CRISPDetector
     cfg = CRISPConfig.preset("tiny", bev_h=8, bev_w=8, dim=16, heads=2, layers=1, ffn_dim=32, mig_groups=2, occ_bins=4,
