@@ -127,6 +127,15 @@ def _direction_grid_bias(heads, levels, points):
     return grid.flatten()                                                   # (heads*levels*points*2,)
 
 
+def reordered_linear(x, lin, rows, perm):
+    """lin(x) with its output rows, viewed as `rows`, permuted by `perm`, the product itself taken over
+    the permuted rows: a linear stored in one row layout (a checkpoint's) and computed in another,
+    bit for bit as if stored in the computed one (the gradient w.r.t. x sums the rows in that order)."""
+    k = len(rows)
+    w = lin.weight.view(*rows, -1).permute(*perm, k).reshape(lin.weight.shape)
+    return F.linear(x, w, lin.bias.view(rows).permute(perm).flatten())
+
+
 class DeformAttn(nn.Module):
     """Deformable attention (Deformable-DETR) over a flattened multi-level value map.
 
@@ -134,6 +143,13 @@ class DeformAttn(nn.Module):
     of every head across several reference points per query (BEVFormer's SCA: 4 pillar heights,
     2 points each). Offsets are in units of each level's cells (divided by (W_l, H_l)).
     No output projection: callers own theirs (W_cam, W_rad, Linear_o).
+
+    Output rows of the linears, laid out as in BEVFormer's checkpoints:
+        sampling_offsets   (heads, levels, P // A, A, 2)   anchors inner (MSDeformableAttention3D)
+        attention_weights  (heads, levels, P // A, A)      softmax over levels x points per head
+    With A = n_anchors = 1 this is Deformable-DETR's MSDeformAttn (heads, levels, P, 2).
+    Init: Deformable-DETR's direction grid, head k along angle 2*pi*k/heads, point i of anchor a at
+    a*(P/A) + i + 1 cells; MSDeformableAttention3D's own init puts it at i*A + a + 1 (same for A = 1).
     """
 
     def __init__(self, dim, heads, levels=1, points=4, n_anchors=1, query_dim=None):
@@ -147,8 +163,10 @@ class DeformAttn(nn.Module):
         self.attention_weights = nn.Linear(query_dim, heads * levels * points)
         self.value_proj = nn.Linear(dim, dim)
         nn.init.zeros_(self.sampling_offsets.weight)
+        # the grid in (heads, levels, A, P // A) order, stored anchors inner
+        grid = _direction_grid_bias(heads, levels, points).view(heads, levels, n_anchors, -1, 2)
         with torch.no_grad():
-            self.sampling_offsets.bias.copy_(_direction_grid_bias(heads, levels, points))
+            self.sampling_offsets.bias.copy_(grid.transpose(2, 3).flatten())
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
@@ -161,8 +179,12 @@ class DeformAttn(nn.Module):
         if value_mask is not None:
             v = v.masked_fill(value_mask[..., None], 0.0)
         v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
-        off = self.sampling_offsets(query).view(B, Nq, h, L, A, P // A, 2)
-        attn = softmax_last(self.attention_weights(query).view(B, Nq, h, L * P)).view(B, Nq, h, L, P)
+        # stored anchors inner (BEVFormer's), computed anchors outer: each anchor's points are one
+        # contiguous block for offset_locations. (B, Nq, heads, L, A, P // A, 2)
+        off = reordered_linear(query, self.sampling_offsets, (h, L, P // A, A, 2), (0, 1, 3, 2, 4))
+        off = off.view(B, Nq, h, L, A, P // A, 2)
+        attn = reordered_linear(query, self.attention_weights, (h, L, P // A, A), (0, 1, 3, 2))
+        attn = softmax_last(attn.view(B, Nq, h, L * P)).view(B, Nq, h, L, P)
         norm = spatial_shapes.flip(-1).to(query.dtype)                      # (L, 2) as (W_l, H_l)
         # loc = ref + off / (W_l, H_l), ref broadcast over heads, levels and the points of each anchor
         loc = offset_locations(ref, off, norm).view(B, Nq, h, L, P, 2)
@@ -218,6 +240,10 @@ class TemporalSelfAttention(nn.Module):
     paper). Without it (standard TSA) the encoder passes `cur_value` = Q^(0), the initial query,
     as BEVFormer and ViDAR stack the queue [B_{t-1}^ego, Q^(0)] once before the layer loop; with no
     history both entries are this layer's query, as in BEVFormer.
+
+    f_tsa's output rows are laid out as BEVFormer's TemporalSelfAttention (1 level), heads outer:
+        sampling_offsets   (heads, queue=2, 1, P, 2),   attention_weights  (heads, queue=2, 1, P)
+    queue entry 0 = history, 1 = current; softmax over the P points of each (head, entry).
     """
 
     def __init__(self, dim, heads=8, points=4, dropout=0.1, radar_prime=True, temporal_gate=True):
@@ -238,8 +264,8 @@ class TemporalSelfAttention(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(dim)
         nn.init.zeros_(self.sampling_offsets.weight)
-        with torch.no_grad():
-            self.sampling_offsets.bias.copy_(_direction_grid_bias(heads, 1, points).repeat(2))
+        with torch.no_grad():   # the direction grid repeated over the queue, as BEVFormer's init
+            self.sampling_offsets.bias.copy_(_direction_grid_bias(heads, 2, points))
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
@@ -262,9 +288,11 @@ class TemporalSelfAttention(nn.Module):
         q_pos = query + bev_pos                                              # Eq. (7): Q_p
         hist = query if hist is None else hist
         z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
-        # (B, N, 2*heads*P*2) -> (B, N, queue=2, heads, 1 level, P, 2)
-        off = self.sampling_offsets(z).view(B, N, 2, h, 1, P, 2)
-        attn = softmax_last(self.attention_weights(z).view(B, N, 2, h, 1, P))  # softmax per entry
+        # stored heads outer (BEVFormer's), computed queue outer, the order the queue is batched in
+        # below: (B, N, heads*2*P*2) -> (B, N, queue=2, heads, 1 level, P, 2)
+        off = reordered_linear(z, self.sampling_offsets, (h, 2, P * 2), (1, 0, 2)).view(B, N, 2, h, 1, P, 2)
+        attn = reordered_linear(z, self.attention_weights, (h, 2, P), (1, 0, 2)).view(B, N, 2, h, 1, P)
+        attn = softmax_last(attn)                                            # softmax per entry
         H, W = bev_hw
         # loc = ref + off / (W, H): (B, N, queue, heads, 1, P, 2), ref broadcast over queue, heads, points
         loc = offset_locations(ref_2d.view(1, N, 1, 2).expand(B, -1, -1, -1), off.view(B, N, 2 * h, 1, 1, P, 2),
@@ -655,3 +683,4 @@ class BEVEncoder(nn.Module):
             if cur_value is not None and i == self.render_layer:
                 cur_value = query                                            # ViDAR: the rendered layer's output
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused
+

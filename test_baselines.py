@@ -189,8 +189,8 @@ def naive_tsa(tsa, x, pos, hist, cur, H, W):
     B, N, C = x.shape
     h, P = tsa.heads, tsa.points
     z = torch.cat([hist, x + pos], -1)
-    off = np_(tsa.sampling_offsets(z)).reshape(B, N, 2, h, P, 2)
-    a = np_(tsa.attention_weights(z)).reshape(B, N, 2, h, P)
+    off = np_(tsa.sampling_offsets(z)).reshape(B, N, h, 2, P, 2)            # BEVFormer: heads, queue, points
+    a = np_(tsa.attention_weights(z)).reshape(B, N, h, 2, P)
     a = np.exp(a) / np.exp(a).sum(-1, keepdims=True)
     ref = np_(bev_ref_points(H, W))
     vals = [np_(tsa.value_proj(v)).reshape(B, H, W, h, C // h).transpose(0, 3, 4, 1, 2) for v in (hist, cur)]
@@ -200,8 +200,8 @@ def naive_tsa(tsa, x, pos, hist, cur, H, W):
             for n in range(N):
                 for k in range(h):
                     for p in range(P):
-                        loc = ref[n] + off[b, n, e, k, p] / np.array([W, H])
-                        o[e, b, n, k] += a[b, n, e, k, p] * bilinear(vals[e][b, k], *loc)
+                        loc = ref[n] + off[b, n, k, e, p] / np.array([W, H])
+                        o[e, b, n, k] += a[b, n, k, e, p] * bilinear(vals[e][b, k], *loc)
     o_temp = torch.from_numpy(0.5 * o[1] + 0.5 * o[0]).reshape(B, N, C)
     return tsa.norm(x + tsa.output_proj(o_temp))
 

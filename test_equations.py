@@ -91,22 +91,23 @@ def deform_attn_ref(da, query, maps, ref):
     """Deformable attention (Deformable-DETR), naive. da: the module holding the linears; query
     (B, N, C); maps: list (levels) of raw value maps (B, C, H_l, W_l); ref (B, N, A, 2) normalised.
     Offsets in units of each level's cells; softmax over levels x points per head; point layout of
-    the linear's output (heads, levels, anchors, points per anchor, 2)."""
+    the linear's output as BEVFormer's MSDeformableAttention3D: (heads, levels, points per anchor,
+    anchors, 2), anchors inner (A = 1: Deformable-DETR's (heads, levels, points, 2))."""
     B, N, C = query.shape
     h, L, P, A = da.heads, da.levels, da.points, da.n_anchors
     d = C // h
-    off = lin(query, da.sampling_offsets).view(B, N, h, L, A, P // A, 2)
+    off = lin(query, da.sampling_offsets).view(B, N, h, L, P // A, A, 2)
     logit = lin(query, da.attention_weights).view(B, N, h, L * P)
     w = torch.exp(logit - logit.max(-1, keepdim=True)[0])
-    w = (w / w.sum(-1, keepdim=True)).view(B, N, h, L, A, P // A)
+    w = (w / w.sum(-1, keepdim=True)).view(B, N, h, L, P // A, A)
     out = torch.zeros(B, N, C, dtype=DT)
     for b in range(B):
         for lvl, m in enumerate(maps):
             Hl, Wl = m.shape[-2:]
             v = lin(m[b].flatten(1).T, da.value_proj).T.reshape(C, Hl, Wl)
             for k in range(h):
-                loc = ref[b][:, :, None, :] + off[b, :, k, lvl] / torch.tensor([Wl, Hl], dtype=DT)  # (N, A, P/A, 2)
-                s = bilinear(v[k * d:(k + 1) * d], loc)                         # (N, A, P/A, d)
+                loc = ref[b][:, None, :, :] + off[b, :, k, lvl] / torch.tensor([Wl, Hl], dtype=DT)  # (N, P/A, A, 2)
+                s = bilinear(v[k * d:(k + 1) * d], loc)                         # (N, P/A, A, d)
                 out[b, :, k * d:(k + 1) * d] += (w[b, :, k, lvl][..., None] * s).sum((1, 2))
     return out
 
@@ -197,8 +198,8 @@ def tsa_ref(tsa, q_prev, P_bev, hist, radar, H, W):
     q_p = q_hat + P_bev                                                      # Eq. (7)
     hist = q_hat if hist is None else hist
     z = torch.cat([hist, q_p], -1)
-    off = lin(z, tsa.sampling_offsets).view(B, N, 2, h, P, 2)
-    logit = lin(z, tsa.attention_weights).view(B, N, 2, h, P)
+    off = lin(z, tsa.sampling_offsets).view(B, N, h, 2, P, 2)              # BEVFormer: heads, queue, points
+    logit = lin(z, tsa.attention_weights).view(B, N, h, 2, P)
     w = torch.exp(logit) / torch.exp(logit).sum(-1, keepdim=True)
     ref = ref_2d(H, W)
     outs = []
@@ -209,8 +210,8 @@ def tsa_ref(tsa, q_prev, P_bev, hist, radar, H, W):
         for b in range(B):
             img = v[b].T.reshape(C, H, W)
             for k in range(h):
-                loc = ref[:, None] + off[b, :, e, k] / torch.tensor([W, H], dtype=DT)
-                o[b, :, k * d:(k + 1) * d] = (w[b, :, e, k][..., None] * bilinear(img[k * d:(k + 1) * d], loc)).sum(1)
+                loc = ref[:, None] + off[b, :, k, e] / torch.tensor([W, H], dtype=DT)
+                o[b, :, k * d:(k + 1) * d] = (w[b, :, k, e][..., None] * bilinear(img[k * d:(k + 1) * d], loc)).sum(1)
         outs.append(o)
     o_hist, o_cur = outs
     mlp = tsa.temporal_gate_mlp
@@ -385,10 +386,10 @@ def test_temporal_gate_one_ignores_history():
     tsa = make_tsa(5)
     C = 16
     q, pos, hist, radar, _ = tsa_inputs(6)
-    rows = tsa.sampling_offsets.weight.shape[0] // 2, tsa.attention_weights.weight.shape[0] // 2
-    with torch.no_grad():
-        tsa.sampling_offsets.weight[rows[0]:, :C] = 0                        # current entry: from Q_p only
-        tsa.attention_weights.weight[rows[1]:, :C] = 0
+    h = tsa.heads
+    with torch.no_grad():   # rows (heads, queue, ...): the current entry (1) reads Q_p only
+        tsa.sampling_offsets.weight.view(h, 2, -1, 2 * C)[:, 1, :, :C] = 0
+        tsa.attention_weights.weight.view(h, 2, -1, 2 * C)[:, 1, :, :C] = 0
         tsa.temporal_gate_mlp[-1].weight.zero_()
         tsa.temporal_gate_mlp[-1].bias.fill_(1e4)                           # g_temp = 1 exactly
     args = (pos, hist, radar, (BH, BW), ref_2d(BH, BW))
