@@ -15,6 +15,7 @@ One encoder layer (Sec. 3.3): radar-enhanced TSA (Eq. 5-10) -> multimodal featur
 layer `render_layer`: the ViDAR baseline.
 """
 import math
+import re
 
 import torch
 import torch.nn as nn
@@ -684,3 +685,48 @@ class BEVEncoder(nn.Module):
                 cur_value = query                                            # ViDAR: the rendered layer's output
         return query.transpose(1, 2).reshape(B, -1, H, W)                    # B_t^fused
 
+
+# --------------------------------------------------------------------------- BEVFormer checkpoints
+
+# BEVFormer's encoder names -> ours (BEVFormerLayer: self_attn, norm, cross_attn, norm, ffn, norm)
+_BEVFORMER_KEYS = [
+    (r"encoder\.layers\.(\d+)\.attentions\.0\.", r"layers.\1.tsa."),                   # TSA
+    (r"encoder\.layers\.(\d+)\.norms\.0\.", r"layers.\1.tsa.norm."),                   # our TSA owns its LN
+    (r"encoder\.layers\.(\d+)\.attentions\.1\.deformable_attention\.", r"layers.\1.sca.attn."),
+    (r"encoder\.layers\.(\d+)\.attentions\.1\.output_proj\.", r"layers.\1.sca.output_proj."),
+    (r"encoder\.layers\.(\d+)\.norms\.1\.", r"layers.\1.cross_norm."),                 # latent layers only
+    (r"encoder\.layers\.(\d+)\.ffns\.0\.layers\.0\.0\.", r"layers.\1.ffn.net.0."),
+    (r"encoder\.layers\.(\d+)\.ffns\.0\.layers\.1\.", r"layers.\1.ffn.net.3."),
+    (r"encoder\.layers\.(\d+)\.norms\.2\.", r"layers.\1.norm."),
+    (r"bev_embedding\.", "bev_embedding."),                  # Q^(0) = this + can_bus_mlp there, + ego_mlp here
+]
+
+
+def load_bevformer_state_dict(encoder, state_dict):
+    """Load the encoder of a BEVFormer checkpoint into our `BEVEncoder`.
+
+    Keys are BEVFormer's (`pts_bbox_head.transformer.encoder.layers.{i}...`, the BEV embedding at
+    `pts_bbox_head.bev_embedding`), with or without the `module.` and `pts_bbox_head.[transformer.]`
+    prefixes. TSA and SCA share BEVFormer's row layouts, so tensors are copied as they are; shapes are
+    checked (ValueError naming the key and both shapes). Not mapped, as ours differ: the positional
+    encoding (BEVFormer: concat(col_embed[w], row_embed[h]); ours concat(row_embed[h], col_embed[w]),
+    so no copy reproduces it), can_bus_mlp (18 CAN-bus inputs; our ego MLP takes 5), cams_embeds /
+    level_embeds (our SCA value has none). Our parameters BEVFormer lacks (radar priming, temporal
+    gate, RCA, MIG, latent rendering) keep their values.
+
+    Returns {"loaded": our keys set from the file, "missing": our keys the file did not set,
+    "unused": file keys that went nowhere}.
+    """
+    ours = encoder.state_dict()
+    loaded, unused = {}, []
+    for key, t in state_dict.items():
+        short = re.sub(r"^(module\.)?(pts_bbox_head\.)?(transformer\.)?", "", key)
+        name = next((re.sub(p, r, short, count=1) for p, r in _BEVFORMER_KEYS if re.match(p, short)), None)
+        if name not in ours:
+            unused.append(key)
+            continue
+        if tuple(t.shape) != tuple(ours[name].shape):
+            raise ValueError(f"{key} -> {name}: checkpoint shape {tuple(t.shape)}, ours {tuple(ours[name].shape)}")
+        loaded[name] = t
+    encoder.load_state_dict(loaded, strict=False)
+    return {"loaded": sorted(loaded), "missing": sorted(set(ours) - set(loaded)), "unused": unused}
