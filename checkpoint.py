@@ -17,6 +17,11 @@ import numpy as np
 import torch
 
 
+# Version of the weight layout in checkpoints. 2: TSA's and SCA's sampling_offsets / attention_weights rows
+# in BEVFormer's order (bev.py). Checkpoints without it hold the earlier order and would load into permuted rows.
+CHECKPOINT_FORMAT = 2
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be read or written; the message names the path (one line)."""
 
@@ -108,16 +113,24 @@ def load_checkpoint(path, device="cpu", flag="--init"):
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception:                                    # torch raises EOFError, KeyError, RuntimeError, ...
         raise CheckpointError(f"{flag} {path}: {_describe_file(path)}; {expected}") from None
-    what = _describe_loaded(ckpt)
+    what = _describe_loaded(ckpt) or check_format(ckpt)
     if what:
         raise CheckpointError(f"{flag} {path}: {what}; {expected}")
     return ckpt
 
 
+def check_format(ckpt):
+    """None for a checkpoint of this code's weight layout (CHECKPOINT_FORMAT), else why it is refused."""
+    if ckpt.get("format", 1) != CHECKPOINT_FORMAT:
+        return (f"weight layout format {ckpt.get('format', 1)}, this code reads {CHECKPOINT_FORMAT} (TSA / SCA "
+                f"offset rows in BEVFormer's order since commit 9f42bfa; older checkpoints would load permuted)")
+    return None
+
+
 def save_checkpoint(path, model, opt, step, cfg, tc, history=()):
     """Atomic and durable (atomic_save): a crash, a power loss or a full disk while saving leaves the
     previous checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
-    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "format": CHECKPOINT_FORMAT,
              "config": cfg.to_dict(), "train_config": asdict(tc), "history": list(history),
              "rng": {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].copy()),
                      "python": torch.tensor(random.getstate()[1], dtype=torch.int64)}}

@@ -16,7 +16,7 @@ from dataclasses import asdict
 
 import torch
 
-from checkpoint import CheckpointError, _describe_file, _describe_loaded, atomic_save
+from checkpoint import CHECKPOINT_FORMAT, CheckpointError, _describe_file, _describe_loaded, atomic_save, check_format
 from crisp import CRISPConfig, param_count
 from data import CLASSES, collate
 from detect import CRISPDetector, evaluate_detections, nuscenes_submission
@@ -160,7 +160,7 @@ def main(argv=None):
                                     tc.backbone_lr_mult, class_names=names)
         path = os.path.join(tc.out_dir, "ckpt_detect.pt")
         atomic_save({"model": model.state_dict(), "config": cfg.to_dict(), "train_config": asdict(tc),
-                     "task": "detect", "class_names": list(names)}, path)
+                     "task": "detect", "class_names": list(names), "format": CHECKPOINT_FORMAT}, path)
         log(f"detector -> {path}")
     out.update(config=cfg.to_dict(), train_config=asdict(tc), val_seed=tc.val_seed, val_scenes=len(val_pool))
     write_json(out, os.path.join(tc.out_dir, "results.json"), log, t_start)
@@ -177,6 +177,8 @@ def load_detector(path, class_names=CLASSES):
     if not isinstance(ckpt, dict) or ckpt.get("task") != "detect":
         what = _describe_loaded(ckpt) or "a pretraining checkpoint"
         raise CheckpointError(f"--init {path}: {what}; {expected}")
+    if check_format(ckpt):
+        raise CheckpointError(f"--init {path}: {check_format(ckpt)}")
     model = CRISPDetector(CRISPConfig.from_dict(ckpt["config"]), class_names=tuple(ckpt.get("class_names", class_names)))
     model.load_state_dict(ckpt["model"])
     return model

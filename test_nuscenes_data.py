@@ -358,7 +358,7 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
                              w_tau=[1.0, 1.0])
     torch.manual_seed(0)
     torch.save({"model": CRISPDetector(cfg, class_names=nus.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
-                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES)}, tmp_path / "ckpt_detect.pt")
+                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES), "format": 2}, tmp_path / "ckpt_detect.pt")
     import finetune
     finetune.main(["--tiny", "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt"),
                    "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,

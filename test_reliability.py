@@ -372,3 +372,16 @@ def test_log_survives_kill_minus_9(tmp_path):
     assert "step    1 |" in printed[-1] and "step    0 |" in printed[-2]
     logged = open(tmp_path / "log.txt").read().splitlines()
     assert logged[:len(printed) - 1] == printed[:-1]          # a line is logged before the next is printed
+
+
+def test_a_checkpoint_of_the_earlier_weight_layout_is_refused(tmp_path):
+    """A checkpoint without format 2 holds TSA / SCA offset rows in the pre-BEVFormer order: loading it
+    would permute them silently, so --init and --eval_only refuse it, naming the file and the reason."""
+    path = _checkpoint(tmp_path / "a")
+    ckpt = torch.load(path, weights_only=True)
+    assert ckpt["format"] == checkpoint.CHECKPOINT_FORMAT == 2
+    del ckpt["format"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    for main, extra in ((train_mod.main, ["--eval_only"]), (finetune.main, [])):
+        with pytest.raises(checkpoint.CheckpointError, match=rf"^--init {tmp_path}/old.pt: weight layout format 1"):
+            main([*FLAGS, *extra, "--init", str(tmp_path / "old.pt"), "--out_dir", str(tmp_path / "run")])
