@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from detect import evaluate_detections
+from checkpoint import CheckpointError, atomic_save, atomic_write_json
 from finetune import class_names_for, predict_detections, train_detector
 from parallel import cpu_procs, fork_list_map, fork_map
 from train import (ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, make_pool, run_main, setup_run,
@@ -164,16 +165,13 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
     """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
     for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir (row.json is
     written last, so a row without it is trained again)."""
-    path = os.path.join(row_dir, "row.json")
-    if os.path.exists(path):
-        log(f"[{name} seed {seed}] cached: {path}")
-        with open(path) as f:
-            res = json.load(f)
-        return res, torch.load(os.path.join(row_dir, "det_preds.pt"), weights_only=True)   # preds, gts
+    cached = read_cached_row(row_dir, f"{name} seed {seed}", log)
+    if cached is not None:
+        return cached
     os.makedirs(row_dir, exist_ok=True)
     t0, c0 = time.time(), time.process_time()
     ckpt = os.path.join(row_dir, "ckpt.pt")
-    model, train_s, _ = train(cfg, replace(tc, seed=seed), pool, f"{name} s{seed}", ckpt, log)
+    model, train_s, _ = train_row(cfg, tc, seed, pool, f"{name} s{seed}", ckpt, log)
     t1 = time.time()
     fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
     del model
@@ -188,10 +186,42 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
            "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
-    torch.save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
-    with open(path, "w") as f:
-        json.dump(res, f)
+    atomic_save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
+    atomic_write_json(res, os.path.join(row_dir, "row.json"), indent=None)   # last: marks the row finished
     return res, {"preds": preds, "gts": gts}
+
+
+def read_cached_row(row_dir, tag, log):
+    """(row.json, det_preds.pt) of a finished row, or None. A damaged entry (truncated, unreadable) is named in
+    the log, set aside as *.damaged and recomputed."""
+    files = [os.path.join(row_dir, f) for f in ("row.json", "det_preds.pt")]
+    if not os.path.exists(files[0]):
+        return None
+    try:
+        with open(files[0]) as f:
+            res = json.load(f)
+        return res, torch.load(files[1], map_location="cpu", weights_only=True)
+    except Exception as e:                                # JSONDecodeError, EOFError, RuntimeError, OSError, ...
+        log(f"[{tag}] damaged cache entry {row_dir} ({type(e).__name__}: {(str(e).splitlines() or [''])[0]}): "
+            f"set aside as *.damaged, the row is recomputed")
+        for f in files:
+            if os.path.exists(f):
+                os.replace(f, f + ".damaged")
+        return None
+
+
+def train_row(cfg, tc, seed, pool, name, ckpt, log):
+    """train.train for one row; an interrupted row (its ckpt.pt from --ckpt_every or a signal) resumes where it
+    stopped, a damaged ckpt.pt is set aside and the row starts over."""
+    resume = os.path.exists(ckpt)
+    try:
+        return train(cfg, replace(tc, seed=seed, resume=resume), pool, name, ckpt, log)
+    except CheckpointError as e:
+        if not resume:
+            raise
+        log(f"[{name}] {e}: set aside as {ckpt}.damaged, the row starts over")
+        os.replace(ckpt, ckpt + ".damaged")
+        return train(cfg, replace(tc, seed=seed, resume=False), pool, name, ckpt, log)
 
 
 def table_pools(cfg, tc, rows, log):
@@ -241,15 +271,29 @@ def summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names):
         r["diff_vs_previous"] = diff
 
 
-def run_table(cfg, tc, log, t_start):
+def check_row_flags(rows, over, log):
+    """A model flag given explicitly that a row sets to another value is refused (the row would silently
+    override it); every row's switches are logged."""
+    clash = [f"row '{name}' sets {k}={v!r}, the command line {k}={over[k]!r}" for name, sw in rows.items()
+             for k, v in sw.items() if k in over and over[k] != v]
+    if clash:
+        raise SystemExit(f"--table: {'; '.join(clash)}. A table's rows set these switches themselves: drop the "
+                         f"flag{'s' if len(clash) > 1 else ''}, or train that configuration with train.py")
+    for name, sw in rows.items():
+        log(f"row '{name}': " + (f"{json.dumps(sw)} on top of the config" if sw else "the config as logged"))
+
+
+def run_table(cfg, tc, log, t_start, over=()):
     """--table NAME: every row of TABLES[NAME] x --seeds training seeds, same data and budget; prints the
-    paper's columns and the paired differences; writes ablation_<NAME>.json."""
+    paper's columns and the paired differences; writes ablation_<NAME>.json. `over`: the model flags given
+    explicitly (check_row_flags). Rows already finished in out_dir are reused, interrupted ones resumed."""
     if tc.table not in TABLES:
         raise SystemExit(f"--table: expected one of {sorted(TABLES)}, got {tc.table!r}")
     if tc.seeds < 1:
         raise SystemExit(f"--seeds: expected >= 1, got {tc.seeds}")
     class_names = class_names_for(tc)
     rows = TABLES[tc.table]
+    check_row_flags(rows, over, log)
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
     cols = [horizons.index(h) for h in HORIZONS if h in horizons]
     render_h, pool, val_pool, det_pool, det_fraction = table_pools(cfg, tc, rows, log)
@@ -263,7 +307,7 @@ def run_table(cfg, tc, log, t_start):
         for s in seeds:
             d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
             jobs[name, s] = (row_cfg, tc, s, tr, va, de, det_fraction, name, d)
-    todo = [k for k, a in jobs.items() if not os.path.exists(os.path.join(a[-1], "row.json"))]
+    todo = [k for k, a in jobs.items() if read_cached_row(a[-1], f"{k[0]} seed {k[1]}", log) is None]
     procs = cpu_procs(tc, len(todo))
     if procs > 1 and tc.device == "cpu":                 # rows side by side, 1 thread each; results cached
         def task(a):
@@ -317,8 +361,8 @@ def print_ablation_table(name, rows, cols, horizons, log=print):
 
 def main(argv=None):
     t_start = time.time()
-    cfg, tc, _, _, log = setup_run(argv, TABLE_BUDGET, "ablate.py", __doc__)
-    return run_table(cfg, tc, log, t_start)
+    cfg, tc, over, _, log = setup_run(argv, TABLE_BUDGET, "ablate.py", __doc__)
+    return run_table(cfg, tc, log, t_start, over)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,8 @@
 
 Depends on torch only.
 """
+import os
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -243,8 +245,17 @@ def load_image_backbone(img_encoder, path, style=""):
     if style != img_encoder.style:
         raise ValueError(f"--img_ckpt {path}: a {style}-style checkpoint for a {img_encoder.style}-style encoder "
                          f"(--img_style {style} builds the matching network)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    expected = "expected a torchvision or FCOS3D / mmdet ResNet checkpoint (a state dict of tensors)"
+    if not os.path.isfile(path):
+        raise ValueError(f"--img_ckpt {path}: no such file; {expected}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:                               # EOFError, RuntimeError, UnpicklingError, OSError, ...
+        raise ValueError(f"--img_ckpt {path}: torch.load cannot read it ({type(e).__name__}); {expected}") from None
     state = state.get("state_dict", state.get("model", state)) if isinstance(state, dict) else state
+    if not isinstance(state, dict) or not state or not all(torch.is_tensor(v) for v in state.values()):
+        raise ValueError(f"--img_ckpt {path}: holds a {type(state).__name__} that is not a state dict of tensors; "
+                         f"{expected}")
     stripped = {}
     for k, v in state.items():
         for p in IMG_CKPT_PREFIXES:

@@ -41,6 +41,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import bev
 from bev import DeformAttn, SpatialCrossAttention, bev_ref_points, flatten_levels, pillar_points, project_to_cameras
+from checkpoint import atomic_write_json
 from crisp import CRISP, CRISPConfig, param_count
 from data import collate
 from train import make_pool, to_device
@@ -426,8 +427,7 @@ def main(argv=None):
     for name in (n for n in SECTIONS if n in only):
         r[name] = SECTIONS[name](device, P, gen)
     env.update(loadavg_end=os.getloadavg(), total_s=time.perf_counter() - t0)
-    with open(args.out, "w") as f:
-        json.dump(r, f, indent=1)
+    atomic_write_json(r, args.out)                      # strict JSON: an undefined number is null
     print(f"\n{env['total_s']:.0f} s -> {args.out}")
     return r
 

@@ -1,15 +1,23 @@
-"""Checkpoints that survive crashes and full disks, loading with errors that name the file, and the NaN guard.
+"""Checkpoints that survive crashes and full disks, loading with errors that name the file, the NaN guard,
+and the run folder: one run per --out_dir, JSON without NaN.
 
     atomic_save / save_checkpoint   write to PATH.tmp, fsync, rename: the previous checkpoint survives
     load_checkpoint                 torch.load(weights_only=True) with a one-line error for a wrong file
     check_step_finite               the NaN guard, called before every optimizer step
+    lock_run_dir                    out_dir/run.lock (pid, host): a second run on the folder is refused
+    atomic_write_json               strict JSON (undefined numbers as null), written as atomic_save writes
 
 Used by train.py, finetune.py and ablate.py.
 """
+import atexit
 import contextlib
 import errno
+import json
+import math
 import os
 import random
+import socket
+import time
 import zipfile
 from dataclasses import asdict
 
@@ -28,6 +36,10 @@ class CheckpointError(ValueError):
 
 class DivergedError(RuntimeError):
     """A non-finite loss or gradient: the run stopped before the optimizer step (one-line message)."""
+
+
+class Interrupted(RuntimeError):
+    """SIGTERM / SIGINT: the run saved a checkpoint after its current step and stopped (one-line message)."""
 
 
 def _os_reason(e):
@@ -156,3 +168,83 @@ def check_step_finite(loss, grad_norm, step, name, last_ckpt=None, log=None):
     if log is not None:
         log(msg)
     raise DivergedError(msg)
+
+
+# --------------------------------------------------------------------------- the run folder
+
+def json_safe(obj):
+    """obj with every NaN / inf float replaced by None (JSON null): the devkit leaves some TP errors
+    undefined, and bare NaN tokens are not JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def atomic_write_json(obj, path, indent=1):
+    """json.dump(json_safe(obj), allow_nan=False) to path.tmp, fsync, rename over path: a reader sees the
+    old file or the whole new one, never a truncated one. CheckpointError names path and reason."""
+    text = json.dumps(json_safe(obj), indent=indent, allow_nan=False)
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise CheckpointError(f"could not write {path}: {_os_reason(e)}") from None
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:                              # another user's live process
+        return True
+    return True
+
+
+def lock_run_dir(out_dir):
+    """One run per output folder: create out_dir/run.lock (pid, host, start time) atomically (O_EXCL), removed
+    when this process exits. A lock of a live process is refused with a SystemExit naming it; a lock of a dead
+    process on this host, or one this process already holds (a script's main called again), is replaced. A lock
+    from another host cannot be checked and is refused, with how to clear it."""
+    path = os.path.join(out_dir, "run.lock")
+    host, me = socket.gethostname(), os.getpid()
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                with open(path) as f:
+                    pid, lock_host, started = f.read().split()[:3]
+                pid = int(pid)
+            except (OSError, ValueError):
+                pid, lock_host, started = -1, host, "?"          # unreadable or half-written: stale
+            if lock_host == host and (pid == me or pid < 0 or not _alive(pid)):
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(path)
+                continue
+            where = f"pid {pid} on {lock_host}" + ("" if lock_host == host else " (another host)")
+            raise SystemExit(f"--out_dir {out_dir}: in use by another run ({where}, started {started}); wait for "
+                             f"it to finish or pass another --out_dir (if that run is gone, remove {path})") from None
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{me} {host} {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        atexit.register(_unlock, path, me)
+        return path
+    raise SystemExit(f"--out_dir {out_dir}: could not take {path}")
+
+
+def _unlock(path, pid):
+    with contextlib.suppress(OSError, ValueError):
+        with open(path) as f:
+            if int(f.read().split()[0]) != pid:
+                return
+        os.remove(path)

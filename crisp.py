@@ -160,6 +160,14 @@ PRESETS = {
 
 # --------------------------------------------------------------------------- the model
 
+def image_encoder(cfg):
+    """The camera branch's image encoder of a config: the tiny CNN, or ResNet-50/101 (+ DCNv2) + FPN."""
+    if cfg.img_backbone == "tiny":
+        return TinyImageEncoder(cfg.dim, cfg.n_levels)
+    return ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels, cfg.img_style,
+                     (False, False, cfg.img_dcn, cfg.img_dcn), cfg.img_out_indices)
+
+
 class CRISP(nn.Module):
     """The full pretraining model: image encoder + radar encoder + BEV backbone + future decoder.
 
@@ -174,11 +182,7 @@ class CRISP(nn.Module):
         super().__init__()
         self.cfg = cfg
         hw = (cfg.bev_h, cfg.bev_w)
-        if cfg.img_backbone == "tiny":
-            self.img_encoder = TinyImageEncoder(cfg.dim, cfg.n_levels)
-        else:
-            self.img_encoder = ResNetFPN(cfg.dim, int(cfg.img_backbone[6:]), cfg.n_levels, cfg.img_style,
-                                         (False, False, cfg.img_dcn, cfg.img_dcn), cfg.img_out_indices)
+        self.img_encoder = image_encoder(cfg)
         self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, cfg.radar_hw, cfg.radar_pfn_dim, cfg.radar_max_points,
                                           cfg.ego_aware, cfg.calibrate) if cfg.use_radar else None
         self.encoder = BEVEncoder(

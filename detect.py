@@ -139,6 +139,8 @@ def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, 
             raise ValueError(f"sample {b}: expected boxes (K, 9) and labels (K,), got {tuple(bx.shape)}, {tuple(lab.shape)}")
         if len(bx) == 0:
             continue
+        if not bool(torch.isfinite(bx).all()):
+            raise ValueError(f"boxes: sample {b}: expected finite values, got NaN or inf")
         if lab.min() < 0 or lab.max() >= n_classes:
             raise ValueError(f"sample {b}: labels must lie in [0, {n_classes}), got {lab.tolist()}")
         bx = bx.float()

@@ -2,18 +2,22 @@
 
     dist_info, sync_batchnorm    torchrun's rank and world size; global-batch BatchNorm (CrossRankBatchNorm
                                  with gloo on CPU, torch's SyncBatchNorm on CUDA)
+    StopSignals                  SIGTERM / SIGINT recorded, so that a training loop can finish its step and save
     fork_map, fork_list_map      jobs side by side in forked 1-thread processes: on 2 CPU cores two 1-thread
                                  trainings beat two 2-thread trainings in turn (small ops scale badly over threads)
 """
 import os
 import pickle
+import signal
+import threading
+import time
 
 import torch
 import torch.distributed.nn as dist_nn
 import torch.nn as nn
 import torch.nn.functional as F
 
-from checkpoint import CheckpointError, DivergedError
+from checkpoint import CheckpointError, DivergedError, Interrupted
 
 
 def dist_info():
@@ -69,6 +73,37 @@ def sync_batchnorm(module, device):
     return module
 
 
+class StopSignals:
+    """Within the block, SIGTERM (what a cluster scheduler sends) and SIGINT (Ctrl-C) are recorded in .signum
+    instead of ending the process, and passed on to the pids that `children()` lists; the old handlers come
+    back on exit. Handlers can only be set from the main thread; elsewhere nothing changes."""
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, children=None):
+        self.children, self.signum, self.old = children, None, {}
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        for pid in self.children() if self.children else ():
+            try:
+                os.kill(pid, signum)
+            except ProcessLookupError:
+                pass
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+    @property
+    def name(self):
+        return signal.Signals(self.signum).name if self.signum else None
+
+
 def _fork_child(queue, name, fn, threads):
     """Forked worker of fork_map: runs fn(log) with `threads` threads; log lines and the result go to the
     parent through the queue."""
@@ -91,32 +126,50 @@ def fork_map(tasks, procs, log=print):
     """Run tasks [(name, fn)] with fn(log) -> picklable result, `procs` at a time in forked
     processes with the threads split among them -> {name: result}. Forked children share the rendered
     pools copy-on-write; each task is a pure function of its seeds, as in one process. The one-line
-    errors of a run (CheckpointError, DivergedError, SystemExit) are re-raised in the parent."""
+    errors of a run (CheckpointError, DivergedError, Interrupted, SystemExit) are re-raised in the parent,
+    after the other jobs were sent SIGTERM and have ended (a training job saves its checkpoint first).
+    A SIGTERM / SIGINT of the parent is passed on to the running jobs."""
     import multiprocessing as mp
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
     threads = max(1, torch.get_num_threads() // procs)
     log(f"running {len(tasks)} jobs {procs} at a time in forked processes, {threads} thread(s) each")
     todo, running, results = list(tasks), {}, {}
-    while todo or running:
-        while todo and len(running) < procs:
-            name, fn = todo.pop(0)
-            running[name] = ctx.Process(target=_fork_child, args=(queue, name, fn, threads))
-            running[name].start()
-        kind, name, payload = queue.get()
-        if kind == "log":
-            log(payload)
-            continue
-        running.pop(name).join()
-        if kind == "error":
-            for p in running.values():
-                p.terminate()
-            exc, tb = payload
-            if isinstance(exc, (CheckpointError, DivergedError, SystemExit)):
-                raise exc                                  # the one-line errors of a run, as in one process
-            raise RuntimeError(f"job {name} failed in its process:\n{tb}")
-        results[name] = pickle.loads(payload)
+    with StopSignals(children=lambda: [p.pid for p in running.values()]):
+        while todo or running:
+            while todo and len(running) < procs:
+                name, fn = todo.pop(0)
+                running[name] = ctx.Process(target=_fork_child, args=(queue, name, fn, threads))
+                running[name].start()
+            kind, name, payload = queue.get()
+            if kind == "log":
+                log(payload)
+                continue
+            running.pop(name).join()
+            if kind == "error":
+                _stop_all(running, queue, log)
+                exc, tb = payload
+                if isinstance(exc, (CheckpointError, DivergedError, Interrupted, SystemExit)):
+                    raise exc                              # the one-line errors of a run, as in one process
+                raise RuntimeError(f"job {name} failed in its process:\n{tb}")
+            results[name] = pickle.loads(payload)
     return results
+
+
+def _stop_all(running, queue, log, timeout=120):
+    """SIGTERM to the running jobs, then wait for them (their log lines still reach the log)."""
+    for p in running.values():
+        p.terminate()
+    deadline = time.time() + timeout
+    while running and time.time() < deadline:
+        try:
+            kind, name, payload = queue.get(timeout=1)
+            if kind == "log":
+                log(payload)
+        except Exception:                                  # queue.Empty
+            pass
+        for n in [n for n, p in running.items() if not p.is_alive()]:
+            running.pop(n).join()
 
 
 def fork_list_map(fn, items, procs, name="job"):

@@ -235,3 +235,31 @@ def test_a_table_renders_its_rows_data_settings(monkeypatch):
     monkeypatch.setitem(TABLES, "mixed", {"a": dict(radar_doppler="raw"), "b": dict()})
     with pytest.raises(SystemExit, match="radar_doppler"):
         ablate.main(flags + ["--table", "mixed"])
+
+
+def test_a_flag_that_a_row_sets_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match=r"row '\+ radar-enhanced TSA' sets calibrate=False, the command line "
+                                         r"calibrate=True"):
+        ablate.main(["--tiny", "--table", "component", "--calibrate", "true", "--out_dir", str(tmp_path)])
+
+
+def test_an_interrupted_or_damaged_table_resumes_with_the_same_numbers(tmp_path, monkeypatch):
+    """A row whose row.json is missing (the run stopped after its training) resumes from its ckpt.pt; a
+    truncated row.json is named, set aside and recomputed; the table's numbers are the same."""
+    monkeypatch.setitem(TABLES, "tiny_c", {"PointPillars": dict(ego_aware=False, calibrate=False),
+                                           "+ ego": dict(calibrate=False)})
+    flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
+             "2", "--seeds", "1", "--out_dir", str(tmp_path), "--log_every", "100", "--table", "tiny_c"]
+    flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
+    first = ablate.main(flags)
+    rows = sorted((tmp_path / "rows").iterdir())
+    os.remove(rows[0] / "row.json")                                    # stopped after pretraining
+    with open(rows[1] / "row.json", "r+") as f:                        # a write cut short
+        f.truncate(10)
+    again = ablate.main(flags)
+    log = open(tmp_path / "log.txt").read()
+    assert f"damaged cache entry {rows[1]}" in log and (rows[1] / "row.json.damaged").exists()
+    assert "resumed from" in log
+    for name in first["rows"]:
+        assert again["rows"][name]["mean_std"] == first["rows"][name]["mean_std"]
+    assert again["rows"]["+ ego"]["diff_vs_previous"] == first["rows"]["+ ego"]["diff_vs_previous"]

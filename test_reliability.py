@@ -1,7 +1,8 @@
-"""Bad input, a diverging run and a faulty machine (issue 12): each case gets a one-line error naming the
+"""Bad input, a diverging run and a faulty machine: each case gets a one-line error naming the
 input or file and what was expected, or behaves correctly. Tiny configs; the disk-full cases write to
 /dev/full and under a file-size limit in a subprocess."""
 import ast
+import json
 import math
 import os
 import signal
@@ -385,3 +386,117 @@ def test_a_checkpoint_of_the_earlier_weight_layout_is_refused(tmp_path):
     for main, extra in ((train_mod.main, ["--eval_only"]), (finetune.main, [])):
         with pytest.raises(checkpoint.CheckpointError, match=rf"^--init {tmp_path}/old.pt: weight layout format 1"):
             main([*FLAGS, *extra, "--init", str(tmp_path / "old.pt"), "--out_dir", str(tmp_path / "run")])
+
+
+# --------------------------------------------------------------------------- finetuning, tables, signals, folders
+
+def strict_json(path):
+    """json.load that refuses NaN / Infinity tokens (they are not JSON)."""
+    def refuse(token):
+        raise ValueError(f"{path}: non-JSON number {token}")
+    with open(path) as f:
+        return json.load(f, parse_constant=refuse)
+
+
+def test_diverging_finetuning_stops_and_keeps_the_previous_detector(tmp_path):
+    """finetune.py goes through train.fit's guard: a huge lr stops it at a named step, exit 1, and neither
+    ckpt_detect.pt (an earlier run's stays byte for byte) nor results.json is written."""
+    (tmp_path / "ckpt_detect.pt").write_bytes(b"an earlier detector")
+    cmd = [sys.executable, "finetune.py", *FLAGS, "--steps", "6", "--lr", "1e6", "--grad_clip", "1e9",
+           "--out_dir", str(tmp_path)]
+    proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert "non-finite loss" in proc.stderr.strip().splitlines()[-1]
+    assert (tmp_path / "ckpt_detect.pt").read_bytes() == b"an earlier detector"
+    assert not (tmp_path / "results.json").exists()
+
+
+def test_nan_in_training_boxes_is_refused_by_name():
+    from detect import detection_targets
+    boxes = torch.tensor([[1.0, 2.0, 0.5, 4.0, 2.0, 1.5, 0.1, float("nan"), 0.0]])
+    with pytest.raises(ValueError, match=r"^boxes: sample 0: expected finite values"):
+        detection_targets([boxes], [torch.zeros(1, dtype=torch.long)], [-8, -8, -2, 8, 8, 4], (8, 8), 4)
+
+
+def test_img_ckpt_that_is_not_a_checkpoint_is_named_before_any_data_is_read(tmp_path, monkeypatch):
+    monkeypatch.setattr(train_mod, "make_pool", lambda *a, **k: pytest.fail("data read before the check"))
+    (tmp_path / "notes.txt").write_text("not weights")
+    (tmp_path / "list.pt").write_bytes(b"")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    res = ["--img_backbone", "resnet50", "--n_levels", "3", "--img_style", "caffe", "--img_ckpt_style", "caffe"]
+    cases = {"notes.txt": "torch.load cannot read it", "list.pt": "holds a list that is not a state dict",
+             "missing.pt": "no such file"}
+    for name, what in cases.items():
+        path = str(tmp_path / name)
+        with pytest.raises(SystemExit, match=rf"^--img_ckpt {path}: {what}") as e:
+            train_mod.main([*FLAGS, *res, "--img_ckpt", path, "--out_dir", str(tmp_path / "run")])
+        assert "\n" not in str(e.value)
+    with pytest.raises(SystemExit, match=r"^--img_ckpt needs --img_ckpt_style"):
+        train_mod.main([*FLAGS, *res[:6], "--img_ckpt", str(tmp_path / "list.pt"), "--out_dir", str(tmp_path / "r")])
+
+
+def test_warmup_longer_than_the_run_is_shortened_and_logged(tmp_path):
+    lines = []
+    model = torch.nn.Linear(2, 1)
+    opt = torch.optim.AdamW(model.parameters(), lr=1.0)
+    tc = train_mod.TrainConfig(steps=3, warmup=20, lr=0.5, batch_size=2, log_every=1)
+    pool = [{"x": torch.ones(2)} for _ in range(4)]
+    lrs = []
+
+    def loss_fn(batch):
+        lrs.append(opt.param_groups[0]["lr"])
+        return {"loss": model(batch["x"]).sum()}
+    train_mod.fit(model, opt, pool, tc, "m", torch.utils.data.default_collate, loss_fn, log=lines.append)
+    assert "--warmup 20 > --steps 3: warm-up shortened to 3 steps" in lines[0]
+    assert lrs[-1] == pytest.approx(0.5)                     # the lr reaches --lr by the last step
+
+
+def test_sigterm_saves_after_the_step_exits_1_and_resume_is_exact(tmp_path):
+    """SIGTERM (what a scheduler sends) mid-run: the log names the signal and the step, ckpt.pt holds that
+    step, exit status 1; the same command with --resume then ends with the uninterrupted run's weights."""
+    flags = [*FLAGS, "--steps", "40"]
+    proc = subprocess.Popen([sys.executable, "train.py", *flags, "--out_dir", str(tmp_path / "a")], cwd=HERE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if "step    3 |" in line:
+            proc.send_signal(signal.SIGTERM)
+            break
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in err, err[-2000:]
+    log = open(tmp_path / "a" / "log.txt").read()
+    step = torch.load(tmp_path / "a" / "ckpt.pt", weights_only=True)["step"]
+    assert 4 <= step < 40 and f"SIGTERM received: stopped after step {step}" in log
+    train_mod.main([*flags, "--resume", "--out_dir", str(tmp_path / "a")])
+    train_mod.main([*flags, "--out_dir", str(tmp_path / "b")])
+    a, b = (torch.load(tmp_path / d / "ckpt.pt", weights_only=True) for d in ("a", "b"))
+    assert a["step"] == b["step"] == 40 and a["history"] == b["history"]
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in b["model"])
+
+
+def test_a_second_run_on_the_same_out_dir_is_refused_and_a_stale_lock_replaced(tmp_path):
+    import socket
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / "run.lock").write_text(f"{holder.pid} {socket.gethostname()} 2026-01-01T00:00:00\n")
+        with pytest.raises(SystemExit, match=rf"--out_dir {tmp_path}: in use by another run \(pid {holder.pid}"):
+            train_mod.main([*FLAGS, "--out_dir", str(tmp_path)])
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder is gone: its lock is stale and replaced; the run goes through and its lock names it
+    train_mod.main([*FLAGS, "--evaluate", "false", "--out_dir", str(tmp_path)])
+    assert open(tmp_path / "run.lock").read().split()[0] == str(os.getpid())
+    (tmp_path / "run.lock").write_text(f"1 some-other-host 2026-01-01T00:00:00\n")
+    with pytest.raises(SystemExit, match="another host"):
+        finetune.main([*FLAGS, "--out_dir", str(tmp_path)])
+
+
+def test_every_json_the_runs_write_is_strict_json(tmp_path):
+    """results.json of pretraining and of finetuning (whose TP errors can be undefined) parse with a parser
+    that refuses NaN; json_safe turns undefined numbers into null."""
+    assert checkpoint.json_safe({"a": [1.0, float("nan")], "b": float("inf")}) == {"a": [1.0, None], "b": None}
+    train_mod.main([*FLAGS, "--out_dir", str(tmp_path / "p")])
+    finetune.main([*FLAGS, "--out_dir", str(tmp_path / "d")])
+    for path in (tmp_path / "p" / "results.json", tmp_path / "d" / "results.json"):
+        out = strict_json(path)
+        assert out["commit"] is None or len(out["commit"].split("+")[0]) == 40

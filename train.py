@@ -23,12 +23,12 @@ import torch
 import torch.distributed as dist
 
 from backbone import load_image_backbone
-from checkpoint import (CheckpointError, DivergedError, _os_reason, check_step_finite, load_checkpoint,
-                        restore_rng, save_checkpoint)
-from crisp import CRISP, CRISPConfig, param_count
+from checkpoint import (CheckpointError, DivergedError, Interrupted, _os_reason, atomic_write_json, check_step_finite,
+                        load_checkpoint, lock_run_dir, restore_rng, save_checkpoint)
+from crisp import CRISP, CRISPConfig, image_encoder, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from losses import chamfer_distance, crop_to_range, in_range, occupancy_to_points, points_to_occupancy, ray_aee
-from parallel import cpu_procs, dist_info, fork_list_map, fork_map, sync_batchnorm
+from parallel import StopSignals, cpu_procs, dist_info, fork_list_map, fork_map, sync_batchnorm
 
 
 @dataclass
@@ -92,7 +92,7 @@ PRETRAIN_BUDGET = {"tiny": dict(batch_size=2, steps=120, lr=6e-3), "paper": PAPE
 # the camera-only baseline (ViDAR), row 1 of the component ablation: no radar, BEVFormer's standard TSA,
 # ViDAR's latent rendering
 CAMERA_ONLY = dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False)
-SCRIPT_FLAGS = {"finetune.py": ("label_fraction", "label_efficiency", "backbone_lr_mult"),
+SCRIPT_FLAGS = {"train.py": ("stop_at",), "finetune.py": ("label_fraction", "label_efficiency", "backbone_lr_mult"),
                 "ablate.py": ("table", "seeds", "det_steps", "det_boot")}
 
 
@@ -167,6 +167,15 @@ def validate_args(tc, cfg, over=(), script="train.py"):
         if not tc.eval_only:                             # --eval_only: the checkpoint's n_cam
             cfg = replace(cfg, n_cam=len(CAMERAS))
             notes.append(f"n_cam {len(CAMERAS)}: the cameras of the nuScenes rig ({', '.join(CAMERAS)})")
+    if tc.img_ckpt and not tc.eval_only:                 # every --img_ckpt check, before any data is read
+        try:
+            encoder = image_encoder(cfg)
+        except ValueError as e:                          # the config's own image-encoder settings
+            raise SystemExit(f"--img_backbone {cfg.img_backbone}: {e}") from None
+        try:
+            load_image_backbone(encoder, tc.img_ckpt, tc.img_ckpt_style)
+        except (ValueError, OSError) as e:
+            raise SystemExit(str(e) if str(e).startswith("--img_ckpt") else f"--img_ckpt {tc.img_ckpt}: {e}") from None
     if tc.init and not os.path.isfile(tc.init):
         raise SystemExit(f"--init {tc.init}: no such file (expected a checkpoint written by train.py)")
     if tc.init and script != "finetune.py" and not tc.eval_only:
@@ -204,6 +213,8 @@ def setup_run(argv, budget, script, doc):
         if tc.device == "cuda":
             torch.cuda.set_device(local_rank)
     os.makedirs(tc.out_dir, exist_ok=True)
+    if rank == 0:
+        lock_run_dir(tc.out_dir)                         # one run per folder: they would share ckpt.pt.tmp
     log_file = open(os.path.join(tc.out_dir, "log.txt"), "a") if rank == 0 else None
 
     def log(msg):                                       # rank 0 logs, line by line (a killed run keeps its log)
@@ -355,7 +366,8 @@ def fit(model, opt, pool, tc, name, collate_fn, loss_fn=None, n_pool=None, start
         saved=None, log=print):
     """The training loop of pretraining and finetuning: steps start .. tc.steps (or tc.stop_at) of AdamW `opt`
     with lr_at's schedule (a param group's "lr_mult" scales it), grad_accum micro-batches, grad clipping,
-    the NaN guard before every optimizer step, and save(step) every tc.ckpt_every steps and at the end.
+    the NaN guard before every optimizer step, and save(step) -> path every tc.ckpt_every steps and at the end.
+    SIGTERM / SIGINT end the run after the current step: save(step), then Interrupted (resume with --resume).
 
     The global batch of step s is batch_indices(n_pool, batch_size, seed, s) (n_pool: default len(pool);
     smaller = only the first n_pool samples). Under torchrun each rank takes every world_size-th sample of it
@@ -367,6 +379,9 @@ def fit(model, opt, pool, tc, name, collate_fn, loss_fn=None, n_pool=None, start
     if tc.batch_size % (world * tc.grad_accum):
         raise ValueError(f"batch_size {tc.batch_size} must be divisible by world_size * grad_accum = "
                          f"{world} * {tc.grad_accum}")
+    if tc.warmup > tc.steps:                             # else the lr would never reach tc.lr
+        log(f"[{name}] --warmup {tc.warmup} > --steps {tc.steps}: warm-up shortened to {tc.steps} steps")
+        tc = replace(tc, warmup=tc.steps)
     ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) \
         if world > 1 else model
     loss_fn = loss_fn or ddp
@@ -382,41 +397,71 @@ def fit(model, opt, pool, tc, name, collate_fn, loss_fn=None, n_pool=None, start
     # its own generator: creating the iterator must not advance the global RNG (exact resume)
     loader = iter(torch.utils.data.DataLoader(pool, batch_sampler=micro_batches, collate_fn=collate_fn,
                                               num_workers=tc.workers, generator=torch.Generator()))
-    for step in range(start, stop):
-        lr = lr_at(step, tc)
-        for group in opt.param_groups:
-            group["lr"] = lr * group.get("lr_mult", 1.0)
-        terms = {}
-        for micro in range(tc.grad_accum):
-            batch = to_device(next(loader), device)
-            sync = micro == tc.grad_accum - 1 or world == 1
-            with amp, (ddp.no_sync() if not sync else contextlib.nullcontext()):
-                out = loss_fn(batch)
-                (out["loss"] / tc.grad_accum).backward()
-            for k, v in out.items():
-                terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        check_step_finite(terms["loss"], grad_norm, step, name, saved, log)     # the NaN guard
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        if world > 1:                                  # log the global-batch mean
-            vals = torch.stack(list(terms.values()))
-            dist.all_reduce(vals)
-            terms = dict(zip(terms, (vals / world).unbind()))
-        terms = {k: float(v) for k, v in terms.items()}
-        history.append(terms)
-        if step % tc.log_every == 0 or step == tc.steps - 1:
-            ms = 1000 * (time.time() - t0) / (step - start + 1)
-            named = " ".join(f"{k} {v:.3f}" for k, v in terms.items() if k != "loss")
-            log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | {named} | lr {lr:.2e} | "
-                f"{ms:.0f} ms/step | eta {ms * (tc.steps - step - 1) / 1000:.0f} s")
-        if save and tc.ckpt_every and (step + 1) % tc.ckpt_every == 0 and rank == 0:
-            saved = (save(step + 1), step + 1)
+    with StopSignals() as signals:
+        for step in range(start, stop):
+            lr = lr_at(step, tc)
+            for group in opt.param_groups:
+                group["lr"] = lr * group.get("lr_mult", 1.0)
+            terms = {}
+            for micro in range(tc.grad_accum):
+                batch = to_device(next(loader), device)
+                sync = micro == tc.grad_accum - 1 or world == 1
+                with amp, (ddp.no_sync() if not sync else contextlib.nullcontext()):
+                    out = loss_fn(batch)
+                    (out["loss"] / tc.grad_accum).backward()
+                for k, v in out.items():
+                    terms[k] = terms.get(k, 0.0) + v.detach() / tc.grad_accum
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            check_step_finite(terms["loss"], grad_norm, step, name, saved, log)     # the NaN guard
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            history.append(step_terms(terms, world))
+            if step % tc.log_every == 0 or step == tc.steps - 1:
+                log_step(name, step, start, tc.steps, history[-1], lr, t0, log)
+            if save and tc.ckpt_every and (step + 1) % tc.ckpt_every == 0 and rank == 0:
+                saved = (save(step + 1), step + 1)
+            if stop_requested(signals, world):
+                interrupt(signals, name, step + 1, save if rank == 0 else None, log)
     train_s = time.time() - t0
     if save and rank == 0 and stop > start:
         path = save(stop)
         log(f"[{name}] trained {stop - start} steps in {train_s:.1f} s -> {path}")
     return train_s
+
+
+def step_terms(terms, world):
+    """A step's loss terms as floats; under torchrun the global-batch mean."""
+    if world > 1:
+        vals = torch.stack(list(terms.values()))
+        dist.all_reduce(vals)
+        terms = dict(zip(terms, (vals / world).unbind()))
+    return {k: float(v) for k, v in terms.items()}
+
+
+def log_step(name, step, start, steps, terms, lr, t0, log):
+    ms = 1000 * (time.time() - t0) / (step - start + 1)
+    named = " ".join(f"{k} {v:.3f}" for k, v in terms.items() if k != "loss")
+    log(f"[{name}] step {step:4d} | loss {terms['loss']:.4f} | {named} | lr {lr:.2e} | "
+        f"{ms:.0f} ms/step | eta {ms * (steps - step - 1) / 1000:.0f} s")
+
+
+def stop_requested(signals, world):
+    """A signal arrived at this process (or, under torchrun, at any rank: all ranks stop at the same step)."""
+    if world == 1:
+        return signals.signum is not None
+    flag = torch.tensor([float(signals.signum or 0)])
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    signals.signum = signals.signum or (int(flag) or None)
+    return signals.signum is not None
+
+
+def interrupt(signals, name, step, save, log):
+    """Save after the step that was running when the signal came, log why, and raise Interrupted."""
+    kept = f"saved {save(step)} at step {step}; the same command with --resume continues exactly" if save else \
+        "nothing saved (finetuning writes its checkpoint at the end)"
+    msg = f"[{name}] {signals.name} received: stopped after step {step}; {kept}"
+    log(msg)
+    raise Interrupted(msg)
 
 
 def train_models(cfg, tc, pool, jobs, log=print):
@@ -582,11 +627,10 @@ def git_commit():
 
 
 def write_json(out, path, log, t_start):
-    """results / table JSON with the commit of the code that produced it."""
+    """results / table JSON with the commit of the code that produced it (strict JSON, written atomically)."""
     out["commit"] = git_commit()
     out["total_seconds"] = time.time() - t_start
-    with open(path, "w") as f:
-        json.dump(out, f, indent=1)
+    atomic_write_json(out, path)
     log(f"total time {out['total_seconds']:.1f} s -> {path}")
 
 
@@ -644,7 +688,7 @@ def run_main(main, script):
     """A script's entry point: its one-line errors exit with status 1 and no results written."""
     try:
         main()
-    except (CheckpointError, DivergedError) as e:
+    except (CheckpointError, DivergedError, Interrupted) as e:
         raise SystemExit(f"{script}: {e}") from None
 
 
