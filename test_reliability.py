@@ -486,7 +486,7 @@ def test_a_second_run_on_the_same_out_dir_is_refused_and_a_stale_lock_replaced(t
     # the holder is gone: its lock is stale and replaced; the run goes through and its lock names it
     train_mod.main([*FLAGS, "--evaluate", "false", "--out_dir", str(tmp_path)])
     assert open(tmp_path / "run.lock").read().split()[0] == str(os.getpid())
-    (tmp_path / "run.lock").write_text(f"1 some-other-host 2026-01-01T00:00:00\n")
+    (tmp_path / "run.lock").write_text("1 some-other-host 2026-01-01T00:00:00\n")
     with pytest.raises(SystemExit, match="another host"):
         finetune.main([*FLAGS, "--out_dir", str(tmp_path)])
 
