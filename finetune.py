@@ -187,10 +187,17 @@ def load_detector(path, class_names=CLASSES):
 def eval_detector_only(tc, names, log, t_start):
     """--eval_only --init ckpt_detect.pt: score the detector on the held-out scenes; with --data nuscenes
     also write nuscenes_submission.json (global frame, keyed by sample token), which the official devkit
-    scores as it is (its DetectionEval also needs every sample of the split present)."""
+    scores as it is. Its DetectionEval needs the submission's sample tokens to be exactly the split's, so
+    nuScenes is read with every keyframe of the val split as a sample (nuscenes_pool's every_keyframe:
+    history padded at a scene start; the detector reads no future frame); --val_scenes below the split's
+    sample count keeps that many, evenly spaced, and the log line says the devkit will refuse the file."""
     model = load_detector(tc.init, names).to(torch.device(tc.device))
     cfg, names = model.cfg, model.class_names
-    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
+    if tc.data == "nuscenes":
+        from nuscenes_data import nuscenes_pool
+        val_pool = nuscenes_pool(cfg, tc, "val", tc.val_scenes, log, every_keyframe=True)
+    else:
+        val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
     t0 = time.time()
     preds, gts, extras = predict_detections(model, val_pool, tc.batch_size)
     metrics = evaluate_detections(preds, gts, class_names=names)
@@ -207,8 +214,15 @@ def eval_detector_only(tc, names, log, t_start):
         path = os.path.join(tc.out_dir, "nuscenes_submission.json")
         with open(path, "w") as f:
             json.dump(sub, f)
-        out["submission"] = path
-        log(f"nuScenes submission ({len(sub['results'])} samples) -> {path}")
+        split, missing = val_pool.split_sample_tokens, len(val_pool.split_sample_tokens - set(sub["results"]))
+        out.update(submission=path, submission_covers_split=not missing)
+        if missing:
+            log(f"nuScenes submission ({len(sub['results'])} of the {len(split)} samples of the {tc.version} val "
+                f"split) -> {path}; NOT every sample of the split, so the devkit's DetectionEval refuses it "
+                f"(--val_scenes {len(split)} holds them all)")
+        else:
+            log(f"nuScenes submission ({len(sub['results'])} samples: every sample of the {tc.version} val split, "
+                f"as the devkit's DetectionEval requires) -> {path}")
     write_json(out, os.path.join(tc.out_dir, "results.json"), log, t_start)
 
 

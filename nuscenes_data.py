@@ -26,7 +26,8 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
 - ego_state   (vx, vy, ax, ay, yaw_rate) in ego(t_frame): derivatives at t_frame of the quadratic
               through three ego poses of the LIDAR_TOP chain, the frame's and the nearest ones at
               least EGO_DT before and after (two after / before at a chain end; a line through two).
-- hist_cur_to_prev, fut_cur_to_prev   inv(P_{j-1}) @ P_j, P_j = global_from_ego of frame j.
+- hist_cur_to_prev, fut_cur_to_prev   inv(P_{j-1}) @ P_j, P_j = global_from_ego of frame j; the identity
+              for a history step padded by repeating a keyframe (NuScenesScenes' pad_history).
 - lidar_points  LIDAR_TOP keyframe .pcd.bin (float32 x, y, z, intensity, ring; points with a non-finite
               x, y or z dropped, as for radar) -> ego frame by its calibrated_sensor; points inside
               ego_box (EGO_BOX: the Renault Zoe body, ego frame at the rear axle, with margin) removed.
@@ -209,24 +210,38 @@ class Tables:
 
 # ----------------------------------------------------------------------------- reader
 class NuScenesScenes(torch.utils.data.Dataset):
-    """Keyframes with `history` previous and `n_future` next keyframes in their scene, as samples of
-    the SyntheticScenes format (module docstring). `scenes`: optional scene names to keep (scenes in
+    """Keyframes with `history` previous (padded at a scene start with pad_history) and `n_future` next
+    keyframes in their scene, as samples of the SyntheticScenes format (module docstring). `scenes`: optional scene names to keep (scenes in
     name order). index[i]: the sample tokens of sample i's frames, oldest first; index_scene[i]: its
-    scene's name (for splits: torch.utils.data.Subset)."""
+    scene's name (for splits: torch.utils.data.Subset).
+
+    Index. Keyframe k of a scene of L keyframes (chain c_0 .. c_{L-1}) is a sample when
+    k0 <= k <= L - 1 - n_future, with frames
+        c_{max(0, k - history + j)}  for j = 0 .. history     (history, then the current keyframe c_k)
+        c_{k + 1} .. c_{k + n_future}                          (future)
+    k0 = history by default: every frame is a real keyframe (pretraining, forecasting). pad_history=True:
+    k0 = 0, a scene's first keyframes get their missing history by repeating the scene's first keyframe,
+    as BEVFormer starts a scene with the current frame as its own previous BEV; a repeated step is
+    the same frame twice (images, radar, ego_state copied) and its hist_cur_to_prev is the identity.
+    n_future = 0 gives no future frames: fut_cur_to_prev (0, 4, 4), lidar_points / lidar_origin of the
+    current keyframe alone. pad_history=True with n_future=0 indexes every keyframe of the scenes:
+    the detection evaluation's index (a nuScenes submission needs every sample of the split, and the
+    detector reads no future frame)."""
 
     def __init__(self, dataroot, version="v1.0-trainval", history=1, n_future=6, img_hw=(256, 704), n_sweeps=6,
                  pc_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), radar_filters=True, cameras=CAMERAS,
                  radars=RADARS, ego_box=EGO_BOX, img_mean=IMAGENET_MEAN, img_std=IMAGENET_STD, scenes=None,
-                 lidar_sweeps=0, img_bgr=False, radar_doppler="compensated"):
-        if history < 0 or n_future < 1 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras \
+                 lidar_sweeps=0, img_bgr=False, radar_doppler="compensated", pad_history=False):
+        if history < 0 or n_future < 0 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras \
                 or lidar_sweeps < 0:
-            raise ValueError(f"need history >= 0, n_future >= 1, n_sweeps >= 1, img_hw (H, W) >= 1, a camera and "
+            raise ValueError(f"need history >= 0, n_future >= 0, n_sweeps >= 1, img_hw (H, W) >= 1, a camera and "
                              f"lidar_sweeps >= 0; got {history}, {n_future}, {n_sweeps}, {img_hw}, {cameras}, "
                              f"{lidar_sweeps}")
         if len(pc_range) != 6 or len(ego_box) != 6:
             raise ValueError(f"pc_range and ego_box must be [x_min, y_min, z_min, x_max, y_max, z_max], got "
                              f"{pc_range}, {ego_box}")
         self.root, self.history, self.n_future, self.n_sweeps = dataroot, history, n_future, n_sweeps
+        self.pad_history = pad_history
         self.img_hw, self.pc_range, self.ego_box = tuple(img_hw), tuple(pc_range), np.asarray(ego_box, np.float64)
         self.radar_filters, self.cameras, self.radars = radar_filters, tuple(cameras), tuple(radars)
         self.mean, self.std = np.asarray(img_mean, F32), np.asarray(img_std, F32)
@@ -247,7 +262,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         self.anns = defaultdict(list)
         for ann in db.t["sample_annotation"].values():
             self.anns[ann["sample_token"]].append(ann["token"])
-        self.index, self.index_scene, span = [], [], history + n_future + 1   # sample tokens, scene name
+        self.index, self.index_scene = [], []                          # sample tokens, scene name (class docstring)
         for scene in sorted(db.t["scene"].values(), key=lambda r: r["name"]):
             if scenes is not None and scene["name"] not in scenes:
                 continue
@@ -255,8 +270,10 @@ class NuScenesScenes(torch.utils.data.Dataset):
             while tok:
                 chain.append(tok)
                 tok = db.get("sample", tok, f"scene {scene['name']!r}")["next"]
-            self.index += [chain[k:k + span] for k in range(len(chain) - span + 1)]
-            self.index_scene += [scene["name"]] * max(0, len(chain) - span + 1)
+            for k in range(0 if pad_history else history, len(chain) - n_future):
+                self.index.append([chain[max(0, k - history + j)] for j in range(history + 1)]
+                                  + chain[k + 1:k + 1 + n_future])
+                self.index_scene.append(scene["name"])
 
     def __len__(self):
         return len(self.index)
@@ -439,9 +456,16 @@ class NuScenesScenes(torch.utils.data.Dataset):
         lidar_sd = [self._key_sd(s, "LIDAR_TOP") for s in frames]
         P = np.stack([self._pose(sd) for sd in lidar_sd])             # (F, 4, 4) global_from_ego per frame
         cur_to_prev = np.linalg.inv(P[:-1]) @ P[1:]                    # (F-1, 4, 4) frame j+1 -> j
+        repeated = [j for j in range(1, len(frames)) if frames[j] == frames[j - 1]]   # padded history steps
+        cur_to_prev[[j - 1 for j in repeated]] = np.eye(4)             # exactly: the same pose twice
         images = np.empty((T_in, len(self.cameras), 3, *self.img_hw), F32)
         l2i, radar, ego = np.empty((T_in, len(self.cameras), 4, 4)), [], []
         for j in range(T_in):
+            if j in repeated:                                          # the same keyframe again: copy it
+                images[j], l2i[j] = images[j - 1], l2i[j - 1]
+                radar.append(radar[-1].clone())
+                ego.append(ego[-1])
+                continue
             for n, ch in enumerate(self.cameras):
                 l2i[j, n] = self._camera(self._key_sd(frames[j], ch), P[j], images[j, n])
             radar.append(self._radar(frames[j], P[j], lidar_sd[j]["timestamp"]))
@@ -499,11 +523,13 @@ _NUSCENES = {}
 
 
 class SplitSamples(torch.utils.data.Subset):
-    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets."""
+    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets;
+    split_sample_tokens: every sample token of the split's scenes in the data (the set a nuScenes
+    submission must equal for the devkit's DetectionEval), whichever of them `indices` holds."""
 
-    def __init__(self, dataset, indices, lidar_sweeps=0):
+    def __init__(self, dataset, indices, lidar_sweeps=0, split_sample_tokens=frozenset()):
         super().__init__(dataset, indices)
-        self.lidar_sweeps = lidar_sweeps
+        self.lidar_sweeps, self.split_sample_tokens = lidar_sweeps, frozenset(split_sample_tokens)
 
     def __getitem__(self, i):
         return self.dataset.sample(self.indices[i], self.lidar_sweeps)
@@ -512,40 +538,72 @@ class SplitSamples(torch.utils.data.Subset):
         return [self[i] for i in indices]
 
 
-def nuscenes_pool(cfg, tc, split, n, log=print, interval=None):
+def _first_names(names, k=5):
+    return ", ".join(names[:k]) + (", ..." if len(names) > k else "")
+
+
+def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=False):
     """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: a TrainConfig): the keyframes of one split,
     read lazily. Scenes: the official train / val lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json),
     or --val_scene_list (val; train is every other scene), required for other versions. train: every
     `interval`-th sample (default --pretrain_interval; finetune.py passes --detect_interval), targets with
     --lidar_sweeps sweeps (ViDAR's training pipeline); val: at most n samples, evenly spaced, keyframe LiDAR
-    alone (ViDAR's test pipeline)."""
+    alone (ViDAR's test pipeline).
+
+    every_keyframe=False: samples with cfg.history real previous and max(n_future, n_future_eval) future
+    keyframes (pretraining, forecasting). True: every keyframe of the split, history padded at a scene start
+    and no future frames (NuScenesScenes' pad_history, n_future=0): the detection evaluation's index, which a
+    nuScenes submission needs.
+
+    A scene of the data in neither official list (e.g. a custom scene in a v1.0-mini folder) is in neither
+    pool; the log line names such scenes rather than refusing them: the official lists are authoritative for
+    train / val membership (the devkit's evaluation, too, knows only the listed scenes), and --val_scene_list
+    makes any scene a val scene."""
     if not tc.dataroot or cfg.n_cam != len(CAMERAS):
         raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
     t0 = time.time()
-    names, val = split_scenes(tc.version, split, tc.val_scene_list)   # refuses unknown versions before reading
+    if split not in ("train", "val"):
+        raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
+    train_names, val = split_scenes(tc.version, "train", tc.val_scene_list)   # refuses unknown versions before reading
+    names = val if split == "val" else train_names
     if min(tc.pretrain_interval, tc.detect_interval) < 1 or tc.lidar_sweeps < 0:
         raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
                          f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
-    key = (tc.dataroot, tc.version, cfg.history, cfg.n_future, cfg.n_future_eval, cfg.img_h, cfg.img_w, cfg.n_sweeps,
+    n_future = 0 if every_keyframe else max(cfg.n_future, cfg.n_future_eval)
+    key = (tc.dataroot, tc.version, cfg.history, n_future, every_keyframe, cfg.img_h, cfg.img_w, cfg.n_sweeps,
            cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler)
     if key not in _NUSCENES:                             # train and val share one reader
         # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
         norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
             if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
-        _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history,
-                                        n_future=max(cfg.n_future, cfg.n_future_eval), img_hw=(cfg.img_h, cfg.img_w),
-                                        n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
-                                        radar_doppler=cfg.radar_doppler, **norm)
+        _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history, n_future=n_future,
+                                        img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
+                                        radar_doppler=cfg.radar_doppler, pad_history=every_keyframe, **norm)
     ds = _NUSCENES[key]
-    idx = [i for i, s in enumerate(ds.index_scene) if (s in names if names is not None else s not in val)]
+    scene_name = {r["token"]: r["name"] for r in ds.db.t["scene"].values()}
+
+    def in_split(name):
+        return name in names if names is not None else name not in val
+
+    unlisted = sorted(nm for nm in scene_name.values() if nm not in val and train_names is not None
+                      and nm not in train_names)                # in neither official list: in no pool
+    split_tokens = {t for t, r in ds.db.t["sample"].items() if in_split(scene_name.get(r["scene_token"]))}
+    idx = [i for i, s in enumerate(ds.index_scene) if in_split(s)]
+    n_split = len(idx)
     if split == "val" and n < len(idx):
         idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
     interval = tc.pretrain_interval if interval is None else interval
     if split == "train" and interval > 1:
         idx = idx[::interval]                           # fixed subset: every k-th sample in scene order
+    dropped = (f"; {len(unlisted)} scene(s) of the data in neither official list, so in no pool: "
+               f"{_first_names(unlisted)}") if unlisted else ""
     if not idx:
-        raise ValueError(f"nuScenes {tc.version}: the {split} split has no keyframes with {cfg.history} history "
-                         f"and {max(cfg.n_future, cfg.n_future_eval)} future frames")
+        need = "keyframes" if every_keyframe else f"keyframes with {cfg.history} history and {n_future} future frames"
+        raise ValueError(f"nuScenes {tc.version}: the {split} split has no {need}{dropped}")
+    kind = "every keyframe, history padded at a scene start, no future" if every_keyframe else \
+        f"{cfg.history} history and {n_future} future keyframes each"
+    of = "" if len(idx) == n_split else f"; {len(idx)} of {n_split}, evenly spaced" if split == "val" else \
+        f"; {len(idx)} of {n_split}, one in {interval}"
     log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
-        f"({time.time() - t0:.1f} s to index)")
-    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0)
+        f"({kind}{of}; {time.time() - t0:.1f} s to index){dropped}")
+    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0, split_tokens)

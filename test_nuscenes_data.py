@@ -347,31 +347,102 @@ def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_
         assert torch.allclose(sample["ego_to_global"], torch.from_numpy(ds._pose(ds._key_sd(tok, "LIDAR_TOP"))))
 
 
-def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
-    """finetune.py --eval_only on the fixture with a (randomly initialised) detector checkpoint in
-    finetune.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
-    held-out sample tokens."""
+def nus_scene_chains(nus_root):
+    """{scene name: its sample tokens in time order}, read from the fixture's scene.json / sample.json."""
+    tables = {}
+    for name in ("scene", "sample"):
+        with open(os.path.join(nus_root, NUS_VERSION, name + ".json")) as f:
+            tables[name] = {r["token"]: r for r in json.load(f)}
+    chains = {}
+    for sc in tables["scene"].values():
+        chain = [t for t, r in tables["sample"].items() if r["scene_token"] == sc["token"]]
+        chains[sc["name"]] = sorted(chain, key=lambda t: tables["sample"][t]["timestamp"])
+        assert chains[sc["name"]][0] == sc["first_sample_token"] and chains[sc["name"]][-1] == sc["last_sample_token"]
+    return chains
+
+
+def test_padded_history_repeats_the_first_keyframe_and_every_keyframe_is_a_sample(nus_root):
+    """pad_history=True, n_future=0: one sample per keyframe; at a scene start the missing history is the
+    scene's first keyframe again (the same images, radar, ego_state; hist_cur_to_prev the identity), and
+    from keyframe `history` on a sample is the unpadded reader's."""
+    pad = nus_reader(nus_root, history=2, n_future=0, pad_history=True)
+    real = nus_reader(nus_root, history=2, n_future=1)                 # real[0]: keyframes 0, 1, 2 (+ 3)
+    alone = nus_reader(nus_root, history=0, n_future=0)                # alone[k]: keyframe k by itself
+    chains = nus_scene_chains(nus_root)
+    assert [ix[-1] for ix in pad.index] == [t for name in sorted(chains) for t in chains[name]]
+    c = chains[sorted(chains)[0]]
+    assert pad.index[:3] == [[c[0]] * 3, [c[0], c[0], c[1]], c[:3]] and real.index[0] == c[:4]
+    first, second, third = pad[0], pad[1], pad[2]
+    key0 = alone[0]
+    assert first["sample_token"] == c[0] and torch.equal(first["hist_cur_to_prev"], torch.eye(4).expand(3, 4, 4))
+    for j in range(3):
+        assert torch.equal(first["images"][j], key0["images"][0]) and torch.equal(first["lidar2img"][j], key0["lidar2img"][0])
+        assert torch.equal(first["radar"][j], key0["radar"][0]) and torch.equal(first["ego_state"][j], key0["ego_state"][0])
+    # keyframe 1: history (0, 0, 1): one repeated step, then the real motion 1 -> 0
+    assert torch.equal(second["hist_cur_to_prev"][1], torch.eye(4))
+    assert torch.equal(second["hist_cur_to_prev"][2], real[0]["hist_cur_to_prev"][1])
+    assert not torch.allclose(second["hist_cur_to_prev"][2], torch.eye(4), atol=1e-3)   # the ego moves
+    assert torch.equal(second["images"][1], key0["images"][0]) and torch.equal(second["images"][2], real[0]["images"][1])
+    # keyframe 2 has its real history: the unpadded reader's sample, less the future
+    ref = real[0]
+    for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev", "boxes", "labels", "ego_to_global"):
+        assert torch.equal(third[k], ref[k]), k
+    assert third["sample_token"] == ref["sample_token"] == c[2]
+    assert all(torch.equal(a, b) for a, b in zip(third["radar"], ref["radar"]))
+    # no future: the current keyframe's LiDAR alone
+    assert first["fut_cur_to_prev"].shape == (0, 4, 4) and first["lidar_origin"].shape == (1, 3)
+    assert len(first["lidar_points"]) == 1 and torch.equal(first["lidar_points"][0], key0["lidar_points"][0])
+    last = pad[len(c) - 1]
+    assert last["sample_token"] == c[-1] and not torch.equal(last["images"][-1], last["images"][-2])
+    batch = collate([pad[0], pad[len(c)]])                             # the second scene's first keyframe
+    assert batch["images"].shape == (2, 3, 6, 3, *NUS_HW) and batch["fut_cur_to_prev"].shape == (2, 0, 4, 4)
+
+
+def _write_detector(tmp_path):
     from crisp import CRISPConfig
     from detect import CRISPDetector
     cfg = CRISPConfig.preset("tiny", bev_h=8, bev_w=8, dim=16, heads=2, layers=1, ffn_dim=32, mig_groups=2, occ_bins=4,
                              radar_pfn_dim=8, img_h=90, img_w=160, n_cam=6, n_sweeps=2, n_future=1, n_future_eval=1,
                              w_tau=[1.0, 1.0])
     torch.manual_seed(0)
+    path = tmp_path / "ckpt_detect.pt"
     torch.save({"model": CRISPDetector(cfg, class_names=nus.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
-                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES), "format": 2}, tmp_path / "ckpt_detect.pt")
+                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES), "format": 2}, path)
+    return str(path)
+
+
+def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
+    """finetune.py --eval_only on the fixture with a (randomly initialised) detector checkpoint in
+    finetune.py's format: results.json with the official metrics and nuscenes_submission.json keyed by the
+    held-out sample tokens: every keyframe of the val split's scenes, first and last included (the devkit's
+    DetectionEval asserts the two token sets are equal), and the log says when the submission falls short."""
     import finetune
-    finetune.main(["--tiny", "--eval_only", "--init", str(tmp_path / "ckpt_detect.pt"),
-                   "--batch_size", "2", "--val_scenes", "2", "--data", "nuscenes", "--dataroot", nus_root,
-                   "--version", NUS_VERSION, "--out_dir", str(tmp_path)])
-    res = json.load(open(tmp_path / "results.json"))
+    ckpt = _write_detector(tmp_path)
+    val_tokens = nus_scene_chains(nus_root)["scene-0103"]               # the fixture's one mini_val scene
+
+    def run(out, val_scenes):
+        finetune.main(["--tiny", "--eval_only", "--init", ckpt, "--batch_size", "4", "--val_scenes", str(val_scenes),
+                       "--data", "nuscenes", "--dataroot", nus_root, "--version", NUS_VERSION, "--out_dir", str(out)])
+        return (json.load(open(out / "results.json")), json.load(open(out / "nuscenes_submission.json")),
+                (out / "log.txt").read_text())
+
+    res, sub, log = run(tmp_path / "all", 1000)
     assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
-    sub = json.load(open(tmp_path / "nuscenes_submission.json"))
     assert set(sub["meta"]) == {"use_camera", "use_lidar", "use_radar", "use_map", "use_external"}
-    assert len(sub["results"]) == 2 and all(t in nus_reader(nus_root).db.t["sample"] for t in sub["results"])
+    assert set(sub["results"]) == set(val_tokens) and len(val_tokens) == NUS_N_KF
+    assert res["submission_covers_split"] is True and res["val_scenes"] == NUS_N_KF
+    assert f"nuScenes submission ({NUS_N_KF} samples: every sample of the {NUS_VERSION} val split" in log
     keys = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name", "detection_score",
             "attribute_name"}
     assert sum(map(len, sub["results"].values())) > 0
-    assert all(set(b) == keys for boxes in sub["results"].values() for b in boxes)
+    assert all(set(b) == keys and b["sample_token"] == t for t, boxes in sub["results"].items() for b in boxes)
+    # --val_scenes 3: three evenly spaced keyframes (first, middle, last), and the log says the devkit refuses it
+    res, sub, log = run(tmp_path / "some", 3)
+    assert list(sub["results"]) == [val_tokens[0], val_tokens[NUS_N_KF // 2], val_tokens[-1]]
+    assert res["submission_covers_split"] is False
+    assert f"nuScenes submission (3 of the {NUS_N_KF} samples of the {NUS_VERSION} val split)" in log
+    assert "NOT every sample of the split, so the devkit's DetectionEval refuses it" in log
+    assert f"--val_scenes {NUS_N_KF} holds them all" in log
 
 
 # ----------------------------------------------------------------------------- official split, LiDAR sweeps
@@ -459,3 +530,27 @@ def test_lidar_sweeps_are_the_previous_scans_in_the_keyframe_ego_frame(nus_root,
     ds0 = nus_reader(nus_root, history=0)
     assert ds0._key_sd(ds0.index[0][0], "LIDAR_TOP")["prev"] == ""
     assert torch.equal(ds0.sample(0, 2)["lidar_points"][0], ds0.sample(0, 0)["lidar_points"][0])
+
+
+def test_a_scene_in_neither_official_list_is_named_in_the_pool_log(nus_root, tmp_path):
+    """A scene of the data outside the official train and val lists is in no pool, and each pool's log
+    line names it; --val_scene_list (every other scene is train) leaves none out."""
+    def edit(tables, new):
+        for r in tables["scene"]:
+            if r["name"] == "scene-0061":                              # the fixture's mini_train scene
+                r["name"] = "scene-custom"
+
+    root = nus_derived(nus_root, tmp_path, edit)
+    lines = []
+    val = nus.nuscenes_pool(_cfg(), _tc(root), "val", 1000, log=lines.append)
+    assert {val.dataset.index_scene[i] for i in val.indices} == {"scene-0103"}
+    assert lines[-1].endswith("; 1 scene(s) of the data in neither official list, so in no pool: scene-custom")
+    with pytest.raises(ValueError, match="train split has no keyframes.*neither official list.*scene-custom"):
+        nus.nuscenes_pool(_cfg(), _tc(root), "train", 0, log=lines.append)
+    nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lines.append)   # the fixture as written
+    assert "neither official list" not in lines[-1] and lines[-1].startswith(f"nuScenes {NUS_VERSION} val: ")
+    lst = tmp_path / "val.txt"
+    lst.write_text("scene-0103\n")
+    train = nus.nuscenes_pool(_cfg(), _tc(root, val_scene_list=str(lst)), "train", 0, log=lines.append)
+    assert {train.dataset.index_scene[i] for i in train.indices} == {"scene-custom"}
+    assert "neither official list" not in lines[-1]
