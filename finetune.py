@@ -9,14 +9,14 @@ The camera branch, the radar encoder and the BEV backbone load from a pretrainin
 the decoder is dropped, checked by name. LiDAR is never read. Same CLI, data pools and training loop
 (train.fit, with its NaN guard) as train.py.
 """
-import json
 import os
 import time
 from dataclasses import asdict
 
 import torch
 
-from checkpoint import CHECKPOINT_FORMAT, CheckpointError, _describe_file, _describe_loaded, atomic_save, check_format
+from checkpoint import (CHECKPOINT_FORMAT, CheckpointError, _describe_file, _describe_loaded, atomic_save,
+                        atomic_write_json, check_format)
 from crisp import CRISPConfig, param_count
 from data import CLASSES, collate
 from detect import CRISPDetector, evaluate_detections, nuscenes_submission
@@ -212,8 +212,7 @@ def eval_detector_only(tc, names, log, t_start):
         sub = nuscenes_submission(preds, [e["sample_token"] for e in extras], [e["ego_to_global"] for e in extras],
                                   names, meta)
         path = os.path.join(tc.out_dir, "nuscenes_submission.json")
-        with open(path, "w") as f:
-            json.dump(sub, f)
+        atomic_write_json(sub, path, indent=None)
         split, missing = val_pool.split_sample_tokens, len(val_pool.split_sample_tokens - set(sub["results"]))
         out.update(submission=path, submission_covers_split=not missing)
         if missing:

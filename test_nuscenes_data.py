@@ -423,8 +423,9 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
     def run(out, val_scenes):
         finetune.main(["--tiny", "--eval_only", "--init", ckpt, "--batch_size", "4", "--val_scenes", str(val_scenes),
                        "--data", "nuscenes", "--dataroot", nus_root, "--version", NUS_VERSION, "--out_dir", str(out)])
-        return (json.load(open(out / "results.json")), json.load(open(out / "nuscenes_submission.json")),
-                (out / "log.txt").read_text())
+        strict = dict(parse_constant=lambda c: pytest.fail(f"non-JSON number {c}"))   # NaN is written as null
+        return (json.load(open(out / "results.json"), **strict), json.load(open(out / "nuscenes_submission.json"),
+                                                                         **strict), (out / "log.txt").read_text())
 
     res, sub, log = run(tmp_path / "all", 1000)
     assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
