@@ -581,6 +581,10 @@ def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=Fa
                                         radar_doppler=cfg.radar_doppler, pad_history=every_keyframe, **norm)
     ds = _NUSCENES[key]
     scene_name = {r["token"]: r["name"] for r in ds.db.t["scene"].values()}
+    unknown = sorted(val - set(scene_name.values())) if tc.val_scene_list else []
+    if unknown:                                          # a typo would silently shrink the val split
+        raise ValueError(f"--val_scene_list {tc.val_scene_list}: {len(unknown)} scene(s) not in {tc.dataroot} "
+                         f"{tc.version}: {_first_names(unknown)}")
 
     def in_split(name):
         return name in names if names is not None else name not in val

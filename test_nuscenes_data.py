@@ -555,3 +555,29 @@ def test_a_scene_in_neither_official_list_is_named_in_the_pool_log(nus_root, tmp
     train = nus.nuscenes_pool(_cfg(), _tc(root, val_scene_list=str(lst)), "train", 0, log=lines.append)
     assert {train.dataset.index_scene[i] for i in train.indices} == {"scene-custom"}
     assert "neither official list" not in lines[-1]
+
+
+@pytest.mark.parametrize("listed", [[], ["scene-0061"], ["scene-0103"], ["scene-0061", "scene-0103"]])
+def test_a_custom_val_list_gives_disjoint_splits_that_cover_the_data(nus_root, tmp_path, listed):
+    """With --val_scene_list, val is the listed scenes and train every other one: every sample of the reader
+    is in exactly one split. An empty list and a list naming a scene the data lacks are refused by name."""
+    lst = tmp_path / "val.txt"
+    lst.write_text("\n".join(listed) + "\n")
+    tc = _tc(nus_root, val_scene_list=str(lst))
+    if not listed:
+        with pytest.raises(ValueError, match="the file is empty"):
+            nus.nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
+        return
+    pools = {}
+    for split in ("train", "val"):
+        try:
+            pools[split] = set(nus.nuscenes_pool(_cfg(), tc, split, 1000, log=lambda *a: None).indices)
+        except ValueError as e:                              # every scene listed: the train split is empty
+            assert split == "train" and len(listed) == 2 and "no keyframes" in str(e)
+            pools[split] = set()
+    reader = nus_reader(nus_root)
+    assert not pools["train"] & pools["val"] and pools["train"] | pools["val"] == set(range(len(reader)))
+    assert {reader.index_scene[i] for i in pools["val"]} == set(listed)
+    lst.write_text("\n".join(listed + ["scene-9999"]))
+    with pytest.raises(ValueError, match=r"--val_scene_list .*: 1 scene\(s\) not in .*: scene-9999"):
+        nus.nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
