@@ -263,3 +263,72 @@ def test_an_interrupted_or_damaged_table_resumes_with_the_same_numbers(tmp_path,
     for name in first["rows"]:
         assert again["rows"][name]["mean_std"] == first["rows"][name]["mean_std"]
     assert again["rows"]["+ ego"]["diff_vs_previous"] == first["rows"]["+ ego"]["diff_vs_previous"]
+
+
+def naive_paired_interval(d, n_boot, seed, level=0.95):
+    """The docstring's bootstrap, written out: each resample draws n_seeds training seeds, then n_scenes
+    held-out scenes, with replacement from numpy's default_rng(seed); its statistic is the mean of d over every
+    drawn (seed, scene) pair, a seed or scene drawn twice counted twice; the interval is the percentile one."""
+    rng = np.random.default_rng(seed)
+    stats = []
+    for _ in range(n_boot):
+        seeds = rng.integers(d.shape[0], size=d.shape[0])
+        scenes = rng.integers(d.shape[1], size=d.shape[1])
+        total = 0.0
+        for s in seeds:
+            for n in scenes:
+                total += d[s, n]
+        stats.append(total / (len(seeds) * len(scenes)))
+    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
+    return float(np.mean(d)), float(lo), float(hi)
+
+
+def test_paired_difference_is_the_bootstrap_its_docstring_states():
+    rng = np.random.default_rng(5)
+    a = rng.normal(0, 1, (3, 7))
+    b = a + rng.normal(0.3, 0.5, (3, 7)) + np.array([[0.0], [0.4], [-0.2]])      # seeds differ
+    got = paired_difference(a, b, n_boot=300, seed=11)
+    assert got == pytest.approx(naive_paired_interval(b - a, 300, 11), abs=1e-12)
+
+
+def test_an_effect_carried_by_one_seed_widens_the_interval_when_seeds_are_resampled():
+    """Seed 0 alone moves (by 1 at every scene): resampling scenes alone would give the point interval
+    [1/3, 1/3]; resampling seeds spans from no drawn seed 0 (0) to all three draws seed 0 (1)."""
+    d = np.zeros((3, 10))
+    d[0] = 1.0
+    mean, lo, hi = paired_difference(np.zeros_like(d), d, n_boot=2000, seed=0)
+    assert mean == pytest.approx(1 / 3) and lo == 0.0 and hi == 1.0
+
+
+def test_a_seed_drawn_twice_weighs_twice_in_the_detection_difference():
+    """detection_difference's interval equals a loop that evaluates the metric for every drawn seed, so a
+    seed drawn twice counts twice (evaluated once, but weighted as drawn)."""
+    from ablate import DET_COLUMNS, detection_difference
+    from detect import evaluate_detections
+    rng = np.random.default_rng(2)
+    gts, runs = [], [[], [], []]
+    for i in range(6):
+        boxes = np.c_[rng.uniform(-15, 15, (3, 2)), np.zeros(3), np.tile([4.5, 1.9, 1.6], (3, 1)),
+                      rng.uniform(-3, 3, 3), rng.normal(0, 3, (3, 2))].astype(np.float32)
+        gts.append({"boxes": torch.from_numpy(boxes), "labels": torch.zeros(3, dtype=torch.long)})
+        for k, noise in enumerate((0.2, 1.0, 2.5)):              # three runs of different quality
+            noisy = boxes.copy()
+            noisy[:, :2] += rng.normal(0, noise, (3, 2)).astype(np.float32)
+            runs[k].append({"boxes": torch.from_numpy(noisy), "scores": torch.rand(3),
+                            "labels": torch.zeros(3, dtype=torch.long)})
+    classes = ("car",)
+    # three seeds (with two, weighting a duplicate twice or once gives the same mean): seed 0 gains much
+    preds_a, preds_b = [runs[2]] * 3, [runs[0], runs[1], runs[1]]
+
+    def metric(p, scenes):
+        m = evaluate_detections([p[i] for i in scenes], [gts[i] for i in scenes], class_names=classes)
+        return np.array([m[k] for k in DET_COLUMNS])
+    draw = np.random.default_rng(9)
+    stats = []
+    for _ in range(25):
+        seeds, scenes = draw.integers(3, size=3), draw.integers(6, size=6)
+        stats.append(np.mean([metric(preds_b[s], scenes) - metric(preds_a[s], scenes) for s in seeds], 0))
+    lo, hi = np.quantile(stats, [0.025, 0.975], axis=0)
+    got = detection_difference(preds_a, preds_b, gts, classes, n_boot=25, seed=9)
+    for j, k in enumerate(DET_COLUMNS):
+        assert got[k][1:] == pytest.approx((lo[j], hi[j]), abs=1e-12), k

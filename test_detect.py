@@ -477,3 +477,28 @@ def test_bike_rack_filter():
     pred = sample([box(10, 1.9), box(10, 1.9, size=(1.8, 0.6, 1.7))], [0, 1], [0.9, 0.8], bike_racks=rack)
     m = evaluate_detections([pred], [gt], class_names=names)
     assert m["n_gt"] == {"car": 1, "bicycle": 1, "motorcycle": 0} and m["n_pred"] == {"car": 1, "bicycle": 0, "motorcycle": 0}
+
+
+def test_in_boxes_of_a_rotated_rack_by_hand():
+    """A rack yawed by 30 deg (l 4, w 1, h 2 at (2, -1, 0.5)): offsets from its centre, in the world frame,
+    worked out by hand in its frame (lx = c dx + s dy, ly = -s dx + c dy with c = cos 30, s = sin 30)."""
+    from detect import in_boxes
+    c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)
+    rack = np.array([[2.0, -1.0, 0.5, 4.0, 1.0, 2.0, math.pi / 6]])
+    # (offset in the world frame, inside?)
+    cases = [((1.99 * c, 1.99 * s, 0.0), True),      # on the long axis, just short of l / 2 = 2
+             ((2.01 * c, 2.01 * s, 0.0), False),     # just beyond it
+             ((-0.49 * s, 0.49 * c, 0.0), True),     # on the short axis, just short of w / 2 = 0.5
+             ((0.51 * s, -0.51 * c, 0.0), False),    # just beyond it, the other side
+             ((1.9, 0.4, 0.0), False),               # inside the unrotated box, but lx 1.845, ly -0.604
+             ((1.5, 1.0, 0.0), True),                # lx 1.799, ly 0.116: inside only once rotated
+             ((0.0, 0.0, 0.99), True), ((0.0, 0.0, 1.01), False)]   # |dz| against h / 2 = 1
+    pts = np.array([[2.0 + dx, -1.0 + dy, 0.5 + dz] for (dx, dy, dz), _ in cases])
+    assert in_boxes(pts, rack).tolist() == [inside for _, inside in cases]
+
+
+def test_in_boxes_of_a_rack_turned_90_degrees_swaps_x_and_y():
+    from detect import in_boxes
+    rack = np.array([[0.0, 0.0, 0.0, 4.0, 1.0, 2.0, math.pi / 2]])            # 4 m along y, 1 m along x
+    pts = np.array([[0.0, 1.9, 0.0], [1.9, 0.0, 0.0], [0.45, 0.0, 0.0], [0.55, 0.0, 0.0], [0.0, -2.1, 0.0]])
+    assert in_boxes(pts, rack).tolist() == [True, False, True, False, False]
