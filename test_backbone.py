@@ -1,17 +1,15 @@
 """Tests of the image backbone (backbone.py: DCNv2, caffe / pytorch bottlenecks, ResNetFPN out_indices),
 of --img_ckpt's refusals (train.load_image_backbone), and of a radar pillar grid that differs from
 the BEV grid (the ablation preset: 0.512 m pillars, 0.64 m BEV cells)."""
-import math
-
 import pytest
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 
 from bev import RadarCrossAttention, bev_ref_points, radar_on_bev_grid
 import backbone
 from backbone import Bottleneck, ModulatedDeformConv2d, ResNetFPN, deform_conv2d
 from crisp import CRISP, CRISPConfig
+from naive import batch_norm_eval, bilinear, randomize
 from radar import pillarize
 
 
@@ -19,26 +17,28 @@ from radar import pillarize
 
 def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask):
     """Loop transcription of modulated deformable convolution (DCNv2, torchvision / mmcv layout), float64:
-    per output pixel and kernel tap the sampling point p = base + (dy, dx), bilinear sampling from the
-    four neighbouring pixels with each corner outside the image read as zero, times the mask."""
+    per output pixel and kernel tap the sampling point p = base + (dy, dx) in pixels, bilinear sampling
+    from the four neighbouring pixels with each corner outside the image read as zero (naive.bilinear,
+    at p's normalised coordinates ((p_x + 0.5) / W, (p_y + 0.5) / H)), times the mask."""
     B, C, H, W = x.shape
     C_out, C_g, kh, kw = weight.shape
     K = kh * kw
     G = offset.shape[1] // (2 * K)
     Ho, Wo = offset.shape[-2:]
     n_wg = C // C_g
-
-    def pix(b, c, yy, xx):
-        return float(x[b, c, yy, xx]) if 0 <= yy < H and 0 <= xx < W else 0.0
-
-    def bilinear(b, c, y, xq):
-        if y <= -1 or y >= H or xq <= -1 or xq >= W:
-            return 0.0
-        y0, x0 = math.floor(y), math.floor(xq)
-        ly, lx = y - y0, xq - x0
-        return ((1 - ly) * (1 - lx) * pix(b, c, y0, x0) + (1 - ly) * lx * pix(b, c, y0, x0 + 1)
-                + ly * (1 - lx) * pix(b, c, y0 + 1, x0) + ly * lx * pix(b, c, y0 + 1, x0 + 1))
-
+    # s[b][g][k][i][j][c]: channel c read at the sampling point of offset group g, tap k, output (i, j)
+    oy, ox = torch.arange(Ho, dtype=torch.float64)[:, None], torch.arange(Wo, dtype=torch.float64)[None]
+    s = torch.zeros(B, G, K, Ho, Wo, C, dtype=torch.float64)
+    for b in range(B):
+        for g in range(G):
+            for a in range(kh):
+                for bb in range(kw):
+                    k = a * kw + bb
+                    y = oy * stride[0] - padding[0] + a * dilation[0] + offset[b, 2 * (g * K + k)]
+                    xq = ox * stride[1] - padding[1] + bb * dilation[1] + offset[b, 2 * (g * K + k) + 1]
+                    m = mask[b, g * K + k, :, :, None] if mask is not None else 1.0
+                    s[b, g, k] = m * bilinear(x[b], torch.stack([(xq + 0.5) / W, (y + 0.5) / H], -1))
+    s = s.tolist()
     out = torch.zeros(B, C_out, Ho, Wo, dtype=torch.float64)
     for b in range(B):
         for o in range(C_out):
@@ -51,13 +51,7 @@ def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask
                         g = c // (C // G)
                         for a in range(kh):
                             for bb in range(kw):
-                                k = a * kw + bb
-                                dy = float(offset[b, 2 * (g * K + k), i, j])
-                                dx = float(offset[b, 2 * (g * K + k) + 1, i, j])
-                                m = float(mask[b, g * K + k, i, j]) if mask is not None else 1.0
-                                y = i * stride[0] - padding[0] + a * dilation[0] + dy
-                                xq = j * stride[1] - padding[1] + bb * dilation[1] + dx
-                                acc += float(weight[o, ci, a, bb]) * m * bilinear(b, c, y, xq)
+                                acc += float(weight[o, ci, a, bb]) * s[b][g][a * kw + bb][i][j][c]
                     out[b, o, i, j] = acc
     return out
 
@@ -131,24 +125,12 @@ def test_modulated_deform_conv_layer_has_mmcv_names_zero_init_and_mmcv_offset_sp
 
 # --------------------------------------------------------------------------- bottleneck styles, ResNetFPN
 
-def _bn_eval_random(m, g):
-    for mod in m.modules():
-        if isinstance(mod, nn.BatchNorm2d):
-            mod.running_mean.copy_(torch.randn(mod.num_features, generator=g) * 0.1)
-            mod.running_var.copy_(torch.rand(mod.num_features, generator=g) + 0.5)
-            mod.weight.data.copy_(torch.rand(mod.num_features, generator=g) + 0.5)
-            mod.bias.data.copy_(torch.randn(mod.num_features, generator=g) * 0.1)
-    return m.eval()
-
-
 @pytest.mark.parametrize("style", ["pytorch", "caffe"])
 def test_bottleneck_style_puts_the_stride_where_it_says(style):
     g = torch.Generator().manual_seed(1)
-    blk = _bn_eval_random(Bottleneck(8, 4, stride=2, style=style).double(), g)
+    blk = randomize(Bottleneck(8, 4, stride=2, style=style).double(), 1).eval()
     x = torch.randn(2, 8, 9, 10, dtype=torch.float64, generator=g)
-
-    def bn(t, m):
-        return F.batch_norm(t, m.running_mean, m.running_var, m.weight, m.bias, False, 0.0, m.eps)
+    bn = lambda t, m: batch_norm_eval(t, m, 1)
     s1, s2 = (2, 1) if style == "caffe" else (1, 2)                        # caffe: the first 1x1; pytorch: the 3x3
     h = F.relu(bn(F.conv2d(x, blk.conv1.weight, stride=s1), blk.bn1))
     h = F.relu(bn(F.conv2d(h, blk.conv2.weight, stride=s2, padding=1), blk.bn2))

@@ -1,49 +1,20 @@
 """The baselines as their authors built them: ViDAR's latent rendering, BEVFormer's standard TSA and
 pillar heights, ViDAR's future decoder (Eq. 16-17), and the dropout-free Eq. (11)-(12).
 
-Each operator is compared by value with a naive float64 transcription written here (loops over
-cells, ray samples and sampling points, hand bilinear interpolation), on non-square grids, batch 2,
+Each operator is compared by value with a naive float64 transcription (loops over cells, ray samples
+and sampling points, the gather-based bilinear sampler): the latent rendering and the decoder are
+written here, the standard TSA and deformable attention are naive.py's, on non-square grids, batch 2,
 random non-trivial weights, and ego motion that differs per step and per sample."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
-from bev import (BEVEncoder, EncoderLayer, LatentRendering, RadarCrossAttention, bev_ref_points, pillar_points)
+from bev import BEVEncoder, EncoderLayer, LatentRendering, RadarCrossAttention, bev_ref_points, pillar_points
 from crisp import CRISPConfig
 from decoder import FutureDecoder
-
-
-# ---- naive helpers (numpy, float64) ----
-def bilinear(img, x, y):
-    """img (d, H, W); (x, y) normalised to [0, 1], pixel centres at (i + 0.5) / size, zeros outside
-    (grid_sample's bilinear, align_corners=False, zeros padding, written out)."""
-    d, H, W = img.shape
-    px, py = x * W - 0.5, y * H - 0.5
-    x0, y0 = math.floor(px), math.floor(py)
-    out = np.zeros(d)
-    for xi in (x0, x0 + 1):
-        for yi in (y0, y0 + 1):
-            if 0 <= xi < W and 0 <= yi < H:
-                out += img[:, yi, xi] * (1 - abs(px - xi)) * (1 - abs(py - yi))
-    return out
-
-
-def np_(t):
-    return t.detach().double().numpy()
-
-
-def sigmoid(x):
-    return 1 / (1 + np.exp(-x))
-
-
-def randomise(module, gen, scale=0.3):
-    """Non-trivial weights: every parameter gets N(0, scale^2) noise added (offsets, weights, biases)."""
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(torch.randn(p.shape, generator=gen, dtype=p.dtype) * scale)
-    return module
+from naive import DT, bilinear, camera, cell_centres, deform_attn_ref, ego_mlp_ref, layer_norm, learned_pos_ref, \
+    lin, randomize, ref_2d, se2, tsa_ref
 
 
 # ---- ViDAR latent rendering ----
@@ -55,39 +26,39 @@ def test_latent_rendering_hand_made_rays():
     P_z / (P_z + 1e-3), and the ray feature is that weight times the 16-channel projection at s_q."""
     H, W, C, Z = 2, 4, 8, 2
     g = torch.Generator().manual_seed(0)
-    m = LatentRendering(C, (H, W), n_bins=Z).double()
-    randomise(m, g)
+    m = randomize(LatentRendering(C, (H, W), n_bins=Z).double(), 0)
     with torch.no_grad():
         m.sigma.weight.zero_()
-        m.sigma.bias.copy_(torch.tensor([0.7, -1.3], dtype=torch.float64))
-    q = torch.randn(2, H * W, C, generator=g, dtype=torch.float64)
-    out = m(q)
-    c = sigmoid(np.array([0.7, -1.3]))
-    P = c * (1 - c)                                                          # (Z,)
-    w = P / (P + 1e-3)
-    lat = np_(m.latent(q)).transpose(0, 2, 1).reshape(2, 16, H, W)          # (B, 16, H, W)
-    Wb, bb = np_(m.back.weight), np_(m.back.bias)
-    for b in range(2):
-        for h in range(H):
-            for x in range(W):
-                rx, ry = (x + 0.5) / W - 0.5, (h + 0.5) / H - 0.5
-                r = math.hypot(rx, ry)
-                assert 0.25 < r < 0.75 and 0.25 < 0.5 * min(r / abs(rx), r / abs(ry)) < 0.75
-                s = (0.5 + 0.25 * rx / r, 0.5 + 0.25 * ry / r)
-                ray = np.repeat(w, 16 // Z) * bilinear(lat[b], *s)           # channel g in bin g // 8
-                expect = (Wb @ ray + bb) * np.repeat(P, C // Z)
-                np.testing.assert_allclose(np_(out[b, h * W + x]), expect, rtol=1e-10, atol=1e-12)
+        m.sigma.bias.copy_(torch.tensor([0.7, -1.3], dtype=DT))
+    q = torch.randn(2, H * W, C, generator=g, dtype=DT)
+    with torch.no_grad():
+        out = m(q)
+        c = torch.sigmoid(torch.tensor([0.7, -1.3], dtype=DT))
+        P = c * (1 - c)                                                      # (Z,)
+        w = P / (P + 1e-3)
+        lat = lin(q, m.latent).transpose(1, 2).reshape(2, 16, H, W)          # (B, 16, H, W)
+        for b in range(2):
+            for h in range(H):
+                for x in range(W):
+                    rx, ry = (x + 0.5) / W - 0.5, (h + 0.5) / H - 0.5
+                    r = math.hypot(rx, ry)
+                    assert 0.25 < r < 0.75 and 0.25 < 0.5 * min(r / abs(rx), r / abs(ry)) < 0.75
+                    s = torch.tensor([0.5 + 0.25 * rx / r, 0.5 + 0.25 * ry / r], dtype=DT)
+                    ray = w.repeat_interleave(16 // Z) * bilinear(lat[b], s)   # channel g in bin g // 8
+                    expect = lin(ray, m.back) * P.repeat_interleave(C // Z)
+                    torch.testing.assert_close(out[b, h * W + x], expect, rtol=1e-10, atol=1e-12)
 
 
 def naive_latent_rendering(m, query, H, W, grid_num=256, grid_step=0.5, eps=1e-3):
     """ViDAR's latent rendering with loops over cells and all 256 ray samples."""
     B, N, C = query.shape
     Z = m.n_bins
-    sig = np_(m.sigma(query)).transpose(0, 2, 1).reshape(B, Z, H, W)
-    lat = np_(m.latent(query)).transpose(0, 2, 1).reshape(B, -1, H, W)
+    sig = lin(query, m.sigma).transpose(1, 2).reshape(B, Z, H, W)
+    lat = lin(query, m.latent).transpose(1, 2).reshape(B, -1, H, W)
     L = lat.shape[1]
     d = grid_step / (min(H, W) // 2)
     ts = [(k + 0.5) * d for k in range(grid_num)]
+    at = lambda ux, uy, t: torch.tensor([0.5 + ux * t, 0.5 + uy * t], dtype=DT)
 
     def ray(h, x):
         rx, ry = (x + 0.5) / W - 0.5, (h + 0.5) / H - 0.5
@@ -96,31 +67,29 @@ def naive_latent_rendering(m, query, H, W, grid_num=256, grid_step=0.5, eps=1e-3
         bound = 0.5 * min(1 / abs(ux) if ux else math.inf, 1 / abs(uy) if uy else math.inf)
         return r, ux, uy, bound
 
-    P = np.zeros((B, Z, H, W))
+    P = torch.zeros(B, Z, H, W, dtype=DT)
     for b in range(B):
         for h in range(H):
             for x in range(W):
                 r, ux, uy, _ = ray(h, x)
-                T = np.ones(Z)
+                T = torch.ones(Z, dtype=DT)
                 for t in ts:
                     if t < r:                                                # strictly nearer the centre
-                        T *= 1 - sigmoid(bilinear(sig[b], 0.5 + ux * t, 0.5 + uy * t))
-                P[b, :, h, x] = sigmoid(sig[b, :, h, x]) * T
-    Wb, bb = np_(m.back.weight), np_(m.back.bias)
-    out = np.zeros((B, N, C))
+                        T = T * (1 - torch.sigmoid(bilinear(sig[b], at(ux, uy, t))))
+                P[b, :, h, x] = torch.sigmoid(sig[b, :, h, x]) * T
+    out = torch.zeros(B, N, C, dtype=DT)
     for b in range(B):
         for h in range(H):
             for x in range(W):
                 _, ux, uy, bound = ray(h, x)
-                wsum, acc = np.zeros(Z), np.zeros((Z, L // Z))
+                wsum, acc = torch.zeros(Z, dtype=DT), torch.zeros(Z, L // Z, dtype=DT)
                 for t in ts:
                     if t < bound:                                            # inside the BEV square
-                        s = (0.5 + ux * t, 0.5 + uy * t)
-                        pk = bilinear(P[b], *s)
-                        wsum += pk
-                        acc += pk[:, None] * bilinear(lat[b], *s).reshape(Z, L // Z)
+                        pk = bilinear(P[b], at(ux, uy, t))
+                        wsum = wsum + pk
+                        acc = acc + pk[:, None] * bilinear(lat[b], at(ux, uy, t)).reshape(Z, L // Z)
                 feat = (acc / (wsum + eps)[:, None]).reshape(L)
-                out[b, h * W + x] = ((Wb @ feat + bb).reshape(Z, C // Z) * P[b, :, h, x][:, None]).reshape(C)
+                out[b, h * W + x] = (lin(feat, m.back).reshape(Z, C // Z) * P[b, :, h, x][:, None]).reshape(C)
     return out
 
 
@@ -128,17 +97,18 @@ def naive_latent_rendering(m, query, H, W, grid_num=256, grid_step=0.5, eps=1e-3
 def test_latent_rendering_equals_naive_vidar_loops(H, W):
     g = torch.Generator().manual_seed(H * W)
     C, Z = 8, 4
-    m = randomise(LatentRendering(C, (H, W), n_bins=Z).double(), g)
-    q = torch.randn(2, H * W, C, generator=g, dtype=torch.float64) * 2
-    np.testing.assert_allclose(np_(m(q)), naive_latent_rendering(m, q, H, W), rtol=1e-9, atol=1e-12)
+    m = randomize(LatentRendering(C, (H, W), n_bins=Z).double(), H * W)
+    q = torch.randn(2, H * W, C, generator=g, dtype=DT) * 2
+    with torch.no_grad():
+        torch.testing.assert_close(m(q), naive_latent_rendering(m, q, H, W), rtol=1e-9, atol=1e-12)
 
 
 def test_latent_rendering_init_and_bad_sizes():
     m = LatentRendering(64, (6, 10), n_bins=16)
     assert m.grid.shape[-2] < 256                                            # samples past every boundary skipped
-    for lin in (m.sigma, m.latent, m.back):                                  # xavier-uniform bound
-        bound = math.sqrt(6 / sum(lin.weight.shape))
-        assert lin.weight.abs().max() <= bound and lin.weight.abs().max() > 0.8 * bound
+    for layer in (m.sigma, m.latent, m.back):                                # xavier-uniform bound
+        bound = math.sqrt(6 / sum(layer.weight.shape))
+        assert layer.weight.abs().max() <= bound and layer.weight.abs().max() > 0.8 * bound
     with pytest.raises(ValueError, match="divide"):
         LatentRendering(64, (4, 4), n_bins=32)                               # Z must divide 16
     with pytest.raises(ValueError, match="divide"):
@@ -166,44 +136,11 @@ def test_pillar_heights_are_bevformers():
 PC = [-12.0, -12.0, -2.0, 12.0, 12.0, 4.0]
 
 
-def camera():
-    """lidar2img (4, 4) of a forward-looking pinhole at 1.6 m, image 48 x 96."""
-    E = torch.eye(4, dtype=torch.float64)
-    E[:3, :3] = torch.tensor([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]], dtype=torch.float64)
-    E[:3, 3] = -E[:3, :3] @ torch.tensor([0.0, 0, 1.6], dtype=torch.float64)
-    K = torch.eye(4, dtype=torch.float64)
-    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 40.0, 40.0, 48.0, 24.0
-    return K @ E
-
-
 def encoder_inputs(gen, B=2, C=16):
-    feats = [torch.randn(B, 1, C, 6, 12, generator=gen, dtype=torch.float64)]
-    l2i = camera()[None, None].expand(B, 1, 4, 4)
-    ego = torch.randn(B, 5, generator=gen, dtype=torch.float64)
+    feats = [torch.randn(B, 1, C, 6, 12, generator=gen, dtype=DT)]
+    l2i = camera(0.0, 40.0, 40.0, 48.0, 24.0, 1.6)[None, None].expand(B, 1, 4, 4)   # image 48 x 96
+    ego = torch.randn(B, 5, generator=gen, dtype=DT)
     return feats, l2i, ego
-
-
-def naive_tsa(tsa, x, pos, hist, cur, H, W):
-    """Eq. (2) written out: offsets / weights from concat(hist, x + pos), deformable attention over
-    the queue [hist, cur], fixed average, Q_tsa = LN(x + Linear_o(.)). x, hist, cur (B, N, C)."""
-    B, N, C = x.shape
-    h, P = tsa.heads, tsa.points
-    z = torch.cat([hist, x + pos], -1)
-    off = np_(tsa.sampling_offsets(z)).reshape(B, N, h, 2, P, 2)            # BEVFormer: heads, queue, points
-    a = np_(tsa.attention_weights(z)).reshape(B, N, h, 2, P)
-    a = np.exp(a) / np.exp(a).sum(-1, keepdims=True)
-    ref = np_(bev_ref_points(H, W))
-    vals = [np_(tsa.value_proj(v)).reshape(B, H, W, h, C // h).transpose(0, 3, 4, 1, 2) for v in (hist, cur)]
-    o = np.zeros((2, B, N, h, C // h))
-    for e in range(2):
-        for b in range(B):
-            for n in range(N):
-                for k in range(h):
-                    for p in range(P):
-                        loc = ref[n] + off[b, n, k, e, p] / np.array([W, H])
-                        o[e, b, n, k] += a[b, n, k, e, p] * bilinear(vals[e][b, k], *loc)
-    o_temp = torch.from_numpy(0.5 * o[1] + 0.5 * o[0]).reshape(B, N, C)
-    return tsa.norm(x + tsa.output_proj(o_temp))
 
 
 def record_tsa(encoder):
@@ -214,36 +151,37 @@ def record_tsa(encoder):
     return seen
 
 
-def standard_encoder(gen, rendering="multimodal", render_layer=2, H=4, W=6, C=16, radar_prime=False):
+def standard_encoder(seed, rendering="multimodal", render_layer=2, H=4, W=6, C=16, radar_prime=False):
     enc = BEVEncoder(C, 2, 3, PC, (H, W), 1, 4, rendering=rendering, render_layer=render_layer,
                      tsa_points=2, sca_points=4, rca_points=2, ffn_dim=32, dropout=0.0,
                      use_radar=radar_prime, radar_prime=radar_prime, temporal_gate=False, mig_groups=2,
                      latent_bins=4)
-    return randomise(enc.double().eval(), gen)
+    return randomize(enc.double(), seed).eval()
 
 
 def test_standard_tsa_current_branch_is_the_initial_query_in_every_layer():
     g = torch.Generator().manual_seed(1)
     H, W, C = 4, 6, 16
-    enc = standard_encoder(g)
+    enc = standard_encoder(1)
     feats, l2i, ego = encoder_inputs(g)
-    hist = torch.randn(2, C, H, W, generator=g, dtype=torch.float64)
+    hist = torch.randn(2, C, H, W, generator=g, dtype=DT)
     seen = record_tsa(enc)
     with torch.no_grad():
         enc(feats, l2i, (48, 96), ego, hist=hist)
-        q0 = enc.bev_embedding.weight[None] + enc.ego_mlp(ego)[:, None]       # Q^(0)
+        q0 = enc.bev_embedding.weight[None] + ego_mlp_ref(enc.ego_mlp, ego)[:, None]   # Q^(0)
         hist_q = hist.flatten(2).transpose(1, 2)
         for i in range(3):
-            (x, pos, *_), out = seen[i][0]
-            torch.testing.assert_close(out, naive_tsa(enc.layers[i].tsa, x, pos, hist_q, q0, H, W))
+            (x, pos, _, _, _, ref, *_), out = seen[i][0]
+            torch.testing.assert_close(ref, ref_2d(H, W), rtol=0, atol=1e-7)   # the encoder's, float32-rounded
+            torch.testing.assert_close(out, tsa_ref(enc.layers[i].tsa, x, pos, hist_q, None, H, W, cur=q0, ref=ref))
         # the layer's own query (the old reading) gives a different layer-2 TSA: the test can fail
-        (x, pos, *_), out = seen[2][0]
-        assert (out - naive_tsa(enc.layers[2].tsa, x, pos, hist_q, x, H, W)).abs().max() > 1e-3
+        (x, pos, _, _, _, ref, *_), out = seen[2][0]
+        assert (out - tsa_ref(enc.layers[2].tsa, x, pos, hist_q, None, H, W, cur=x, ref=ref)).abs().max() > 1e-3
         # no history: BEVFormer puts this layer's query in both queue entries
         seen[2].clear()
         enc(feats, l2i, (48, 96), ego, hist=None)
-        (x, pos, *_), out = seen[2][0]
-        torch.testing.assert_close(out, naive_tsa(enc.layers[2].tsa, x, pos, x, x, H, W))
+        (x, pos, _, _, _, ref, *_), out = seen[2][0]
+        torch.testing.assert_close(out, tsa_ref(enc.layers[2].tsa, x, pos, None, None, H, W, ref=ref))
 
 
 def test_vidar_rendering_layer_output_replaces_the_current_value():
@@ -251,29 +189,29 @@ def test_vidar_rendering_layer_output_replaces_the_current_value():
     layer's output for the following layers; before it, Q^(0)."""
     g = torch.Generator().manual_seed(2)
     H, W, C = 4, 6, 16
-    enc = standard_encoder(g, rendering="latent", render_layer=1)
+    enc = standard_encoder(2, rendering="latent", render_layer=1)
     assert [layer.latent is not None for layer in enc.layers] == [False, True, False]
     feats, l2i, ego = encoder_inputs(g)
-    hist = torch.randn(2, C, H, W, generator=g, dtype=torch.float64)
+    hist = torch.randn(2, C, H, W, generator=g, dtype=DT)
     outs = []
     for layer in enc.layers:
         layer.register_forward_hook(lambda mod, args, out: outs.append(out))
     seen = record_tsa(enc)
     with torch.no_grad():
         enc(feats, l2i, (48, 96), ego, hist=hist)
-        q0 = enc.bev_embedding.weight[None] + enc.ego_mlp(ego)[:, None]
+        q0 = enc.bev_embedding.weight[None] + ego_mlp_ref(enc.ego_mlp, ego)[:, None]
         hist_q = hist.flatten(2).transpose(1, 2)
         for i, cur in ((0, q0), (1, q0), (2, outs[1])):
-            (x, pos, *_), out = seen[i][0]
-            torch.testing.assert_close(out, naive_tsa(enc.layers[i].tsa, x, pos, hist_q, cur, H, W))
+            (x, pos, _, _, _, ref, *_), out = seen[i][0]
+            torch.testing.assert_close(out, tsa_ref(enc.layers[i].tsa, x, pos, hist_q, None, H, W, cur=cur, ref=ref))
 
 
 def test_radar_primed_tsa_attends_over_its_own_primed_query():
     g = torch.Generator().manual_seed(3)
-    enc = standard_encoder(g, radar_prime=True)
+    enc = standard_encoder(3, radar_prime=True)
     feats, l2i, ego = encoder_inputs(g)
-    hist = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
-    radar = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    hist = torch.randn(2, 16, 4, 6, generator=g, dtype=DT)
+    radar = torch.randn(2, 16, 4, 6, generator=g, dtype=DT)
     seen = record_tsa(enc)
     with torch.no_grad():
         enc(feats, l2i, (48, 96), ego, hist=hist, radar=radar)
@@ -295,34 +233,9 @@ def test_innovations_carry_no_dropout():
 
 
 # ---- ViDAR's future decoder (Eq. 16-17) ----
-def se2(yaw, x, y, z=0.0):
-    T = torch.eye(4, dtype=torch.float64)
-    T[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-    T[:3, 3] = torch.tensor([x, y, z])
-    return T
-
-
-def make_decoder(gen, H=4, W=6, C=16, layers=2):
+def make_decoder(seed, H=4, W=6, C=16, layers=2):
     dec = FutureDecoder(C, 2, PC, (H, W), n_bins=4, layers=layers, points=2, ffn_dim=32, dropout=0.0)
-    return randomise(dec.double().eval(), gen)
-
-
-def naive_deform(attn, query, value, ref, H, W):
-    """One-level deformable attention written out: query (B, N, C) predicts offsets (in cells) and
-    softmax weights; bilinear samples of value_proj(value) at ref + offset / (W, H)."""
-    B, N, C = query.shape
-    h, P = attn.heads, attn.points
-    off = np_(attn.sampling_offsets(query)).reshape(B, N, h, P, 2)
-    a = np_(attn.attention_weights(query)).reshape(B, N, h, P)
-    a = np.exp(a) / np.exp(a).sum(-1, keepdims=True)
-    v = np_(attn.value_proj(value)).reshape(B, H, W, h, C // h).transpose(0, 3, 4, 1, 2)
-    out = np.zeros((B, N, h, C // h))
-    for b in range(B):
-        for n in range(N):
-            for k in range(h):
-                for p in range(P):
-                    out[b, n, k] += a[b, n, k, p] * bilinear(v[b, k], *(ref[b][n] + off[b, n, k, p] / np.array([W, H])))
-    return torch.from_numpy(out.reshape(B, N, C))
+    return randomize(dec.double(), seed).eval()
 
 
 def naive_decoder(dec, bev, fut, n_future, ego_mode="cumulative"):
@@ -330,33 +243,33 @@ def naive_decoder(dec, bev, fut, n_future, ego_mode="cumulative"):
     readings "one_step" (dT_{t+tau-1 -> t+tau}) and "first" (step 0's motion at every step)."""
     B, C, H, W = bev.shape
     x_min, y_min, _, x_max, y_max, _ = PC
-    head = lambda s: dec.occ_head(s).transpose(1, 2).reshape(B, -1, H, W)
-    pos = torch.cat([dec.row_embed.weight[:, None].expand(H, W, -1),
-                     dec.col_embed.weight[None].expand(H, W, -1)], -1).reshape(1, H * W, C)
-    ref_self = [np_(bev_ref_points(H, W))] * B
+    head = lambda s: lin(s, dec.occ_head).transpose(1, 2).reshape(B, -1, H, W)
+    grid = lambda s: [s.transpose(1, 2).reshape(B, C, H, W)]                 # (B, N, C) -> value map
+    pos = learned_pos_ref(dec.row_embed, dec.col_embed)                      # query_pos (1, N, C)
+    ref_self = ref_2d(H, W)[None, :, None].expand(B, -1, -1, -1)             # (B, N, 1, 2)
+    centres = cell_centres(PC, H, W)
     state = bev.flatten(2).transpose(1, 2)
     logits = [head(state)]
-    cum = [np.eye(4) for _ in range(B)]
+    cum = [torch.eye(4, dtype=DT) for _ in range(B)]
     for tau in range(n_future):
         ego, ref_cross = [], []
         for b in range(B):
-            step = np_(fut[b, tau])
+            step = fut[b, tau]
             cum[b] = cum[b] @ step
-            M = {"cumulative": cum[b], "one_step": step, "first": np_(fut[b, 0])}[ego_mode]
-            ego.append([M[0, 3], M[1, 3], M[2, 3], math.atan2(M[1, 0], M[0, 0])])
-            pts = []
-            for h in range(H):
-                for x in range(W):
-                    p = np.array([x_min + (x + 0.5) * (x_max - x_min) / W, y_min + (h + 0.5) * (y_max - y_min) / H])
-                    q = step[:2, :2] @ p + step[:2, 3]                       # into frame t+tau-1
-                    pts.append([(q[0] - x_min) / (x_max - x_min), (q[1] - y_min) / (y_max - y_min)])
-            ref_cross.append(np.array(pts))
-        query = dec.query_embed.weight[None] + dec.ego_mlp(torch.tensor(ego, dtype=torch.float64))[:, None]
+            M = {"cumulative": cum[b], "one_step": step, "first": fut[b, 0]}[ego_mode]
+            ego.append(torch.stack([M[0, 3], M[1, 3], M[2, 3], torch.atan2(M[1, 0], M[0, 0])]))
+            p = centres @ step[:2, :2].T + step[:2, 3]                       # into frame t+tau-1
+            ref_cross.append(torch.stack([(p[:, 0] - x_min) / (x_max - x_min), (p[:, 1] - y_min) / (y_max - y_min)],
+                                         -1))
+        query = dec.query_embed.weight[None] + ego_mlp_ref(dec.ego_mlp, torch.stack(ego))[:, None]
         prev = state + dec.prev_embed
+        ref_cross = torch.stack(ref_cross)[:, :, None]                       # (B, N, 1, 2)
         for L in dec.layers:
-            q = L.norms[0](query + L.self_proj(naive_deform(L.self_attn, query + pos, query, ref_self, H, W)))
-            q = L.norms[1](q + L.cross_proj(naive_deform(L.cross_attn, q + pos, prev, ref_cross, H, W)))
-            query = L.norms[2](q + L.ffn(q))
+            q = layer_norm(query + lin(deform_attn_ref(L.self_attn, query + pos, grid(query), ref_self), L.self_proj),
+                           L.norms[0])
+            q = layer_norm(q + lin(deform_attn_ref(L.cross_attn, q + pos, grid(prev), ref_cross), L.cross_proj),
+                           L.norms[1])
+            query = layer_norm(q + lin(torch.relu(lin(q, L.ffn[0])), L.ffn[3]), L.norms[2])
         state = query
         logits.append(head(state))
     return logits
@@ -370,8 +283,8 @@ def future_motion(B=2, T=3):
 
 def test_decoder_equals_naive_eq16_with_cumulative_ego_and_one_step_geometry():
     g = torch.Generator().manual_seed(4)
-    dec = make_decoder(g)
-    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    dec = make_decoder(4)
+    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=DT)
     fut = future_motion()
     with torch.no_grad():
         got = dec(bev, fut, 3)
@@ -386,25 +299,23 @@ def test_decoder_equals_naive_eq16_with_cumulative_ego_and_one_step_geometry():
 
 def test_decoder_output_depends_on_query_pos():
     g = torch.Generator().manual_seed(5)
-    dec = make_decoder(g, layers=1)
-    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=torch.float64)
+    dec = make_decoder(5, layers=1)
+    bev = torch.randn(2, 16, 4, 6, generator=g, dtype=DT)
     fut = future_motion(T=2)
     with torch.no_grad():
         a = dec(bev, fut, 2)
-        dec.row_embed.weight.add_(torch.randn(dec.row_embed.weight.shape, generator=g, dtype=torch.float64))
+        dec.row_embed.weight.add_(torch.randn(dec.row_embed.weight.shape, generator=g, dtype=DT))
         b = dec(bev, fut, 2)
     torch.testing.assert_close(a[0], b[0])                                  # tau = 0 reads B_t only
     assert all((x - y).abs().max() > 1e-4 for x, y in zip(a[1:], b[1:]))
 
 
 def test_one_cell_ego_translation_shifts_cross_attention_refs_by_one_cell():
-    dec = make_decoder(torch.Generator().manual_seed(6))
+    dec = make_decoder(6)
     H, W = dec.bev_hw
     cell = ((PC[3] - PC[0]) / W, (PC[4] - PC[1]) / H)
     T = torch.stack([se2(0.0, cell[0], 0.0), se2(0.0, 0.0, -cell[1])])     # +1 cell in x; -1 cell in y
     ref = dec.cross_ref_points(T)[:, :, 0]                                   # (B, N, 2)
-    yy, xx = torch.meshgrid((torch.arange(H, dtype=torch.float64) + 0.5) / H,
-                            (torch.arange(W, dtype=torch.float64) + 0.5) / W, indexing="ij")
-    base = torch.stack([xx, yy], -1).reshape(H * W, 2)                       # cell centres in [0, 1]
-    torch.testing.assert_close(ref[0], base + torch.tensor([1 / W, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
-    torch.testing.assert_close(ref[1], base - torch.tensor([0.0, 1 / H], dtype=torch.float64), rtol=0, atol=1e-12)
+    base = ref_2d(H, W)                                                      # cell centres in [0, 1]
+    torch.testing.assert_close(ref[0], base + torch.tensor([1 / W, 0.0], dtype=DT), rtol=0, atol=1e-12)
+    torch.testing.assert_close(ref[1], base - torch.tensor([0.0, 1 / H], dtype=DT), rtol=0, atol=1e-12)

@@ -3,16 +3,17 @@
 
 The naive references below are transcriptions of BEVFormer's released modules, written from their
 definitions (projects/mmdet3d_plugin/bevformer/modules/): the view shapes they give the linears'
-outputs, in float64 with explicit loops and an independent bilinear sampler.
+outputs, in float64 with explicit loops and naive.py's bilinear sampler, linear and LayerNorm.
 """
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
 
 from bev import BEVEncoder, DeformAttn, TemporalSelfAttention, bev_ref_points, load_bevformer_state_dict
+from naive import DT, bilinear, layer_norm, lin, ref_2d
 
-DT = torch.float64
 PC = [-6.0, -4.0, -5.0, 6.0, 4.0, 3.0]
 
 
@@ -20,29 +21,9 @@ def rand(g, *shape, scale=1.0):
     return torch.randn(*shape, generator=g, dtype=DT) * scale
 
 
-def linear(x, state, name):
-    return x @ state[name + ".weight"].T + state[name + ".bias"]
-
-
-def bilinear(img, xy):
-    """img (d, H, W); xy (..., 2) normalised (x, y), pixel centres at (i + 0.5) / size, zeros outside."""
-    d, H, W = img.shape
-    px, py = xy[..., 0] * W - 0.5, xy[..., 1] * H - 0.5
-    x0, y0 = torch.floor(px), torch.floor(py)
-    out = torch.zeros(*xy.shape[:-1], d, dtype=img.dtype)
-    for xi in (x0, x0 + 1):
-        for yi in (y0, y0 + 1):
-            w = (1 - (px - xi).abs()) * (1 - (py - yi).abs())
-            ok = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
-            v = img[:, yi.long().clamp(0, H - 1), xi.long().clamp(0, W - 1)]
-            out += v.movedim(0, -1) * (w * ok)[..., None]
-    return out
-
-
-def layer_norm(x, state, name, eps=1e-5):
-    mu = x.mean(-1, keepdim=True)
-    var = ((x - mu) ** 2).mean(-1, keepdim=True)
-    return (x - mu) / torch.sqrt(var + eps) * state[name + ".weight"] + state[name + ".bias"]
+def entry(sd, name):
+    """The state-dict tensors name.weight and name.bias, read as a module's (LayerNorm eps 1e-5, BEVFormer's)."""
+    return SimpleNamespace(weight=sd[name + ".weight"], bias=sd[name + ".bias"], eps=1e-5)
 
 
 # --------------------------------------------------------------------------- TSA
@@ -82,12 +63,12 @@ def bevformer_tsa(sd, heads, points, query, bev_pos, prev_bev, bev_query, H, W, 
     bs, N, C = query.shape
     d = C // heads
     z = torch.cat([prev_bev, query + bev_pos], -1)
-    off = linear(z, sd, "attentions.0.sampling_offsets").view(bs, N, heads, 2, 1, points, 2)
-    w = linear(z, sd, "attentions.0.attention_weights").view(bs, N, heads, 2, points).softmax(-1)
-    ref = bev_ref_points(H, W, dtype=DT)                                    # (N, 2) as (x, y)
+    off = lin(z, entry(sd, "attentions.0.sampling_offsets")).view(bs, N, heads, 2, 1, points, 2)
+    w = lin(z, entry(sd, "attentions.0.attention_weights")).view(bs, N, heads, 2, points).softmax(-1)
+    ref = ref_2d(H, W)                                                      # (N, 2) as (x, y)
     out = torch.zeros(bs, N, C, dtype=DT)
     for e, value in enumerate((prev_bev, bev_query)):                       # queue: history, current
-        v = linear(value, sd, "attentions.0.value_proj")
+        v = lin(value, entry(sd, "attentions.0.value_proj"))
         for b in range(bs):
             ref_e = ref + shift[b] if e == 0 else ref
             img = v[b].T.reshape(C, H, W)
@@ -95,7 +76,7 @@ def bevformer_tsa(sd, heads, points, query, bev_pos, prev_bev, bev_query, H, W, 
                 loc = ref_e[:, None] + off[b, :, k, e, 0] / torch.tensor([W, H], dtype=DT)   # (N, P, 2)
                 s = bilinear(img[k * d:(k + 1) * d], loc)                     # (N, P, d)
                 out[b, :, k * d:(k + 1) * d] += 0.5 * (w[b, :, k, e][..., None] * s).sum(1)
-    return layer_norm(query + linear(out, sd, "attentions.0.output_proj"), sd, "norms.0")
+    return layer_norm(query + lin(out, entry(sd, "attentions.0.output_proj")), entry(sd, "norms.0"))
 
 
 def test_standard_tsa_loads_bevformer_tsa():
@@ -140,16 +121,16 @@ def bevformer_msda3d(sd, heads, levels, points, query, maps, ref):
     A = ref.shape[2]
     d = C // heads
     norm = torch.tensor([[m.shape[-1], m.shape[-2]] for m in maps], dtype=DT)  # (L, 2) as (W_l, H_l)
-    off = linear(query, sd, "sampling_offsets").view(B, N, heads, levels, points, 2) / norm[:, None]
+    off = lin(query, entry(sd, "sampling_offsets")).view(B, N, heads, levels, points, 2) / norm[:, None]
     loc = off.view(B, N, heads, levels, points // A, A, 2) + ref[:, :, None, None, None]
     loc = loc.view(B, N, heads, levels, points, 2)
-    w = linear(query, sd, "attention_weights").view(B, N, heads, levels * points).softmax(-1)
+    w = lin(query, entry(sd, "attention_weights")).view(B, N, heads, levels * points).softmax(-1)
     w = w.view(B, N, heads, levels, points)
     out = torch.zeros(B, N, C, dtype=DT)
     for b in range(B):
         for lvl, m in enumerate(maps):
             Hl, Wl = m.shape[-2:]
-            v = linear(m[b].flatten(1).T, sd, "value_proj").T.reshape(C, Hl, Wl)
+            v = lin(m[b].flatten(1).T, entry(sd, "value_proj")).T.reshape(C, Hl, Wl)
             for k in range(heads):
                 s = bilinear(v[k * d:(k + 1) * d], loc[b, :, k, lvl])          # (N, P, d)
                 out[b, :, k * d:(k + 1) * d] += (w[b, :, k, lvl][..., None] * s).sum(1)

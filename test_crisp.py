@@ -2,7 +2,7 @@
 these and the other test_*.py files (about 20 s on 2 CPU cores).
 
 Every test checks a property the paper's equations or the conventions imply, or agreement with an
-independent reference written here (naive loops, brute force, hand-computed values)."""
+independent reference (naive loops here or in naive.py, brute force, hand-computed values)."""
 import itertools
 import math
 import os
@@ -21,36 +21,12 @@ from bev import (ModalityInnovationGate, SpatialCrossAttention, TemporalSelfAtte
                  ego_align, flatten_levels, ms_deform_attn, pillar_points, project_to_cameras)
 from crisp import CRISP, CRISPConfig, param_count
 from data import SceneConfig, SyntheticScenes, collate
+from naive import camera, ms_deform_attn_ref, se2
 from radar import RadarEncoder, pillarize
 
 
 # ---- model: deformable attention, ego alignment, SCA, MIG, TSA, radar encoder, CRISP ----
-# ---- ms_deform_attn: against a naive per-point bilinear reference (float64) ----
-def naive_bilinear(img, x, y):
-    """img (d, H, W); (x, y) normalised in [0, 1] with pixel centres at (i + 0.5) / size; zeros outside."""
-    d, H, W = img.shape
-    px, py = x * W - 0.5, y * H - 0.5
-    x0, y0 = math.floor(px), math.floor(py)
-    out = torch.zeros(d, dtype=img.dtype)
-    for xi, yi in itertools.product((x0, x0 + 1), (y0, y0 + 1)):
-        if 0 <= xi < W and 0 <= yi < H:
-            out += img[:, yi, xi] * (1 - abs(px - xi)) * (1 - abs(py - yi))
-    return out
-
-
-def naive_ms_deform_attn(value, shapes, loc, attn):
-    B, S, heads, d = value.shape
-    _, Nq, _, L, P, _ = loc.shape
-    starts = [0] + list(itertools.accumulate(int(h) * int(w) for h, w in shapes.tolist()))
-    out = torch.zeros(B, Nq, heads, d, dtype=value.dtype)
-    for b, q, h, l, p in itertools.product(range(B), range(Nq), range(heads), range(L), range(P)):
-        H, W = shapes[l].tolist()
-        img = value[b, starts[l]:starts[l + 1], h].T.reshape(d, H, W)
-        out[b, q, h] += attn[b, q, h, l, p] * naive_bilinear(img, float(loc[b, q, h, l, p, 0]),
-                                                             float(loc[b, q, h, l, p, 1]))
-    return out.reshape(B, Nq, heads * d)
-
-
+# ---- ms_deform_attn: against the naive per-level, per-head reference (float64) ----
 def random_msda(seed, dtype=torch.float64, B=2, Nq=5, heads=2, d=3, P=3, shapes=((4, 6), (3, 2))):
     g = torch.Generator().manual_seed(seed)
     shapes = torch.tensor(shapes)
@@ -65,7 +41,7 @@ def random_msda(seed, dtype=torch.float64, B=2, Nq=5, heads=2, d=3, P=3, shapes=
 def test_ms_deform_attn_matches_naive_reference(seed):
     value, shapes, loc, attn = random_msda(seed)
     torch.testing.assert_close(ms_deform_attn(value, shapes, loc, attn),
-                               naive_ms_deform_attn(value, shapes, loc, attn), rtol=1e-10, atol=1e-10)
+                               ms_deform_attn_ref(value, shapes, loc, attn), rtol=1e-10, atol=1e-10)
 
 
 def test_ms_deform_attn_gradcheck():
@@ -82,20 +58,12 @@ def test_ms_deform_attn_rejects_bad_shapes():
 
 
 # ---- ego_align (Eq. 2): the grid convention of bev.py ----
-def se2(yaw, tx, ty, B=1):
-    T = torch.eye(4).repeat(B, 1, 1)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
-    T[:, 0, 3], T[:, 1, 3] = tx, ty
-    return T
-
-
 @settings(max_examples=20, deadline=None)
 @given(st.integers(4, 12), st.integers(4, 12))
 def test_ego_align_identity(H, W):
     prev = torch.randn(2, 3, H, W)
     pc = [-W, -H, -3, W, H, 3]                      # 2 m cells
-    torch.testing.assert_close(ego_align(prev, se2(0, 0, 0, 2), pc), prev)
+    torch.testing.assert_close(ego_align(prev, torch.stack([se2(0, 0, 0)] * 2), pc), prev)
 
 
 @settings(max_examples=25, deadline=None)
@@ -109,7 +77,7 @@ def test_ego_align_translation_moves_cells(H, W, kx, ky, data):
     prev[0, 0, h0, w0] = 1
     # the ego moved by (kx, ky) cells: a point of the current frame sits (kx, ky) cells further on
     # in the previous frame, so the world stays put and the one-hot moves back by (kx, ky) cells
-    out = ego_align(prev, se2(0, kx * cell, ky * cell), pc)
+    out = ego_align(prev, se2(0, kx * cell, ky * cell)[None], pc)
     expect = torch.zeros_like(prev)
     expect[0, 0, h0 - ky, w0 - kx] = 1
     torch.testing.assert_close(out, expect, atol=1e-6, rtol=0)
@@ -121,27 +89,20 @@ def test_ego_align_90_degree_yaw_is_rot90(n):
     prev = torch.randn(1, 2, n, n)
     pc = [-n, -n, -3, n, n, 3]
     # cur_to_prev rotates by +90 deg: current (x, y) reads previous (-y, x)
-    out = ego_align(prev, se2(math.pi / 2, 0, 0), pc)
+    out = ego_align(prev, se2(math.pi / 2, 0, 0)[None], pc)
     torch.testing.assert_close(out, torch.rot90(prev, 1, dims=(2, 3)), atol=1e-5, rtol=0)
 
 
 def test_ego_align_no_history_is_zero():
     prev = torch.ones(1, 1, 8, 8)
-    out = ego_align(prev, se2(0, 100.0, 0), [-8, -8, -3, 8, 8, 3])
+    out = ego_align(prev, se2(0, 100.0, 0)[None], [-8, -8, -3, 8, 8, 3])
     assert out.abs().max() == 0
 
 
 # ---- SCA (Eq. 1, 11) ----
-def front_camera(f=50.0, cx=48.0, cy=24.0, yaw=0.0, height=1.6):
-    """lidar2img of a pinhole camera at (0, 0, height) looking along `yaw` (OpenCV axes)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])        # ego -> cam rotation
-    E = torch.eye(4)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ torch.tensor([0.0, 0.0, height])
-    K = torch.eye(4)
-    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = f, f, cx, cy
-    return K @ E
+def front_camera(yaw=0.0, height=1.6):
+    """lidar2img (float32) of a pinhole f = 50, (c_x, c_y) = (48, 24) at (0, 0, height) looking along `yaw`."""
+    return camera(yaw, 50.0, 50.0, 48.0, 24.0, height).float()
 
 
 def test_projection_lands_at_hand_computed_pixel():

@@ -68,7 +68,7 @@ def test_head_output_shapes_and_bias():
 def test_head_matches_naive_conv_reference():
     """CenterPoint head: shared conv3x3-BN-ReLU, then per output conv3x3-BN-ReLU-conv1x1, in float64
     with random weights and BatchNorm statistics on a non-square map (eval mode)."""
-    from test_equations import batch_norm_eval, randomize
+    from naive import batch_norm_eval, randomize
     head = randomize(CenterHead(6, 3, head_dim=5).double(), 0).eval()
     x = torch.randn(2, 6, 5, 7, dtype=torch.float64)
     conv = torch.nn.functional.conv2d

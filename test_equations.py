@@ -1,20 +1,30 @@
 """Every CRISP formula of radar.py and bev.py against a naive transcription of the paper (float64).
 
-The references below are written from the paper's equations, not from the modules: explicit
-`x @ W.T + b` with the modules' parameter tensors, a gather-based bilinear sampler (not grid_sample,
-not ms_deform_attn), per-camera/per-head loops. Weights are re-initialised at random (every parameter,
-biases, LayerNorm/BatchNorm affine and running statistics) so that no path is zero and no gate sits at
-0.5. Shapes expose axis mistakes: non-square BEV grids with non-square cells, non-square images,
-batch 2, cameras with different intrinsics, ego motion that differs at every step.
+The references are written from the paper's equations, not from the modules: explicit `x @ W.T + b`
+with the modules' parameter tensors, a gather-based bilinear sampler (not grid_sample, not
+bev.ms_deform_attn), per-camera/per-head loops. Those shared with other test files (the sampler,
+deformable attention, the TSA of Eq. 5-10, the linear and norm blocks, random weights, poses and
+cameras) are in naive.py; the others are below. Weights are re-initialised at random (every
+parameter, biases, LayerNorm/BatchNorm affine and running statistics) so that no path is zero and no
+gate sits at 0.5. Shapes expose axis mistakes: non-square BEV grids with non-square cells,
+non-square images, batch 2, cameras with different intrinsics, ego motion that differs at every step.
 
-Which test pins which equation:
-    Eq. (1)          test_projection_matches_naive_pinhole, test_sca_matches_naive_mean_over_hit_views
-    Eq. (2) ego_align  test_ego_align_matches_naive_se2_warp (the standard-TSA attention is tested elsewhere)
-    Eq. (3)-(4)      test_radar_encoder_matches_naive_reference, test_pillarize_non_square_hand_cells
+Which test pins which equation (reference in brackets):
+    Eq. (1)          test_projection_matches_naive_pinhole (project_ref),
+                     test_projection_behind_camera_is_invalid_even_inside_the_image (hand values)
+    Eq. (2) ego_align  test_ego_align_matches_naive_se2_warp (ego_align_ref); the standard TSA's
+                     attention: test_baselines.py::test_standard_tsa_current_branch_is_the_initial_query_in_every_layer
+    Eq. (3)-(4)      test_radar_encoder_matches_naive_reference (radar_encoder_ref),
+                     test_pillarize_non_square_hand_cells (hand values)
     Eq. (5)-(10)     test_radar_enhanced_tsa_matches_naive_reference, test_temporal_gate_one_ignores_history
-    Eq. (11)-(15)    test_encoder_layer_matches_naive_reference, test_rca_zero_offsets_reads_own_cell,
-                     test_mig_closed_forms, test_layer_with_zero_ffn_is_ln_of_q_rend
-    backbone         test_backbone_matches_naive_reference_over_history (Eq. 1-15 and ego_align composed)
+                     (naive.tsa_ref)
+    Eq. (1), (11)    test_sca_matches_naive_mean_over_hit_views (sca_ref over naive.deform_attn_ref)
+    Eq. (12)         test_rca_zero_offsets_reads_own_cell (rca_ref)
+    Eq. (13)-(14)    test_mig_closed_forms (mig_gate_ref)
+    Eq. (15)         test_layer_with_zero_ffn_is_ln_of_q_rend (an FFN of zero: LN of Q_rend)
+    Eq. (5)-(15)     test_encoder_layer_matches_naive_reference (layer_ref)
+    backbone         test_backbone_matches_naive_reference_over_history (backbone_ref: Eq. 1-15 and
+                     ego_align composed over three frames)
 """
 import math
 
@@ -24,104 +34,12 @@ import torch
 from bev import EncoderLayer, RadarCrossAttention, TemporalSelfAttention, ego_align, pillar_points, \
     project_to_cameras
 from crisp import CRISP, CRISPConfig
+from naive import DT, batch_norm_eval, bilinear, camera, cell_centres, deform_attn_ref, ego_mlp_ref, layer_norm, \
+    learned_pos_ref, lin, randomize, ref_2d, se2, tsa_ref
 from radar import RadarEncoder, pillarize
 
-DT = torch.float64
 
-
-# --------------------------------------------------------------------------- random non-trivial weights
-
-def randomize(module, seed):
-    """Every parameter random normal (weights scaled by 1/sqrt(fan_in)), norms' affine around 1,
-    BatchNorm running statistics random: no path is zero, no gate sits at 0.5."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in module.named_parameters():
-            r = torch.randn(p.shape, generator=g, dtype=DT)
-            if p.dim() >= 2:
-                p.copy_(r / math.sqrt(p[0].numel()))
-            elif name.endswith("weight"):                                   # LN / BN affine scale
-                p.copy_(1 + 0.3 * r)
-            else:
-                p.copy_(0.5 * r)
-        for name, b in module.named_buffers():
-            if name.endswith("running_mean"):
-                b.copy_(0.3 * torch.randn(b.shape, generator=g, dtype=DT))
-            elif name.endswith("running_var"):
-                b.copy_(0.5 + torch.rand(b.shape, generator=g, dtype=DT))
-    return module
-
-
-# --------------------------------------------------------------------------- naive building blocks
-
-def lin(x, m):
-    return x @ m.weight.T + (0 if m.bias is None else m.bias)
-
-
-def layer_norm(x, m):
-    mu = x.mean(-1, keepdim=True)
-    var = ((x - mu) ** 2).mean(-1, keepdim=True)
-    return (x - mu) / torch.sqrt(var + m.eps) * m.weight + m.bias
-
-
-def batch_norm_eval(x, m, dim):
-    shape = [1] * x.dim()
-    shape[dim] = -1
-    v = lambda t: t.view(shape)
-    return (x - v(m.running_mean)) / torch.sqrt(v(m.running_var) + m.eps) * v(m.weight) + v(m.bias)
-
-
-def bilinear(img, xy):
-    """img (d, H, W); xy (..., 2) normalised (x, y), pixel i's centre at (i + 0.5) / size, zeros
-    outside. Returns (..., d). Written with corner gathers, independent of grid_sample."""
-    d, H, W = img.shape
-    px, py = xy[..., 0] * W - 0.5, xy[..., 1] * H - 0.5
-    x0, y0 = torch.floor(px), torch.floor(py)
-    out = torch.zeros(*xy.shape[:-1], d, dtype=img.dtype)
-    for xi in (x0, x0 + 1):
-        for yi in (y0, y0 + 1):
-            w = (1 - (px - xi).abs()) * (1 - (py - yi).abs())
-            ok = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
-            v = img[:, yi.long().clamp(0, H - 1), xi.long().clamp(0, W - 1)]   # (d, ...)
-            out += v.movedim(0, -1) * (w * ok)[..., None]
-    return out
-
-
-def deform_attn_ref(da, query, maps, ref):
-    """Deformable attention (Deformable-DETR), naive. da: the module holding the linears; query
-    (B, N, C); maps: list (levels) of raw value maps (B, C, H_l, W_l); ref (B, N, A, 2) normalised.
-    Offsets in units of each level's cells; softmax over levels x points per head; point layout of
-    the linear's output as BEVFormer's MSDeformableAttention3D: (heads, levels, points per anchor,
-    anchors, 2), anchors inner (A = 1: Deformable-DETR's (heads, levels, points, 2))."""
-    B, N, C = query.shape
-    h, L, P, A = da.heads, da.levels, da.points, da.n_anchors
-    d = C // h
-    off = lin(query, da.sampling_offsets).view(B, N, h, L, P // A, A, 2)
-    logit = lin(query, da.attention_weights).view(B, N, h, L * P)
-    w = torch.exp(logit - logit.max(-1, keepdim=True)[0])
-    w = (w / w.sum(-1, keepdim=True)).view(B, N, h, L, P // A, A)
-    out = torch.zeros(B, N, C, dtype=DT)
-    for b in range(B):
-        for lvl, m in enumerate(maps):
-            Hl, Wl = m.shape[-2:]
-            v = lin(m[b].flatten(1).T, da.value_proj).T.reshape(C, Hl, Wl)
-            for k in range(h):
-                loc = ref[b][:, None, :, :] + off[b, :, k, lvl] / torch.tensor([Wl, Hl], dtype=DT)  # (N, P/A, A, 2)
-                s = bilinear(v[k * d:(k + 1) * d], loc)                         # (N, P/A, A, d)
-                out[b, :, k * d:(k + 1) * d] += (w[b, :, k, lvl][..., None] * s).sum((1, 2))
-    return out
-
-
-def cell_centres(pc, H, W):
-    """(H * W, 2) metric (x, y) of cell h * W + w: x along the width, y along the height."""
-    dx, dy = (pc[3] - pc[0]) / W, (pc[4] - pc[1]) / H
-    return torch.tensor([[pc[0] + (w + 0.5) * dx, pc[1] + (h + 0.5) * dy] for h in range(H) for w in range(W)],
-                        dtype=DT)
-
-
-def ref_2d(H, W):
-    return torch.tensor([[(w + 0.5) / W, (h + 0.5) / H] for h in range(H) for w in range(W)], dtype=DT)
-
+# --------------------------------------------------------------------------- naive geometry
 
 def ego_align_ref(prev, cur_to_prev, pc):
     """B_{t-1}^ego: prev (B, C, H, W) read at cur_to_prev @ (cell centre, z = 0)."""
@@ -188,38 +106,6 @@ def radar_encoder_ref(enc, points, c_t, pos):
     return f + psi                                                          # Eq. (4)
 
 
-def tsa_ref(tsa, q_prev, P_bev, hist, radar, H, W):
-    """Eq. (5)-(10). q_prev (B, N, C) = Q^(l-1); hist (B, N, C) = B_{t-1}^ego or None."""
-    B, N, C = q_prev.shape
-    h, P = tsa.heads, tsa.points
-    r = lin(radar, tsa.radar_proj)                                           # Eq. (5)
-    g_q = torch.sigmoid(lin(q_prev, tsa.radar_gate))                         # Eq. (5)
-    q_hat = q_prev + g_q * r                                                 # Eq. (6)
-    q_p = q_hat + P_bev                                                      # Eq. (7)
-    hist = q_hat if hist is None else hist
-    z = torch.cat([hist, q_p], -1)
-    off = lin(z, tsa.sampling_offsets).view(B, N, h, 2, P, 2)              # BEVFormer: heads, queue, points
-    logit = lin(z, tsa.attention_weights).view(B, N, h, 2, P)
-    w = torch.exp(logit) / torch.exp(logit).sum(-1, keepdim=True)
-    ref = ref_2d(H, W)
-    outs = []
-    for e, val in enumerate((hist, q_hat)):                                  # queue: history, current
-        v = lin(val, tsa.value_proj)
-        o = torch.zeros(B, N, C, dtype=DT)
-        d = C // h
-        for b in range(B):
-            img = v[b].T.reshape(C, H, W)
-            for k in range(h):
-                loc = ref[:, None] + off[b, :, k, e] / torch.tensor([W, H], dtype=DT)
-                o[b, :, k * d:(k + 1) * d] = (w[b, :, k, e][..., None] * bilinear(img[k * d:(k + 1) * d], loc)).sum(1)
-        outs.append(o)
-    o_hist, o_cur = outs
-    mlp = tsa.temporal_gate_mlp
-    g_t = torch.sigmoid(lin(torch.relu(lin(q_p, mlp[0])), mlp[2]))           # Eq. (8)
-    o_temp = g_t * o_cur + (1 - g_t) * o_hist                                # Eq. (9)
-    return layer_norm(q_hat + lin(o_temp, tsa.output_proj), tsa.norm)        # Eq. (10)
-
-
 def sca_ref(sca, q, cam_maps, uv, valid):
     """Eq. (1), (11): mean over hit views of DA at the projected pillar points, then W_cam."""
     hit = valid.any(-1)                                                      # (B, N_cam, N)
@@ -260,30 +146,12 @@ BH, BW = 4, 8                                # cells 4 m along x, 3 m along y; (
 IMG_HW = (24, 40)
 
 
-def camera(yaw, f, cx, cy, height=1.5):
-    """lidar2img of a pinhole camera at (0, 0, height) looking along `yaw` (OpenCV axes)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]], dtype=DT)
-    E = torch.eye(4, dtype=DT)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ torch.tensor([0.0, 0.0, height], dtype=DT)
-    K = torch.eye(4, dtype=DT)
-    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = f, 0.8 * f, cx, cy
-    return K @ E
-
-
 def cameras(B=2):
-    """Three cameras, different intrinsics and yaws; sample 1 rotated a little against sample 0."""
-    return torch.stack([torch.stack([camera(0.0 + 0.2 * b, 11.0, 20.0, 12.0), camera(1.8 - 0.1 * b, 12.0, 17.0, 10.0),
-                                     camera(-2.3, 14.0, 22.5, 13.0)]) for b in range(B)])
-
-
-def se2(yaw, tx, ty):
-    T = torch.eye(4, dtype=DT)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=DT)
-    T[0, 3], T[1, 3] = tx, ty
-    return T
+    """Three cameras at 1.5 m, different intrinsics (f_y = 0.8 f_x) and yaws; sample 1 rotated a little
+    against sample 0."""
+    cam = lambda yaw, f, cx, cy: camera(yaw, f, 0.8 * f, cx, cy, 1.5)
+    return torch.stack([torch.stack([cam(0.0 + 0.2 * b, 11.0, 20.0, 12.0), cam(1.8 - 0.1 * b, 12.0, 17.0, 10.0),
+                                     cam(-2.3, 14.0, 22.5, 13.0)]) for b in range(B)])
 
 
 def radar_cloud(g, n):
@@ -540,9 +408,7 @@ def backbone_batch(seed, B=2, T=3):
 def backbone_ref(model, batch):
     cfg, enc = model.cfg, model.encoder
     H, W, C = cfg.bev_h, cfg.bev_w, cfg.dim
-    # P_bev: row embedding of h, column embedding of w, at index h * W + w
-    P_bev = torch.stack([torch.cat([enc.row_embed.weight[h], enc.col_embed.weight[w]])
-                         for h in range(H) for w in range(W)])[None]        # (1, N, C)
+    P_bev = learned_pos_ref(enc.row_embed, enc.col_embed)                    # (1, N, C)
     pos_map = P_bev[0].T.reshape(1, C, H, W)
     pts = torch.cat([torch.stack([cell_centres(cfg.pc_range, H, W)] * cfg.n_heights, 1),
                      enc.ref_3d[..., 2:]], -1)                               # heights: bev.py's (tested elsewhere)
@@ -551,9 +417,7 @@ def backbone_ref(model, batch):
         feats = model.image_features(batch["images"][:, i])                  # not an equation
         radar = radar_encoder_ref(model.radar_encoder, [r[i] for r in batch["radar"]], batch["ego_state"][:, i],
                                   pos_map).flatten(2).transpose(1, 2)
-        m = enc.ego_mlp
-        ego = layer_norm(torch.relu(lin(torch.relu(lin(batch["ego_state"][:, i], m[0])), m[2])), m[4])
-        q = enc.bev_embedding.weight[None] + ego[:, None]
+        q = enc.bev_embedding.weight[None] + ego_mlp_ref(enc.ego_mlp, batch["ego_state"][:, i])[:, None]   # Q^(0)
         uv, valid = project_ref(pts, batch["lidar2img"][:, i], IMG_HW)
         hist = None if bev is None else ego_align_ref(bev, batch["hist_cur_to_prev"][:, i], cfg.pc_range) \
             .flatten(2).transpose(1, 2)
