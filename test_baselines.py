@@ -15,6 +15,7 @@ from crisp import CRISPConfig
 from decoder import FutureDecoder
 from naive import DT, bilinear, camera, cell_centres, deform_attn_ref, ego_mlp_ref, layer_norm, learned_pos_ref, \
     lin, randomize, ref_2d, se2, tsa_ref
+from test_equations import sca_ref
 
 
 # ---- ViDAR latent rendering ----
@@ -204,6 +205,36 @@ def test_vidar_rendering_layer_output_replaces_the_current_value():
         for i, cur in ((0, q0), (1, q0), (2, outs[1])):
             (x, pos, _, _, _, ref, *_), out = seen[i][0]
             torch.testing.assert_close(out, tsa_ref(enc.layers[i].tsa, x, pos, hist_q, None, H, W, cur=cur, ref=ref))
+
+
+def naive_vidar_layer(layer, x, pos, hist, cur, cam_maps, uv, valid, H, W, ref):
+    """ViDAR's encoder layer with its latent rendering, in ViDAR's order: BEVFormer's self_attn (TSA) and
+    norms.0 (held by our TSA), cross_attn (SCA) + residual and norms.1, then the latent rendering, whose
+    output REPLACES the query (no residual around it), then ffn + residual and norms.2."""
+    q = tsa_ref(layer.tsa, x, pos, hist, None, H, W, cur=cur, ref=ref)
+    q = layer_norm(q + sca_ref(layer.sca, q, cam_maps, uv, valid), layer.cross_norm)
+    q = naive_latent_rendering(layer.latent, q, H, W)
+    ffn = layer.ffn.net
+    return layer_norm(q + lin(torch.relu(lin(q, ffn[0])), ffn[3]), layer.norm)
+
+
+def test_the_latent_rendering_layer_follows_vidars_layer_order_and_feeds_the_next_tsa():
+    """The whole rendering layer (TSA, SCA, the rendering, FFN, norms) against ViDAR's layer order written
+    out, and the next layer's TSA reads that layer's output as its current value."""
+    g = torch.Generator().manual_seed(4)
+    H, W, C = 4, 6, 16
+    enc = standard_encoder(4, rendering="latent", render_layer=1)
+    feats, l2i, ego = encoder_inputs(g)
+    hist = torch.randn(2, C, H, W, generator=g, dtype=DT)
+    calls = []
+    for layer in enc.layers:
+        layer.register_forward_hook(lambda mod, args, out: calls.append((args, out)))
+    with torch.no_grad():
+        enc(feats, l2i, (48, 96), ego, hist=hist)
+        (x, pos, hq, _, _, uv, valid, _, ref, _, cur), out = calls[1]
+        expect = naive_vidar_layer(enc.layers[1], x, pos, hq, cur, feats, uv, valid, H, W, ref)
+        torch.testing.assert_close(out, expect, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(calls[2][0][-1], expect, rtol=1e-10, atol=1e-10)   # layer 2's current value
 
 
 def test_radar_primed_tsa_attends_over_its_own_primed_query():
