@@ -6,8 +6,10 @@
     fork_map, fork_list_map      jobs side by side in forked 1-thread processes: on 2 CPU cores two 1-thread
                                  trainings beat two 2-thread trainings in turn (small ops scale badly over threads)
 """
+import contextlib
 import os
 import pickle
+import queue as queue_mod
 import signal
 import threading
 import time
@@ -85,10 +87,8 @@ class StopSignals:
     def _handle(self, signum, frame):
         self.signum = signum
         for pid in self.children() if self.children else ():
-            try:
+            with contextlib.suppress(ProcessLookupError):           # a job that has just ended
                 os.kill(pid, signum)
-            except ProcessLookupError:
-                pass
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
@@ -162,12 +162,10 @@ def _stop_all(running, queue, log, timeout=120):
         p.terminate()
     deadline = time.time() + timeout
     while running and time.time() < deadline:
-        try:
+        with contextlib.suppress(queue_mod.Empty):
             kind, name, payload = queue.get(timeout=1)
             if kind == "log":
                 log(payload)
-        except Exception:                                  # queue.Empty
-            pass
         for n in [n for n, p in running.items() if not p.is_alive()]:
             running.pop(n).join()
 
