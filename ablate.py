@@ -28,8 +28,8 @@ from detect import evaluate_detections
 from checkpoint import CheckpointError, atomic_save, atomic_write_json
 from finetune import class_names_for, predict_detections, train_detector
 from parallel import cpu_procs, fork_list_map, fork_map
-from train import (ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, make_pool, run_main, setup_run,
-                   train, write_json)
+from train import (ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, git_commit, make_pool, run_main,
+                   scene_config, setup_run, train, write_json)
 
 # The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
 # in order; the paired differences compare each row with the one above it.
@@ -151,13 +151,34 @@ def _det_metrics(metrics):
     return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
 
 
-def _row_key(cfg, tc, seed, render_history):
-    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once."""
+# the files whose code a row's numbers depend on (model, data, training, finetuning, the row itself)
+ROW_SOURCES = ("backbone.py", "bev.py", "crisp.py", "data.py", "decoder.py", "detect.py", "losses.py", "radar.py",
+               "nuscenes_data.py", "train.py", "finetune.py", "ablate.py")
+SOURCE_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def source_hash(files=ROW_SOURCES):
+    """sha1 over the source of `files` (in SOURCE_DIR): a row trained by other code gets another key."""
+    h = hashlib.sha1()
+    for name in files:
+        with open(os.path.join(SOURCE_DIR, name), "rb") as f:
+            h.update(name.encode() + b"\0" + f.read())
+    return h.hexdigest()
+
+
+def _row_key(cfg, tc, seed, render_history, det_fraction):
+    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once. The
+    code (source_hash), the model config, the whole synthetic-world config, the budget and data flags, the
+    seeds, the detection label fraction, the device, the default dtype and the torch version."""
     keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
-            "val_scenes", "val_seed", "epochs", "img_ckpt", "data", "dataroot", "version", "val_scene_list",
-            "det_steps", "backbone_lr_mult", "pretrain_interval", "detect_interval", "lidar_sweeps")
-    blob = json.dumps({"cfg": cfg.to_dict(), "tc": {k: getattr(tc, k) for k in keys}, "seed": seed,
-                       "base_seed": tc.seed, "render_history": render_history}, sort_keys=True)
+            "val_scenes", "val_seed", "epochs", "img_ckpt", "img_ckpt_style", "data", "dataroot", "version",
+            "val_scene_list", "det_steps", "backbone_lr_mult", "pretrain_interval", "detect_interval",
+            "lidar_sweeps", "device", "bf16")
+    world = asdict(scene_config(replace(cfg, history=render_history)))
+    blob = json.dumps({"code": source_hash(), "cfg": cfg.to_dict(), "world": world,
+                       "tc": {k: getattr(tc, k) for k in keys}, "seed": seed, "base_seed": tc.seed,
+                       "render_history": render_history, "det_fraction": det_fraction,
+                       "dtype": str(torch.get_default_dtype()), "torch": torch.__version__}, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -185,7 +206,7 @@ def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
-           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0}
+           "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0, "commit": git_commit()}
     atomic_save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
     atomic_write_json(res, os.path.join(row_dir, "row.json"), indent=None)   # last: marks the row finished
     return res, {"preds": preds, "gts": gts}
@@ -305,7 +326,7 @@ def run_table(cfg, tc, log, t_start, over=()):
         if row_cfg.history != render_h:
             tr, va, de = (HistoryView(p, row_cfg.history) for p in (pool, val_pool, det_pool))
         for s in seeds:
-            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h))
+            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h, det_fraction))
             jobs[name, s] = (row_cfg, tc, s, tr, va, de, det_fraction, name, d)
     todo = [k for k, a in jobs.items() if read_cached_row(a[-1], f"{k[0]} seed {k[1]}", log) is None]
     procs = cpu_procs(tc, len(todo))

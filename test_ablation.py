@@ -3,6 +3,7 @@ statistics (mean +- std, paired bootstrap intervals) behave as their definitions
 and one whole table on a very small config (JSON with every row and per-seed numbers, rows cached)."""
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -332,3 +333,24 @@ def test_a_seed_drawn_twice_weighs_twice_in_the_detection_difference():
     got = detection_difference(preds_a, preds_b, gts, classes, n_boot=25, seed=9)
     for j, k in enumerate(DET_COLUMNS):
         assert got[k][1:] == pytest.approx((lo[j], hi[j]), abs=1e-12), k
+
+
+def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, monkeypatch):
+    """A row is reused only when nothing it depends on changed: editing a model file (in a copy of the
+    sources), the world config or the detection label fraction gives a new key, and so a retrained row."""
+    import shutil
+    for f in ablate.ROW_SOURCES:
+        shutil.copy(os.path.join(os.path.dirname(ablate.__file__), f), tmp_path / f)
+    monkeypatch.setattr(ablate, "SOURCE_DIR", str(tmp_path))
+    cfg = CRISPConfig.preset("tiny", **SMALL)
+    tc = table_args(["--tiny", "--table", "tsa"])[2]
+    key = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) == key
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.5) != key                       # label fraction
+    assert ablate._row_key(cfg, tc, 0, cfg.history + 1, 0.25) != key                  # the rendered world
+    with open(tmp_path / "radar.py", "a") as f:
+        f.write("\n# an edit\n")
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != key                       # the code
+    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    monkeypatch.setattr(ablate, "scene_config", lambda c: replace(scene_config(c), lidar_n_beams=5))
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited                    # a world setting
