@@ -62,11 +62,12 @@ def deform_conv2d(input, offset, weight, bias=None, stride=(1, 1), padding=(0, 0
         out[b, o, i, j] = bias[o] + sum_{c, k} weight[o, c, k] * m_k(i, j) * x_c(p_k(i, j))
         p_k(i, j) = (i s_h - pad_h + a_k dil_h + dy_k(i, j),  j s_w - pad_w + b_k dil_w + dx_k(i, j))
 
-    for kernel tap k = a_k * kw + b_k. x_c(p) is bilinear in pixel coordinates (pixel i at i), a corner
-    outside the image contributing zero. Layouts: input (B, C_in, H, W); weight (C_out, C_in / groups,
-    kh, kw); offset (B, 2 * G * kh * kw, H_out, W_out), channel 2 (g kh kw + k) = dy and + 1 = dx of
-    tap k in offset group g (groups of C_in / G consecutive input channels); mask (B, G kh kw, H_out,
-    W_out) or None (= 1). Returns (B, C_out, H_out, W_out).
+    for kernel tap k = a_k * kw + b_k. x_c(p) is bilinear in pixel coordinates (pixel i at i) over the
+    cell of floor(p), a corner outside the image contributing zero; a sample with p_y <= -1, p_y >= H,
+    p_x <= -1 or p_x >= W is zero with zero gradients, as in both kernels. Layouts: input (B, C_in, H, W);
+    weight (C_out, C_in / groups, kh, kw); offset (B, 2 * G * kh * kw, H_out, W_out), channel
+    2 (g kh kw + k) = dy and + 1 = dx of tap k in offset group g (groups of C_in / G consecutive input
+    channels); mask (B, G kh kw, H_out, W_out) or None (= 1). Returns (B, C_out, H_out, W_out).
     """
     (sh, sw), (ph, pw), (dh, dw) = _pair(stride), _pair(padding), _pair(dilation)
     B, C, H, W = input.shape
@@ -82,21 +83,34 @@ def deform_conv2d(input, offset, weight, bias=None, stride=(1, 1), padding=(0, 0
         raise ValueError(f"weight: expected (C_out, C_in / groups, kh, kw) with C_in={C}, got {tuple(weight.shape)}")
     if mask is not None and tuple(mask.shape) != (B, G * K, Ho, Wo):
         raise ValueError(f"mask: expected shape {(B, G * K, Ho, Wo)}, got {tuple(mask.shape)}")
-    dev, dt = input.device, input.dtype
-    # regular sampling positions (K, Ho, Wo), then the learned offsets: (B, G, K, Ho, Wo) each
+    # sampling positions p = regular grid + learned offset, in pixels (pixel i at i): (B, G, K, Ho, Wo) each;
+    # in float32 at least (torchvision's autocast runs the op in float32): bfloat16 spaces values by 0.5 near 100
+    dev, dt = input.device, torch.promote_types(input.dtype, torch.float32)
     a, b = torch.arange(kh, device=dev, dtype=dt) * dh, torch.arange(kw, device=dev, dtype=dt) * dw
     base_y = (torch.arange(Ho, device=dev, dtype=dt) * sh - ph)[None, :, None] + a.repeat_interleave(kw)[:, None, None]
     base_x = (torch.arange(Wo, device=dev, dtype=dt) * sw - pw)[None, None, :] + b.repeat(kh)[:, None, None]
-    off = offset.view(B, G, K, 2, Ho, Wo)
+    off = offset.to(dt).view(B, G, K, 2, Ho, Wo)
     py, px = base_y + off[:, :, :, 0], base_x + off[:, :, :, 1]
-    # pixel coordinate p -> grid_sample's align_corners=False coordinate (2p + 1) / size - 1; zeros
-    # padding then gives the per-corner zero of the reference kernels
-    grid = torch.stack([(2 * px + 1) / W - 1, (2 * py + 1) / H - 1], -1)  # (B, G, K, Ho, Wo, 2)
-    cols = F.grid_sample(input.reshape(B * G, C // G, H, W), grid.view(B * G, K * Ho, Wo, 2), mode="bilinear",
-                         padding_mode="zeros", align_corners=False)     # (B*G, C/G, K*Ho, Wo)
-    cols = cols.view(B, G, C // G, K, Ho, Wo)
+    # bilinear over the cell of floor(p), as both kernels: at a whole-pixel p that is the cell (p, p + 1),
+    # so the offset gradient is the forward difference x(p + 1) - x(p) (a normalised grid_sample
+    # coordinate can round to just below p and give the backward one). ly, lx carry the gradient.
+    y0, x0 = py.detach().floor(), px.detach().floor()
+    ly, lx = py - y0, px - x0
+    # a sample with p_y <= -1 or p_y >= H (or so in x) is zero, gradients included (the kernels' early
+    # return); inside, a one-pixel zero border makes all four corners rows of the padded map
+    inside = (py > -1) & (py < H) & (px > -1) & (px < W)
+    Wp, HWp = W + 2, (H + 2) * (W + 2)
+    top = ((torch.where(inside, y0, -1) + 1) * Wp + torch.where(inside, x0, -1) + 1).long()  # corner (y0, x0)
+    top = top + torch.arange(B * G, device=dev).view(B, G, 1, 1, 1) * HWp     # row in the (b, g) map
+    idx = torch.stack([top, top + 1, top + Wp, top + Wp + 1], -1)           # (B, G, K, Ho, Wo, 4)
+    wts = torch.stack([(1 - ly) * (1 - lx), (1 - ly) * lx, ly * (1 - lx), ly * lx], -1) * inside[..., None]
     if mask is not None:
-        cols = cols * mask.view(B, G, 1, K, Ho, Wo)
+        wts = wts * mask.to(dt).view(B, G, K, Ho, Wo, 1)
+    # m_k x_c(p_k): the padded (b, g) maps as rows of one table (B G (H+2)(W+2), C/G), and per sample the
+    # weighted sum of its four corner rows in one op (embedding_bag: per-sample weights, with their gradient)
+    table = F.pad(input.to(dt), (1, 1, 1, 1)).view(B, G, C // G, HWp).transpose(2, 3).reshape(B * G * HWp, C // G)
+    cols = F.embedding_bag(idx.view(-1, 4), table, mode="sum", per_sample_weights=wts.view(-1, 4))
+    cols = cols.to(input.dtype).view(B, G, K, Ho * Wo, C // G).permute(0, 1, 4, 2, 3)   # (B, G, C/G, K, Ho*Wo)
     n_wg = C // C_g                                                          # weight groups
     # (B, C, K, Ho, Wo) -> (B, groups, C_in/groups * K, Ho*Wo), index c * K + k as weight.flatten(1)
     cols = cols.reshape(B, n_wg, C_g * K, Ho * Wo)

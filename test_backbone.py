@@ -19,8 +19,9 @@ from radar import pillarize
 
 def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask):
     """Loop transcription of modulated deformable convolution (DCNv2, torchvision / mmcv layout), float64:
-    per output pixel and kernel tap the sampling point p = base + (dy, dx), bilinear sampling from the
-    four neighbouring pixels with each corner outside the image read as zero, times the mask."""
+    per output pixel and kernel tap the sampling point p = base + (dy, dx), bilinear sampling over the
+    cell of floor(p) (the kernels' convention) with each corner outside the image read as zero, zero
+    when p_y <= -1, p_y >= H, p_x <= -1 or p_x >= W, times the mask."""
     B, C, H, W = x.shape
     C_out, C_g, kh, kw = weight.shape
     K = kh * kw
@@ -62,6 +63,51 @@ def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask
     return out
 
 
+def naive_deform_conv2d_offset_grad(x, offset, weight, stride, padding, dilation, mask, grad_out):
+    """Loop transcription of the reference kernels' offset gradient (torchvision's get_coordinate_weight,
+    mmcv's dmcn_get_coordinate_weight), float64: d sum(grad_out * out) / d offset. Per sample the
+    derivative of the bilinear form over the cell of floor(p) (corners outside the image read as zero),
+    zero when p_y <= -1, p_y >= H, p_x <= -1 or p_x >= W. At a whole-pixel p it is the forward
+    difference: d/dy = x(y + 1, x) - x(y, x)."""
+    B, C, H, W = x.shape
+    C_out, C_g, kh, kw = weight.shape
+    K = kh * kw
+    G = offset.shape[1] // (2 * K)
+    Ho, Wo = offset.shape[-2:]
+    n_wg = C // C_g
+
+    def pix(b, c, yy, xx):
+        return float(x[b, c, yy, xx]) if 0 <= yy < H and 0 <= xx < W else 0.0
+
+    def d_bilinear(b, c, y, xq):
+        if y <= -1 or y >= H or xq <= -1 or xq >= W:
+            return 0.0, 0.0
+        y0, x0 = math.floor(y), math.floor(xq)
+        ly, lx = y - y0, xq - x0
+        v00, v01, v10, v11 = pix(b, c, y0, x0), pix(b, c, y0, x0 + 1), pix(b, c, y0 + 1, x0), pix(b, c, y0 + 1, x0 + 1)
+        return (1 - lx) * (v10 - v00) + lx * (v11 - v01), (1 - ly) * (v01 - v00) + ly * (v11 - v10)
+
+    grad = torch.zeros(offset.shape, dtype=torch.float64)
+    for b in range(B):
+        for c in range(C):
+            g, wg, ci = c // (C // G), c // C_g, c % C_g
+            outs = range(wg * (C_out // n_wg), (wg + 1) * (C_out // n_wg))
+            for a in range(kh):
+                for bb in range(kw):
+                    k = a * kw + bb
+                    cy, cx = 2 * (g * K + k), 2 * (g * K + k) + 1
+                    for i in range(Ho):
+                        for j in range(Wo):
+                            y = i * stride[0] - padding[0] + a * dilation[0] + float(offset[b, cy, i, j])
+                            xq = j * stride[1] - padding[1] + bb * dilation[1] + float(offset[b, cx, i, j])
+                            m = float(mask[b, g * K + k, i, j]) if mask is not None else 1.0
+                            s = m * sum(float(grad_out[b, o, i, j]) * float(weight[o, ci, a, bb]) for o in outs)
+                            gy, gx = d_bilinear(b, c, y, xq)
+                            grad[b, cy, i, j] += s * gy
+                            grad[b, cx, i, j] += s * gx
+    return grad
+
+
 def _dcn_case(B=2, C=4, H=5, W=7, C_out=6, groups=1, G=2, k=(3, 3), stride=(2, 1), padding=(1, 2),
               dilation=(1, 2), seed=0, scale=2.5):
     g = torch.Generator().manual_seed(seed)
@@ -83,8 +129,12 @@ def test_deform_conv2d_equals_the_naive_float64_reference(groups, G):
     ref = naive_deform_conv2d(*args)
     assert got.dtype == torch.float64 and got.shape == ref.shape == (2, 6, 3, 7)
     torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
-    # the samples outside the image matter: with them the result is not the clamped-border one
     x, off, w, b, s, p, d, m = args
+    go = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    o = off.clone().requires_grad_()
+    deform_conv2d(x, o, w, b, s, p, d, m).backward(go)
+    torch.testing.assert_close(o.grad, naive_deform_conv2d_offset_grad(x, off, w, s, p, d, m, go), rtol=1e-10, atol=1e-10)
+    # the samples outside the image matter: with them the result is not the clamped-border one
     assert (off.abs() > 2).float().mean() > 0.2
     torch.testing.assert_close(deform_conv2d(x, off, w, None, s, p, d, None), naive_deform_conv2d(x, off, w, None, s, p, d, None),
                                rtol=1e-10, atol=1e-10)
@@ -98,6 +148,61 @@ def test_deform_conv2d_gradcheck():
     inputs = [t.clone().requires_grad_(True) for t in (x, off, w, b, m)]
     assert torch.autograd.gradcheck(lambda x, off, w, b, m: deform_conv2d(x, off, w, b, s, p, d, m), inputs,
                                     eps=1e-6, atol=1e-6)
+
+
+# map sizes whose normalised grid_sample round trip sent some whole-pixel sample one rounding step below
+# the pixel (backward difference); with padding 1, 8 and 16 differed only at the border taps p = -1
+WHOLE_PIXEL_SIZES = [(5, 7), (11, 12), (8, 16), (13, 23), (20, 29)]
+
+
+@pytest.mark.parametrize("H,W", WHOLE_PIXEL_SIZES)
+def test_deform_conv2d_offset_gradient_at_whole_pixels_is_the_kernels_forward_difference(H, W):
+    # every sample on a whole pixel: zero offsets (each DCN layer at init) and whole-pixel offsets, some
+    # landing on or beyond the border (p = -1, p = H: zero, zero gradient, as the kernels)
+    g = torch.Generator().manual_seed(H * 100 + W)
+    x = torch.randn(1, 2, H, W, generator=g, dtype=torch.float64)
+    w = torch.randn(3, 2, 3, 3, generator=g, dtype=torch.float64)
+    go = torch.randn(1, 3, H, W, generator=g, dtype=torch.float64)
+    mask = torch.rand(1, 18, H, W, generator=g, dtype=torch.float64)          # 2 offset groups
+    args = ((1, 1), (1, 1), (1, 1))
+    for off in (torch.zeros(1, 36, H, W, dtype=torch.float64),
+                torch.randint(-2, 3, (1, 36, H, W), generator=g).to(torch.float64)):
+        ref = naive_deform_conv2d_offset_grad(x, off, w, *args, mask, go)
+        ref_out = naive_deform_conv2d(x, off, w, None, *args, mask)
+        for dtype, tol in ((torch.float32, 1e-4), (torch.float64, 1e-10)):
+            o = off.to(dtype).requires_grad_()
+            out = deform_conv2d(x.to(dtype), o, w.to(dtype), None, *args, mask.to(dtype))
+            out.backward(go.to(dtype))
+            torch.testing.assert_close(out.double(), ref_out, rtol=tol, atol=tol)
+            torch.testing.assert_close(o.grad.double(), ref, rtol=tol, atol=tol)
+
+
+def test_dcn_layer_gradient_at_init_is_the_kernels():
+    # ModulatedDeformConv2d at init (zero conv_offset: offsets 0, mask 0.5): the gradient reaching the
+    # conv_offset bias is the kernels' offset gradient summed over the batch and positions
+    torch.manual_seed(0)
+    layer = ModulatedDeformConv2d(2, 3, 3, stride=1, padding=1).double()
+    x = torch.randn(2, 2, 13, 23, dtype=torch.float64)
+    go = torch.randn(2, 3, 13, 23, dtype=torch.float64)
+    layer(x).backward(go)
+    zero = torch.zeros(2, 18, 13, 23, dtype=torch.float64)
+    ref = naive_deform_conv2d_offset_grad(x, zero, layer.weight.detach(), (1, 1), (1, 1), (1, 1),
+                                          torch.full((2, 9, 13, 23), 0.5, dtype=torch.float64), go)
+    # conv_offset channels [o1 (9), o2 (9)] are the kernel's offset channels 0..17 in order
+    torch.testing.assert_close(layer.conv_offset.bias.grad[:18], ref.sum((0, 2, 3)), rtol=1e-10, atol=1e-10)
+
+
+def test_deform_conv2d_samples_bfloat16_inputs_at_float32_positions():
+    # 1x1 kernel: out = x(j + 0.25). Beyond column 64, j + 0.25 is no bfloat16 number (spacing 0.5)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 1, 2, 128, generator=g).bfloat16()
+    off = torch.zeros(1, 2, 2, 128, dtype=torch.bfloat16)
+    off[:, 1] = 0.25
+    w = torch.ones(1, 1, 1, 1, dtype=torch.bfloat16)
+    out = deform_conv2d(x, off, w)
+    assert out.dtype == torch.bfloat16
+    ref = naive_deform_conv2d(x.double(), off.double(), w.double(), None, (1, 1), (0, 0), (1, 1), None)
+    torch.testing.assert_close(out.double(), ref, rtol=1e-2, atol=1e-2)
 
 
 def test_deform_conv2d_with_zero_offsets_and_unit_mask_is_conv2d():
