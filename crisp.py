@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from backbone import ResNetFPN, TinyImageEncoder
 from bev import BEVEncoder, ego_align
 from decoder import FutureDecoder
-from losses import occupancy_to_points, pretrain_loss, pretrain_targets, thin_points
+from losses import DENSE_LOSSES, occupancy_to_points, pretrain_loss, pretrain_targets, thin_points
 from radar import RadarEncoder
 
 IMG_MEAN, IMG_STD = 0.5, 0.25   # the synthetic images are normalised as (rgb - 0.5) / 0.25
@@ -74,6 +74,9 @@ class CRISPConfig:
     dec_points: int = 4
     w_tau: list = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])    # tau = 0..n_future
     lambda_dense: float = 1.0
+    dense_loss: str = "vidar"        # L_dense: "vidar" (ViDAR's dense voxel loss: Gumbel-max depths on rays to every
+                                     # 4th voxel, Chamfer to the LiDAR points) | "bce" (per-voxel BCE on ray-traversal
+                                     # occupancy targets, our alternative)
     target_thin: float = 1.0         # training targets thinned to one LiDAR point per 1 m voxel (ViDAR)
     # data / schedule (shared with the data loader)
     history: int = 1                 # history frames (0.5 s apart); 0 = single frame
@@ -91,7 +94,8 @@ class CRISPConfig:
     def __post_init__(self):
         checks = {"modality": ("camera_radar", "camera"), "rendering": ("multimodal", "latent"),
                   "fusion": ("innovation", "scalar", "full"), "img_backbone": ("tiny", "resnet50", "resnet101"),
-                  "img_style": ("pytorch", "caffe"), "radar_doppler": ("compensated", "raw")}
+                  "img_style": ("pytorch", "caffe"), "radar_doppler": ("compensated", "raw"),
+                  "dense_loss": DENSE_LOSSES}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
@@ -283,18 +287,22 @@ class CRISP(nn.Module):
     def target_key(self):
         """What the sample-only training targets depend on (see sample_targets)."""
         cfg = self.cfg
-        return (tuple(cfg.pc_range), cfg.occ_bins, cfg.bev_h, cfg.bev_w, cfg.target_thin, cfg.n_future)
+        return (tuple(cfg.pc_range), cfg.occ_bins, cfg.bev_h, cfg.bev_w, cfg.target_thin, cfg.n_future,
+                cfg.dense_loss)
 
     def sample_targets(self, sample):
-        """(thinned LiDAR points per frame, occupancy targets (T+1, Z, H, W)) of one sample: a function
-        of the sample and target_key() only, so they can be built once per sample (train.py does)."""
+        """(thinned LiDAR points per frame, occupancy targets (T+1, Z, H, W) for dense_loss "bce", else None)
+        of one sample: a function of the sample and target_key() only, so they can be built once per sample
+        (train.py does)."""
         cfg, n = self.cfg, self.cfg.n_future + 1
         return pretrain_targets(sample["lidar_points"][:n], sample["lidar_origin"][:n], cfg.pc_range,
-                                (cfg.occ_bins, cfg.bev_h, cfg.bev_w), cfg.target_thin)
+                                (cfg.occ_bins, cfg.bev_h, cfg.bev_w), cfg.target_thin, cfg.dense_loss == "bce")
 
     def forward(self, batch):
         """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "target_lidar" / "target_occ"
-        when its "target_key" is this model's, else builds the targets."""
+        when its "target_key" is this model's, else builds the targets. The "vidar" L_dense draws Gumbel
+        noise in train mode, per sample (its scene_seed) from a key of the global RNG (losses.py:
+        sample_generators), and none in eval mode, where, like dropout, it is off."""
         cfg = self.cfg
         self._check_lidar(batch, cfg.n_future)
         logits = self.occupancy(batch, cfg.n_future)
@@ -304,7 +312,8 @@ class CRISP(nn.Module):
         else:
             lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
         return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,
-                             cfg.w_tau, cfg.lambda_dense, occ_targets=occ)
+                             cfg.w_tau, cfg.lambda_dense, occ_targets=occ, dense_loss=cfg.dense_loss,
+                             noise=self.training, sample_ids=batch.get("scene_seed"))
 
     @torch.no_grad()
     def forecast(self, batch, n_future=None, logits=None):

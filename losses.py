@@ -3,8 +3,11 @@
 Eq. (18):  L = sum_{tau=0}^{T_fut} w_tau (L_occ^(tau) + lambda_dense * L_dense^(tau)),
 where tau = 0 is the auxiliary current-frame prediction and tau = 1..T_fut the future ones.
   L_occ   = sparse_ray_loss (ViDAR's sparse LiDAR occupancy classification loss),
-  L_dense = dense_occupancy_loss on occupancy_targets (dense voxel occupancy reconstruction).
-Metrics (point cloud forecasting): chamfer_distance, ray_aee, crop_to_range.
+  L_dense = vidar_dense_loss (ViDAR's dense voxel loss: depths rendered on rays to every 4th voxel, Chamfer
+            to the LiDAR points; the default), or dense_occupancy_loss on occupancy_targets (a per-voxel BCE,
+            our alternative: dense_loss="bce").
+Metrics (point cloud forecasting): chamfer_distance, ray_aee, crop_to_range; chamfer_loss is chamfer_distance
+with O(N + M) autograd memory, for training.
 
 The ray utilities (voxel_index, sample_volume, ray_depths, occupancy_to_points, points_to_occupancy)
 turn an occupancy volume into a point set along rays (ViDAR's protocol) and back. Volumes are
@@ -242,12 +245,10 @@ def dense_occupancy_loss(logits, targets):
     out), because free voxels outnumber occupied ones by orders of magnitude and a plain mean
     would be minimised by predicting "empty" everywhere. No observed voxel -> logits.sum() * 0.
 
-    Reading of the paper: CRISP calls L_dense a "dense voxel occupancy reconstruction loss"; we
-    take it literally as per-voxel occupancy classification against LiDAR ray-traversal targets.
-    ViDAR's released code instead renders depths on query rays with a straight-through (hard
-    Gumbel) argmax and applies a Chamfer loss to the LiDAR points. The voxel reading follows the
-    paper's words, is cheap (one BCE over the grid) and gives dense supervision of free space,
-    which the sparse ray loss only constrains relatively along each ray.
+    Our alternative L_dense (dense_loss="bce"; the default is ViDAR's vidar_dense_loss, which the paper
+    adopts): the paper's "dense voxel occupancy reconstruction loss" read literally, as per-voxel occupancy
+    classification against LiDAR ray-traversal targets. It supervises free space densely, which the sparse
+    ray loss only constrains relatively along each ray.
     """
     if targets.shape != logits.shape:
         raise ValueError(f"targets must match logits (Z, H, W) = {tuple(logits.shape)}, got {tuple(targets.shape)}")
@@ -257,17 +258,112 @@ def dense_occupancy_loss(logits, targets):
     return torch.stack(terms).mean() if terms else logits.sum() * 0
 
 
+DENSE_LOSSES = ("vidar", "bce")
+
+
+def vidar_render(logits, origin, pc_range, interval=4, noise=True, generator=None):
+    """The rendering of ViDAR's dense voxel loss (vidar_dense_loss) for one volume: a depth per dense ray.
+
+    Grid units are voxels (x / dx, y / dy, z / dz from the volume's min corner). Rays u_j run from the
+    LiDAR origin o to the centres c_j = (i + 1/2) size / n of the coarse grid of every `interval`-th voxel
+    along x, y and z (n = size // interval per axis, at least 1; rays ordered x, then y, then z): a set
+    fixed by the grid, not by the LiDAR. Samples t_k = k + 1/2 voxels, k = 0..K-1, up to the farthest
+    corner of the volume; l_jk = trilinear logit at o + t_k u_j, -inf outside the volume (|g| >= 1 in
+    grid_sample's coordinates). The depth is a hard Gumbel-max draw from softmax_k(l_jk), detached, made
+    differentiable by a straight-through factor (1 in value):
+        k*_j = argmax_k (l_jk + g_jk),  g = -log(-log U),  U ~ Uniform(0, 1)  (R, K)
+        D_j  = t_{k*_j} (1 - sg(P_j) + P_j),   P_j = sum_{k > k*_j} softmax_k(l_jk)
+    so the gradient reaches the logits through P_j only, the probability mass beyond the drawn depth.
+
+    logits (Z, H, W); origin (3,) in the ego frame (metres). noise=False: g = 0 (k* = argmax_k l_jk, ViDAR's
+    test-time depth), deterministic. generator: of U (default: the global RNG of the logits' device), drawn
+    for every ray and sample, inside the volume or not. Computed in float32 at least, as ViDAR's head
+    (force_fp32). Returns o (3,), the unit directions u (R', 3) and the depths D (R',) of the rays that
+    enter the volume, in grid units; rendered points o + D u.
+    """
+    _check_volume(logits)
+    _check_origin(origin)
+    Z, H, W = logits.shape
+    dt = torch.promote_types(logits.dtype, torch.float32)
+    vol = logits.to(dt)
+    r = _range(pc_range)
+    lo, hi = vol.new_tensor(r[:3]), vol.new_tensor(r[3:])
+    size = vol.new_tensor([W, H, Z])                                        # voxels along x, y, z
+    o = (origin.to(dt) - lo) / (hi - lo) * size                             # (3,)
+    axes = [(torch.arange(n, dtype=dt, device=vol.device) + 0.5) * (s / n)
+            for s in (W, H, Z) for n in [max(1, s // interval)]]
+    u = F.normalize(torch.cartesian_prod(*axes) - o, dim=-1)               # (R, 3)
+    far = float((torch.cartesian_prod(*[vol.new_tensor([0.0, s]) for s in (W, H, Z)]) - o).norm(dim=1).max())
+    t = torch.arange(max(1, math.floor(far - 0.5) + 1), dtype=dt, device=vol.device) + 0.5   # (K,) all t_k <= far
+    g = 2 * (o + u[:, None] * t[:, None]) / size - 1                         # (R, K, 3) grid_sample's [-1, 1]
+    lgt = F.grid_sample(vol[None, None], g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="zeros",
+                        align_corners=False).view(g.shape[:2])               # (R, K)
+    lgt = lgt.masked_fill((g.abs() >= 1).any(-1), float("-inf"))
+    gumbel = -torch.log(-torch.log(torch.rand(lgt.shape, generator=generator, device=vol.device, dtype=dt))) \
+        if noise else torch.zeros_like(lgt)
+    seen = torch.isfinite(lgt).any(1)                                        # rays that enter the volume
+    lgt, gumbel, u = lgt[seen], gumbel[seen], u[seen]
+    k_star = (lgt + gumbel).argmax(1)                                        # (R',) the drawn sample
+    beyond = (torch.arange(len(t), device=vol.device) > k_star[:, None]).to(dt)
+    p_next = (lgt.softmax(1) * beyond).sum(1)                                # (R',) mass beyond the depth
+    return o, u, t[k_star] * (1 - p_next.detach() + p_next)
+
+
+def vidar_dense_loss(logits, origin, points, pc_range, interval=4, noise=True, generator=None):
+    """ViDAR's dense voxel occupancy loss for one volume (its head's `use_dense_loss` branch) -> scalar.
+
+        L_dense = CD(0.1 (P_rend - o), 0.1 (P_gt - o)),
+        CD(A, B) = 1/2 (mean_a min_b |a - b|^2 + mean_b min_a |b - a|^2)
+
+    in grid units (voxels), o the LiDAR origin: P_rend = o + D_j u_j, the depths that vidar_render draws on
+    the dense rays (the gradient flows through its straight-through factor only: the Chamfer term pulling
+    a rendered point outwards raises the probability mass beyond its depth); P_gt = `points` strictly
+    inside the volume (grid coordinates in (0, size)).
+    logits (Z, H, W); origin (3,) and points (M, 3) in the ego frame (metres); interval, noise, generator:
+    vidar_render's. A frame with no LiDAR point inside the volume gives logits.sum() * 0 (ViDAR skips it),
+    as does one whose rays all miss the volume.
+    """
+    _check_points(points)
+    o, u, depth = vidar_render(logits, origin, pc_range, interval, noise, generator)
+    r = _range(pc_range)
+    lo, hi = o.new_tensor(r[:3]), o.new_tensor(r[3:])
+    size = o.new_tensor(logits.shape[::-1])                                  # (W, H, Z)
+    gt = (points.to(o.dtype) - lo) / (hi - lo) * size                        # (M, 3) grid units
+    gt = gt[((gt > 0) & (gt < size)).all(1)]
+    if len(gt) == 0 or len(depth) == 0:
+        return logits.sum() * 0
+    return chamfer_loss(0.1 * u * depth[:, None], 0.1 * (gt - o))
+
+
+def sample_generators(sample_ids, device):
+    """Generators of vidar_dense_loss's Gumbel draws, one per sample, seeded by (key, the sample's id), the key
+    one draw from the global RNG per call. All DDP ranks draw the same key, so a sample's noise does not depend
+    on the rank or the batch position that computes it (N ranks compute what one process computes); train.py
+    seeds and checkpoints the global RNG, so the noise is that of the seed and --resume replays it."""
+    key = int(torch.randint(0, 2 ** 62, ()))
+    return [torch.Generator(device=device).manual_seed((key + int(i) * 0x9E3779B97F4A7C15) % 2 ** 63)
+            for i in (sample_ids.tolist() if torch.is_tensor(sample_ids) else sample_ids)]
+
+
 def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, lambda_dense,
-                  step=None, n_samples=None, occ_targets=None):
+                  step=None, n_samples=None, occ_targets=None, dense_loss="vidar", noise=True, generator=None,
+                  sample_ids=None):
     """CRISP pretraining loss, Eq. (18) -> dict of scalars.
 
     logits_per_step: list over tau = 0..T of (B, Z, H, W) occupancy logits (tau = 0: current frame);
     lidar_points: list (B) of list (T+1) of (M, 3) LiDAR points, each in its frame's ego frame;
     lidar_origin: (B, T+1, 3); w_tau: T+1 frame weights; lambda_dense: weight of L_dense.
-    occ_targets: None, or list (B) of (T+1, Z, H, W) occupancy_targets of those points (they depend on
-    the sample only, so train.py builds them once per sample instead of every step).
-    Returns {"occ_0", "dense_0", ..., "occ_T", "dense_T", "loss"}; per-step terms are batch means.
+    dense_loss: L_dense, "vidar" (vidar_dense_loss) or "bce" (dense_occupancy_loss). "vidar": noise (False:
+    deterministic depths), and the generator of the Gumbel draws: `generator` if given, else one per sample
+    from sample_generators(sample_ids) (B ids, e.g. the batch's scene_seed) if given, else the global RNG;
+    the volumes of a sample draw in the order tau = 0..T. occ_targets ("bce" only): None, or list (B) of
+    (T+1, Z, H, W) occupancy_targets of those points (they depend on the sample only, so train.py builds
+    them once per sample instead of every step).
+    Returns {"occ_0", "dense_0", ..., "occ_T", "dense_T", "loss"}; per-step terms are batch means (a
+    "vidar" frame without LiDAR points in the volume counts as 0, as in ViDAR's mean over the batch).
     """
+    if dense_loss not in DENSE_LOSSES:
+        raise ValueError(f"dense_loss: expected one of {DENSE_LOSSES}, got {dense_loss!r}")
     n = len(logits_per_step)
     if n == 0:
         raise ValueError("logits_per_step must be a non-empty list over tau = 0..T of (B, Z, H, W)")
@@ -282,15 +378,23 @@ def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, 
         raise ValueError(f"lidar_origin must be (B, T+1, 3) = ({B}, {n}, 3), got {tuple(lidar_origin.shape)}")
     if len(lidar_points) != B or any(len(p) != n for p in lidar_points):
         raise ValueError(f"lidar_points must be a list of B = {B} lists of T+1 = {n} (M, 3) tensors")
-    if occ_targets is not None and (len(occ_targets) != B or any(tuple(t.shape) != (n, *shape[1:])
-                                                                 for t in occ_targets)):
+    if dense_loss == "bce" and occ_targets is not None and \
+            (len(occ_targets) != B or any(tuple(t.shape) != (n, *shape[1:]) for t in occ_targets)):
         raise ValueError(f"occ_targets must be a list of B = {B} tensors (T+1, Z, H, W) = {(n, *shape[1:])}")
+    gens = [generator] * B
+    if dense_loss == "vidar" and noise and generator is None and sample_ids is not None:
+        if len(sample_ids) != B:
+            raise ValueError(f"sample_ids must have B = {B} entries, got {len(sample_ids)}")
+        gens = sample_generators(sample_ids, logits_per_step[0].device)
     out = {}
     for tau, logits in enumerate(logits_per_step):
         occ, dense = [], []
         for b in range(B):
             pts, o = lidar_points[b][tau], lidar_origin[b, tau]
             occ.append(sparse_ray_loss(logits[b], o, pts, pc_range, step, n_samples))
+            if dense_loss == "vidar":
+                dense.append(vidar_dense_loss(logits[b], o, pts, pc_range, noise=noise, generator=gens[b]))
+                continue
             targets = occupancy_targets(o, pts, pc_range, shape[1:]) if occ_targets is None \
                 else occ_targets[b][tau]
             dense.append(dense_occupancy_loss(logits[b], targets))
@@ -302,10 +406,13 @@ def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, 
     return out
 
 
-def pretrain_targets(points, origin, pc_range, occ_shape, thin):
+def pretrain_targets(points, origin, pc_range, occ_shape, thin, occupancy=True):
     """The sample-only targets of Eq. (18) for one sample: its LiDAR points per frame (list of (M, 3))
-    thinned by thin_points, and their occupancy_targets (T+1, Z, H, W) int8 (origin (T+1, 3))."""
+    thinned by thin_points, and their occupancy_targets (T+1, Z, H, W) int8 (origin (T+1, 3)), or None
+    without `occupancy` (the "vidar" L_dense reads the thinned points only)."""
     thinned = [thin_points(p, thin) for p in points]
+    if not occupancy:
+        return thinned, None
     return thinned, torch.stack([occupancy_targets(o, p, pc_range, occ_shape) for o, p in zip(origin, thinned)])
 
 
@@ -373,6 +480,33 @@ def chamfer_distance(pred, gt, chunk=256):
     c = 0.5 * (p.mean(0) + g.mean(0))
     p, g = p - c, g - c
     d_pg, d_gp = _nearest_sq_dists(p, g, chunk)
+    return 0.5 * (d_pg.mean() + d_gp.mean())
+
+
+@torch.no_grad()
+def _nearest(a, b, chunk=1024):
+    """Index (N,) of the nearest row of b (M, 3) to each row of a (N, 3): argmin_j |b_j|^2 - 2 a.b_j, chunks of a."""
+    bb = (b * b).sum(1)
+    return torch.cat([(bb - 2 * a[i:i + chunk] @ b.T).argmin(1) for i in range(0, len(a), chunk)])
+
+
+def chamfer_loss(pred, gt):
+    """chamfer_distance as a training loss: 0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2).
+
+    The nearest neighbours are found without gradient, then the squared distances of the matched pairs
+    are taken with it: the gradient of a minimum is that of its argmin, as with torch.min (mmdet3d's
+    chamfer_distance), and autograd keeps O(N + M) values instead of the N x M distances (10k rendered
+    points per frame at the paper's grid times its LiDAR points). pred (N, 3), gt (M, 3), both non-empty;
+    both sets are shifted to a common centre first, as in chamfer_distance.
+    """
+    _check_points(pred, "pred")
+    _check_points(gt, "gt")
+    if len(pred) == 0 or len(gt) == 0:
+        raise ValueError(f"pred and gt must be non-empty, got {len(pred)} and {len(gt)} points")
+    c = 0.5 * (pred.detach().mean(0) + gt.detach().mean(0))
+    p, g = pred - c, gt - c
+    d_pg = (p - g[_nearest(p, g)]).pow(2).sum(1)                             # (N,) to the nearest gt point
+    d_gp = (g - p[_nearest(g, p)]).pow(2).sum(1)                             # (M,) to the nearest pred point
     return 0.5 * (d_pg.mean() + d_gp.mean())
 
 

@@ -5,8 +5,9 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from losses import (chamfer_distance, crop_to_range, dense_occupancy_loss, occupancy_targets, occupancy_to_points,
-                    points_to_occupancy, pretrain_loss, ray_aee, ray_depths, sample_volume, sparse_ray_loss)
+from losses import (chamfer_distance, chamfer_loss, crop_to_range, dense_occupancy_loss, occupancy_targets,
+                    occupancy_to_points, points_to_occupancy, pretrain_loss, ray_aee, ray_depths, sample_volume,
+                    sparse_ray_loss, vidar_dense_loss, vidar_render)
 
 
 PC = [-10.0, -10.0, -2.0, 10.0, 10.0, 2.0]
@@ -237,6 +238,188 @@ def test_dense_occupancy_loss_unobserved_is_zero_with_graph():
         dense_occupancy_loss(logits, torch.zeros(4, 4, 4, dtype=torch.int8))
 
 
+# ---- ViDAR's dense voxel loss ----
+VSHAPE = (8, 12, 16)  # (Z, H, W) over PC: voxels 1.25 x 1.67 x 0.5 m, not cubes; 4 x 3 x 2 dense rays
+
+
+def naive_vidar_dense_loss(logits, origin, points, pc_range, generator=None, interval=4):
+    """Loop transcription of ViDAR's dense voxel loss (vidar_head_base.py: the `use_dense_loss` branch of
+    `loss`, `_get_grid_features`, `_custom_gumbel_softmax_distance`), float64, one ray at a time:
+    trilinear sampling by hand (voxel i centred at i + 1/2, zero outside the grid), an explicit Gumbel-max
+    draw from uniforms U (R, K) of `generator` (None: no noise), the straight-through depth, a brute-force
+    Chamfer.
+    Differentiable in the logits. -> (loss, rendered points (R', 3) in grid units relative to the origin)."""
+    Z, H, W = logits.shape
+    size = (W, H, Z)
+    lo, hi = pc_range[:3], pc_range[3:]
+
+    def grid(p):
+        return [(float(p[i]) - lo[i]) / (hi[i] - lo[i]) * size[i] for i in range(3)]
+
+    def logit(s):
+        if any(v <= 0 or v >= n for v, n in zip(s, size)):
+            return None                                                  # outside: -inf
+        c = [v - 0.5 for v in s]
+        f = [math.floor(v) for v in c]
+        acc = logits.new_zeros(())
+        for di in (0, 1):
+            for dj in (0, 1):
+                for dk in (0, 1):
+                    i, j, k = f[0] + di, f[1] + dj, f[2] + dk
+                    w = (1 - abs(c[0] - i)) * (1 - abs(c[1] - j)) * (1 - abs(c[2] - k))
+                    if 0 <= i < W and 0 <= j < H and 0 <= k < Z:
+                        acc = acc + w * logits[k, j, i]
+        return acc
+
+    o = grid(origin)
+    n = [max(1, s // interval) for s in size]
+    corners = [[a, b, c] for a in (0, W) for b in (0, H) for c in (0, Z)]
+    far = max(math.dist(o, q) for q in corners)
+    K = max(1, math.floor(far - 0.5) + 1)                                # t_k = k + 1/2 <= far
+    uniforms = None if generator is None else torch.rand(n[0] * n[1] * n[2], K, generator=generator,
+                                                          dtype=torch.float64)
+    rendered, r = [], -1
+    for i in range(n[0]):
+        for j in range(n[1]):
+            for k in range(n[2]):
+                r += 1
+                c = [(i + 0.5) * W / n[0], (j + 0.5) * H / n[1], (k + 0.5) * Z / n[2]]
+                length = math.dist(c, o)
+                u = [(c[a] - o[a]) / length for a in range(3)]
+                samples = [(q + 0.5, logit([o[a] + (q + 0.5) * u[a] for a in range(3)])) for q in range(K)]
+                finite = [(q, t, l) for q, (t, l) in enumerate(samples) if l is not None]
+                if not finite:
+                    continue
+                noise = [0.0] * K if uniforms is None else [-math.log(-math.log(float(v))) for v in uniforms[r]]
+                q_star = max(finite, key=lambda e: e[2].item() + noise[e[0]])[0]
+                z = torch.stack([l for _, _, l in finite])
+                p = torch.exp(z - z.max()) / torch.exp(z - z.max()).sum()
+                p_next = sum((pq for (q, _, _), pq in zip(finite, p) if q > q_star), logits.new_zeros(()))
+                depth = samples[q_star][0] * (1 - p_next.detach() + p_next)
+                rendered.append(torch.stack([u[a] * depth for a in range(3)]))
+    gt = [[g[a] - o[a] for a in range(3)] for g in map(grid, points) if all(0 < g[a] < size[a] for a in range(3))]
+    if not gt or not rendered:
+        return logits.sum() * 0, rendered
+    pts = torch.stack(rendered)
+    return brute_chamfer(0.1 * pts, 0.1 * torch.tensor(gt, dtype=torch.float64)), pts
+
+
+def _vidar_case(seed, shape=VSHAPE):
+    g = torch.Generator().manual_seed(seed)
+    logits = (3 * torch.randn(shape, generator=g, dtype=torch.float64)).requires_grad_()
+    origin = torch.tensor([1.3, -0.7, 0.4], dtype=torch.float64) + 0.5 * torch.randn(3, generator=g).double()
+    pts = rand_points(150, seed, lo=(-12.0, -12.0, -2.5), hi=(12.0, 12.0, 2.5))     # some outside the volume
+    return logits, origin, pts
+
+
+@pytest.mark.parametrize("shape", [VSHAPE, (6, 10, 14), (2, 8, 8)])   # sizes the interval does not divide; Z < 4
+@pytest.mark.parametrize("seed", [0, 1])
+def test_vidar_dense_loss_equals_the_naive_transcription(shape, seed):
+    logits, origin, pts = _vidar_case(seed, shape)
+    for noise in (True, False):
+        o, u, depth = vidar_render(logits, origin, PC, noise=noise, generator=torch.Generator().manual_seed(seed))
+        gen = torch.Generator().manual_seed(seed) if noise else None
+        ref, ref_pts = naive_vidar_dense_loss(logits, origin, pts, PC, gen)
+        torch.testing.assert_close(u * depth[:, None], ref_pts, rtol=1e-10, atol=1e-10)
+        loss = vidar_dense_loss(logits, origin, pts, PC, noise=noise, generator=torch.Generator().manual_seed(seed))
+        torch.testing.assert_close(loss, ref, rtol=1e-10, atol=1e-12)
+        grad, = torch.autograd.grad(loss, logits)
+        ref_grad, = torch.autograd.grad(ref, logits)
+        torch.testing.assert_close(grad, ref_grad, rtol=1e-8, atol=1e-12)
+        assert loss > 0 and grad.abs().sum() > 0
+
+
+def test_vidar_dense_loss_gradient_is_the_straight_through_factors():
+    # d L / d logits = sum_j (d L / d p_j . p_j) d P_j / d logits: the Chamfer gradient at the detached
+    # points p_j = t_{k*} u_j times the gradient of the mass beyond the drawn depth, and nothing else
+    logits, origin, pts = _vidar_case(3)
+    loss = vidar_dense_loss(logits, origin, pts, PC, generator=torch.Generator().manual_seed(3))
+    grad, = torch.autograd.grad(loss, logits)
+    o, u, depth = vidar_render(logits, origin, PC, generator=torch.Generator().manual_seed(3))
+    p_next = depth / depth.detach() - 1                                   # P_j - sg(P_j): 0 in value, P_j's gradient
+    p = (u * depth[:, None]).detach().requires_grad_()
+    size = torch.tensor(VSHAPE[::-1], dtype=torch.float64)
+    gt = (pts - torch.tensor(PC[:3])) / (torch.tensor(PC[3:]) - torch.tensor(PC[:3])) * size
+    gt = gt[((gt > 0) & (gt < size)).all(1)] - o
+    dl_dp, = torch.autograd.grad(brute_chamfer(0.1 * p, 0.1 * gt), p)
+    expected, = torch.autograd.grad(((dl_dp * p).sum(1) * p_next).sum(), logits)
+    torch.testing.assert_close(grad, expected, rtol=1e-8, atol=1e-12)
+    assert expected.abs().sum() > 0
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_vidar_render_puts_points_on_a_wall(noise):
+    vol = torch.full(SHAPE, -10.0, dtype=torch.float64)
+    vol[:, :, 12] = 10.0                                                  # wall: voxel column x = 12, centre 12.5
+    torch.manual_seed(0)
+    o, u, depth = vidar_render(vol, torch.zeros(3, dtype=torch.float64), PC, noise=noise)
+    assert torch.allclose(o, torch.tensor([20.0, 20.0, 4.0], dtype=torch.float64))
+    pts = o + u * depth[:, None]                                          # grid units
+    meet = o + (12.5 - o[0]) / u[:, :1] * u                              # where each ray meets the wall plane
+    hit = (u[:, 0] < 0) & (meet[:, 1:] > 1).all(1) & (meet[:, 1:] < torch.tensor([39.0, 7.0])).all(1)
+    assert hit.sum() >= 20
+    assert ((pts[hit, 0] - 12.5).abs() <= (0.5 if not noise else 1.0)).all()
+
+
+def test_vidar_dense_loss_frame_without_lidar_points_inside_is_zero_and_finite():
+    logits, origin, _ = _vidar_case(4)
+    for pts in (torch.tensor([[30.0, 0, 0], [0, 0, 9.0]], dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64)):
+        loss = vidar_dense_loss(logits, origin, pts, PC)
+        grad, = torch.autograd.grad(loss, logits)
+        assert loss.item() == 0 and torch.isfinite(grad).all() and (grad == 0).all()
+    # in pretrain_loss it counts as 0 in the batch mean, as in ViDAR's division by the batch size
+    B = 2
+    logits_b = [torch.stack([logits.detach(), logits.detach()]).requires_grad_()]
+    pts_b = [[_vidar_case(5)[2]], [torch.tensor([[30.0, 0, 0]], dtype=torch.float64)]]
+    out = pretrain_loss(logits_b, pts_b, torch.stack([origin, origin])[:, None], PC, [1.0], 1.0, noise=False)
+    alone = vidar_dense_loss(logits.detach(), origin, pts_b[0][0], PC, noise=False)
+    assert torch.allclose(out["dense_0"], alone / B) and alone > 0
+    out["loss"].backward()
+    assert torch.isfinite(logits_b[0].grad).all()
+
+
+def test_vidar_dense_loss_same_generator_same_loss():
+    logits, origin, pts = _vidar_case(6)
+    a = vidar_dense_loss(logits, origin, pts, PC, generator=torch.Generator().manual_seed(1))
+    b = vidar_dense_loss(logits, origin, pts, PC, generator=torch.Generator().manual_seed(1))
+    c = vidar_dense_loss(logits, origin, pts, PC, generator=torch.Generator().manual_seed(2))
+    assert a == b and a != c
+    torch.manual_seed(7)                                                  # default: the global RNG
+    d = vidar_dense_loss(logits, origin, pts, PC)
+    torch.manual_seed(7)
+    assert vidar_dense_loss(logits, origin, pts, PC) == d
+    state = torch.get_rng_state()
+    vidar_dense_loss(logits, origin, pts, PC, noise=False)                 # no noise, no draw
+    assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_pretrain_loss_sample_noise_does_not_depend_on_the_batch():
+    # per-sample generators (sample_ids): a sample's Gumbel noise is the same alone (one DDP rank) or in
+    # a batch, in either position, for the same global RNG state
+    cases = [_vidar_case(s) for s in (7, 8)]
+    logits = [torch.stack([c[0].detach() for c in cases]) for _ in range(2)]          # tau = 0, 1
+    pts = [[c[2], c[2][::2]] for c in cases]
+    origin = torch.stack([c[1] for c in cases])[:, None].expand(2, 2, 3)
+
+    def dense(order, ids, seed=0):
+        torch.manual_seed(seed)
+        out = pretrain_loss([x[order] for x in logits], [pts[i] for i in order], origin[order], PC, [1.0, 1.0], 1.0,
+                            sample_ids=ids)
+        return out["dense_0"] + out["dense_1"]
+    both = dense([0, 1], [11, 42])
+    assert torch.allclose(both, (dense([0], [11]) + dense([1], [42])) / 2, rtol=1e-12, atol=0)
+    assert torch.allclose(both, dense([1, 0], [42, 11]), rtol=1e-12, atol=0)
+    assert not torch.allclose(both, dense([0, 1], [11, 42], seed=1), rtol=1e-6, atol=0)   # the key is drawn
+
+
+def test_chamfer_loss_value_and_gradient_are_brute_force():
+    a, b = (rand_points(40, 11) * 3).requires_grad_(), rand_points(57, 12) * 3
+    loss, ref = chamfer_loss(a, b), brute_chamfer(a, b)
+    torch.testing.assert_close(loss, ref, rtol=1e-10, atol=0)
+    torch.testing.assert_close(torch.autograd.grad(loss, a)[0], torch.autograd.grad(ref, a)[0], rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(chamfer_loss(b, a.detach()), chamfer_distance(a.detach(), b), rtol=1e-10, atol=0)
+
+
 # ---- pretrain_loss ----
 def test_pretrain_loss_total_and_validation():
     B, T1 = 2, 3
@@ -245,7 +428,7 @@ def test_pretrain_loss_total_and_validation():
     pts = [[rand_points(50 + 10 * b + tau, 10 * b + tau) for tau in range(T1)] for b in range(B)]
     origin = torch.randn(B, T1, 3, generator=g, dtype=torch.float64) * 0.5
     w, lam = [1.0, 0.5, 2.0], 0.7
-    out = pretrain_loss(logits, pts, origin, PC, w, lam)
+    out = pretrain_loss(logits, pts, origin, PC, w, lam, dense_loss="bce")
     assert set(out) == {"loss"} | {f"{k}_{t}" for k in ("occ", "dense") for t in range(T1)}
     total = sum(w[t] * (out[f"occ_{t}"] + lam * out[f"dense_{t}"]) for t in range(T1))
     assert torch.allclose(out["loss"], total)
@@ -256,6 +439,15 @@ def test_pretrain_loss_total_and_validation():
     assert torch.allclose(out["dense_2"], dense_2)
     out["loss"].backward()
     assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in logits)
+    # the default L_dense is ViDAR's: one Gumbel draw per volume, tau then b, from the generator
+    out = pretrain_loss(logits, pts, origin, PC, w, lam, generator=torch.Generator().manual_seed(4))
+    g = torch.Generator().manual_seed(4)
+    dense = [[vidar_dense_loss(logits[t][b], origin[b, t], pts[b][t], PC, generator=g) for b in range(B)]
+             for t in range(T1)]
+    assert all(torch.allclose(out[f"dense_{t}"], torch.stack(dense[t]).mean()) for t in range(T1))
+    assert torch.allclose(out["loss"], sum(w[t] * (out[f"occ_{t}"] + lam * out[f"dense_{t}"]) for t in range(T1)))
+    with pytest.raises(ValueError, match="dense_loss"):
+        pretrain_loss(logits, pts, origin, PC, w, lam, dense_loss="chamfer")
     with pytest.raises(ValueError, match="w_tau"):
         pretrain_loss(logits, pts, origin, PC, [1.0, 1.0], lam)
     with pytest.raises(ValueError, match="lidar_origin"):
