@@ -133,7 +133,8 @@ def test_deform_conv2d_equals_the_naive_float64_reference(groups, G):
     go = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     o = off.clone().requires_grad_()
     deform_conv2d(x, o, w, b, s, p, d, m).backward(go)
-    torch.testing.assert_close(o.grad, naive_deform_conv2d_offset_grad(x, off, w, s, p, d, m, go), rtol=1e-10, atol=1e-10)
+    ref_grad = naive_deform_conv2d_offset_grad(x, off, w, s, p, d, m, go)
+    torch.testing.assert_close(o.grad, ref_grad, rtol=1e-10, atol=1e-10)
     # the samples outside the image matter: with them the result is not the clamped-border one
     assert (off.abs() > 2).float().mean() > 0.2
     torch.testing.assert_close(deform_conv2d(x, off, w, None, s, p, d, None), naive_deform_conv2d(x, off, w, None, s, p, d, None),
@@ -150,8 +151,9 @@ def test_deform_conv2d_gradcheck():
                                     eps=1e-6, atol=1e-6)
 
 
-# map sizes whose normalised grid_sample round trip sent some whole-pixel sample one rounding step below
-# the pixel (backward difference); with padding 1, 8 and 16 differed only at the border taps p = -1
+# map sizes at which sampling through grid_sample's coordinate (2p + 1) / size - 1 lands some whole-pixel
+# samples one rounding step below the pixel, and so takes the backward difference; at 8 x 16 only the
+# border taps p = -1 differ (the kernels: zero gradient there)
 WHOLE_PIXEL_SIZES = [(5, 7), (11, 12), (8, 16), (13, 23), (20, 29)]
 
 
