@@ -344,7 +344,9 @@ def train(cfg, tc, pool, name, out_path, log=print):
     if tc.resume and os.path.exists(out_path):
         ckpt = load_checkpoint(out_path, device, flag="--resume")
         saved = ckpt["config"]
-        diff = {k: (saved[k], v) for k, v in cfg.to_dict().items() if k in saved and saved[k] != v}
+        # a field the checkpoint lacks (saved before it existed) counts as different: its default may not be
+        # what the run was trained with
+        diff = {k: (saved.get(k, "<absent>"), v) for k, v in cfg.to_dict().items() if saved.get(k, "<absent>") != v}
         if diff:
             raise CheckpointError(f"--resume {out_path}: saved with another config (checkpoint vs now: {diff}); "
                                   f"use the run's flags or another --out_dir")
