@@ -20,6 +20,12 @@ SMALL = dict(bev_h=8, bev_w=10, dim=16, heads=2, layers=2, ffn_dim=32, mig_group
              img_h=16, img_w=32, occ_bins=4, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
 
 
+def strict_json(path):
+    """json.load refusing NaN / Infinity tokens, which are not JSON."""
+    with open(path) as f:
+        return json.load(f, parse_constant=lambda c: pytest.fail(f"{path}: non-JSON number {c}"))
+
+
 def built(**switches):
     return CRISP(CRISPConfig.preset("tiny", **{**SMALL, **switches}))
 
@@ -166,7 +172,9 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
              "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100"]
     flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
     ablate.main(flags + ["--table", "tiny_a"])
-    out = json.load(open(tmp_path / "ablation_tiny_a.json"))
+    out = strict_json(tmp_path / "ablation_tiny_a.json")
+    for row in (tmp_path / "rows").iterdir():                          # the row cache is strict JSON too
+        strict_json(row / "row.json")
     assert list(out["rows"]) == ["PointPillars", "+ ego"] and out["seeds"] == [0, 1]
     for r in out["rows"].values():
         assert [p["seed"] for p in r["seeds"]] == [0, 1]
@@ -180,7 +188,7 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     assert n_rows == 4                                                 # 2 rows x 2 seeds
     ablate.main(flags + ["--table", "tiny_b"])
     assert len(os.listdir(tmp_path / "rows")) == n_rows                # "+ ego" reused for both seeds
-    out_b = json.load(open(tmp_path / "ablation_tiny_b.json"))
+    out_b = strict_json(tmp_path / "ablation_tiny_b.json")
     assert out_b["rows"]["+ ego"]["seeds"] == out["rows"]["+ ego"]["seeds"]
 
 
