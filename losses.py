@@ -114,13 +114,14 @@ def ray_depths(pc_range, occ_shape, step=None, n_samples=None, device=None, dtyp
 
 
 @torch.no_grad()
-def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samples=None):
+def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samples=None, with_peak=False):
     """ViDAR's occupancy -> point set conversion (not differentiable: argmax).
 
     logits (Z, H, W); origins (3,) or (N, 3) and directions (N, 3) in the ego frame (directions
     are normalised here). Each ray is sampled at the fixed depths of ray_depths; depth = t at the
     argmax of the sampled logits; point = origin + unit direction * depth.
-    Returns points (N, 3) and depths (N,). A ray that never enters the volume gets t_0.
+    Returns points (N, 3) and depths (N,), and with with_peak also each ray's largest sampled logit (N,).
+    A ray that never enters the volume gets t_0.
     """
     _check_volume(logits)
     if directions.dim() != 2 or directions.shape[1] != 3:
@@ -131,12 +132,15 @@ def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samp
     t = ray_depths(pc_range, logits.shape, step, n_samples, logits.device, logits.dtype)  # (K,)
     o = origins.to(logits.dtype).expand(N, 3)
     u = F.normalize(directions.to(logits.dtype), dim=-1)
-    depths = logits.new_empty(N)
+    depths, peaks = logits.new_empty(N), logits.new_empty(N)
     chunk = max(1, _CHUNK_SAMPLES // t.numel())
     for s in range(0, N, chunk):
         pts = o[s:s + chunk, None] + u[s:s + chunk, None] * t[:, None]  # (n, K, 3)
-        depths[s:s + chunk] = t[sample_volume(logits, pts, pc_range).argmax(-1)]
-    return o + u * depths[:, None], depths
+        vals = sample_volume(logits, pts, pc_range)                    # (n, K)
+        depths[s:s + chunk] = t[vals.argmax(-1)]
+        peaks[s:s + chunk] = vals.amax(-1)
+    points = o + u * depths[:, None]
+    return (points, depths, peaks) if with_peak else (points, depths)
 
 
 def points_to_occupancy(points, pc_range, occ_shape, occupied_logit=10.0, free_logit=-10.0):

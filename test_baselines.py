@@ -350,3 +350,20 @@ def test_one_cell_ego_translation_shifts_cross_attention_refs_by_one_cell():
     base = ref_2d(H, W)                                                      # cell centres in [0, 1]
     torch.testing.assert_close(ref[0], base + torch.tensor([1 / W, 0.0], dtype=DT), rtol=0, atol=1e-12)
     torch.testing.assert_close(ref[1], base - torch.tensor([0.0, 1 / H], dtype=DT), rtol=0, atol=1e-12)
+
+
+# ---- the static world: a ray that hits nothing gets the median depth of the frame's hits ----
+def test_static_world_gives_a_ray_that_hits_nothing_the_median_depth_of_the_hits():
+    from train import static_forecast
+    cfg = CRISPConfig.preset("tiny", pc_range=[-8.0, -8.0, -2.0, 8.0, 8.0, 4.0], bev_h=16, bev_w=16, occ_bins=6)
+    wall = torch.tensor([[5.2, y, z] for y in torch.linspace(-3, 3, 25).tolist() for z in (0.2, 0.7, 1.2)])
+    origin = torch.tensor([0.0, 0.0, 1.0])
+    # query rays of the future frame: three towards the wall (x > 0), one away from it (nothing there)
+    gt = torch.tensor([[5.5, -1.0, 0.7], [5.5, 0.0, 0.7], [5.5, 1.5, 0.7], [-6.0, 0.0, 1.0]])
+    batch = {"lidar_points": [[wall, gt]], "lidar_origin": torch.stack([origin, origin])[None],
+             "fut_cur_to_prev": torch.eye(4)[None, None]}
+    out = static_forecast(batch, 1, cfg)[0][0]                               # (4, 3), the ego does not move
+    depth = (out - origin).norm(dim=-1)
+    assert (out[:3, 0] > 4.5).all() and (out[:3, 0] < 6.0).all()             # the hits land on the wall
+    assert out[3, 0] < 0 and abs(out[3, 1]) < 1e-6                           # the miss stays on its own ray
+    assert depth[3] == pytest.approx(depth[:3].median().item(), abs=1e-6)     # at the hits' median depth

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 
 from backbone import load_image_backbone
 from checkpoint import (CheckpointError, DivergedError, Interrupted, _os_reason, atomic_write_json, check_step_finite,
@@ -499,7 +500,11 @@ def fut_to_cur(batch, tau):
 
 def static_forecast(batch, n_future, cfg):
     """Static-world baseline: voxelise the current LiDAR into the model's occupancy grid, move it by
-    the known future ego motion and render it along the same query rays with occupancy_to_points."""
+    the known future ego motion and render it along the same query rays with occupancy_to_points.
+    A ray along which nothing is occupied (its largest logit is the free one) would land where the
+    interpolated logit happens to peak, often far beyond anything; it gets instead the median depth of
+    the frame's rays that hit (no ground truth used). The rule was chosen on the tuning seed 555, 24
+    scenes, over keeping the peak and the farthest in-volume sample: CD at 1 s 1.529 vs 2.315 and 3.260."""
     occ_shape = (cfg.occ_bins, cfg.bev_h, cfg.bev_w)
     out = []
     for b, pts in enumerate(batch["lidar_points"]):
@@ -508,8 +513,13 @@ def static_forecast(batch, n_future, cfg):
             cur_to_fut = torch.linalg.inv(fut_to_cur(batch, tau)[b])
             moved = pts[0] @ cur_to_fut[:3, :3].T + cur_to_fut[:3, 3]
             vol = points_to_occupancy(moved, cfg.pc_range, occ_shape)
-            o = batch["lidar_origin"][b, tau]
-            per.append(occupancy_to_points(vol, o, pts[tau] - o, cfg.pc_range)[0])
+            o, d = batch["lidar_origin"][b, tau], pts[tau] - batch["lidar_origin"][b, tau]
+            points, depth, peak = occupancy_to_points(vol, o, d, cfg.pc_range, with_peak=True)
+            hit = peak > 0
+            if hit.any() and not hit.all():
+                depth = torch.where(hit, depth, depth[hit].median())
+                points = o + F.normalize(d.to(depth.dtype), dim=-1) * depth[:, None]
+            per.append(points)
         out.append(per)
     return out
 
