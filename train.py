@@ -223,6 +223,7 @@ def setup_run(argv, budget, script, doc):
             print(msg, flush=True)
             log_file.write(msg + "\n")
             log_file.flush()
+    git_commit()                                         # the code this run started with
     if not tc.eval_only:                                 # --eval_only logs the checkpoint's config instead
         log_config(preset, cfg, tc, log)
     for note in notes:
@@ -625,8 +626,19 @@ def save_figure(example, horizons, path, pc_range, log=print):
     log(f"figure -> {path}")
 
 
+_COMMIT = []
+
+
 def git_commit():
-    """The commit of the code that produced a result, "+dirty" when the tree has changes; None outside git."""
+    """The commit of the code that produced a result, "+dirty" when the tree has changes; None outside git.
+    Read once per process, at its first call (setup_run makes it at the start of a run), so that a commit
+    made while a long run goes on is not credited with its results."""
+    if not _COMMIT:
+        _COMMIT.append(_read_git_commit())
+    return _COMMIT[0]
+
+
+def _read_git_commit():
     import subprocess
     here = os.path.dirname(os.path.abspath(__file__))
     try:
