@@ -25,11 +25,10 @@ import numpy as np
 import torch
 
 from detect import evaluate_detections
-from checkpoint import CheckpointError, atomic_save, atomic_write_json
+from checkpoint import CheckpointError, atomic_save, atomic_write_json, git_commit, run_main, write_json
 from finetune import class_names_for, predict_detections, train_detector
 from parallel import cpu_procs, fork_list_map, fork_map
-from train import (ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, git_commit, make_pool, run_main,
-                   scene_config, setup_run, train, write_json)
+from train import ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, make_pool, scene_config, setup_run, train
 
 # The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
 # in order; the paired differences compare each row with the one above it.

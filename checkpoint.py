@@ -5,7 +5,9 @@ and the run folder: one run per --out_dir, JSON without NaN.
     load_checkpoint                 torch.load(weights_only=True) with a one-line error for a wrong file
     check_step_finite               the NaN guard, called before every optimizer step
     lock_run_dir                    out_dir/run.lock (pid, host): a second run on the folder is refused
-    atomic_write_json               strict JSON (undefined numbers as null), written as atomic_save writes
+    atomic_write_json / write_json  strict JSON (undefined numbers as null), written as atomic_save writes;
+                                    write_json adds the commit (git_commit) and the run's time
+    run_main                        a script's entry point: its one-line errors exit 1, nothing written
 
 Used by train.py, finetune.py and ablate.py.
 """
@@ -248,3 +250,43 @@ def _unlock(path, pid):
             if int(f.read().split()[0]) != pid:
                 return
         os.remove(path)
+
+
+_COMMIT = []
+
+
+def git_commit():
+    """The commit of the code that produced a result, "+dirty" when the tree has changes; None outside git.
+    Read once per process, at its first call (setup_run makes it at the start of a run), so that a commit
+    made while a long run goes on is not credited with its results."""
+    if not _COMMIT:
+        _COMMIT.append(_read_git_commit())
+    return _COMMIT[0]
+
+
+def _read_git_commit():
+    import subprocess
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def write_json(out, path, log, t_start):
+    """results / table JSON with the commit of the code that produced it (strict JSON, written atomically)."""
+    out["commit"] = git_commit()
+    out["total_seconds"] = time.time() - t_start
+    atomic_write_json(out, path)
+    log(f"total time {out['total_seconds']:.1f} s -> {path}")
+
+
+def run_main(main, script):
+    """A script's entry point: its one-line errors exit with status 1 and no results written."""
+    try:
+        main()
+    except (CheckpointError, DivergedError, Interrupted) as e:
+        raise SystemExit(f"{script}: {e}") from None

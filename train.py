@@ -24,8 +24,8 @@ import torch.distributed as dist
 import torch.nn.functional as F
 
 from backbone import load_image_backbone
-from checkpoint import (CheckpointError, DivergedError, Interrupted, _os_reason, atomic_write_json, check_step_finite,
-                        load_checkpoint, lock_run_dir, restore_rng, save_checkpoint)
+from checkpoint import (CheckpointError, Interrupted, _os_reason, check_step_finite, git_commit, load_checkpoint,
+                        lock_run_dir, restore_rng, run_main, save_checkpoint, write_json)
 from crisp import CRISP, CRISPConfig, image_encoder, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from losses import chamfer_distance, crop_to_range, in_range, occupancy_to_points, points_to_occupancy, ray_aee
@@ -626,38 +626,6 @@ def save_figure(example, horizons, path, pc_range, log=print):
     log(f"figure -> {path}")
 
 
-_COMMIT = []
-
-
-def git_commit():
-    """The commit of the code that produced a result, "+dirty" when the tree has changes; None outside git.
-    Read once per process, at its first call (setup_run makes it at the start of a run), so that a commit
-    made while a long run goes on is not credited with its results."""
-    if not _COMMIT:
-        _COMMIT.append(_read_git_commit())
-    return _COMMIT[0]
-
-
-def _read_git_commit():
-    import subprocess
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-
-
-def write_json(out, path, log, t_start):
-    """results / table JSON with the commit of the code that produced it (strict JSON, written atomically)."""
-    out["commit"] = git_commit()
-    out["total_seconds"] = time.time() - t_start
-    atomic_write_json(out, path)
-    log(f"total time {out['total_seconds']:.1f} s -> {path}")
-
-
 def load_eval_models(tc, over, preset, log):
     """--eval_only: the model of --init with its own config, and the camera-only model beside it."""
     if not tc.init:
@@ -706,14 +674,6 @@ def main(argv=None):
                    os.path.join(tc.out_dir, "results.json"), log, t_start)
     if world > 1:
         dist.destroy_process_group()
-
-
-def run_main(main, script):
-    """A script's entry point: its one-line errors exit with status 1 and no results written."""
-    try:
-        main()
-    except (CheckpointError, DivergedError, Interrupted) as e:
-        raise SystemExit(f"{script}: {e}") from None
 
 
 if __name__ == "__main__":
