@@ -17,6 +17,20 @@ from radar import pillarize
 
 # --------------------------------------------------------------------------- DCNv2
 
+def floor_cell(x, b, c, y, xq):
+    """The kernels' bilinear cell of sample p = (y, xq) in channel c of image b: (ly, lx, v00, v01, v10, v11),
+    the fractions past floor(p) and the four corners (a corner outside the image reads zero); None when
+    p_y <= -1, p_y >= H, p_x <= -1 or p_x >= W (the sample is zero there, and so is its gradient)."""
+    H, W = x.shape[-2:]
+    if y <= -1 or y >= H or xq <= -1 or xq >= W:
+        return None
+    y0, x0 = math.floor(y), math.floor(xq)
+
+    def pix(yy, xx):
+        return float(x[b, c, yy, xx]) if 0 <= yy < H and 0 <= xx < W else 0.0
+    return y - y0, xq - x0, pix(y0, x0), pix(y0, x0 + 1), pix(y0 + 1, x0), pix(y0 + 1, x0 + 1)
+
+
 def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask):
     """Loop transcription of modulated deformable convolution (DCNv2, torchvision / mmcv layout), float64:
     per output pixel and kernel tap the sampling point p = base + (dy, dx), bilinear sampling over the
@@ -29,16 +43,12 @@ def naive_deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask
     Ho, Wo = offset.shape[-2:]
     n_wg = C // C_g
 
-    def pix(b, c, yy, xx):
-        return float(x[b, c, yy, xx]) if 0 <= yy < H and 0 <= xx < W else 0.0
-
     def bilinear(b, c, y, xq):
-        if y <= -1 or y >= H or xq <= -1 or xq >= W:
+        cell = floor_cell(x, b, c, y, xq)
+        if cell is None:
             return 0.0
-        y0, x0 = math.floor(y), math.floor(xq)
-        ly, lx = y - y0, xq - x0
-        return ((1 - ly) * (1 - lx) * pix(b, c, y0, x0) + (1 - ly) * lx * pix(b, c, y0, x0 + 1)
-                + ly * (1 - lx) * pix(b, c, y0 + 1, x0) + ly * lx * pix(b, c, y0 + 1, x0 + 1))
+        ly, lx, v00, v01, v10, v11 = cell
+        return (1 - ly) * (1 - lx) * v00 + (1 - ly) * lx * v01 + ly * (1 - lx) * v10 + ly * lx * v11
 
     out = torch.zeros(B, C_out, Ho, Wo, dtype=torch.float64)
     for b in range(B):
@@ -76,15 +86,11 @@ def naive_deform_conv2d_offset_grad(x, offset, weight, stride, padding, dilation
     Ho, Wo = offset.shape[-2:]
     n_wg = C // C_g
 
-    def pix(b, c, yy, xx):
-        return float(x[b, c, yy, xx]) if 0 <= yy < H and 0 <= xx < W else 0.0
-
     def d_bilinear(b, c, y, xq):
-        if y <= -1 or y >= H or xq <= -1 or xq >= W:
+        cell = floor_cell(x, b, c, y, xq)
+        if cell is None:
             return 0.0, 0.0
-        y0, x0 = math.floor(y), math.floor(xq)
-        ly, lx = y - y0, xq - x0
-        v00, v01, v10, v11 = pix(b, c, y0, x0), pix(b, c, y0, x0 + 1), pix(b, c, y0 + 1, x0), pix(b, c, y0 + 1, x0 + 1)
+        ly, lx, v00, v01, v10, v11 = cell
         return (1 - lx) * (v10 - v00) + lx * (v11 - v01), (1 - ly) * (v01 - v00) + ly * (v11 - v10)
 
     grad = torch.zeros(offset.shape, dtype=torch.float64)
