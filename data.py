@@ -1,22 +1,29 @@
 """SyntheticScenes: a tiny procedural driving world for CRISP, deterministic from a seed.
 
-World (x along the road, y left, z up, ground z = 0): a straight 4-lane road (lane centres
-y = -5.25, -1.75, 1.75, 5.25, dashed stripes, edge lines at |y| = 7), sidewalk 7 < |y| < 10,
-grass beyond. The ego is at the origin heading +x at frame 0 (oldest input frame, t = 0); its
-motion integrates a piecewise control profile (`ego_profile`, `integrate_profile`): 16 segments
-of 1-2.5 s from t = -2 s, each one manoeuvre (cruise, accelerate, brake, stop and hold, turn,
-lane change) with a target longitudinal acceleration and path curvature, linear 0.4 s ramps
-between segments, speed in [0, 15] m/s. Static
-structures (buildings/walls in |y| in [10, 20], poles at |y| ~ 7.3; never in `boxes`) and
-agents with constant world velocity, yaw = heading: parked cars at y = +-8.5, cars/trucks
-in lanes (y < 0 with the ego, y > 0 oncoming, 2-12 m/s), pedestrians/cyclists crossing or
-on the sidewalk (1-4 m/s); nothing overlaps anything (or the ego) at any sensor time.
-Everything is an oriented box; one vectorised ray caster (`cast_rays`) renders cameras,
-LiDAR and radar visibility. Images carry no motion cue (no blur, colour independent of
-speed): only radar Doppler and the frame history reveal motion, so forecasting is earned.
+The world (world.py: the road map, the agents' and the ego's control profiles, make_world): a main road along x
+(4 lanes, parking strips, sidewalks, lane markings), in some scenes a junction with a perpendicular side road
+(T or cross), zebra crossings; the ego and the vehicles follow speed profiles (cruise, accelerate, brake,
+stop and hold) along paths with lane changes and 90 degree turns at the junction, cyclists ride at the kerb
+side, pedestrians cross at the crossings (waiting, stopping and starting) or walk the sidewalks, parked cars
+stand in the parking strips; static structures (buildings, poles; never in `boxes`); nothing overlaps
+anything (or the ego) over the sensor span. Everything is an oriented box; one vectorised ray caster
+(`cast_rays`) renders cameras, LiDAR and radar visibility; the ground colour comes from the same Map as the
+map targets. Images carry no motion cue (no blur, colour independent of speed): only radar Doppler and the
+frame history reveal motion, so forecasting is earned.
 
-Sensors (ego frame at sensing time; world from np.random.default_rng([seed, i]), sensor
-noise from default_rng([seed, i, 1])):
+Scenes and samples: a scene is one world with n_keyframes keyframes frame_dt apart (keyframe k at world time
+t = k frame_dt); a sample is the window around one keyframe k (its "current" frame t): input frames
+k - history .. k, LiDAR frames k .. k + n_future, so k runs over the sample keyframes history ..
+n_keyframes - 1 - n_future (every sample has its whole window inside the scene). Every agent keeps its
+instance id (its object index in the World) for the whole scene. Sensor noise is drawn per (seed, scene,
+frame) (LiDAR: default_rng([seed, scene, 2, frame]), radar: [seed, scene, 1, frame]), so a frame rendered in
+two windows is identical. SyntheticScenes(cfg, seed, n_scenes, stride): stride 0 (the pretraining and
+evaluation pools): one sample per scene, scene i at sample keyframe number i mod (their count), i.e. the
+pool cycles through the phases of its independent scenes; stride m >= 1: every m-th sample keyframe of
+every scene (1: all of them; the whole-scene tasks), `scene_samples(scene)` lists a scene's samples in time
+order.
+
+Sensors (ego frame at sensing time):
 - cameras: pinholes at (0, 0, cam_height), yaw 2 pi k / N_cam (0 = forward), level, OpenCV
   axes (z forward, x right, y down), square pixels; Lambertian shading, slight fog.
 - LiDAR: lidar_n_beams x lidar_n_azimuth beams from (0, 0, lidar_height), hits within
@@ -31,9 +38,9 @@ noise from default_rng([seed, i, 1])):
   the mount's velocity back (see `_radar_sweep`); the sample carries the compensated one only,
   the point features the real-data reader gives the encoder (its fixture's files carry both).
 
-Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every tensor and
-makes lists of length B of the rest). T_in = history + 1 input frames (oldest first,
-index -1 = frame t), T_f = n_future, N_cam cameras.
+Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every fixed-size tensor and makes lists
+of length B of the rest). T_in = history + 1 input frames (oldest first, index -1 = frame t), T_f = n_future,
+N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward, y left, z up, metres).
 - images      float32 (T_in, N_cam, 3, H, W): RGB normalised as (rgb - 0.5) / 0.25.
 - lidar2img   float32 (T_in, N_cam, 4, 4): K4 @ ego_to_cam; maps a homogeneous point of
               that frame's ego frame to (u*d, v*d, d, 1), u, v in pixels, d = depth (m).
@@ -49,46 +56,50 @@ index -1 = frame t), T_f = n_future, N_cam cameras.
 - lidar_points list of T_f+1 float32 (M, 3): LiDAR hits (m) of frames t..t+T_f, each in
               its own ego frame (the ego body is not modelled: no ego points).
 - lidar_origin float32 (T_f+1, 3): LiDAR origin (0, 0, lidar_height) in that ego frame.
-- boxes       float32 (K, 9): x, y, z (centre), l, w, h, yaw, vx, vy of the agents whose
-              centre is inside pc_range (x, y) at frame t, in frame t's ego frame
-              (velocity = world velocity rotated into that frame, m/s).
+- boxes       float32 (K, 9): x, y, z (centre), l, w, h, yaw (heading), vx, vy of the agents whose
+              centre is inside pc_range (x, y) at frame t, in ego frame t (velocity = the agent's
+              instantaneous world velocity rotated into that frame, m/s).
 - labels      int64 (K,): index into CLASSES.
-- attributes  int64 (K,): index into ATTRIBUTE_NAMES of each box's attribute, from the agent's
-              state (agent_attributes); -1 would mean none (every synthetic class has one).
-- scene_seed  int: seed * 2**32 + i (decode with divmod(scene_seed, 2**32)).
+- attributes  int64 (K,): index into ATTRIBUTE_NAMES from the agent's state at t (world.agent_attributes:
+              a still vehicle is vehicle.parked if it is a parked car, vehicle.stopped in traffic).
+- track_ids   int64 (K,): each box's instance id, stable within the scene.
+- future_centres float32 (K, MOTION_STEPS = 12, 2): each box's centre (x, y) at t + 0.5 j, j = 1..12, in ego
+              frame t (m); 0 where not valid. future_valid bool (K, 12): False past the scene's last
+              keyframe (masked, not invented; agents never leave the world).
+- occ_boxes   list of OCC_FRAMES = 5 float32 (K_f, 7): x, y, z, l, w, h, yaw in ego frame t of the vehicles
+              (car, truck, cyclist; no pedestrians) at t + 0.5 f, f = 0..4, whose footprint's bounding
+              circle reaches pc_range (x, y) in ego frame t; occ_ids list of 5 int64 (K_f,) their instance
+              ids; occ_valid bool (5,): False (and no boxes) for a frame past the scene's last keyframe.
+- ego_future  float32 (PLAN_STEPS = 6, 2): the ego's positions at t + 0.5 j, j = 1..6, in ego frame t (m);
+              ego_future_valid bool (6,) (False past the last keyframe; 0 there).
+- command     int64 (): targets.driving_command(ego_future, ego_future_valid), an index into COMMANDS.
+- map_masks   bool (5, H_m, W_m): targets.MAP_LAYERS (drivable, divider, crossing, contour, lanes) on the BEV
+              grid over pc_range in ego frame t (row = y, column = x), H_m x W_m = map_hw.
+- scene, keyframe  int: the scene index and the keyframe index k of frame t.
+- scene_seed  int: seed * 2**32 + i, i the sample index (decode with divmod(scene_seed, 2**32)).
 
-`python data.py --preview out.png` draws the cameras and a BEV of LiDAR and radar.
+`python data.py --preview out.png` draws the cameras and a BEV of LiDAR, radar and the map.
 """
 import argparse
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Tuple
 
 import numpy as np
 import torch
 
-CLASSES = ("car", "truck", "pedestrian", "cyclist")
-# the 8 detection attribute names (the detection devkit's order); agent_attributes gives each agent one
-ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
-                   "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
-LANES_Y = (-5.25, -1.75, 1.75, 5.25)
-SIZES = np.array([[4.5, 1.9, 1.6], [8.0, 2.5, 3.0], [0.6, 0.6, 1.8], [1.8, 0.6, 1.7]])  # l, w, h
-PALETTE = (  # a few colours per class; an agent draws one (never from its speed)
-    [(0.75, 0.1, 0.1), (0.1, 0.2, 0.7), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.2, 0.55, 0.25)],
-    [(0.9, 0.55, 0.1), (0.95, 0.95, 0.9), (0.3, 0.35, 0.6)],
-    [(0.95, 0.4, 0.6), (0.9, 0.8, 0.2), (0.3, 0.8, 0.85)],
-    [(0.6, 0.2, 0.8), (0.2, 0.85, 0.4)],
-)
-STRUCT_PALETTE = [(0.55, 0.55, 0.55), (0.6, 0.45, 0.3), (0.45, 0.35, 0.28), (0.7, 0.68, 0.62)]
-RCS = np.array([8.0, 15.0, -3.0, 0.0])  # dBsm by class; structures 12, poles 3, clutter -5
+import targets
+from world import (ATTRIBUTE_NAMES, CLASSES, EGO_DT, EGO_HALF, EGO_T_LO, F32, LANES_Y, PALETTE, RCS, SIZES,  # noqa: F401
+                   STRUCT_PALETTE, VEHICLE_CLASSES, Map, Profile, World, _pairwise_overlap, agent_attributes,
+                   box_corners_xy, build_map, integrate_profile, make_world, pose_matrix, static_world, wrap_angle)
+
 SUN = np.array([0.4, 0.3, 0.866]) / np.linalg.norm([0.4, 0.3, 0.866])  # world frame
 SKY = np.array([0.65, 0.78, 0.95], np.float32)
 # 5 radars at a real rig's mounts (FRONT, FRONT_LEFT, FRONT_RIGHT, BACK_LEFT, BACK_RIGHT): x, y, z (m),
 # yaw (rad) in the ego frame; the real-data reader's fixture uses the same numbers (a test checks)
 RADAR_MOUNTS = ((3.41, 0.0, 0.5, 0.0), (2.42, 0.80, 0.5, 1.54), (2.42, -0.80, 0.5, -1.54), (-0.56, 0.63, 0.5, 3.05),
                 (-0.56, -0.62, 0.5, -3.05))
-EGO_HALF = np.array([2.4, 1.0])  # ego footprint half extents for collision avoidance, m
-F32 = np.float32
+TARGET_DT = 0.5       # s between the downstream targets' steps (UniAD's 2 Hz)
 
 
 @dataclass
@@ -98,6 +109,8 @@ class SceneConfig:
     history: int = 1             # T_in = history + 1 input frames
     n_future: int = 6            # T_f future frames
     frame_dt: float = 0.5
+    n_keyframes: int = 20        # keyframes per scene (frame_dt apart): the scene lasts (n_keyframes - 1) frame_dt
+    map_hw: Tuple[int, int] = (32, 32)   # map_masks grid over pc_range (train.scene_config: the model's BEV grid)
     n_cam: int = 4               # camera yaws 2 pi k / n_cam, 0 = forward
     img_hw: Tuple[int, int] = (48, 96)
     cam_hfov_deg: float = 100.0
@@ -114,113 +127,46 @@ class SceneConfig:
     lidar_n_azimuth: int = 360
     lidar_height: float = 1.8
     lidar_max_range: float = 45.0
-    n_agents: Tuple[int, int] = (16, 26)     # inclusive range (fewer if no free spot is found)
-    n_structures: Tuple[int, int] = (6, 14)  # inclusive range
+    n_agents: Tuple[int, int] = (14, 22)     # kept per 100 m of the scene's road (fewer if no free spot is found)
+    n_structures: Tuple[int, int] = (5, 11)  # per 100 m of the scene's road
+    junction_p: float = 0.6      # scenes with a junction (a side road)
+    ego_turn_p: float = 0.5      # of those, the ego turns into the side road
 
     def __post_init__(self):
         if len(self.pc_range) != 6 or not all(self.pc_range[k] < self.pc_range[k + 3] for k in range(3)):
             raise ValueError(f"pc_range must be [x_min, y_min, z_min, x_max, y_max, z_max], got {self.pc_range}")
         if self.history < 0 or self.n_future < 1 or self.n_cam < 1 or self.n_sweeps < 1:
             raise ValueError("need history >= 0, n_future >= 1, n_cam >= 1, n_sweeps >= 1")
-        if len(self.img_hw) != 2 or min(self.img_hw) < 1 or not 0 < self.cam_hfov_deg < 180:
-            raise ValueError(f"img_hw must be (H, W) >= 1 and 0 < cam_hfov_deg < 180, got {self.img_hw}")
+        if self.n_keyframes < self.history + self.n_future + 1:
+            raise ValueError(f"n_keyframes: expected >= history + n_future + 1 = {self.history + self.n_future + 1} "
+                             f"(one whole sample window), got {self.n_keyframes}")
+        if not self.frame_dt > 0:
+            raise ValueError(f"frame_dt: expected > 0 s, got {self.frame_dt}")
+        for name in ("img_hw", "map_hw"):
+            hw = getattr(self, name)
+            if len(hw) != 2 or min(hw) < 1:
+                raise ValueError(f"{name} must be (H, W) >= 1, got {hw}")
+        if not 0 < self.cam_hfov_deg < 180:
+            raise ValueError(f"cam_hfov_deg: expected 0 < cam_hfov_deg < 180, got {self.cam_hfov_deg}")
         if self.radar_doppler not in ("compensated", "raw"):
             raise ValueError(f"radar_doppler: expected 'compensated' or 'raw', got {self.radar_doppler!r}")
         for name in ("n_agents", "n_structures"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi")
+        for name in ("junction_p", "ego_turn_p"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name}: expected a probability in [0, 1], got {getattr(self, name)}")
+        if self.junction_p * self.ego_turn_p >= 1:
+            raise ValueError("junction_p * ego_turn_p must be < 1 (some scenes need no ego turn)")
 
 
-# ----------------------------------------------------------------------------- geometry
-def wrap_angle(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-MANOEUVRES = ("cruise", "accelerate", "brake", "stop", "turn", "lane_change")
-MANOEUVRE_P = (0.25, 0.2, 0.15, 0.07, 0.18, 0.15)
-EGO_V_MAX = 15.0      # m/s
-EGO_DT = 0.01         # s, integration step of the ego profile (poses interpolated linearly between steps)
-EGO_T_LO = -2.0       # s, the profile covers [EGO_T_LO, t_hi]; frame 0 is t = 0
-RAMP = 0.2            # s, the control ramps linearly over 2 * RAMP at each segment boundary (finite jerk)
-N_SEGMENTS = 16       # manoeuvre segments drawn per scene (a fixed number of draws: scenes stay reproducible)
-
-
-def ego_profile(rng, n=N_SEGMENTS):
-    """Draw a piecewise control profile: n segments of 1-2.5 s from EGO_T_LO, each a manoeuvre of
-    MANOEUVRES with a constant target longitudinal acceleration a (m/s^2) and path curvature kappa
-    (1/m); a lane change is kappa then -kappa over its two halves. -> initial speed v0 at EGO_T_LO
-    and control knots (times (K,), a (K,), kappa (K,)), linear in between."""
-    v0 = rng.uniform(2, 13) * (rng.random() > 0.05)                 # 5% start at rest
-    kind = rng.choice(len(MANOEUVRES), n, p=MANOEUVRE_P)
-    dur = rng.uniform(1.0, 2.5, n)
-    acc = np.select([kind == 1, kind == 2, kind == 3, kind == 4], [rng.uniform(0.8, 2.5, n), rng.uniform(-3, -1, n),
-                    rng.uniform(-5, -3, n), rng.uniform(-1, 0.5, n)], 0.0)
-    side = rng.choice([-1.0, 1.0], n)
-    kap = np.select([kind == 4, kind == 5], [side * rng.uniform(0.02, 0.06, n), side * rng.uniform(0.01, 0.03, n)],
-                    rng.normal(0, 0.002, n))
-    t, a, k, t0 = [], [], [], EGO_T_LO
-    for j in range(n):
-        halves = (kap[j], -kap[j]) if kind[j] == 5 else (kap[j],)
-        h = dur[j] / len(halves)
-        for q, kq in enumerate(halves):                              # knots just inside each piece
-            t += [t0 + q * h + RAMP, t0 + (q + 1) * h - RAMP]
-            a += [acc[j]] * 2
-            k += [kq] * 2
-        t0 += dur[j]
-    return float(v0), np.array(t), np.array(a), np.array(k)
-
-
-def integrate_profile(v0, knots_t, knots_a, knots_k, t_hi):
-    """Integrate the unicycle model on the grid EGO_T_LO + EGO_DT * k up to t_hi (midpoint rule):
-    v' = a (v clipped to [0, EGO_V_MAX]: a stop holds at 0), yaw' = kappa v. Rebased so that the
-    pose at t = 0 is the origin heading +x. -> grid t (G,), pose (G, 3) x, y, yaw, state (G, 3):
-    v, the realised dv/dt and the yaw rate, at the grid times."""
-    n = int(math.ceil((t_hi - EGO_T_LO) / EGO_DT)) + 1
-    t = EGO_T_LO + EGO_DT * np.arange(n)
-    mid = t[:-1] + EGO_DT / 2
-    a, kap = np.interp(mid, knots_t, knots_a), np.interp(mid, knots_t, knots_k)
-    v = np.empty(n)
-    v[0] = v0
-    for i in range(n - 1):                                           # sequential: the clip makes it a recursion
-        v[i + 1] = min(max(v[i] + a[i] * EGO_DT, 0.0), EGO_V_MAX)
-    v_mid = (v[:-1] + v[1:]) / 2
-    dyaw = kap * v_mid * EGO_DT
-    yaw = np.concatenate([[0.0], np.cumsum(dyaw)])
-    yaw_mid = yaw[:-1] + dyaw / 2
-    x = np.concatenate([[0.0], np.cumsum(v_mid * np.cos(yaw_mid) * EGO_DT)])
-    y = np.concatenate([[0.0], np.cumsum(v_mid * np.sin(yaw_mid) * EGO_DT)])
-    i0 = int(round(-EGO_T_LO / EGO_DT))                              # grid index of t = 0
-    c, s = math.cos(yaw[i0]), math.sin(yaw[i0])
-    dx, dy = x - x[i0], y - y[i0]
-    pose = np.stack([c * dx + s * dy, -s * dx + c * dy, yaw - yaw[i0]], 1)
-    dv = np.diff(v) / EGO_DT                                         # realised acceleration per step
-    acc = np.interp(t, mid, dv)
-    rate = np.interp(t, mid, kap) * v
-    return t, pose, np.stack([v, acc, rate], 1)
-
-
-def pose_matrix(pose):
-    """(..., 3) planar poses (x, y, yaw) -> (..., 4, 4) float64 frame_to_world transforms."""
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    m = np.zeros(pose.shape[:-1] + (4, 4))
-    m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1] = c, -s, s, c
-    m[..., 0, 3], m[..., 1, 3], m[..., 2, 2], m[..., 3, 3] = pose[..., 0], pose[..., 1], 1, 1
-    return m
-
-
-def box_corners_xy(center, half, yaw):
-    """Footprint corners (K, 4, 2) of boxes center (K, >=2), half extents (K, >=2), yaw (K,)."""
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    lx = np.array([1, 1, -1, -1]) * half[:, :1]  # (K, 4)
-    ly = np.array([1, -1, -1, 1]) * half[:, 1:2]
-    return np.stack([center[:, :1] + c * lx - s * ly, center[:, 1:2] + s * lx + c * ly], -1)
-
-
-def box_azimuths(origin, center, half, yaw, margin=1e-3):
+# ----------------------------------------------------------------------------- ray casting
+def box_azimuths(origin, center, half, yaw, margin=1e-3, corners=None):
     """Azimuth interval [lo, hi] (K,), lo in [-pi, pi), 0 < hi - lo <= 2 pi, that each box
-    footprint covers as seen from origin (3,); the full circle when origin is inside."""
-    rel = box_corners_xy(center, half, yaw) - origin[:2]             # (K, 4, 2)
+    footprint covers as seen from origin (3,); the full circle when origin is inside. corners: the
+    footprints' box_corners_xy, if already computed."""
+    rel = (box_corners_xy(center, half, yaw) if corners is None else corners) - origin[:2]   # (K, 4, 2)
     az_c = np.arctan2(center[:, 1] - origin[1], center[:, 0] - origin[0])
     dev = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - az_c[:, None])  # (K, 4)
     lo, width = az_c + dev.min(1) - margin, dev.max(1) - dev.min(1) + 2 * margin
@@ -237,7 +183,7 @@ def azimuth_sort(dirs):
     return np.concatenate([order, order]), np.concatenate([az[order], az[order] + 2 * np.pi])
 
 
-def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
+def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None, az=None):
     """First hit of rays from one origin against oriented boxes and the ground plane z = 0.
 
     origin (3,) above the ground, dirs (R, 3) unit directions; boxes: center (K, 3),
@@ -245,7 +191,7 @@ def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
     only for (ray, box) pairs whose azimuths overlap (boxes sorted-interval culling).
     Returns t (R,) hit distance (inf for none), idx (R,) int64 box index / -1 ground /
     -2 sky (nothing within max_dist), normal (R, 3) unit outward normal of the hit face.
-    A box that contains the origin is not seen.
+    A box that contains the origin is not seen. az: the boxes' box_azimuths from origin, if known.
     """
     R, K = len(dirs), len(center)
     if dirs.shape != (R, 3) or center.shape != (K, 3) or half.shape != (K, 3) or yaw.shape != (K,):
@@ -257,7 +203,7 @@ def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
     normal = np.zeros((R, 3), F32)
     if K:
         order_ext, az_ext = azimuth_sort(dirs) if sort is None else sort
-        lo, hi = box_azimuths(o, center, half, yaw)
+        lo, hi = box_azimuths(o, center, half, yaw) if az is None else az
         start, end = np.searchsorted(az_ext, lo), np.searchsorted(az_ext, hi, side="right")
         near = np.hypot(center[:, 0] - o[0], center[:, 1] - o[1]) - np.hypot(half[:, 0], half[:, 1])
         count = np.where(near > max_dist, 0, np.minimum(end - start, R))
@@ -294,172 +240,23 @@ def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None):
     return t_best, idx, normal
 
 
-def _pairwise_overlap(cen, yaw, half):
-    """Do rectangles overlap at any time? cen (N, T, 2), yaw (N, T), half extents (N, 2)
-    -> (N, N) bool, symmetric. Circle test first, separating-axis test on the close pairs only.
-    Each unordered pair is tested once (i < j) and mirrored; dot products over x, y are written out
-    (numpy's reduction over an axis of length 2 is slow, and a + b is the same float either way)."""
-    n = len(cen)
-    iu, ju = np.triu_indices(n, 1)                                        # (Q,) pairs i < j
-    dx = cen[iu, :, 0] - cen[ju, :, 0]                                    # (Q, T)
-    dy = cen[iu, :, 1] - cen[ju, :, 1]
-    rad = np.hypot(half[:, 0], half[:, 1])
-    q, t = np.nonzero(dx * dx + dy * dy < ((rad[iu] + rad[ju]) ** 2)[:, None])
-    i, j, ddx, ddy = iu[q], ju[q], dx[q, t], dy[q, t]                     # (P,) close pairs and times
-    axes = []                                                             # the 4 box axes (cos, sin)
-    for k in (i, j):
-        a = yaw[k, t]
-        axes += [(np.cos(a), np.sin(a)), (np.cos(a + np.pi / 2), np.sin(a + np.pi / 2))]
-    (i0x, i0y), (i1x, i1y), (j0x, j0y), (j1x, j1y) = axes
-    separated = np.zeros(len(i), bool)
-    for ux, uy in axes:
-        r_i = half[i, 0] * np.abs(i0x * ux + i0y * uy) + half[i, 1] * np.abs(i1x * ux + i1y * uy)
-        r_j = half[j, 0] * np.abs(j0x * ux + j0y * uy) + half[j, 1] * np.abs(j1x * ux + j1y * uy)
-        separated |= np.abs(ddx * ux + ddy * uy) > r_i + r_j
-    clash = np.zeros((n, n), bool)
-    clash[i[~separated], j[~separated]] = True
-    return clash | clash.T
-
-
-# ----------------------------------------------------------------------------- world
-@dataclass
-class World:
-    """One scene in the world frame at time 0 (= frame 0). Objects: structures first
-    (label -1), then agents (label = CLASSES index)."""
-    ego_t: np.ndarray = field(repr=False)      # (G,) grid times of the integrated ego profile, s
-    ego_grid: np.ndarray = field(repr=False)   # (G, 3) ego pose x, y, yaw in the world at ego_t
-    ego_state_grid: np.ndarray = field(repr=False)  # (G, 3) speed, dv/dt, yaw rate at ego_t
-    knots: tuple = field(repr=False)           # the control profile: (v0, times, a, kappa), see ego_profile
-    label: np.ndarray = field(repr=False)   # (K,) int64
-    pos0: np.ndarray = field(repr=False)    # (K, 2) footprint centre at t = 0
-    vel: np.ndarray = field(repr=False)     # (K, 2) world velocity, m/s
-    half: np.ndarray = field(repr=False)    # (K, 3) half extents (l, w, h) / 2
-    yaw: np.ndarray = field(repr=False)     # (K,)
-    color: np.ndarray = field(repr=False)   # (K, 3) rgb in [0, 1]
-    rcs: np.ndarray = field(repr=False)     # (K,) mean rcs, dBsm
-
-    def ego_pose(self, t):
-        """Ego pose (..., 3) x, y, yaw in the world at times t (s), linear between grid steps."""
-        t = np.asarray(t, np.float64)
-        if t.min() < self.ego_t[0] - 1e-9 or t.max() > self.ego_t[-1] + 1e-9:
-            raise ValueError(f"ego_pose: t in [{self.ego_t[0]}, {self.ego_t[-1]}] s expected, got {t.min()}..{t.max()}")
-        return np.stack([np.interp(t, self.ego_t, self.ego_grid[:, k]) for k in range(3)], -1)
-
-    def ego_state(self, t):
-        """c_t of Eq. (3) at times t: (..., 5) (vx, vy, ax, ay, yaw_rate) in the ego's own frame
-        (no side slip: vy = 0; ax = dv/dt; ay = v * yaw_rate, the centripetal acceleration)."""
-        t = np.asarray(t, np.float64)
-        v, a, w = (np.interp(t, self.ego_t, self.ego_state_grid[:, k]) for k in range(3))
-        return np.stack([v, np.zeros_like(v), a, v * w, w], -1)
-
-    def boxes_at(self, t):
-        """Box centres (K, 3) and yaws (K,) in the world at time t."""
-        xy = self.pos0 + self.vel * t
-        return np.concatenate([xy, self.half[:, 2:]], 1), self.yaw
-
-    def boxes_in_ego(self, t):
-        """center (K, 3), yaw (K,), velocity (K, 2) in the ego frame at time t."""
-        ex, ey, eyaw = self.ego_pose(t)
-        cen, yaw = self.boxes_at(t)
-        c, s = math.cos(eyaw), math.sin(eyaw)
-        rot = np.array([[c, s], [-s, c]])                                # world -> ego
-        xy = (cen[:, :2] - (ex, ey)) @ rot.T
-        return np.concatenate([xy, cen[:, 2:]], 1), wrap_angle(yaw - eyaw), self.vel @ rot.T
-
-
-def agent_attributes(label, vel, moving_speed=0.1):
-    """Attribute index (ATTRIBUTE_NAMES) of agents label (K,) CLASSES index, world velocity
-    (K, 2): a vehicle is moving above moving_speed m/s, else parked (the world's still vehicles are
-    parked at the kerb, none stops in traffic); a pedestrian moving, else standing; a cyclist always
-    has its rider."""
-    moving = np.hypot(vel[:, 0], vel[:, 1]) > moving_speed
-    name = np.where(label <= 1, np.where(moving, "vehicle.moving", "vehicle.parked"),
-                    np.where(label == 2, np.where(moving, "pedestrian.moving", "pedestrian.standing"),
-                             "cycle.with_rider"))
-    return np.array([ATTRIBUTE_NAMES.index(n) for n in name], np.int64).reshape(len(label))
-
-
-def _structure_candidates(rng, n):
-    """n structures: 25% thin poles at |y| ~ 7.3, else buildings/walls inside |y| in [10, 20],
-    over x in [-30, 80]. -> pos (n, 2), size (n, 3) l/w/h, yaw (n,), color (n, 3), rcs (n,)."""
-    pole = rng.random(n) < 0.25
-    size = np.stack([rng.uniform(3, 10, n), rng.uniform(3, 8, n), rng.uniform(3, 8, n)], 1)
-    size[pole] = np.stack([np.full(n, 0.3), np.full(n, 0.3), rng.uniform(4, 6, n)], 1)[pole]
-    y = np.where(pole, rng.uniform(7.2, 7.4, n), 10 + size[:, 1] / 2 + rng.random(n) * (10 - size[:, 1]))
-    pos = np.stack([rng.uniform(-30, 80, n), rng.choice([-1.0, 1.0], n) * y], 1)
-    yaw = np.where(pole, 0.0, rng.uniform(-0.15, 0.15, n))
-    color = np.array(STRUCT_PALETTE)[rng.integers(len(STRUCT_PALETTE), size=n)] * rng.uniform(0.85, 1.1, (n, 1))
-    return pos, size, yaw, color, np.where(pole, 3.0, 12.0)
-
-
-def _agent_candidates(rng, n):
-    """n agents at t = 0 over x in [-25, 60]: 20% parked cars, 60% lane traffic, 20%
-    pedestrians / cyclists. -> label (n,), pos (n, 2), vel (n, 2), size (n, 3), yaw (n,),
-    color (n, 3). Every draw has size n, whatever the mix, so scenes stay reproducible."""
-    kind = rng.choice(3, n, p=[0.2, 0.6, 0.2])
-    parked, traffic, vru = kind == 0, kind == 1, kind == 2
-    side = rng.choice([-1.0, 1.0], n)
-    label, y, vel = np.zeros(n, np.int64), 8.5 * side, np.zeros((n, 2))  # parked: kerb at y = +-8.5
-    # lane traffic: lanes y < 0 drive +x (with the ego), y > 0 oncoming; 20% trucks
-    lane = np.array(LANES_Y)[rng.integers(4, size=n)]
-    y[traffic] = (lane + rng.normal(0, 0.15, n))[traffic]
-    vel[traffic, 0] = (-np.sign(lane) * rng.uniform(2, 12, n))[traffic]
-    label[traffic] = (rng.random(n) < 0.2)[traffic]
-    # pedestrians (60%) / cyclists: 60% cross the road (+-y), the others walk the sidewalk (+-x)
-    label[vru] = np.where(rng.random(n) < 0.6, 2, 3)[vru]
-    speed = rng.uniform(1, 4, n) * rng.choice([-1.0, 1.0], n)
-    cross = vru & (rng.random(n) < 0.6)
-    walk = vru & ~cross
-    y[cross], vel[cross, 1] = rng.uniform(-9, 9, n)[cross], speed[cross]
-    y[walk], vel[walk, 0] = (side * rng.uniform(7.3, 9.7, n))[walk], speed[walk]
-    yaw = np.where(parked, np.pi * (rng.random(n) < 0.5), np.arctan2(vel[:, 1], vel[:, 0]))
-    n_col = np.array([len(p) for p in PALETTE])
-    pal = np.array([p + p[:1] * (n_col.max() - len(p)) for p in PALETTE])  # (4, max colours, 3), padded
-    color = pal[label, (rng.random(n) * n_col[label]).astype(int)] * rng.uniform(0.85, 1.1, (n, 1))
-    size = SIZES[label] * rng.uniform(0.9, 1.1, (n, 3))
-    return label, np.stack([rng.uniform(-25, 60, n), y], 1), vel, size, yaw, color
-
-
-def make_world(cfg, rng):
-    """Sample ego motion, structures and agents; drop candidates that would overlap the ego,
-    a structure or an earlier agent at any sensor time (greedy rejection)."""
-    t_hi = max(8.0, (cfg.history + cfg.n_future) * cfg.frame_dt + 1.0)
-    profile = ego_profile(rng)
-    ego_t, ego_grid, ego_state = integrate_profile(*profile, t_hi)
-    n_s = rng.integers(cfg.n_structures[0], cfg.n_structures[1] + 1)
-    n_a = rng.integers(cfg.n_agents[0], cfg.n_agents[1] + 1)
-    ns, na = 3 * cfg.n_structures[1], 4 * cfg.n_agents[1]            # candidates to pick from
-    s_pos, s_size, s_yaw, s_col, s_rcs = _structure_candidates(rng, ns)
-    a_label, a_pos, a_vel, a_size, a_yaw, a_col = _agent_candidates(rng, na)
-    label, pos0 = np.concatenate([np.full(ns, -1), a_label]), np.concatenate([s_pos, a_pos])
-    vel, size = np.concatenate([np.zeros((ns, 2)), a_vel]), np.concatenate([s_size, a_size])
-    yaw = np.concatenate([s_yaw, a_yaw])
-    times = np.arange(-(cfg.n_sweeps - 1) * cfg.sweep_dt, (cfg.history + cfg.n_future) * cfg.frame_dt + 0.2, 0.2)
-    ego = np.stack([np.interp(times, ego_t, ego_grid[:, k]) for k in range(3)], -1)  # (T, 3)
-    cen = np.concatenate([ego[None, :, :2], pos0[:, None] + vel[:, None] * times[:, None]])  # (1 + N, T, 2)
-    yaws = np.concatenate([ego[None, :, 2], np.repeat(yaw[:, None], len(times), 1)])        # (1 + N, T)
-    half = np.concatenate([EGO_HALF[None], size[:, :2] / 2]) + 0.3    # 0.3 m clearance each
-    clash = _pairwise_overlap(cen, yaws, half)
-    keep, quota = [0], {0: n_s, 1: n_a}                               # index 0 = the ego
-    for j in range(1, len(cen)):
-        group = int(j > ns)
-        if quota[group] and not clash[j, keep].any():
-            keep.append(j)
-            quota[group] -= 1
-    k = np.array(keep[1:], dtype=np.int64) - 1
-    knots = (profile[0],) + tuple(tuple(map(float, p)) for p in profile[1:])
-    return World(ego_t=ego_t, ego_grid=ego_grid, ego_state_grid=ego_state, knots=knots, label=label[k], pos0=pos0[k], vel=vel[k], half=size[k] / 2, yaw=yaw[k],
-                 color=np.concatenate([s_col, a_col])[k], rcs=np.concatenate([s_rcs, RCS[a_label]])[k])
-
 
 # ----------------------------------------------------------------------------- dataset
 class SyntheticScenes(torch.utils.data.Dataset):
-    """`length` procedural scenes; scene i of seed s is built from np.random.default_rng([s, i])."""
+    """Samples of `n_scenes` procedural scenes; scene i of seed s is built from np.random.default_rng([s, i]).
+    stride 0: one sample per scene (scene i at sample keyframe number i mod their count); stride m >= 1:
+    every m-th sample keyframe of every scene, scene by scene in time order (see the module docstring)."""
 
-    def __init__(self, cfg: SceneConfig, seed: int, length: int):
-        if not 0 <= seed < 2 ** 31 or length < 0:
-            raise ValueError(f"need 0 <= seed < 2**31 and length >= 0, got seed={seed}, length={length}")
-        self.cfg, self.seed, self.length = cfg, int(seed), int(length)
+    def __init__(self, cfg: SceneConfig, seed: int, n_scenes: int, stride: int = 0):
+        if not 0 <= seed < 2 ** 31 or n_scenes < 0:
+            raise ValueError(f"need 0 <= seed < 2**31 and n_scenes >= 0, got seed={seed}, n_scenes={n_scenes}")
+        if stride < 0:
+            raise ValueError(f"stride: expected 0 (one sample per scene) or >= 1, got {stride}")
+        self.cfg, self.seed, self.n_scenes, self.stride = cfg, int(seed), int(n_scenes), int(stride)
+        self.keyframes = list(range(cfg.history, cfg.n_keyframes - cfg.n_future))   # the sample keyframes
+        self.per_scene = 1 if stride == 0 else len(self.keyframes[::stride])
+        self.length = self.n_scenes * self.per_scene
+        self._cached = (None, None)
         H, W = cfg.img_hw
         f = (W / 2) / math.tan(math.radians(cfg.cam_hfov_deg) / 2)
         k4 = np.eye(4)
@@ -488,11 +285,32 @@ class SyntheticScenes(torch.utils.data.Dataset):
     def __len__(self):
         return self.length
 
-    def world(self, i):
-        """The World of scene i (what __getitem__ renders; for tests and figures)."""
+    def sample_keyframe(self, i):
+        """Sample index i -> (scene, keyframe index of its current frame)."""
         if not 0 <= i < self.length:
-            raise IndexError(f"scene index {i} out of range [0, {self.length})")
-        return make_world(self.cfg, np.random.default_rng([self.seed, i]))
+            raise IndexError(f"sample index {i} out of range [0, {self.length})")
+        if self.stride == 0:
+            return i, self.keyframes[i % len(self.keyframes)]
+        scene, j = divmod(i, self.per_scene)
+        return scene, self.keyframes[j * self.stride]
+
+    def scene_samples(self, scene):
+        """The sample indices of one scene, in time order (a tracker's / UniAD's evaluation order)."""
+        if not 0 <= scene < self.n_scenes:
+            raise IndexError(f"scene index {scene} out of range [0, {self.n_scenes})")
+        return [scene] if self.stride == 0 else list(range(scene * self.per_scene, (scene + 1) * self.per_scene))
+
+    def world(self, scene):
+        """The World of scene `scene` (what __getitem__ renders; for tests and figures)."""
+        if not 0 <= scene < self.n_scenes:
+            raise IndexError(f"scene index {scene} out of range [0, {self.n_scenes})")
+        if self._cached[0] != scene:                                   # consecutive samples share their scene
+            self._cached = (scene, make_world(self.cfg, np.random.default_rng([self.seed, scene])))
+        return self._cached[1]
+
+    def noise(self, scene, frame, stream):
+        """The sensor-noise generator of one frame (stream 1: radar, 2: LiDAR): the same in every window."""
+        return np.random.default_rng([self.seed, scene, stream, frame])
 
     def _camera(self, wd, t):
         """Ray-cast all cameras at time t -> (N_cam, 3, H, W) normalised images."""
@@ -508,7 +326,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         rgb[box] = wd.color[idx[box]] * (0.35 + 0.65 * np.clip(nrm[box] @ sun, 0, 1))[:, None]
         g = idx == -1
         p = origin + self.cam_dirs[g] * dist[g, None]                  # ground hits, ego frame
-        rgb[g] = ground_color(ex + c * p[:, 0] - s * p[:, 1], ey + s * p[:, 0] + c * p[:, 1]) * (0.35 + 0.65 * sun[2])
+        rgb[g] = wd.map.ground_color(ex + c * p[:, 0] - s * p[:, 1], ey + s * p[:, 0] + c * p[:, 1]) * (0.35 + 0.65 * sun[2])
         sky = idx == -2
         rgb[sky] = SKY * (1 - 0.25 * np.clip(self.cam_dirs[sky, 2:], 0, 1))
         fog = (1 - np.exp(-np.where(sky, 0, dist) / 150.0))[:, None]    # slight distance fog
@@ -542,7 +360,11 @@ class SyntheticScenes(torch.utils.data.Dataset):
         cfg = self.cfg
         cen, yaw, vel = wd.boxes_in_ego(tau)
         v, _, _, _, w = wd.ego_state(tau)
-        size = 2 * wd.half[:, :2].max(1)
+        # only objects that reach within radar_range of a mount can return or block anything
+        near = np.hypot(cen[:, 0], cen[:, 1]) - np.hypot(wd.half[:, 0], wd.half[:, 1]) <= cfg.radar_range + 3.5
+        cen, yaw, vel, half, rcs_k = cen[near], yaw[near], vel[near], wd.half[near], wd.rcs[near]
+        corners = box_corners_xy(cen, half, yaw)
+        size = 2 * half[:, :2].max(1)
         half_fov = math.radians(cfg.radar_fov_deg) / 2
         out = []
         for s in range(len(RADAR_MOUNTS)) if sensors is None else sensors:
@@ -552,7 +374,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             rng_c = np.hypot(cen[:, 0] - mx, cen[:, 1] - my)
             lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size / np.maximum(rng_c, 5), 0.5, 5), 0)
             n = rng.poisson(lam)                                       # returns per object (K,)
-            lo, hi = box_azimuths(o, cen, wd.half, yaw)
+            lo, hi = box_azimuths(o, cen, half, yaw, corners=corners)
             owner = np.repeat(np.arange(len(n)), n)
             az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
             dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
@@ -561,13 +383,14 @@ class SyntheticScenes(torch.utils.data.Dataset):
             box = np.flatnonzero(np.abs(wrap_angle((lo + hi) / 2 - myaw)) <= (hi - lo) / 2 + half_fov)
             seen, dist = np.zeros(len(az), bool), np.full(len(az), np.inf, F32)
             if len(ray):
-                dist[ray], idx, _ = cast_rays(o, dirs[ray], cen[box], wd.half[box], yaw[box], cfg.radar_range)
+                dist[ray], idx, _ = cast_rays(o, dirs[ray], cen[box], half[box], yaw[box], cfg.radar_range,
+                                              az=(lo[box], hi[box]))
                 seen[ray] = (idx >= 0) & (box[np.maximum(idx, 0)] == owner[ray])   # visible side, in the FOV
             n_c = rng.integers(1, 5)                                   # + static ground clutter
             r = np.concatenate([dist[seen], rng.uniform(3, cfg.radar_range, n_c)])
             az_t = np.concatenate([az[seen], myaw + rng.uniform(-half_fov, half_fov, n_c)])
             v_abs = np.concatenate([vel[owner[seen]], np.zeros((n_c, 2))])
-            rcs = np.concatenate([wd.rcs[owner[seen]], np.full(n_c, -5.0)])
+            rcs = np.concatenate([rcs_k[owner[seen]], np.full(n_c, -5.0)])
             m = len(r)
             los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
             v_s = np.array([v - w * my, w * mx])                      # mount velocity in ego(tau)
@@ -582,17 +405,20 @@ class SyntheticScenes(torch.utils.data.Dataset):
             out.append(pts[:0] if lost else pts)
         return np.concatenate(out) if out else np.zeros((0, 9))
 
+
     def __getitem__(self, i):
-        cfg, wd = self.cfg, self.world(i)
-        rng = np.random.default_rng([self.seed, i, 1])                 # sensor noise stream
+        scene, k = self.sample_keyframe(i)
+        cfg, wd = self.cfg, self.world(scene)
         T_in, T_f = cfg.history + 1, cfg.n_future
-        times = cfg.frame_dt * np.arange(T_in + T_f)                   # frame 0 .. t + T_f
+        frames = k - cfg.history + np.arange(T_in + T_f)               # keyframe indices of the window
+        times = cfg.frame_dt * frames
         m = pose_matrix(wd.ego_pose(times))                            # (F, 4, 4) ego_to_world
         cur_to_prev = np.linalg.inv(m[:-1]) @ m[1:]                    # (F-1, 4, 4) frame j+1 -> j
         images = np.stack([self._camera(wd, times[j]) for j in range(T_in)])
-        lidar = [self._lidar(wd, times[j], rng) for j in range(T_in - 1, T_in + T_f)]
+        lidar = [self._lidar(wd, times[j], self.noise(scene, frames[j], 2)) for j in range(T_in - 1, T_in + T_f)]
         radar = []
         for j in range(T_in):
+            rng = self.noise(scene, frames[j], 1)
             sweeps = []
             for s in range(cfg.n_sweeps):
                 tau = times[j] - s * cfg.sweep_dt
@@ -606,11 +432,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
                 pts[:, 4:6] = pts[:, 4:6] @ a[:2, :2].T
                 sweeps.append(np.concatenate([pts, np.full((len(pts), 1), s * cfg.sweep_dt)], 1))
             radar.append(torch.from_numpy(np.concatenate(sweeps).astype(F32)))
-        cen, yaw, vel = wd.boxes_in_ego(times[T_in - 1])
-        x0, y0, _, x1, y1, _ = cfg.pc_range
-        keep = (wd.label >= 0) & (cen[:, 0] >= x0) & (cen[:, 0] <= x1) & (cen[:, 1] >= y0) & (cen[:, 1] <= y1)
-        boxes = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]  # (K, 9)
-        return {
+        out = {
             "images": torch.from_numpy(images),
             "lidar2img": torch.from_numpy(np.repeat(self.lidar2img[None], T_in, 0)),
             "img_shape": tuple(cfg.img_hw),
@@ -620,27 +442,75 @@ class SyntheticScenes(torch.utils.data.Dataset):
             "fut_cur_to_prev": torch.from_numpy(cur_to_prev[T_in - 1:].astype(F32)),
             "lidar_points": [torch.from_numpy(p.astype(F32)) for p in lidar],
             "lidar_origin": torch.tensor([[0.0, 0.0, cfg.lidar_height]] * (T_f + 1), dtype=torch.float32),
-            "boxes": torch.from_numpy(boxes.astype(F32)),
-            "labels": torch.from_numpy(wd.label[keep].astype(np.int64)),
-            "attributes": torch.from_numpy(agent_attributes(wd.label[keep], wd.vel[keep])),
-            "scene_seed": self.seed * 2 ** 32 + i,
         }
+        out.update(scene_targets(wd, cfg, k))
+        out.update(scene=scene, keyframe=k, scene_seed=self.seed * 2 ** 32 + i)
+        return out
 
 
-def ground_color(x, y):
-    """Ground albedo (N, 3) at world positions x, y (N,): asphalt, dashed lane stripes,
-    solid edge lines, a tiled sidewalk and grass."""
-    ay = np.abs(y)
-    col = np.where((ay < 7)[:, None], F32(0.22), np.where((ay < 10)[:, None], F32(0.55), (0.25, 0.42, 0.2)))
-    tile = ((np.floor(x / 2) + np.floor(y / 2)) % 2 == 0) & (ay >= 7) & (ay < 10)
-    col = col * np.where(tile, 0.9, 1.0)[:, None]
-    dashed = (np.min(np.abs(y[:, None] - np.array([-3.5, 0.0, 3.5])), 1) < 0.15) & (x % 9 < 3)
-    stripe = dashed | (np.abs(ay - 6.85) < 0.15)
-    return np.where(stripe[:, None], F32(0.95), col).astype(F32)
+def scene_targets(wd, cfg, k):
+    """The boxes and the downstream targets of keyframe k of World wd (module docstring: boxes .. map_masks),
+    all in the ego frame of keyframe k."""
+    t, t_last = k * cfg.frame_dt, (cfg.n_keyframes - 1) * cfg.frame_dt
+    if not 0 <= k < cfg.n_keyframes:
+        raise ValueError(f"keyframe: expected 0 <= k < n_keyframes = {cfg.n_keyframes}, got {k}")
+    pose = wd.ego_pose(t)
+    cen, yaw, vel = wd.boxes_in_ego(t)
+    x0, y0, _, x1, y1, _ = cfg.pc_range
+    keep = (wd.label >= 0) & (cen[:, 0] >= x0) & (cen[:, 0] <= x1) & (cen[:, 1] >= y0) & (cen[:, 1] <= y1)
+    ids = np.flatnonzero(keep)
+    fut = np.zeros((len(ids), targets.MOTION_STEPS, 2), F32)
+    fut_valid = np.zeros((len(ids), targets.MOTION_STEPS), bool)
+    for j in range(targets.MOTION_STEPS):
+        tj = t + TARGET_DT * (j + 1)
+        if tj <= t_last + 1e-9:
+            fut[:, j] = targets.to_ego(wd.boxes_at(tj)[0][ids, :2], pose)
+            fut_valid[:, j] = True
+    occ_boxes, occ_ids, occ_valid = [], [], np.zeros(targets.OCC_FRAMES, bool)
+    vehicle = np.isin(wd.label, VEHICLE_CLASSES)
+    reach = np.hypot(wd.half[:, 0], wd.half[:, 1])
+    for f in range(targets.OCC_FRAMES):
+        tf = t + TARGET_DT * f
+        if tf > t_last + 1e-9:
+            occ_boxes.append(torch.zeros((0, 7)))
+            occ_ids.append(torch.zeros(0, dtype=torch.int64))
+            continue
+        occ_valid[f] = True
+        c_w, yaw_w = wd.boxes_at(tf)
+        xy = targets.to_ego(c_w[:, :2], pose)
+        sel = np.flatnonzero(vehicle & (xy[:, 0] >= x0 - reach) & (xy[:, 0] <= x1 + reach) &
+                             (xy[:, 1] >= y0 - reach) & (xy[:, 1] <= y1 + reach))
+        b = np.concatenate([xy[sel], c_w[sel, 2:], 2 * wd.half[sel], wrap_angle(yaw_w[sel] - pose[2])[:, None]], 1)
+        occ_boxes.append(torch.from_numpy(b.astype(F32)))
+        occ_ids.append(torch.from_numpy(sel.astype(np.int64)))
+    ego_t = t + TARGET_DT * np.arange(1, targets.PLAN_STEPS + 1)
+    ego_valid = ego_t <= t_last + 1e-9
+    ego_fut = np.zeros((targets.PLAN_STEPS, 2), F32)
+    ego_fut[ego_valid] = targets.to_ego(wd.ego_pose(ego_t[ego_valid])[:, :2], pose)
+    boxes = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]  # (K, 9)
+    return {
+        "boxes": torch.from_numpy(boxes.astype(F32)),
+        "labels": torch.from_numpy(wd.label[keep].astype(np.int64)),
+        "attributes": torch.from_numpy(wd.attributes_at(t)[keep]),
+        "track_ids": torch.from_numpy(ids.astype(np.int64)),
+        "future_centres": torch.from_numpy(fut),
+        "future_valid": torch.from_numpy(fut_valid),
+        "occ_boxes": occ_boxes,
+        "occ_ids": occ_ids,
+        "occ_valid": torch.from_numpy(occ_valid),
+        "ego_future": torch.from_numpy(ego_fut),
+        "ego_future_valid": torch.from_numpy(ego_valid),
+        "command": torch.tensor(targets.driving_command(ego_fut, ego_valid), dtype=torch.int64),
+        "map_masks": torch.from_numpy(wd.map.masks(pose, cfg.pc_range, cfg.map_hw)),
+    }
 
 
-# keys some datasets' samples carry (detection GT extras, sample_token, ego_to_global): collated as lists
-OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global")
+# keys some datasets' samples carry (detection GT extras, sample_token, ego_to_global; the downstream targets
+# of variable size): collated as lists
+OPTIONAL_PER_SAMPLE = ("attributes", "num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global",
+                       "track_ids", "future_centres", "future_valid", "occ_boxes", "occ_ids")
+# fixed-size downstream targets: stacked when every sample has them
+OPTIONAL_STACKED = ("ego_future", "ego_future_valid", "command", "map_masks", "occ_valid")
 
 
 def collate(samples):
@@ -657,18 +527,25 @@ def collate(samples):
     for k in OPTIONAL_PER_SAMPLE:                                   # per-box / per-sample extras, as lists
         if all(k in s for s in samples):
             batch[k] = [s[k] for s in samples]
+    for k in OPTIONAL_STACKED:
+        if all(k in s for s in samples):
+            batch[k] = torch.stack([s[k] for s in samples])
     batch["img_shape"] = shapes.pop()
     batch["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples], dtype=torch.int64)
+    for k in ("scene", "keyframe"):
+        if all(k in s for s in samples):
+            batch[k] = torch.tensor([s[k] for s in samples], dtype=torch.int64)
     return batch
 
 
 def preview(path, seed=0, index=0):
-    """Save a figure: the cameras of frame t, and a BEV of LiDAR t, LiDAR t+3 (mapped into
-    frame t), radar (colour = dt, arrows = v_comp) and the GT boxes with velocities."""
+    """Save a figure: the cameras of frame t, and a BEV of the map rasters (drivable grey, lanes dark),
+    LiDAR t, LiDAR t+3 (mapped into frame t), radar (colour = dt, arrows = v_comp), the GT boxes with
+    velocities, their future centres (6 s) and the ego's future (3 s)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    cfg = SceneConfig()
+    cfg = SceneConfig(map_hw=(128, 128))
     s = SyntheticScenes(cfg, seed, index + 1)[index]
     fig = plt.figure(figsize=(3 * cfg.n_cam, 11))
     for k in range(cfg.n_cam):
@@ -677,6 +554,9 @@ def preview(path, seed=0, index=0):
         ax.set_title(f"cam {k} (yaw {360 * k / cfg.n_cam:.0f} deg)")
         ax.axis("off")
     ax = fig.add_subplot(3, 1, (2, 3))
+    x0, y0, _, x1, y1, _ = cfg.pc_range
+    mm = s["map_masks"].numpy()
+    ax.imshow(0.25 * mm[0] + 0.5 * mm[4], origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", vmin=0, vmax=1.2)
     p0 = s["lidar_points"][0].numpy()
     k3 = min(3, cfg.n_future)
     a = np.eye(4)
@@ -690,16 +570,22 @@ def preview(path, seed=0, index=0):
     bx = s["boxes"].numpy()
     for vec, col in ((rd[:, [0, 1, 4, 5]], "tab:blue"), (bx[:, [0, 1, 7, 8]], "tab:red")):  # 0.5 s of motion
         ax.quiver(*vec.T, color=col, angles="xy", scale_units="xy", scale=2, width=0.003)
-    for b, lab in zip(bx, s["labels"].numpy()):
+    for b, lab, fut, ok in zip(bx, s["labels"].numpy(), s["future_centres"].numpy(), s["future_valid"].numpy()):
         c = box_corners_xy(b[None, :2], b[None, 3:5] / 2, b[None, 6])[0]
         ax.plot(*np.vstack([c, c[:1]]).T, c="tab:green", lw=1)
+        ax.plot(*np.vstack([b[:2], fut[ok]]).T, c="tab:purple", lw=0.8)
         ax.text(b[0], b[1], CLASSES[lab][:3], fontsize=7)
-    ax.set_xlim(cfg.pc_range[0] - 10, cfg.pc_range[3] + 10)
-    ax.set_ylim(cfg.pc_range[1] - 5, cfg.pc_range[4] + 5)
+    ego = s["ego_future"].numpy()[s["ego_future_valid"].numpy()]
+    ax.plot(*np.vstack([[0, 0], ego]).T, "o-", c="k", ms=2, lw=1.2,
+            label=f"ego future ({targets.COMMANDS[int(s['command'])]})")
+    ax.set_xlim(x0 - 10, x1 + 10)
+    ax.set_ylim(y0 - 5, y1 + 5)
     ax.set_aspect("equal")
     for h in ax.legend(loc="upper right", fontsize=8).legend_handles:
-        h.set_sizes([30])
-    ax.set_title(f"BEV in frame t (scene_seed {s['scene_seed']}); arrows: 0.5 s of v_comp (blue), box velocity (red)")
+        if hasattr(h, "set_sizes"):
+            h.set_sizes([30])
+    ax.set_title(f"BEV in frame t (scene {s['scene']}, keyframe {s['keyframe']}); arrows: 0.5 s of v_comp (blue), "
+                 "box velocity (red); purple: 6 s futures")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
 

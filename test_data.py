@@ -25,30 +25,47 @@ def sample(i, seed=SEED):
 
 
 def euler_pose(wd, t, steps_per_s=4000):
-    """Ego pose (x, y, yaw) at time t, integrated here from the world's control knots (forward Euler
-    on a fine grid from data.EGO_T_LO, v clipped to [0, EGO_V_MAX], yaw' = kappa v), rebased at t = 0."""
+    """Ego pose (x, y, yaw) at time t, integrated here from the world's controls (wd.knots, a Profile): speed
+    v(t) = min(interp(t; knots), cap(t)) written out from the Profile's definition, arc length s by the
+    trapezoid rule, yaw' = kappa(s) v with kappa = interp(s; s knots) (s = 0 at t = 0), x' = v cos yaw,
+    y' = v sin yaw by forward Euler on a fine grid from data.EGO_T_LO, rebased so that the pose at the
+    anchor time is the anchor pose."""
     return _euler_track(wd.knots, steps_per_s)(t)
 
 
 @functools.lru_cache(maxsize=None)
-def _euler_track(knots, steps_per_s):
-    from data import EGO_T_LO, EGO_V_MAX
-    v0, kt, ka, kk = knots[0], np.array(knots[1]), np.array(knots[2]), np.array(knots[3])
+def _euler_track(p, steps_per_s):
+    from data import EGO_T_LO
     dt = 1.0 / steps_per_s
-    t = EGO_T_LO + dt * np.arange(int(12 / dt))
-    acc, kap = np.interp(t, kt, ka).tolist(), np.interp(t, kt, kk).tolist()
-    v, x, y, yaw = v0, 0.0, 0.0, 0.0
+    t = EGO_T_LO + dt * np.arange(int(14 / dt))
+    v = np.interp(t, p.t, p.v)
+    if math.isfinite(p.cap_v):
+        v = np.minimum(v, p.cap_v + p.cap_brake * np.maximum(p.cap_t0 - t, 0) + p.cap_up * np.maximum(t - p.cap_t1, 0))
+    s = np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * dt)])
+    s -= np.interp(0.0, t, s)
+    kap = np.interp(s, p.s, p.k).tolist()
+    v = v.tolist()
+    x, y, yaw = 0.0, 0.0, 0.0
     out = np.zeros((len(t), 3))
     for i in range(len(t)):
         out[i] = x, y, yaw
-        x, y = x + v * math.cos(yaw) * dt, y + v * math.sin(yaw) * dt
-        yaw += kap[i] * v * dt
-        v = min(max(v + acc[i] * dt, 0.0), EGO_V_MAX)
-    i0 = int(round(-EGO_T_LO / dt))
-    c, s = math.cos(out[i0, 2]), math.sin(out[i0, 2])
-    d = out[:, :2] - out[i0, :2]
-    out = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], out[:, 2] - out[i0, 2]], 1)
+        x, y = x + v[i] * math.cos(yaw) * dt, y + v[i] * math.sin(yaw) * dt
+        yaw += kap[i] * v[i] * dt
+    t_a, xa, ya, yawa = p.anchor
+    ref = np.array([np.interp(t_a, t, out[:, k]) for k in range(3)])
+    rot = yawa - ref[2]
+    c, s_ = math.cos(rot), math.sin(rot)
+    d = out[:, :2] - ref[:2]
+    out = np.stack([xa + c * d[:, 0] - s_ * d[:, 1], ya + s_ * d[:, 0] + c * d[:, 1], out[:, 2] + rot], 1)
     return lambda tq: tuple(np.interp(tq, t, out[:, k]) for k in range(3))
+
+
+def frame_times(i, ds=None):
+    """World times of sample i's window (frames k - history .. k + n_future) and of its frame t."""
+    ds = dataset() if ds is None else ds
+    _, k = ds.sample_keyframe(i)
+    times = ds.cfg.frame_dt * (k - ds.cfg.history + np.arange(ds.cfg.history + 1 + ds.cfg.n_future))
+    return times, k * ds.cfg.frame_dt
 
 
 def to_world(pose, pts):
@@ -188,7 +205,7 @@ def test_cast_rays_matches_brute_force():
 def test_transforms_match_integrated_poses():
     for i in range(2):
         s, wd = sample(i), dataset().world(i)
-        times = CFG.frame_dt * np.arange(CFG.history + 1 + CFG.n_future)
+        times, _ = frame_times(i)
         mats = []
         for t in times:
             x, y, yaw = euler_pose(wd, t)
@@ -209,7 +226,7 @@ def test_transforms_match_integrated_poses():
         np.testing.assert_allclose(b[:, 3:6], 2 * wd.half[k], atol=1e-4)
         np.testing.assert_allclose(np.cos(b[:, 6] + pose[2] - yaw[k]), 1, atol=1e-5)
         vw = to_world((0, 0, pose[2]), np.c_[b[:, 7:9], np.zeros(len(b))])[:, :2]
-        np.testing.assert_allclose(vw, wd.vel[k], atol=1e-3)
+        np.testing.assert_allclose(vw, wd.velocity_at(times[T_in - 1])[k], atol=1e-3)
         assert (s["labels"].numpy() == wd.label[k]).all()
 
 
@@ -219,7 +236,7 @@ def test_lidar_points_on_ground_or_boxes_in_all_frames(i):
     the world with an independently integrated pose must lie on the ground or on a box at
     time t+k: this fails if the transforms (or the scan) are wrong."""
     s, wd = sample(i), dataset().world(i)
-    t_cur = CFG.history * CFG.frame_dt
+    _, t_cur = frame_times(i)
     pose_t = euler_pose(wd, t_cur)
     a = np.eye(4)
     on_box_total = 0
@@ -267,7 +284,7 @@ def test_images_agree_with_lidar2img_and_world():
     world: boxes must show their own colour (up to shading), empty rays must be sky."""
     H, W = CFG.img_hw
     s, wd = sample(1), dataset().world(1)
-    t = CFG.history * CFG.frame_dt
+    _, t = frame_times(1)
     pose = euler_pose(wd, t)
     cen_w, yaw_w = wd.boxes_at(t)
     n_box = 0
@@ -295,10 +312,11 @@ def test_radar_doppler_and_dt():
     """Every sweep of frame t: returns near a parked car have |v_comp| ~ 0, returns near a
     moving agent have radial speed = v_abs . r_hat (r_hat from the sweep-time sensor
     position, both computed here from the world and integrated poses)."""
-    sig, t = 0.15, CFG.history * CFG.frame_dt
+    sig = 0.15
     n_parked, n_moving = np.zeros(2, int), np.zeros(2, int)  # (candidates, matching)
     for i in range(6):
         s, wd = sample(i), dataset().world(i)
+        _, t = frame_times(i)
         for r in s["radar"]:
             dts = np.unique(r[:, 6].numpy())
             assert dts.min() >= 0 and dts.max() <= (CFG.n_sweeps - 1) * CFG.sweep_dt + 1e-6
@@ -313,7 +331,8 @@ def test_radar_doppler_and_dt():
             cen_w, yaw_w = wd.boxes_at(tau)
             cen = to_ego(pose_t, cen_w)
             yaw = yaw_w - pose_t[2]
-            vel = to_ego((0, 0, pose_t[2]), np.c_[wd.vel, np.zeros(len(wd.vel))])[:, :2]
+            v_w = wd.velocity_at(tau)
+            vel = to_ego((0, 0, pose_t[2]), np.c_[v_w, np.zeros(len(v_w))])[:, :2]
             dist = footprint_dist(r[:, :2], cen, wd.half, yaw)         # (N, K)
             order = np.sort(dist, 1)
             near = dist.argmin(1)
@@ -327,7 +346,7 @@ def test_radar_doppler_and_dt():
             # v_comp is radial: parallel to the line of sight from one of the mounts
             np.testing.assert_allclose(cross.min(0), 0, atol=2e-3)
             speed = np.hypot(vel[near, 0], vel[near, 1])
-            parked = clean & (wd.label[near] == 0) & (speed == 0)
+            parked = clean & (wd.label[near] == 0) & wd.parked[near]
             moving = clean & (wd.label[near] >= 0) & (speed > 1) & (np.abs((vel[near] * los).sum(1)) > 1)
             ok = np.hypot(r[:, 4], r[:, 5]) < 5 * sig
             ok[moving] = np.abs(v_r - (vel[near] * los).sum(1))[moving] < 5 * sig + speed[moving] * math.sin(math.radians(4))
@@ -340,16 +359,14 @@ def test_radar_doppler_and_dt():
 
 # ----------------------------------------------------------------------------- ego motion and radar model
 def hand_world(v0=10.0, kappa=0.05, agents=(((8.0, 9.0), (3.0, -1.0)),), accel=0.0):
-    """A world built here: constant speed v0 and path curvature kappa (yaw rate v0 kappa), one car per
-    ((x, y), (vx, vy)) in `agents` (world frame at t = 0), no structures."""
-    from data import World, integrate_profile
-    knots = (v0, (-2.0, 20.0), (accel, accel), (kappa, kappa))
-    t, pose, state = integrate_profile(knots[0], np.array(knots[1]), np.array(knots[2]), np.array(knots[3]), 8.0)
+    """A world built here: constant speed v0 (or acceleration accel from v0 at t = -2 s) and path curvature
+    kappa (yaw rate v0 kappa), one car per ((x, y), (vx, vy)) in `agents` (world frame at t = 0, constant
+    world velocity), no structures."""
+    from data import Profile, static_world
+    ego = Profile(t=(-2.0, 20.0), v=(v0, v0 + 22 * accel), s=(0.0,), k=(kappa,))
     n = len(agents)
-    return World(ego_t=t, ego_grid=pose, ego_state_grid=state, knots=knots, label=np.zeros(n, np.int64),
-                 pos0=np.array([p for p, _ in agents], float), vel=np.array([v for _, v in agents], float),
-                 half=np.tile([2.25, 0.95, 0.8], (n, 1)), yaw=np.zeros(n), color=np.full((n, 3), 0.5),
-                 rcs=np.full(n, 8.0))
+    return static_world(ego, np.zeros(n, np.int64), [p for p, _ in agents], np.tile([2.25, 0.95, 0.8], (n, 1)),
+                        np.zeros(n), vel=[v for _, v in agents])
 
 
 def test_radar_doppler_of_a_turning_ego_hand_computed():
@@ -442,10 +459,11 @@ def test_radar_mounts_are_the_nuscenes_fixture_mounts():
 
 
 def test_ego_profile_braking_stopping_turning():
-    """Integrated profiles against closed forms: constant deceleration, a stop that holds, a circle."""
-    from data import EGO_DT, integrate_profile
+    """Integrated profiles against closed forms: constant deceleration, a stop that holds, a circle, a speed
+    cap (a turn's: v <= cap_v from cap_t0 to cap_t1, approached and left at the cap's rates)."""
+    from data import EGO_DT, Profile, integrate_profile
     # brake at -2 m/s^2 from 8 m/s: v(t) = 8 - 2 (t + 2) until 0 at t = 2, then stays 0 (no reversing)
-    t, pose, st = integrate_profile(8.0, np.array([-2.0, 20.0]), np.array([-2.0, -2.0]), np.zeros(2), 6.0)
+    t, pose, st = integrate_profile(Profile(t=(-2.0, 2.0, 20.0), v=(8.0, 0.0, 0.0)), 6.0)
     v_ref = np.clip(8 - 2 * (t + 2), 0, None)
     np.testing.assert_allclose(st[:, 0], v_ref, atol=1e-9)
     assert np.allclose(st[(t > -1.9) & (t < 1.9), 1], -2.0) and (st[t > 2.1, 1] == 0).all()
@@ -454,12 +472,22 @@ def test_ego_profile_braking_stopping_turning():
     np.testing.assert_allclose(pose[0], [-12, 0, 0], atol=1e-9)      # 8 * 2 - 2^2 m driven from t = -2 to 0
     np.testing.assert_allclose(pose[stop], [4, 0, 0], atol=1e-9)     # and 4 m more until the stop
     # a circle: speed 6, curvature 0.1 -> radius 10, yaw = 0.6 t, position on the circle
-    t, pose, st = integrate_profile(6.0, np.array([-2.0, 20.0]), np.zeros(2), np.full(2, 0.1), 6.0)
+    t, pose, st = integrate_profile(Profile(t=(-2.0, 20.0), v=(6.0, 6.0), k=(0.1,)), 6.0)
     sel = t >= 0
     np.testing.assert_allclose(pose[sel, 2], 0.6 * t[sel], atol=1e-9)
     np.testing.assert_allclose(pose[sel, 0], 10 * np.sin(0.6 * t[sel]), atol=1e-4)
     np.testing.assert_allclose(pose[sel, 1], 10 * (1 - np.cos(0.6 * t[sel])), atol=1e-4)
     assert np.allclose(st[:, 2], 0.6) and EGO_DT <= 0.01
+    # anchored: the pose at t = 1 is (5, -2, pi / 2); constant 4 m/s straight: x = 5, y = -2 + 4 (t - 1)
+    t, pose, _ = integrate_profile(Profile(t=(-2.0, 20.0), v=(4.0, 4.0), anchor=(1.0, 5.0, -2.0, math.pi / 2)), 6.0)
+    np.testing.assert_allclose(pose, np.stack([np.full_like(t, 5.0), -2 + 4 * (t - 1), np.full_like(t, math.pi / 2)],
+                                              1), atol=1e-9)
+    # a cap: 12 m/s, brake at 3 m/s^2 to 3 m/s by t = 4, hold until t = 6, then up at 2 m/s^2
+    p = Profile(t=(-2.0, 20.0), v=(12.0, 12.0), cap_v=3.0, cap_t0=4.0, cap_t1=6.0, cap_brake=3.0, cap_up=2.0)
+    t, _, st = integrate_profile(p, 12.0)
+    want = np.minimum(12.0, 3.0 + 3.0 * np.maximum(4.0 - t, 0) + 2.0 * np.maximum(t - 6.0, 0))
+    np.testing.assert_allclose(st[:, 0], want, atol=1e-9)
+    assert st[:, 0].min() == 3.0 and np.allclose(st[(t > 1.1) & (t < 3.9), 1], -3.0)
 
 
 def test_worlds_have_varied_ego_motion_and_consistent_ego_state():
@@ -481,8 +509,8 @@ def test_worlds_have_varied_ego_motion_and_consistent_ego_state():
         np.testing.assert_allclose(d[:, 2] / 0.05, (wd.ego_state(t[1:])[:, 4] + wd.ego_state(t[:-1])[:, 4]) / 2,
                                    atol=0.02)
         s = ds[i]
-        np.testing.assert_allclose(s["ego_state"].numpy(), wd.ego_state(CFG.frame_dt * np.arange(CFG.history + 1)),
-                                   atol=1e-5)
+        times, _ = frame_times(i, ds)
+        np.testing.assert_allclose(s["ego_state"].numpy(), wd.ego_state(times[:CFG.history + 1]), atol=1e-5)
 
 
 def _rect_corners(c, yaw, half):

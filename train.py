@@ -243,9 +243,11 @@ DATA_FIELDS = ("pc_range", "history", "n_future", "n_future_eval", "n_cam", "img
 
 
 def scene_config(cfg: CRISPConfig):
+    """The synthetic world of a model config; its map targets on the model's BEV grid."""
     return SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history,
                        n_future=max(cfg.n_future, cfg.n_future_eval), n_cam=cfg.n_cam,
-                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, radar_doppler=cfg.radar_doppler)
+                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, radar_doppler=cfg.radar_doppler,
+                       map_hw=(cfg.bev_h, cfg.bev_w))
 
 
 def to_device(batch, device):
@@ -280,19 +282,21 @@ class TrainCollate:
 
 
 def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=None):
-    """Render `n` synthetic scenes once (shared by every model trained in this run); with --data nuscenes
-    the keyframes of the split instead, read lazily (val: at most n, evenly spaced; train: every
-    `interval`-th, default --pretrain_interval)."""
+    """Render `n` synthetic samples once (shared by every model trained in this run): one keyframe window
+    from each of n independent scenes (SyntheticScenes stride 0: scene i at its (i mod 13)-th sample keyframe
+    with the tiny config, so the pool cycles through the scenes' phases and stays as diverse as n worlds);
+    with --data nuscenes the keyframes of the split instead, read lazily (val: at most n, evenly spaced;
+    train: every `interval`-th, default --pretrain_interval)."""
     if tc is not None and tc.data == "nuscenes":
         from nuscenes_data import nuscenes_pool
         return nuscenes_pool(cfg, tc, split, n, log, interval)
     if tc is not None and tc.data != "synthetic":
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")
     t0 = time.time()
-    ds = SyntheticScenes(scene_config(cfg), seed=seed, length=n)
+    ds = SyntheticScenes(scene_config(cfg), seed=seed, n_scenes=n)
     # numpy rendering is single-threaded: share the scenes out to forked processes on a CPU
     pool = fork_list_map(ds.__getitem__, list(range(n)), cpu_procs(tc, n // 8) if tc is not None else 1, "render")
-    log(f"rendered {n} synthetic scenes (seed {seed}) in {time.time() - t0:.1f} s")
+    log(f"rendered {n} synthetic samples (one keyframe of each of {n} scenes, seed {seed}) in {time.time() - t0:.1f} s")
     return pool
 
 
