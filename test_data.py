@@ -555,3 +555,255 @@ def test_pairwise_overlap_matches_naive_geometry():
                           for j in range(N)] for i in range(N)])
         assert 10 < want.sum() < N * (N - 1)                                # both outcomes occur
         np.testing.assert_array_equal(got, want)
+
+
+# ----------------------------------------------------------------------------- scenes and downstream targets
+SHORT = SceneConfig(history=1, n_future=2, n_keyframes=8, map_hw=(16, 16))   # t_last = 3.5 s
+
+
+def test_sample_index_layout():
+    """stride 0: sample i = scene i at sample keyframe number i mod 13 (history .. n_keyframes - 1 - n_future);
+    stride m: every m-th sample keyframe of every scene, scene by scene, in time order."""
+    one = SyntheticScenes(CFG, SEED, 30)
+    assert len(one) == 30 and one.keyframes == list(range(1, 14))
+    assert [one.sample_keyframe(i) for i in (0, 12, 13, 29)] == [(0, 1), (12, 13), (13, 1), (29, 4)]
+    assert one.scene_samples(7) == [7]
+    every = SyntheticScenes(CFG, SEED, 3, stride=1)
+    assert len(every) == 39 and every.scene_samples(1) == list(range(13, 26))
+    assert [every.sample_keyframe(i)[1] for i in every.scene_samples(2)] == list(range(1, 14))
+    third = SyntheticScenes(CFG, SEED, 2, stride=3)
+    assert [third.sample_keyframe(i) for i in third.scene_samples(1)] == [(1, 1), (1, 4), (1, 7), (1, 10), (1, 13)]
+    with pytest.raises(IndexError):
+        every.sample_keyframe(39)
+    with pytest.raises(IndexError):
+        every.scene_samples(3)
+    with pytest.raises(ValueError, match="stride"):
+        SyntheticScenes(CFG, SEED, 3, stride=-1)
+    with pytest.raises(ValueError, match="n_keyframes"):
+        SceneConfig(n_keyframes=7)                                         # history 1 + n_future 6 + 1 = 8
+
+
+def test_windows_of_a_scene_share_frames_and_ids():
+    """Consecutive windows of one scene render their shared frames identically (noise per frame, not per
+    sample), carry the scene and keyframe, and keep each agent's id: a box of keyframe k + 1 is the box of
+    the same id at keyframe k moved by the world (its future centre of 0.5 s, in frame k)."""
+    ds = SyntheticScenes(SHORT, SEED, 2, stride=1)
+    a, b = ds[ds.scene_samples(1)[0]], ds[ds.scene_samples(1)[1]]
+    assert (a["scene"], a["keyframe"], b["scene"], b["keyframe"]) == (1, 1, 1, 2)
+    assert torch.equal(a["images"][-1], b["images"][-2]) and torch.equal(a["radar"][-1], b["radar"][-2])
+    assert torch.equal(a["lidar_points"][1], b["lidar_points"][0]) and torch.equal(a["lidar_points"][2], b["lidar_points"][1])
+    assert not torch.equal(a["lidar_points"][0], b["lidar_points"][0])
+    common = np.intersect1d(a["track_ids"].numpy(), b["track_ids"].numpy())
+    assert len(common) >= 3
+    k_to_k1 = b["hist_cur_to_prev"][1].double().numpy()                    # frame k + 1 -> frame k
+    for tid in common:
+        ia, ib = (int(np.flatnonzero(s["track_ids"].numpy() == tid)[0]) for s in (a, b))
+        p = k_to_k1[:2, :2] @ b["boxes"][ib, :2].double().numpy() + k_to_k1[:2, 3]
+        np.testing.assert_allclose(p, a["future_centres"][ia, 0].double().numpy(), atol=1e-4)
+        assert a["labels"][ia] == b["labels"][ib]
+    batch = collate([a, b])
+    assert batch["scene"].tolist() == [1, 1] and batch["keyframe"].tolist() == [1, 2]
+
+
+def _hand_scene(kappa=0.05, v0=10.0):
+    """A world built here: the ego at v0 on a circle of curvature kappa from the origin heading +x; a car
+    oncoming at (30, 3) at -5 m/s, a pedestrian crossing at (15, -8) at 1.2 m/s, a cyclist at (5, -6) at 4 m/s,
+    a parked car at (-10, 8); all in the world frame at t = 0, constant velocity."""
+    from data import Profile, static_world
+    ego = Profile(t=(-2.0, 20.0), v=(v0, v0), s=(0.0,), k=(kappa,))
+    pos = np.array([[30.0, 3.0], [15.0, -8.0], [5.0, -6.0], [-10.0, 8.0]])
+    vel = np.array([[-5.0, 0.0], [0.0, 1.2], [4.0, 0.0], [0.0, 0.0]])
+    label = np.array([0, 2, 3, 0])
+    half = np.array([[2.25, 0.95, 0.8], [0.3, 0.3, 0.9], [0.9, 0.3, 0.85], [2.25, 0.95, 0.8]])
+    return static_world(ego, label, pos, half, np.arctan2(vel[:, 1], vel[:, 0]), vel=vel,
+                        parked=np.array([False, False, False, True])), pos, vel
+
+
+def _circle_pose(t, v0, kappa):
+    """The hand ego's pose at t, closed form: a circle of radius 1 / kappa from the origin heading +x."""
+    if kappa == 0:
+        return np.array([v0 * t, 0.0, 0.0])
+    w = v0 * kappa
+    return np.array([math.sin(w * t) / kappa, (1 - math.cos(w * t)) / kappa, w * t])
+
+
+def test_future_centres_occupancy_and_masks_of_hand_agents():
+    """Keyframe 2 (t = 1 s) of the hand scene: each box's future centres at t + 0.5 j are its constant-velocity
+    path moved into the ego frame at t (closed-form ego pose), valid up to the scene's last keyframe (3.5 s:
+    j <= 5); occupancy boxes are the vehicles (car, cyclist, parked car; no pedestrian) at t + 0.5 f in frame t;
+    keyframe 6 (t = 3 s) has only 2 occupancy frames inside the scene."""
+    from data import scene_targets
+    kappa, v0 = 0.05, 10.0
+    wd, pos, vel = _hand_scene(kappa, v0)
+    tg = scene_targets(wd, SHORT, 2)
+    pose = _circle_pose(1.0, v0, kappa)
+    assert tg["track_ids"].tolist() == [0, 1, 2, 3] and tg["labels"].tolist() == [0, 2, 3, 0]
+    steps = 1.0 + 0.5 * np.arange(1, 13)
+    want = np.stack([to_ego(pose, np.c_[pos + vel * s, np.zeros(4)])[:, :2] for s in steps], 1)   # (4, 12, 2)
+    valid = steps <= 3.5
+    assert tg["future_valid"].shape == (4, 12) and (tg["future_valid"].numpy() == valid[None]).all()
+    np.testing.assert_allclose(tg["future_centres"].numpy()[:, valid], want[:, valid], atol=2e-3)
+    assert (tg["future_centres"].numpy()[:, ~valid] == 0).all()
+    np.testing.assert_allclose(tg["boxes"][:, :2].numpy(), to_ego(pose, np.c_[pos + vel, np.zeros(4)])[:, :2], atol=2e-3)
+    assert tg["occ_valid"].tolist() == [True] * 5
+    for f, (b, ids) in enumerate(zip(tg["occ_boxes"], tg["occ_ids"])):
+        assert ids.tolist() == [0, 2, 3]
+        c = to_ego(pose, np.c_[pos[[0, 2, 3]] + vel[[0, 2, 3]] * (1.0 + 0.5 * f), np.zeros(3)])
+        np.testing.assert_allclose(b[:, :2].numpy(), c[:, :2], atol=2e-3)
+        np.testing.assert_allclose(b[:, 3:6].numpy(), 2 * wd.half[[0, 2, 3]], atol=1e-6)
+        heading = np.array([math.pi, 0.0, 0.0])                            # the oncoming car faces -x
+        np.testing.assert_allclose(np.cos(b[:, 6].numpy() - (heading - pose[2])), 1, atol=1e-6)
+    late = scene_targets(wd, SHORT, 6)
+    assert late["occ_valid"].tolist() == [True, True, False, False, False]
+    assert [len(b) for b in late["occ_boxes"][2:]] == [0, 0, 0] and late["future_valid"].sum(1).max() == 1
+    assert late["ego_future_valid"].tolist() == [True] + [False] * 5
+    assert wd.attributes_at(1.0)[[0, 1, 2, 3]].tolist() == [ATTR.index(a) for a in (
+        "vehicle.moving", "pedestrian.moving", "cycle.with_rider", "vehicle.parked")]
+
+
+ATTR = __import__("data").ATTRIBUTE_NAMES
+
+
+@pytest.mark.parametrize("kappa,v0,command", [(0.0, 10.0, "forward"), (0.02, 10.0, "left"), (-0.02, 10.0, "right"),
+                                              (0.002, 10.0, "forward"), (-0.05, 2.0, "forward")])
+def test_ego_future_and_command_of_hand_paths(kappa, v0, command):
+    """The ego's future in its current frame on a circle (closed form: (sin(w tau) / kappa,
+    (1 - cos(w tau)) / kappa), w = v0 kappa, the same from every keyframe) and UniAD's command from it: a left
+    curve of 0.02 / m at 10 m/s ends 8.7 m left after 3 s; 0.002 / m ends 0.9 m left (forward); a slow right
+    curve stays within 2 m (forward)."""
+    from data import scene_targets
+    from targets import COMMANDS
+    wd, _, _ = _hand_scene(kappa, v0)
+    tg = scene_targets(wd, SceneConfig(history=1, n_future=2, n_keyframes=14), 3)
+    tau = 0.5 * np.arange(1, 7)
+    if kappa:
+        want = np.stack([np.sin(v0 * kappa * tau) / kappa, (1 - np.cos(v0 * kappa * tau)) / kappa], 1)
+    else:
+        want = np.stack([v0 * tau, np.zeros(6)], 1)
+    np.testing.assert_allclose(tg["ego_future"].numpy(), want, atol=2e-3)
+    assert tg["ego_future_valid"].all() and COMMANDS[int(tg["command"])] == command
+
+
+def test_targets_of_drawn_scenes_match_the_world():
+    """In drawn scenes every target is the world moved into the current frame (computed here): boxes with
+    the instantaneous velocity, future centres, occupancy (vehicles only, ids stable), the ego's future and the
+    map masks (the map moved into the frame); shapes, dtypes and collate."""
+    from data import VEHICLE_CLASSES, scene_targets
+    from targets import driving_command, map_masks
+    ds = SyntheticScenes(SceneConfig(map_hw=(32, 32)), SEED, 6)
+    for i in range(6):
+        wd = ds.world(i)
+        for k in (1, 9, 13):
+            tg = scene_targets(wd, ds.cfg, k)
+            t, pose = 0.5 * k, np.array(wd.ego_pose(0.5 * k))
+            ids = tg["track_ids"].numpy()
+            K = len(ids)
+            assert tg["future_centres"].shape == (K, 12, 2) and tg["future_centres"].dtype == torch.float32
+            assert tg["future_valid"].dtype == torch.bool and tg["track_ids"].dtype == torch.int64
+            for j in range(12):
+                tj = t + 0.5 * (j + 1)
+                assert (tg["future_valid"][:, j] == (tj <= 9.5 + 1e-9)).all()
+                if tj <= 9.5:
+                    c = to_ego(pose, wd.boxes_at(tj)[0][ids])[:, :2]
+                    np.testing.assert_allclose(tg["future_centres"][:, j].numpy(), c, atol=1e-4)
+            v_ego = to_ego((0, 0, pose[2]), np.c_[wd.velocity_at(t)[ids], np.zeros(K)])[:, :2]
+            np.testing.assert_allclose(tg["boxes"][:, 7:9].numpy(), v_ego, atol=1e-4)
+            for f in range(5):
+                tf = t + 0.5 * f
+                assert tg["occ_valid"][f] == (tf <= 9.5 + 1e-9)
+                occ, oid = tg["occ_boxes"][f].numpy(), tg["occ_ids"][f].numpy()
+                assert occ.shape == (len(oid), 7) and np.isin(wd.label[oid], VEHICLE_CLASSES).all()
+                if tf <= 9.5:
+                    cen, yaw = wd.boxes_at(tf)
+                    np.testing.assert_allclose(occ[:, :2], to_ego(pose, cen[oid])[:, :2], atol=1e-4)
+                    np.testing.assert_allclose(np.cos(occ[:, 6] - (yaw[oid] - pose[2])), 1, atol=1e-5)
+                    inside = np.abs(to_ego(pose, cen)[:, :2]).max(1) < 25.6 - 3
+                    assert set(np.flatnonzero(inside & np.isin(wd.label, VEHICLE_CLASSES))) <= set(oid)
+            ok = tg["ego_future_valid"].numpy()
+            ef = to_ego(pose, np.c_[wd.ego_pose(t + 0.5 * np.arange(1, 7)[ok])[:, :2], np.zeros(ok.sum())])[:, :2]
+            np.testing.assert_allclose(tg["ego_future"].numpy()[ok], ef, atol=1e-4)
+            assert int(tg["command"]) == driving_command(tg["ego_future"].numpy(), ok)
+            mp = wd.map
+            ego = lambda shapes: [to_ego(pose, np.c_[q, np.zeros(len(q))])[:, :2] for q in shapes]   # noqa: E731
+            want = map_masks(ego(mp.drivable), ego(mp.divider), ego(mp.crossing_lines()), ego(mp.contour),
+                             ds.cfg.pc_range, (32, 32))
+            assert tg["map_masks"].dtype == torch.bool and (tg["map_masks"].numpy() == want).all()
+            assert tg["map_masks"][0].any()                               # the ego stands on the road
+    batch = collate([ds[0], ds[1]])
+    assert batch["map_masks"].shape == (2, 5, 32, 32) and batch["ego_future"].shape == (2, 6, 2)
+    assert batch["command"].shape == (2,) and batch["occ_valid"].shape == (2, 5)
+    assert len(batch["occ_boxes"]) == 2 and len(batch["occ_boxes"][0]) == 5 and len(batch["future_centres"]) == 2
+
+
+def test_image_ground_colour_matches_the_drivable_raster():
+    """Back-project the ground pixels of frame t (cast here against the world's boxes), undo the fog and the
+    shading: where the map raster is uniformly drivable (or not) around the pixel's BEV cell, the pixel shows
+    road (asphalt or paint) exactly when the raster says drivable."""
+    from data import SKY, SUN
+    from targets import bev_pixels
+    cfg = SceneConfig(map_hw=(64, 64))
+    ds = SyntheticScenes(cfg, SEED, 12)
+    H, W = cfg.img_hw
+    agree = n_road = n_off = 0
+    for i in [j for j in range(12) if ds.world(j).map.junction is not None][:3] + [0]:
+        s, wd = ds[i], ds.world(i)
+        t = 0.5 * s["keyframe"]
+        pose = euler_pose(wd, t)
+        cen_w, yaw_w = wd.boxes_at(t)
+        drv = s["map_masks"][0].numpy()
+        same = np.ones_like(drv)                                           # the 3 x 3 cells around agree
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                same &= np.roll(np.roll(drv, di, 0), dj, 1) == drv
+        for cam in range(CFG.n_cam):
+            inv = np.linalg.inv(s["lidar2img"][-1, cam].double().numpy())
+            u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+            far = np.stack([u.ravel(), v.ravel(), np.ones(H * W), np.ones(H * W)], 1) @ inv.T
+            o = inv[:3, 3] / inv[3, 3]
+            o_w = to_world(pose, o[None])[0]
+            d = to_world(pose, far[:, :3]) - o_w
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            dist, ref = brute_cast(o_w, d, cen_w, wd.half, yaw_w)
+            g = ref == -1
+            p_e = to_ego(pose, o_w + d[g] * dist[g, None])                 # ground hits, frame t
+            col = np.clip(np.round(bev_pixels(p_e[:, :2], cfg.pc_range, cfg.map_hw)).astype(int), -1, 64)
+            inb = (col >= 0).all(1) & (col < 64).all(1)
+            rgb = s["images"][-1, cam].permute(1, 2, 0).reshape(-1, 3).double().numpy()[g] * 0.25 + 0.5
+            fog = (1 - np.exp(-dist[g] / 150.0))[:, None]
+            albedo = (rgb - SKY * fog) / ((1 - fog) * (0.35 + 0.65 * SUN[2]))
+            road = (np.abs(albedo - 0.22).max(1) < 0.02) | (albedo.min(1) > 0.9) | (np.abs(albedo - (0.9, 0.75, 0.2)).max(1) < 0.02)
+            keep = inb.copy()
+            keep[inb] = same[col[inb, 1], col[inb, 0]]
+            want = drv[col[keep, 1], col[keep, 0]]
+            agree += (road[keep] == want).sum()
+            n_road, n_off = n_road + want.sum(), n_off + (~want).sum()
+    assert n_road > 500 and n_off > 500
+    assert agree == n_road + n_off, (agree, n_road + n_off)
+
+
+def test_constant_velocity_forecast_is_clearly_beatable():
+    """The motion targets are not solved by constant velocity: extrapolating each box's current (true) velocity
+    over 6 s misses the moving vehicles' futures by several metres on average (measured with this scene
+    sampler over 450 samples: ADE 5.4 m for moving cars, 3.2 m for all moving agents, FDE 13 m for moving
+    cars), because agents brake, stop and hold, accelerate, change lanes and turn at junctions."""
+    from data import scene_targets
+    ade, fde = {0: [], 1: [], 2: [], 3: []}, {0: [], 1: [], 2: [], 3: []}
+    for i in range(40):
+        wd = make_world_(i)
+        for k in (1, 4, 7):
+            tg = scene_targets(wd, CFG, k)
+            b, fut, ok = tg["boxes"].numpy(), tg["future_centres"].numpy(), tg["future_valid"].numpy()
+            pred = b[:, None, :2] + b[:, None, 7:9] * (0.5 * np.arange(1, 13))[None, :, None]
+            err = np.linalg.norm(pred - fut, axis=-1)
+            moving = np.linalg.norm(fut[:, -1] - b[:, :2], axis=1) > 1
+            for a in np.flatnonzero(ok.all(1) & moving):
+                ade[int(tg["labels"][a])].append(err[a].mean())
+                fde[int(tg["labels"][a])].append(err[a, -1])
+    cars = np.array(ade[0])
+    assert len(cars) > 200 and cars.mean() > 3.0 and np.mean(fde[0]) > 7.0
+    assert np.mean(np.concatenate([ade[c] for c in ade])) > 2.0 and np.mean(ade[2]) > 0.5
+
+
+def make_world_(i, seed=11):
+    from data import make_world
+    return make_world(CFG, np.random.default_rng([seed, i]))

@@ -66,6 +66,7 @@ ZEBRA = 1.0           # stripe period (half painted)
 ASPHALT, PAVING, GRASS = (0.22, 0.22, 0.22), (0.55, 0.55, 0.55), (0.25, 0.42, 0.2)
 WHITE, YELLOW = (0.95, 0.95, 0.95), (0.9, 0.75, 0.2)
 R_RIGHT, R_LEFT = 5.0, 8.0   # turn radii at the junction (right turns into the near lane, left into the far)
+R_PED = 2.5                  # a crossing pedestrian's turn onto the far sidewalk
 
 
 def _rect(x0, y0, x1, y1):
@@ -243,8 +244,8 @@ SEGMENTS = ("cruise", "accelerate", "brake", "stop")
 # per class: v_max range (m/s), acceleration, braking (m/s^2), segment probabilities, segment durations (s)
 LIMITS = {
     "ego": dict(v_max=(15.0, 15.0), a_acc=2.5, a_brake=4.0, p=(0.35, 0.3, 0.2, 0.15), dur=(1.0, 2.5)),
-    "car": dict(v_max=(10.0, 15.0), a_acc=2.5, a_brake=4.0, p=(0.4, 0.25, 0.2, 0.15), dur=(1.0, 2.5)),
-    "truck": dict(v_max=(8.0, 12.0), a_acc=1.5, a_brake=3.0, p=(0.45, 0.25, 0.2, 0.1), dur=(1.5, 3.0)),
+    "car": dict(v_max=(10.0, 15.0), a_acc=2.5, a_brake=4.0, p=(0.45, 0.22, 0.18, 0.15), dur=(1.5, 4.0)),
+    "truck": dict(v_max=(8.0, 12.0), a_acc=1.5, a_brake=3.0, p=(0.5, 0.2, 0.18, 0.12), dur=(2.0, 4.0)),
     "pedestrian": dict(v_max=(1.4, 2.5), a_acc=1.0, a_brake=1.5, p=(0.45, 0.2, 0.15, 0.2), dur=(1.5, 4.0)),
     "cyclist": dict(v_max=(4.0, 8.0), a_acc=1.5, a_brake=2.5, p=(0.45, 0.25, 0.2, 0.1), dur=(1.5, 3.0)),
 }
@@ -299,38 +300,51 @@ def grid(t_lo, t_hi, dt):
 def _integrate(t, v, s_knots, k_knots, anchor):
     """Batched unicycle integration on the uniform grid t (G,) (t = 0 on it): speeds v (A, G), curvature
     knots per mover (kappa(s) = interp(s; s_knots[a], k_knots[a]), s = 0 at t = 0), anchor (A, 4) (t_a, x, y,
-    yaw): the pose at t_a. -> s (A, G), pose (A, G, 3), state (A, G, 3) (v, dv/dt, yaw rate)."""
+    yaw): the pose at t_a. s by the trapezoid rule, yaw(s) exactly (the integral of the piecewise-linear
+    kappa), x, y by the midpoint rule. -> s (A, G), pose (A, G, 3), state (A, G, 3) (v, dv/dt, yaw rate)."""
     dt = t[1] - t[0]
     i0 = int(round(-t[0] / dt))
+    A = len(v)
     ds = (v[:, 1:] + v[:, :-1]) * (dt / 2)                                 # (A, G-1)
-    s = np.concatenate([np.zeros((len(v), 1)), np.cumsum(ds, 1)], 1)
+    s = np.concatenate([np.zeros((A, 1)), np.cumsum(ds, 1)], 1)
     s -= s[:, i0:i0 + 1]
-    s_mid = (s[:, 1:] + s[:, :-1]) / 2
-    kap = np.zeros_like(ds)
-    curved = np.array([bool(np.any(np.asarray(kk) != 0)) for kk in k_knots], bool)
-    for a in np.flatnonzero(curved):
-        kap[a] = np.interp(s_mid[a], s_knots[a], k_knots[a])
-    dyaw = kap * ds
-    yaw = np.concatenate([np.zeros((len(v), 1)), np.cumsum(dyaw, 1)], 1)
+    yaw, k_grid = np.zeros_like(s), np.zeros_like(s)
     x, y = s - s[:, :1], np.zeros_like(s)                               # straight movers: along +x
-    if curved.any():
-        yaw_mid = yaw[curved, :-1] + dyaw[curved] / 2
-        x[curved, 1:] = np.cumsum(ds[curved] * np.cos(yaw_mid), 1)
-        y[curved, 1:] = np.cumsum(ds[curved] * np.sin(yaw_mid), 1)
+    for a in range(A):
+        if np.any(np.asarray(k_knots[a]) != 0):
+            yaw[a] = _kappa_integral(s[a], s_knots[a], k_knots[a])
+            k_grid[a] = np.interp(s[a], s_knots[a], k_knots[a])
+            yaw_mid = _kappa_integral((s[a, 1:] + s[a, :-1]) / 2, s_knots[a], k_knots[a])
+            x[a, 1:] = np.cumsum(ds[a] * np.cos(yaw_mid))
+            y[a, 1:] = np.cumsum(ds[a] * np.sin(yaw_mid))
     # rebase: the pose at the anchor time is the anchor pose
     f = (anchor[:, 0] - t[0]) / dt
     j = np.clip(np.floor(f).astype(int), 0, len(t) - 2)
-    w = (f - j)[:, None]
-    r = np.arange(len(v))
-    ax, ay, ayaw = ((1 - w[:, 0]) * q[r, j] + w[:, 0] * q[r, j + 1] for q in (x, y, yaw))
+    w = f - j
+    r = np.arange(A)
+    ax, ay, ayaw = ((1 - w) * q[r, j] + w * q[r, j + 1] for q in (x, y, yaw))
     rot = anchor[:, 3] - ayaw
     c, sn = np.cos(rot)[:, None], np.sin(rot)[:, None]
     dx, dy = x - ax[:, None], y - ay[:, None]
     pose = np.stack([anchor[:, 1:2] + c * dx - sn * dy, anchor[:, 2:3] + sn * dx + c * dy, yaw + rot[:, None]], -1)
     acc_mid = np.diff(v, axis=1) / dt
     acc = np.concatenate([acc_mid[:, :1], (acc_mid[:, 1:] + acc_mid[:, :-1]) / 2, acc_mid[:, -1:]], 1)
-    k_grid = np.concatenate([kap[:, :1], (kap[:, 1:] + kap[:, :-1]) / 2, kap[:, -1:]], 1)
     return s, pose, np.stack([v, acc, k_grid * v], -1)
+
+
+def _kappa_integral(s, sk, kk):
+    """The integral from sk[0] to s (array) of kappa = interp(s; sk, kk) (piecewise linear, constant beyond the
+    knots), exactly."""
+    sk, kk = np.asarray(sk, float), np.asarray(kk, float)
+    if len(sk) == 1:
+        return kk[0] * (s - sk[0])
+    h = np.diff(sk)
+    area = np.concatenate([[0.0], np.cumsum((kk[1:] + kk[:-1]) / 2 * h)])
+    slope = np.divide(np.diff(kk), h, out=np.zeros_like(h), where=h > 0)
+    i = np.clip(np.searchsorted(sk, s, side="right") - 1, 0, len(sk) - 1)
+    d = s - sk[i]
+    inner = (s >= sk[0]) & (i < len(sk) - 1)
+    return area[i] + kk[i] * d + np.where(inner, slope[np.minimum(i, len(h) - 1)] * d * d / 2, 0.0)
 
 
 def n_segments(t_hi, t_lo=T_LO):
@@ -899,17 +913,19 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
             lo, hi = mp.crossing[c_idx[a]].min(0), mp.crossing[c_idx[a]].max(0)
             main = hi[1] - lo[1] > hi[0] - lo[0]
             g = c_go[a]
+            half_w = KERB_Y if main else SIDE_HALF                      # the road's half width
+            mid = (KERB_Y + WALK_Y) / 2 if main else (SIDE_HALF + SIDE_WALK) / 2   # the far sidewalk's middle
+            sd = c_turn[a] if main else math.copysign(1.0, lo[1]) * g    # on a side road: away from the main road
+            length = half_w + 1.2 + mid - turn_offset(R_PED, sd, 0.5)[0]   # kerb to the turn, which ends mid-sidewalk
             if main:
-                length = 2 * (KERB_Y + 1.2)
-                start, heading = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * length / 2]), g * np.pi / 2
+                start, heading = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * (half_w + 1.2)]), g * np.pi / 2
             else:
-                length = 2 * (SIDE_HALF + 1.2)
-                start = np.array([junction[0] - g * length / 2, lo[1] + 0.6 + c_pos[a] * (hi[1] - lo[1] - 1.2)])
+                start = np.array([junction[0] - g * (half_w + 1.2), lo[1] + 0.6 + c_pos[a] * (hi[1] - lo[1] - 1.2)])
                 heading = 0.0 if g > 0 else np.pi
             ta, done = (tau_c[a], 0.0) if cross[a] else (T_LO, walked[a] * length)   # already crossing at T_LO
             start = start + done * np.array([math.cos(heading), math.sin(heading)])
             anchor[a] = (ta, start[0], start[1], heading)
-            s_knots[a], k_knots[a] = turn_knots(s_at(a, ta) + length - done, 1.0, c_turn[a], ramp=0.25)
+            s_knots[a], k_knots[a] = turn_knots(s_at(a, ta) + length - done, R_PED, sd, ramp=0.5)
         else:                                                             # sidewalk walker
             anchor[a] = (tau[a], x_meet[a], w_y[a], w_dir[a])
     idx = np.flatnonzero(keep)
