@@ -23,6 +23,13 @@ pool cycles through the phases of its independent scenes; stride m >= 1: every m
 every scene (1: all of them; the whole-scene tasks), `scene_samples(scene)` lists a scene's samples in time
 order.
 
+Motion targets are not solved by constant velocity: extrapolating each box's true current velocity over
+6 s misses the futures of moving agents (those that move > 1 m) by ADE 5.3 m / FDE 13.0 m for cars, 4.2 /
+11.0 m for trucks, 2.3 / 5.8 m for cyclists, 1.0 / 2.5 m for pedestrians (3.1 m ADE over all, 2866 agents of
+450 samples from 150 scenes); the best of 6 kinematic modes along the current heading (CV, +-1.5 m/s^2, a
+3 m/s^2 stop, standing, half speed; an oracle picks the mode) reaches 1.6 m (cars 2.5 m). A test pins
+the constant-velocity ADE of moving cars above 3 m.
+
 Sensors (ego frame at sensing time):
 - cameras: pinholes at (0, 0, cam_height), yaw 2 pi k / N_cam (0 = forward), level, OpenCV
   axes (z forward, x right, y down), square pixels; Lambertian shading, slight fog.
@@ -326,7 +333,8 @@ class SyntheticScenes(torch.utils.data.Dataset):
         rgb[box] = wd.color[idx[box]] * (0.35 + 0.65 * np.clip(nrm[box] @ sun, 0, 1))[:, None]
         g = idx == -1
         p = origin + self.cam_dirs[g] * dist[g, None]                  # ground hits, ego frame
-        rgb[g] = wd.map.ground_color(ex + c * p[:, 0] - s * p[:, 1], ey + s * p[:, 0] + c * p[:, 1]) * (0.35 + 0.65 * sun[2])
+        albedo = wd.map.ground_color(ex + c * p[:, 0] - s * p[:, 1], ey + s * p[:, 0] + c * p[:, 1])
+        rgb[g] = albedo * (0.35 + 0.65 * sun[2])
         sky = idx == -2
         rgb[sky] = SKY * (1 - 0.25 * np.clip(self.cam_dirs[sky, 2:], 0, 1))
         fog = (1 - np.exp(-np.where(sky, 0, dist) / 150.0))[:, None]    # slight distance fog
@@ -360,22 +368,25 @@ class SyntheticScenes(torch.utils.data.Dataset):
         cfg = self.cfg
         cen, yaw, vel = wd.boxes_in_ego(tau)
         v, _, _, _, w = wd.ego_state(tau)
-        # only objects that reach within radar_range of a mount can return or block anything
+        size_all = 2 * wd.half[:, :2].max(1)
+        # only objects that reach within radar_range of a mount can return or block anything: the others are
+        # left out of the geometry (the random draws are those of all objects, so the sweep is the same)
         near = np.hypot(cen[:, 0], cen[:, 1]) - np.hypot(wd.half[:, 0], wd.half[:, 1]) <= cfg.radar_range + 3.5
+        sub = np.cumsum(near) - 1                                      # object -> index among the near ones
+        cen_all = cen
         cen, yaw, vel, half, rcs_k = cen[near], yaw[near], vel[near], wd.half[near], wd.rcs[near]
         corners = box_corners_xy(cen, half, yaw)
-        size = 2 * half[:, :2].max(1)
         half_fov = math.radians(cfg.radar_fov_deg) / 2
         out = []
         for s in range(len(RADAR_MOUNTS)) if sensors is None else sensors:
             mx, my, mz, myaw = RADAR_MOUNTS[s]
             lost = rng.random() < cfg.radar_dropout                    # fixed draws per sensor: reproducible
             o = np.array([mx, my, mz], F32)
-            rng_c = np.hypot(cen[:, 0] - mx, cen[:, 1] - my)
-            lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size / np.maximum(rng_c, 5), 0.5, 5), 0)
+            rng_c = np.hypot(cen_all[:, 0] - mx, cen_all[:, 1] - my)
+            lam = np.where(rng_c <= cfg.radar_range, np.clip(0.5 + 8 * size_all / np.maximum(rng_c, 5), 0.5, 5), 0)
             n = rng.poisson(lam)                                       # returns per object (K,)
             lo, hi = box_azimuths(o, cen, half, yaw, corners=corners)
-            owner = np.repeat(np.arange(len(n)), n)
+            owner = sub[np.repeat(np.arange(len(n)), n)]               # (near objects only: lam = 0 beyond)
             az = lo[owner] + rng.random(len(owner)) * (hi - lo)[owner]
             dirs = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1).astype(F32)  # horizontal rays
             # only rays in the FOV are cast, against the boxes that overlap it (no other box can block them)

@@ -26,7 +26,8 @@ def sample(i, seed=SEED):
 
 def euler_pose(wd, t, steps_per_s=4000):
     """Ego pose (x, y, yaw) at time t, integrated here from the world's controls (wd.knots, a Profile): speed
-    v(t) = min(interp(t; knots), cap(t)) written out from the Profile's definition, arc length s by the
+    v(t) = min(interp(t; knots), cap(t)) (averaged over 21 taps across `smooth` s) written out from the
+    Profile's definition, arc length s by the
     trapezoid rule, yaw' = kappa(s) v with kappa = interp(s; s knots) (s = 0 at t = 0), x' = v cos yaw,
     y' = v sin yaw by forward Euler on a fine grid from data.EGO_T_LO, rebased so that the pose at the
     anchor time is the anchor pose."""
@@ -38,9 +39,11 @@ def _euler_track(p, steps_per_s):
     from data import EGO_T_LO
     dt = 1.0 / steps_per_s
     t = EGO_T_LO + dt * np.arange(int(14 / dt))
-    v = np.interp(t, p.t, p.v)
+    taps = t[:, None] + (np.linspace(-p.smooth / 2, p.smooth / 2, 21) if p.smooth else np.zeros(1))
+    v = np.interp(taps, p.t, p.v)
     if math.isfinite(p.cap_v):
-        v = np.minimum(v, p.cap_v + p.cap_brake * np.maximum(p.cap_t0 - t, 0) + p.cap_up * np.maximum(t - p.cap_t1, 0))
+        v = np.minimum(v, p.cap_v + p.cap_brake * np.maximum(p.cap_t0 - taps, 0) + p.cap_up * np.maximum(taps - p.cap_t1, 0))
+    v = v.mean(1)                                                           # smooth: the mean over the window
     s = np.concatenate([[0.0], np.cumsum((v[1:] + v[:-1]) / 2 * dt)])
     s -= np.interp(0.0, t, s)
     kap = np.interp(s, p.s, p.k).tolist()

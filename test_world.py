@@ -95,7 +95,7 @@ def test_drivable_contour_and_divider_rasters_against_closed_form_bands():
     m = build_map(None, [10.0]).masks((0.0, 0.0, 0.0), pc, hw)
     cols = np.flatnonzero(m[2].any(0))
     xs = pc[0] + (cols + 0.5) * 0.4
-    assert set(np.round(xs[(np.abs(xs - 8) < 1) | (np.abs(xs - 12) < 1)], 1)) and np.abs(np.abs(xs - 10) - 2).max() < 0.9
+    assert (np.abs(xs - 8) < 0.9).any() and (np.abs(xs - 12) < 0.9).any() and np.abs(np.abs(xs - 10) - 2).max() < 0.9
     assert (m[2].sum(0)[cols] >= 40).all()                               # each spans the 18 m road
 
 
@@ -122,7 +122,8 @@ def test_turn_turns_a_quarter_circle(radius, side):
     assert np.trapezoid(kk, ks) == pytest.approx(side * math.pi / 2)
     du, dn, L = turn_offset(radius, side)
     # the 2 m ramps at each end move the arc's end on by about a ramp (1 m) along and across
-    assert abs(du - radius - 1) < 0.1 and abs(dn - side * (radius + 1)) < 0.1 and L == pytest.approx(math.pi * radius / 2 + 2)
+    assert abs(du - radius - 1) < 0.1 and abs(dn - side * (radius + 1)) < 0.1
+    assert L == pytest.approx(math.pi * radius / 2 + 2)
     p = world.Profile(t=(-2.0, 30.0), v=(3.0, 3.0), s=tuple(ks), k=tuple(kk))
     t, pose, _ = integrate_profile(p, 12.0)
     end = pose[-1]
@@ -295,7 +296,8 @@ def test_futures_at_junctions_are_multimodal():
 
 def test_scenes_are_reproducible_and_varied():
     a, b = make_world(CFG, np.random.default_rng([1, 2])), make_world(CFG, np.random.default_rng([1, 2]))
-    assert np.array_equal(a.traj, b.traj) and np.array_equal(a.ego_grid, b.ego_grid) and a.map.crossing_at == b.map.crossing_at
+    assert np.array_equal(a.traj, b.traj) and np.array_equal(a.ego_grid, b.ego_grid)
+    assert a.map.crossing_at == b.map.crossing_at
     ws = worlds()
     junctions = sum(w.map.junction is not None for w in ws)
     assert 10 <= junctions <= 35 and sum(len(w.map.crossing) > 0 for w in ws) >= 15

@@ -16,13 +16,25 @@ Map (world frame; the camera's ground colour and the map rasters both read the s
   across each side road, and sometimes one mid-block; lines break at the junction and at crossings.
 
 Motion: every mover follows a `Profile`: a speed v(t), piecewise linear in time (segments of cruise,
-accelerate, brake, stop-and-hold, at the class's limits), capped where a turn needs it, and a path
-curvature kappa(s), piecewise linear in arc length s (lane changes: a kappa doublet; 90 degree turns at the
-junction: an arc of radius 5 m (right) or 8 m (left) with 1 m ramps). Positions integrate the unicycle
-model (x' = v cos yaw, y' = v sin yaw, yaw' = kappa(s) v). A path depends on s only, so turns and lane
-changes end on the lane centres whatever the speed. Limits (checked on many scenes by a test): cars and
-the ego <= 15 m/s, trucks <= 12, cyclists <= 8, pedestrians <= 2.5 m/s; |dv/dt| <= 4 m/s^2 (cars, ego),
-3 (trucks), 2.5 (cyclists), 1.5 (pedestrians); in turns v <= sqrt(3 R) (lateral acceleration <= 3 m/s^2).
+accelerate, brake, stop-and-hold, at the class's limits; the ego's averaged over 0.4 s, so its acceleration
+ramps), capped where a turn needs it (brake to the turn speed, hold it along the arc, speed up after), and a
+path curvature kappa(s), piecewise linear in arc length s (lane changes: a kappa doublet over 3 s of driving,
+20-45 m; 90 degree turns at the junction: right with radius 5 m from the near lane, left with 8 m from the
+inner lane, 2 m ramps). Positions integrate the unicycle model (x' = v cos yaw, y' = v sin yaw, yaw' =
+kappa(s) v; yaw exactly). A path depends on s only, so turns and lane changes end on the lane centres
+whatever the speed. Limits (a test checks them on many scenes): cars and the ego <= 15 m/s, trucks <= 12,
+cyclists <= 8, pedestrians <= 2.5 m/s; |dv/dt| <= 4 m/s^2 (cars, ego), 3 (trucks), 2.5 (cyclists), 1.5
+(pedestrians); lateral acceleration <= 3 m/s^2 (turn speed <= sqrt(3 R)).
+
+The ego starts in one of its two lanes; in junction_p * ego_turn_p of the scenes it turns into the side road
+(the junction is placed where its path meets the side road's lane; left and right turns give UniAD's left /
+right commands), in 35% it changes lanes (before a turn into the turn's lane); it never leaves the road.
+Agents: parked cars (vehicle.parked), lane traffic (30% changing lanes; with a junction 30% turning into the
+side road, so a car nearing a junction may turn or go straight: its future is multimodal from the present),
+side-road traffic turning onto the main road, cyclists at the kerb side, pedestrians crossing at the
+crossings (waiting at the kerb, stopping and starting) or walking the sidewalks; a vehicle standing still in
+traffic is vehicle.stopped. Moving agents are placed to meet the ego at a random time of the scene, so every
+window has traffic around it; agents never leave the world.
 """
 import functools
 import math
@@ -250,6 +262,7 @@ LIMITS = {
     "cyclist": dict(v_max=(4.0, 8.0), a_acc=1.5, a_brake=2.5, p=(0.45, 0.25, 0.2, 0.1), dur=(1.5, 3.0)),
 }
 A_LAT = 3.0           # m/s^2, lateral acceleration bound of a turn: v_turn <= sqrt(A_LAT R)
+EGO_SMOOTH, SMOOTH_TAPS = 0.4, 21   # s: the ego's speed is averaged over 0.4 s (its acceleration ramps)
 
 
 @dataclass(frozen=True)
@@ -269,14 +282,31 @@ class Profile:
     cap_brake: float = 0.0
     cap_up: float = 0.0
     anchor: tuple = (0.0, 0.0, 0.0, 0.0)
+    smooth: float = 0.0
+
+    def __post_init__(self):
+        t, v, s, k = (np.asarray(q, float) for q in (self.t, self.v, self.s, self.k))
+        if t.ndim != 1 or t.shape != v.shape or len(t) < 1 or (np.diff(t) < 0).any() or (v < 0).any():
+            raise ValueError(f"Profile: expected speed knots t (non-decreasing) and v >= 0 of one length, got "
+                             f"{t.shape} and {v.shape}")
+        if s.ndim != 1 or s.shape != k.shape or len(s) < 1 or (np.diff(s) < 0).any():
+            raise ValueError(f"Profile: expected curvature knots s (non-decreasing) and k of one length, got "
+                             f"{s.shape} and {k.shape}")
+        if len(self.anchor) != 4 or self.smooth < 0:
+            raise ValueError(f"Profile: expected anchor (t, x, y, yaw) and smooth >= 0, got {self.anchor}, "
+                             f"{self.smooth}")
 
     def speed(self, t):
+        """v(t); with smooth > 0 s the mean of the capped speed over SMOOTH_TAPS times evenly spread over
+        [t - smooth / 2, t + smooth / 2] (acceleration ramps instead of steps: finite jerk)."""
         t = np.asarray(t, np.float64)
+        if self.smooth > 0:
+            t = t[..., None] + np.linspace(-self.smooth / 2, self.smooth / 2, SMOOTH_TAPS)
         v = np.interp(t, self.t, self.v)
         if math.isfinite(self.cap_v):
             v = np.minimum(v, self.cap_v + self.cap_brake * np.maximum(self.cap_t0 - t, 0)
                            + self.cap_up * np.maximum(t - self.cap_t1, 0))
-        return v
+        return v.mean(-1) if self.smooth > 0 else v
 
     def curvature(self, s):
         return np.interp(s, self.s, self.k)
@@ -301,7 +331,8 @@ def _integrate(t, v, s_knots, k_knots, anchor):
     """Batched unicycle integration on the uniform grid t (G,) (t = 0 on it): speeds v (A, G), curvature
     knots per mover (kappa(s) = interp(s; s_knots[a], k_knots[a]), s = 0 at t = 0), anchor (A, 4) (t_a, x, y,
     yaw): the pose at t_a. s by the trapezoid rule, yaw(s) exactly (the integral of the piecewise-linear
-    kappa), x, y by the midpoint rule. -> s (A, G), pose (A, G, 3), state (A, G, 3) (v, dv/dt, yaw rate)."""
+    kappa), x, y stepping along the mean of each step's end headings. -> s (A, G), pose (A, G, 3), state
+    (A, G, 3) (v, dv/dt, yaw rate)."""
     dt = t[1] - t[0]
     i0 = int(round(-t[0] / dt))
     A = len(v)
@@ -312,9 +343,8 @@ def _integrate(t, v, s_knots, k_knots, anchor):
     x, y = s - s[:, :1], np.zeros_like(s)                               # straight movers: along +x
     for a in range(A):
         if np.any(np.asarray(k_knots[a]) != 0):
-            yaw[a] = _kappa_integral(s[a], s_knots[a], k_knots[a])
-            k_grid[a] = np.interp(s[a], s_knots[a], k_knots[a])
-            yaw_mid = _kappa_integral((s[a, 1:] + s[a, :-1]) / 2, s_knots[a], k_knots[a])
+            yaw[a], k_grid[a] = _kappa_integral(s[a], s_knots[a], k_knots[a])
+            yaw_mid = (yaw[a, 1:] + yaw[a, :-1]) / 2
             x[a, 1:] = np.cumsum(ds[a] * np.cos(yaw_mid))
             y[a, 1:] = np.cumsum(ds[a] * np.sin(yaw_mid))
     # rebase: the pose at the anchor time is the anchor pose
@@ -333,18 +363,20 @@ def _integrate(t, v, s_knots, k_knots, anchor):
 
 
 def _kappa_integral(s, sk, kk):
-    """The integral from sk[0] to s (array) of kappa = interp(s; sk, kk) (piecewise linear, constant beyond the
-    knots), exactly."""
+    """The integral from sk[0] to s (1-D array) of kappa = interp(s; sk, kk) (piecewise linear, constant beyond
+    the knots), exactly, and kappa(s). -> (integral, kappa), each like s."""
     sk, kk = np.asarray(sk, float), np.asarray(kk, float)
     if len(sk) == 1:
-        return kk[0] * (s - sk[0])
-    h = np.diff(sk)
+        return kk[0] * (s - sk[0]), np.full_like(s, kk[0])
+    h = sk[1:] - sk[:-1]
     area = np.concatenate([[0.0], np.cumsum((kk[1:] + kk[:-1]) / 2 * h)])
-    slope = np.divide(np.diff(kk), h, out=np.zeros_like(h), where=h > 0)
-    i = np.clip(np.searchsorted(sk, s, side="right") - 1, 0, len(sk) - 1)
+    slope = np.concatenate([np.divide(kk[1:] - kk[:-1], h, out=np.zeros_like(h), where=h > 0), [0.0]])
+    i = np.searchsorted(sk, s, side="right") - 1
+    before = i < 0
+    i[before] = 0
     d = s - sk[i]
-    inner = (s >= sk[0]) & (i < len(sk) - 1)
-    return area[i] + kk[i] * d + np.where(inner, slope[np.minimum(i, len(h) - 1)] * d * d / 2, 0.0)
+    m = np.where(before, 0.0, slope[i])                                   # constant beyond the knots
+    return area[i] + kk[i] * d + m * d * d / 2, kk[i] + m * d
 
 
 def n_segments(t_hi, t_lo=T_LO):
@@ -389,7 +421,8 @@ def _eval_knots(t, kt, kv):
 def _cap(t, v_t, t0, t1, brake, up):
     """Speed caps (A, G) of Profile (vectorised over movers; v_t = inf: none)."""
     with np.errstate(invalid="ignore"):
-        c = v_t[:, None] + brake[:, None] * np.maximum(t0[:, None] - t, 0) + up[:, None] * np.maximum(t - t1[:, None], 0)
+        c = (v_t[:, None] + brake[:, None] * np.maximum(t0[:, None] - t, 0)
+             + up[:, None] * np.maximum(t - t1[:, None], 0))
     return np.where(np.isfinite(v_t)[:, None], c, np.inf)
 
 
@@ -622,6 +655,11 @@ def static_world(ego, label, pos, half, yaw, color=None, rcs=None, vel=None, par
     t = grid(T_LO, t_hi, DT)
     n = len(label)
     vel = np.zeros((n, 2)) if vel is None else np.asarray(vel, float)
+    shapes = {"pos": (np.shape(pos), (n, 2)), "half": (np.shape(half), (n, 3)), "yaw": (np.shape(yaw), (n,)),
+              "vel": (vel.shape, (n, 2))}
+    for name, (got, want) in shapes.items():
+        if tuple(got) != want:
+            raise ValueError(f"static_world: {name} expected shape {want} for {n} objects, got {tuple(got)}")
     xy = np.asarray(pos, float)[:, None] + vel[:, None] * t[:, None]
     traj = np.concatenate([xy, np.repeat(np.asarray(yaw, float)[:, None, None], len(t), 1)], -1)
     return World(ego_t=et, ego_grid=eg, ego_state_grid=es, knots=ego, label=np.asarray(label, np.int64),
@@ -676,13 +714,13 @@ def _ego(rng, cfg, t_last, t_hi):
     v_t, brake, up = min(rng.uniform(2.5, 5.0), math.sqrt(A_LAT * R)), rng.uniform(2.0, 3.0), rng.uniform(1.5, 2.5)
     lc, t_lc = rng.random() < 0.35, rng.uniform(0.0, t_last)
     t = grid(T_LO, t_hi, EGO_DT)
-    prof = Profile(t=tuple(map(float, kt[0])), v=tuple(map(float, kv[0])))
+    prof = Profile(t=tuple(map(float, kt[0])), v=tuple(map(float, kv[0])), smooth=EGO_SMOOTH)
     if turn:
         arc = turn_offset(R, side)[2]
-        args = [np.array([q]) for q in (v_t, t_turn, brake, up, arc)]
+        args = [np.array([q]) for q in (v_t, t_turn, brake, up, arc + 0.5)]   # + 0.5 m: the smoothing's reach
         t1 = float(_hold_until_arc(t, prof.speed(t)[None], *args)[0])
         prof = Profile(t=prof.t, v=prof.v, cap_v=float(v_t), cap_t0=float(t_turn), cap_t1=t1, cap_brake=float(brake),
-                       cap_up=float(up))
+                       cap_up=float(up), smooth=EGO_SMOOTH)
     v = prof.speed(t)
     s = _s_of(t, v[None])[0]
     s_turn = float(np.interp(t_turn, t, s))
@@ -713,7 +751,8 @@ def _ego(rng, cfg, t_last, t_hi):
     ks = tuple(map(float, np.concatenate(ks))) if ks else (0.0,)
     kk = tuple(map(float, np.concatenate(kk))) if kk else (0.0,)
     return Profile(t=prof.t, v=prof.v, s=ks, k=kk, cap_v=prof.cap_v, cap_t0=prof.cap_t0, cap_t1=prof.cap_t1,
-                   cap_brake=prof.cap_brake, cap_up=prof.cap_up, anchor=(0.0, 0.0, float(lane), 0.0)), junction
+                   cap_brake=prof.cap_brake, cap_up=prof.cap_up, anchor=(0.0, 0.0, float(lane), 0.0),
+                   smooth=EGO_SMOOTH), junction
 
 
 def _lane_change_length(s, v, s0):
@@ -847,8 +886,9 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
     on_branch = np.abs(ego_xy[:, 1]) > KERB_Y
     main_x = np.where(on_branch, junction[0] if junction else 0.0, ego_xy[:, 0])
     x_meet = np.interp(tau, t, main_x) + delta
-    # draws of every category, whatever the mix
-    b = rng.choice([-1.0, 1.0], n) if junction is None else np.array(junction[1], float)[rng.integers(len(junction[1]), size=n)]
+    # the draws of every category for every candidate, whatever the mix
+    branches = np.array(junction[1] if junction else (-1, 1), float)
+    b = branches[rng.integers(len(branches), size=n)]                     # the side road a turn uses
     main_turn = (cat == 1) & (rng.random(n) < 0.3) & (junction is not None)
     side_turn = rng.choice([-1.0, 1.0], n)
     turn_side = np.where(main_turn, b * direction, np.where(cat == 2, side_turn, 0.0))   # +1 left, -1 right
@@ -918,7 +958,8 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
             sd = c_turn[a] if main else math.copysign(1.0, lo[1]) * g    # on a side road: away from the main road
             length = half_w + 1.2 + mid - turn_offset(R_PED, sd, 0.5)[0]   # kerb to the turn, which ends mid-sidewalk
             if main:
-                start, heading = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * (half_w + 1.2)]), g * np.pi / 2
+                start = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * (half_w + 1.2)])
+                heading = g * np.pi / 2
             else:
                 start = np.array([junction[0] - g * (half_w + 1.2), lo[1] + 0.6 + c_pos[a] * (hi[1] - lo[1] - 1.2)])
                 heading = 0.0 if g > 0 else np.pi
