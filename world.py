@@ -214,7 +214,7 @@ def build_map(junction=None, mid_crossings=()):
     cross_gaps = [(c - CROSS_W / 2 - 0.5, c + CROSS_W / 2 + 0.5) for c in cross_x]
     for c in cross_x:
         crossing.append(_rect(c - CROSS_W / 2, -KERB_Y, c + CROSS_W / 2, KERB_Y))
-    branch = set(junction[1]) if junction is not None else set()
+    branch = set(branches) if junction is not None else set()
     gaps_mid = cross_gaps + ([mouth] if mouth else [])
     for y, k in ((0.0, "centre"), (-LANE_W, "dashed"), (LANE_W, "dashed")):
         for a, b in _pieces(-FAR, FAR, gaps_mid):
