@@ -141,9 +141,9 @@ class Map:
             col[m] = np.array(PAVING, F32) * np.where(tile, F32(0.9), F32(1.0))[:, None]
         for p in self.drivable:
             col[_inside(p, x, y)] = ASPHALT
-        for p in self.crossing:
+        for p in self.crossing:                                          # bars along the traffic, 0.5 m wide
             m = _inside(p, x, y)
-            (a, b) = self.crossing_lines()[0] if len(self.crossing) == 1 else _longest_edge(p)
+            a, b = _longest_edge(p)
             e = (b - a) / np.linalg.norm(b - a)
             phase = ((x[m] - a[0]) * e[0] + (y[m] - a[1]) * e[1]) % ZEBRA < ZEBRA / 2
             idx = np.flatnonzero(m)[phase]
