@@ -25,10 +25,10 @@ order.
 
 Motion targets are not solved by constant velocity: extrapolating each box's true current velocity over
 6 s misses the futures of moving agents (those that move > 1 m) by ADE 5.3 m / FDE 13.0 m for cars, 4.2 /
-11.0 m for trucks, 2.3 / 5.8 m for cyclists, 1.0 / 2.5 m for pedestrians (3.1 m ADE over all, 2866 agents of
-450 samples from 150 scenes); the best of 6 kinematic modes along the current heading (CV, +-1.5 m/s^2, a
-3 m/s^2 stop, standing, half speed; an oracle picks the mode) reaches 1.6 m (cars 2.5 m). A test pins
-the constant-velocity ADE of moving cars above 3 m.
+11.0 m for trucks, 2.4 / 5.9 m for cyclists, 1.0 / 2.5 m for pedestrians (3.1 m ADE over all, 2859 agents of
+450 samples from 150 scenes, seed 11, keyframes 1, 4, 7); the best of 6 kinematic modes along the current
+heading (CV, +-1.5 m/s^2, a 3 m/s^2 stop, standing, half speed; an oracle picks the mode) reaches 1.6 m
+(cars 2.5 m). A test pins the constant-velocity ADE of moving cars above 3 m.
 
 Sensors (ego frame at sensing time):
 - cameras: pinholes at (0, 0, cam_height), yaw 2 pi k / N_cam (0 = forward), level, OpenCV
@@ -210,10 +210,16 @@ def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None, az=No
     normal = np.zeros((R, 3), F32)
     if K:
         order_ext, az_ext = azimuth_sort(dirs) if sort is None else sort
-        lo, hi = box_azimuths(o, center, half, yaw) if az is None else az
+        near = np.hypot(center[:, 0] - o[0], center[:, 1] - o[1]) - np.hypot(half[:, 0], half[:, 1]) <= max_dist
+        if az is not None:
+            lo, hi = az
+        elif near.all():
+            lo, hi = box_azimuths(o, center, half, yaw)
+        else:                                                       # boxes out of reach get no pairs
+            lo, hi = np.zeros(K), np.zeros(K)
+            lo[near], hi[near] = box_azimuths(o, center[near], half[near], yaw[near])
         start, end = np.searchsorted(az_ext, lo), np.searchsorted(az_ext, hi, side="right")
-        near = np.hypot(center[:, 0] - o[0], center[:, 1] - o[1]) - np.hypot(half[:, 0], half[:, 1])
-        count = np.where(near > max_dist, 0, np.minimum(end - start, R))
+        count = np.where(near, np.minimum(end - start, R), 0)
         b = np.repeat(np.arange(K), count)                          # (P,) box of each pair
         first = np.cumsum(count) - count
         r = order_ext[start[b] + np.arange(len(b)) - first[b]]      # (P,) ray of each pair
@@ -470,30 +476,26 @@ def scene_targets(wd, cfg, k):
     x0, y0, _, x1, y1, _ = cfg.pc_range
     keep = (wd.label >= 0) & (cen[:, 0] >= x0) & (cen[:, 0] <= x1) & (cen[:, 1] >= y0) & (cen[:, 1] <= y1)
     ids = np.flatnonzero(keep)
+    steps = t + TARGET_DT * np.arange(1, targets.MOTION_STEPS + 1)
+    in_scene = steps <= t_last + 1e-9
+    fut_valid = np.repeat(in_scene[None], len(ids), 0)
     fut = np.zeros((len(ids), targets.MOTION_STEPS, 2), F32)
-    fut_valid = np.zeros((len(ids), targets.MOTION_STEPS), bool)
-    for j in range(targets.MOTION_STEPS):
-        tj = t + TARGET_DT * (j + 1)
-        if tj <= t_last + 1e-9:
-            fut[:, j] = targets.to_ego(wd.boxes_at(tj)[0][ids, :2], pose)
-            fut_valid[:, j] = True
-    occ_boxes, occ_ids, occ_valid = [], [], np.zeros(targets.OCC_FRAMES, bool)
-    vehicle = np.isin(wd.label, VEHICLE_CLASSES)
-    reach = np.hypot(wd.half[:, 0], wd.half[:, 1])
-    for f in range(targets.OCC_FRAMES):
-        tf = t + TARGET_DT * f
-        if tf > t_last + 1e-9:
-            occ_boxes.append(torch.zeros((0, 7)))
-            occ_ids.append(torch.zeros(0, dtype=torch.int64))
-            continue
-        occ_valid[f] = True
-        c_w, yaw_w = wd.boxes_at(tf)
-        xy = targets.to_ego(c_w[:, :2], pose)
-        sel = np.flatnonzero(vehicle & (xy[:, 0] >= x0 - reach) & (xy[:, 0] <= x1 + reach) &
-                             (xy[:, 1] >= y0 - reach) & (xy[:, 1] <= y1 + reach))
-        b = np.concatenate([xy[sel], c_w[sel, 2:], 2 * wd.half[sel], wrap_angle(yaw_w[sel] - pose[2])[:, None]], 1)
-        occ_boxes.append(torch.from_numpy(b.astype(F32)))
-        occ_ids.append(torch.from_numpy(sel.astype(np.int64)))
+    fut[:, in_scene] = targets.to_ego(wd.poses_at(steps[in_scene])[ids, :, :2], pose)
+    occ_t = t + TARGET_DT * np.arange(targets.OCC_FRAMES)
+    occ_valid = occ_t <= t_last + 1e-9
+    occ_boxes = [torch.zeros((0, 7))] * targets.OCC_FRAMES
+    occ_ids = [torch.zeros(0, dtype=torch.int64)] * targets.OCC_FRAMES
+    vehicle = np.flatnonzero(np.isin(wd.label, VEHICLE_CLASSES))
+    reach = np.hypot(wd.half[vehicle, 0], wd.half[vehicle, 1])
+    poses = wd.poses_at(occ_t[occ_valid])[vehicle]                         # (V, F', 3)
+    for f in range(int(occ_valid.sum())):
+        xy = targets.to_ego(poses[:, f, :2], pose)
+        sel = (xy[:, 0] >= x0 - reach) & (xy[:, 0] <= x1 + reach) & (xy[:, 1] >= y0 - reach) & (xy[:, 1] <= y1 + reach)
+        v = vehicle[sel]
+        yaw_f = wrap_angle(poses[sel, f, 2] - pose[2])[:, None]
+        b = np.concatenate([xy[sel], wd.half[v, 2:], 2 * wd.half[v], yaw_f], 1)
+        occ_boxes[f] = torch.from_numpy(b.astype(F32))
+        occ_ids[f] = torch.from_numpy(v.astype(np.int64))
     ego_t = t + TARGET_DT * np.arange(1, targets.PLAN_STEPS + 1)
     ego_valid = ego_t <= t_last + 1e-9
     ego_fut = np.zeros((targets.PLAN_STEPS, 2), F32)

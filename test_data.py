@@ -787,7 +787,7 @@ def test_image_ground_colour_matches_the_drivable_raster():
 def test_constant_velocity_forecast_is_clearly_beatable():
     """The motion targets are not solved by constant velocity: extrapolating each box's current (true) velocity
     over 6 s misses the moving vehicles' futures by several metres on average (measured with this scene
-    sampler over 450 samples: ADE 5.4 m for moving cars, 3.2 m for all moving agents, FDE 13 m for moving
+    sampler over 450 samples: ADE 5.3 m for moving cars, 3.1 m for all moving agents, FDE 13 m for moving
     cars), because agents brake, stop and hold, accelerate, change lanes and turn at junctions."""
     from data import scene_targets
     ade, fde = {0: [], 1: [], 2: [], 3: []}, {0: [], 1: [], 2: [], 3: []}

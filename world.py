@@ -125,7 +125,11 @@ class Map:
         """The map layers around world pose (x, y, yaw) -> (5, H, W) bool in targets.MAP_LAYERS order, on
         the BEV grid over pc_range in that pose's frame."""
         from targets import map_masks, to_ego
-        ego = lambda shapes: [to_ego(s, pose) for s in shapes]           # noqa: E731
+        reach = math.hypot(max(abs(pc_range[0]), abs(pc_range[3])), max(abs(pc_range[1]), abs(pc_range[4]))) + 2
+        lo, hi = np.array(pose[:2]) - reach, np.array(pose[:2]) + reach   # shapes off this square cannot show
+
+        def ego(shapes):
+            return [to_ego(s, pose) for s in shapes if (s.min(0) <= hi).all() and (s.max(0) >= lo).all()]
         return map_masks(ego(self.drivable), ego(self.divider), ego(self.crossing_lines()), ego(self.contour),
                          pc_range, hw)
 
@@ -139,18 +143,21 @@ class Map:
             m = _inside(p, x, y)
             tile = (np.floor(x[m] / 2) + np.floor(y[m] / 2)) % 2 == 0
             col[m] = np.array(PAVING, F32) * np.where(tile, F32(0.9), F32(1.0))[:, None]
+        road = np.zeros(len(x), bool)
         for p in self.drivable:
-            col[_inside(p, x, y)] = ASPHALT
+            road |= _inside(p, x, y)
+        col[road] = ASPHALT
+        ri = np.flatnonzero(road)                                         # the paint lies on the road
+        x, y = x[ri], y[ri]
         for p in self.crossing:                                          # bars along the traffic, 0.5 m wide
             m = _inside(p, x, y)
             a, b = _longest_edge(p)
             e = (b - a) / np.linalg.norm(b - a)
             phase = ((x[m] - a[0]) * e[0] + (y[m] - a[1]) * e[1]) % ZEBRA < ZEBRA / 2
-            idx = np.flatnonzero(m)[phase]
-            col[idx] = WHITE
+            col[ri[np.flatnonzero(m)[phase]]] = WHITE
         for line, kind in zip(self.divider, self.divider_kind):
             m = _near_line(line, x, y, PAINT_HALF, kind == "dashed")
-            col[m] = YELLOW if kind == "centre" else WHITE
+            col[ri[m]] = YELLOW if kind == "centre" else WHITE
         return col
 
 
@@ -248,7 +255,7 @@ def build_map(junction=None, mid_crossings=()):
 
 # ----------------------------------------------------------------------------- motion
 EGO_DT = 0.01         # s, the ego's trajectory grid (poses interpolated linearly between steps)
-DT = 0.05             # s, the agents' trajectory grid
+DT = 0.1              # s, the agents' trajectory grid
 T_LO = -2.0           # s, trajectories cover [T_LO, t_hi]; keyframe 0 is t = 0
 EGO_T_LO = T_LO
 N_SEGMENTS = 13       # speed segments per mover at least (each >= 1 s: they cover T_LO .. 11 s)
@@ -317,9 +324,23 @@ def integrate_profile(profile, t_hi, dt=EGO_DT, t_lo=T_LO):
     pose): -> grid t (G,), pose (G, 3) x, y, yaw in the world, state (G, 3): v, the realised dv/dt and the
     yaw rate kappa(s) v, at the grid times."""
     t = grid(t_lo, t_hi, dt)
-    v = profile.speed(t)[None]
+    v = speed_grid(profile, t_lo, t_hi, dt)[None]
     _, pose, state = _integrate(t, v, [profile.s], [profile.k], np.array([profile.anchor], float))
     return t, pose[0], state[0]
+
+
+def speed_grid(p, t_lo, t_hi, dt):
+    """Profile p's speeds on grid(t_lo, t_hi, dt) (kept for the few profiles used last: the ego's speeds do
+    not change when its path is planned)."""
+    return _speed_grid(p.t, p.v, p.cap_v, p.cap_t0, p.cap_t1, p.cap_brake, p.cap_up, p.smooth, t_lo, t_hi, dt)
+
+
+@functools.lru_cache(maxsize=8)
+def _speed_grid(t, v, cap_v, cap_t0, cap_t1, cap_brake, cap_up, smooth, t_lo, t_hi, dt):
+    out = Profile(t=t, v=v, cap_v=cap_v, cap_t0=cap_t0, cap_t1=cap_t1, cap_brake=cap_brake, cap_up=cap_up,
+                  smooth=smooth).speed(grid(t_lo, t_hi, dt))
+    out.flags.writeable = False
+    return out
 
 
 def grid(t_lo, t_hi, dt):
@@ -428,9 +449,9 @@ def _cap(t, v_t, t0, t1, brake, up):
 
 def lane_change_knots(s0, length, delta):
     """kappa(s) knots (6,) of a lane change starting at arc length s0, about `length` m long (rounded to
-    0.1 m), ending `delta` m to the left (negative: right) of the start lane, heading unchanged: a doublet
+    0.5 m), ending `delta` m to the left (negative: right) of the start lane, heading unchanged: a doublet
     +K / -K with ramps, K set so that the lateral offset (integrated on a fine grid, sin included) is delta."""
-    length = round(float(length), 1)
+    length = round(2 * float(length)) / 2
     r = min(4.0, length / 6)
     ks = np.array([0.0, r, length / 2 - r, length / 2 + r, length - r, length])
     return s0 + ks, _doublet_k(length, round(float(delta), 3)) * np.array([0.0, 1.0, 1.0, -1.0, -1.0, 0.0])
@@ -598,6 +619,14 @@ class World:
         w = f - j
         return q[:, j] * (1 - w) + q[:, j + 1] * w
 
+    def poses_at(self, times):
+        """Poses (K, T, 3) x, y, yaw of every object at the times (T,) (vectorised boxes_at)."""
+        times = self._check("poses_at", times).reshape(-1)
+        f = (times - self.t0) / self.dt
+        j = np.clip(np.floor(f).astype(int), 0, self.traj.shape[1] - 2)
+        w = (f - j)[None, :, None]
+        return self.traj[:, j] * (1 - w) + self.traj[:, j + 1] * w
+
     def boxes_at(self, t):
         """Box centres (K, 3) and yaws (K,) (the heading) in the world at time t."""
         p = self._at(self.traj, t)
@@ -718,10 +747,10 @@ def _ego(rng, cfg, t_last, t_hi):
     if turn:
         arc = turn_offset(R, side)[2]
         args = [np.array([q]) for q in (v_t, t_turn, brake, up, arc + 0.5)]   # + 0.5 m: the smoothing's reach
-        t1 = float(_hold_until_arc(t, prof.speed(t)[None], *args)[0])
+        t1 = float(_hold_until_arc(t, speed_grid(prof, T_LO, t_hi, EGO_DT)[None], *args)[0])
         prof = Profile(t=prof.t, v=prof.v, cap_v=float(v_t), cap_t0=float(t_turn), cap_t1=t1, cap_brake=float(brake),
                        cap_up=float(up), smooth=EGO_SMOOTH)
-    v = prof.speed(t)
+    v = speed_grid(prof, T_LO, t_hi, EGO_DT)
     s = _s_of(t, v[None])[0]
     s_turn = float(np.interp(t_turn, t, s))
     want = -5.25 if side < 0 else -1.75
@@ -771,8 +800,9 @@ def _lc_shortening(ks, kk):
 
 def make_world(cfg, rng):
     """Sample a scene: the ego's motion, the map around it, structures and agents; drop candidates that
-    would overlap the ego, a structure or an earlier object at any time of the 0.05 s grid over the sensor
-    span [-1 s, last keyframe + 0.25 s] (greedy rejection, 0.3 m clearance)."""
+    would overlap the ego, a structure or an earlier object (with 0.3 m clearance; greedy rejection) at any
+    sensor time of the samples (every keyframe and radar sweep) or of the 0.1 s grid over the sensor span
+    [-1 s, last keyframe + 0.25 s]."""
     t_last = (cfg.n_keyframes - 1) * cfg.frame_dt
     t_hi = t_last + 1.0
     ego, ego_turn = _ego(rng, cfg, t_last, t_hi)
@@ -801,10 +831,18 @@ def make_world(cfg, rng):
     s_pos, s_size, s_yaw, s_col, s_rcs = _structures(rng, 2 * n_s + 3, roi, mp, y_reach)
     ag = _agents(rng, 2 * n_a + 3, t, t_last, ego_xy, roi, mp)
     ns = len(s_pos)
-    check = (t >= -1.0 - 1e-9) & (t <= t_last + 0.25 + 1e-9)
-    T = int(check.sum())
-    cen = np.concatenate([ego_xy[None, check, :2], np.repeat(s_pos[:, None], T, 1), ag["traj"][:, check, :2]])
-    yaws = np.concatenate([ego_xy[None, check, 2], np.repeat(s_yaw[:, None], T, 1), ag["traj"][:, check, 2]])
+    # the times checked: the grid over the sensor span and every sensor time of the samples (keyframes, sweeps)
+    sensed = (np.arange(cfg.n_keyframes)[:, None] * cfg.frame_dt - np.arange(cfg.n_sweeps) * cfg.sweep_dt).ravel()
+    span = t[(t >= -1.0 - 1e-9) & (t <= t_last + 0.25 + 1e-9)]
+    times = np.unique(np.concatenate([span, sensed[sensed >= t[0]]]))
+    T = len(times)
+    f = (times - t[0]) / DT
+    j = np.clip(np.floor(f).astype(int), 0, len(t) - 2)
+    w = (f - j)[None, :, None]
+    ag_at = ag["traj"][:, j] * (1 - w) + ag["traj"][:, j + 1] * w             # (A, T, 3)
+    ego_at = np.stack([np.interp(times, et, eg[:, k]) for k in range(3)], -1)
+    cen = np.concatenate([ego_at[None, :, :2], np.repeat(s_pos[:, None], T, 1), ag_at[..., :2]])
+    yaws = np.concatenate([ego_at[None, :, 2], np.repeat(s_yaw[:, None], T, 1), ag_at[..., 2]])
     half = np.concatenate([EGO_HALF[None], s_size[:, :2] / 2, ag["size"][:, :2] / 2]) + 0.3   # 0.3 m clearance
     clash = _pairwise_overlap(cen, yaws, half)
     keep, quota = [0], {0: n_s, 1: n_a}                                   # index 0 = the ego
@@ -921,54 +959,52 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
     s_at = lambda a, tq: float(np.interp(tq, t, s[a]))                    # noqa: E731
     anchor = np.zeros((n, 4))
     s_knots, k_knots = [(0.0,)] * n, [(0.0,)] * n
-    keep = np.ones(n, bool)
     yaw_lane = np.where(direction > 0, 0.0, np.pi)
-    for a in range(n):
-        c = cat[a]
-        if c == 0:                                                        # parked
-            bad = any(abs(x_park[a] - xc) < CROSS_W / 2 + 3.0 for xc in mp.crossing_at)
-            if junction is not None:
-                bad |= abs(x_park[a] - junction[0]) < SIDE_WALK + 3.0 and math.copysign(1, y_park[a]) in junction[1]
-            keep[a] = not bad
-            anchor[a] = (0.0, x_park[a], y_park[a], 0.0 if y_park[a] < 0 else math.pi)
-        elif c in (1, 3) and not main_turn[a]:                            # traffic and cyclists at the meeting point
-            y = lane[a] if c == 1 else -6.2 * direction[a]
-            anchor[a] = (tau[a], x_meet[a], y, yaw_lane[a])
-            if lc[a]:
-                s0 = max(s_at(a, t_lc[a]), s_at(a, tau[a]) + 1.0)
-                L = _lane_change_length(s[a], v[a], s0)
-                s_knots[a], k_knots[a] = lane_change_knots(s0, L, (_other_lane(lane[a]) - lane[a]) * direction[a])
-        elif c in (1, 2):                                                 # turning at the junction
-            xj = junction[0]
-            du = turn_offset(radius[a], turn_side[a])[0]
-            if c == 1:                                                    # into branch b's lane driving away
-                x0 = xj + 1.75 * b[a] - direction[a] * du
-                anchor[a] = (t_turn[a], x0, direction[a] * (-5.25 if turn_side[a] < 0 else -1.75), yaw_lane[a])
-            else:                                                         # out of branch b, heading -b
-                after = -1.0 if (turn_side[a] < 0) == (b[a] > 0) else 1.0   # +x after the turn: the y < 0 lanes
-                y_t = -after * (5.25 if turn_side[a] < 0 else 1.75)
-                anchor[a] = (t_turn[a], xj - 1.75 * b[a], y_t + b[a] * du, -b[a] * np.pi / 2)
-            s_knots[a], k_knots[a] = turn_knots(s_at(a, t_turn[a]), radius[a], turn_side[a])
-        elif c == 4:                                                      # crossing at a crossing
-            lo, hi = mp.crossing[c_idx[a]].min(0), mp.crossing[c_idx[a]].max(0)
-            main = hi[1] - lo[1] > hi[0] - lo[0]
-            g = c_go[a]
-            half_w = KERB_Y if main else SIDE_HALF                      # the road's half width
-            mid = (KERB_Y + WALK_Y) / 2 if main else (SIDE_HALF + SIDE_WALK) / 2   # the far sidewalk's middle
-            sd = c_turn[a] if main else math.copysign(1.0, lo[1]) * g    # on a side road: away from the main road
-            length = half_w + 1.2 + mid - turn_offset(R_PED, sd, 0.5)[0]   # kerb to the turn, which ends mid-sidewalk
-            if main:
-                start = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * (half_w + 1.2)])
-                heading = g * np.pi / 2
-            else:
-                start = np.array([junction[0] - g * (half_w + 1.2), lo[1] + 0.6 + c_pos[a] * (hi[1] - lo[1] - 1.2)])
-                heading = 0.0 if g > 0 else np.pi
-            ta, done = (tau_c[a], 0.0) if cross[a] else (T_LO, walked[a] * length)   # already crossing at T_LO
-            start = start + done * np.array([math.cos(heading), math.sin(heading)])
-            anchor[a] = (ta, start[0], start[1], heading)
-            s_knots[a], k_knots[a] = turn_knots(s_at(a, ta) + length - done, R_PED, sd, ramp=0.5)
-        else:                                                             # sidewalk walker
-            anchor[a] = (tau[a], x_meet[a], w_y[a], w_dir[a])
+    # parked cars (not on a crossing or in a side road's mouth), straight traffic and cyclists, walkers
+    parked_bad = np.zeros(n, bool)
+    for xc in mp.crossing_at:
+        parked_bad |= np.abs(x_park - xc) < CROSS_W / 2 + 3.0
+    if junction is not None:
+        parked_bad |= (np.abs(x_park - junction[0]) < SIDE_WALK + 3.0) & np.isin(np.sign(y_park), junction[1])
+    keep = ~(parked & parked_bad)
+    anchor[parked] = np.stack([np.zeros(n), x_park, y_park, np.where(y_park < 0, 0.0, np.pi)], 1)[parked]
+    straight = ((cat == 1) & ~main_turn) | (cat == 3)
+    anchor[straight] = np.stack([tau, x_meet, np.where(cat == 1, lane, -6.2 * direction), yaw_lane], 1)[straight]
+    walk = cat == 5
+    anchor[walk] = np.stack([tau, x_meet, w_y, w_dir], 1)[walk]
+    for a in np.flatnonzero(lc):                                          # a lane change after the meeting
+        s0 = max(s_at(a, t_lc[a]), s_at(a, tau[a]) + 1.0)
+        L = _lane_change_length(s[a], v[a], s0)
+        s_knots[a], k_knots[a] = lane_change_knots(s0, L, (_other_lane(lane[a]) - lane[a]) * direction[a])
+    for a in np.flatnonzero(turning):                                     # turning at the junction
+        xj = junction[0]
+        du = turn_offset(radius[a], turn_side[a])[0]
+        if cat[a] == 1:                                                   # into branch b's lane driving away
+            x0 = xj + 1.75 * b[a] - direction[a] * du
+            anchor[a] = (t_turn[a], x0, direction[a] * (-5.25 if turn_side[a] < 0 else -1.75), yaw_lane[a])
+        else:                                                             # out of branch b, heading -b
+            after = -1.0 if (turn_side[a] < 0) == (b[a] > 0) else 1.0     # +x after the turn: the y < 0 lanes
+            y_t = -after * (5.25 if turn_side[a] < 0 else 1.75)
+            anchor[a] = (t_turn[a], xj - 1.75 * b[a], y_t + b[a] * du, -b[a] * np.pi / 2)
+        s_knots[a], k_knots[a] = turn_knots(s_at(a, t_turn[a]), radius[a], turn_side[a])
+    for a in np.flatnonzero(cat == 4):                                    # crossing at a crossing
+        lo, hi = mp.crossing[c_idx[a]].min(0), mp.crossing[c_idx[a]].max(0)
+        main = hi[1] - lo[1] > hi[0] - lo[0]
+        g = c_go[a]
+        half_w = KERB_Y if main else SIDE_HALF                          # the road's half width
+        mid = (KERB_Y + WALK_Y) / 2 if main else (SIDE_HALF + SIDE_WALK) / 2   # the far sidewalk's middle
+        sd = c_turn[a] if main else math.copysign(1.0, lo[1]) * g        # on a side road: away from the main road
+        length = half_w + 1.2 + mid - turn_offset(R_PED, sd, 0.5)[0]      # kerb to the turn, which ends mid-sidewalk
+        if main:
+            start = np.array([lo[0] + 0.6 + c_pos[a] * (hi[0] - lo[0] - 1.2), -g * (half_w + 1.2)])
+            heading = g * np.pi / 2
+        else:
+            start = np.array([junction[0] - g * (half_w + 1.2), lo[1] + 0.6 + c_pos[a] * (hi[1] - lo[1] - 1.2)])
+            heading = 0.0 if g > 0 else np.pi
+        ta, done = (tau_c[a], 0.0) if cross[a] else (T_LO, walked[a] * length)   # already crossing at T_LO
+        start = start + done * np.array([math.cos(heading), math.sin(heading)])
+        anchor[a] = (ta, start[0], start[1], heading)
+        s_knots[a], k_knots[a] = turn_knots(s_at(a, ta) + length - done, R_PED, sd, ramp=0.5)
     idx = np.flatnonzero(keep)
     _, pose, state = _integrate(t, v[idx], [s_knots[a] for a in idx], [k_knots[a] for a in idx], anchor[idx])
     vel = state[..., :1] * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1)
