@@ -128,10 +128,17 @@ class Map:
         reach = math.hypot(max(abs(pc_range[0]), abs(pc_range[3])), max(abs(pc_range[1]), abs(pc_range[4]))) + 2
         lo, hi = np.array(pose[:2]) - reach, np.array(pose[:2]) + reach   # shapes off this square cannot show
 
-        def ego(shapes):
-            return [to_ego(s, pose) for s in shapes if (s.min(0) <= hi).all() and (s.max(0) >= lo).all()]
-        return map_masks(ego(self.drivable), ego(self.divider), ego(self.crossing_lines()), ego(self.contour),
-                         pc_range, hw)
+        layers = [[s for s in shapes if (s.min(0) <= hi).all() and (s.max(0) >= lo).all()]
+                  for shapes in (self.drivable, self.divider, self.crossing_lines(), self.contour)]
+        flat = [s for shapes in layers for s in shapes]                  # moved into the frame at once
+        if not flat:
+            return map_masks([], [], [], [], pc_range, hw)
+        moved = np.split(to_ego(np.concatenate(flat), pose), np.cumsum([len(s) for s in flat])[:-1])
+        out, k = [], 0
+        for shapes in layers:
+            out.append(moved[k:k + len(shapes)])
+            k += len(shapes)
+        return map_masks(*out, pc_range, hw)
 
     def ground_color(self, x, y):
         """Ground albedo (N, 3) at world positions x, y (N,): grass, tiled sidewalks, asphalt on the drivable
@@ -828,7 +835,7 @@ def make_world(cfg, rng):
     scale = (roi[1] - roi[0] + max(0.0, y_reach - KERB_Y)) / 100.0            # road length of the scene / 100 m
     n_s = int(round(rng.integers(cfg.n_structures[0], cfg.n_structures[1] + 1) * scale))
     n_a = int(round(rng.integers(cfg.n_agents[0], cfg.n_agents[1] + 1) * scale))
-    s_pos, s_size, s_yaw, s_col, s_rcs = _structures(rng, 2 * n_s + 3, roi, mp, y_reach)
+    s_pos, s_size, s_yaw, s_col, s_rcs = _structures(rng, n_s + n_s // 2 + 3, roi, mp, y_reach)
     ag = _agents(rng, 2 * n_a + 3, t, t_last, ego_xy, roi, mp)
     ns = len(s_pos)
     # the times checked: the grid over the sensor span and every sensor time of the samples (keyframes, sweeps)
