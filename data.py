@@ -24,8 +24,8 @@ every scene (1: all of them; the whole-scene tasks), `scene_samples(scene)` list
 order.
 
 Motion targets are not solved by constant velocity: extrapolating each box's true current velocity over
-6 s misses the futures of moving agents (those that move > 1 m) by ADE 5.3 m / FDE 13.0 m for cars, 4.2 /
-11.0 m for trucks, 2.4 / 5.9 m for cyclists, 1.0 / 2.5 m for pedestrians (3.1 m ADE over all, 2859 agents of
+6 s misses the futures of moving agents (those that move > 1 m) by ADE 5.3 m / FDE 13.1 m for cars, 4.2 /
+10.4 m for trucks, 2.1 / 5.2 m for cyclists, 1.1 / 2.7 m for pedestrians (3.1 m ADE over all, 2882 agents of
 450 samples from 150 scenes, seed 11, keyframes 1, 4, 7); the best of 6 kinematic modes along the current
 heading (CV, +-1.5 m/s^2, a 3 m/s^2 stop, standing, half speed; an oracle picks the mode) reaches 1.6 m
 (cars 2.5 m). A test pins the constant-velocity ADE of moving cars above 3 m.
