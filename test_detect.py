@@ -363,14 +363,22 @@ def test_attribute_loss_and_decode():
 
 
 def test_synthetic_attributes_follow_agent_state():
-    """A still vehicle is parked, a moving one moving; a pedestrian moving or standing; a cyclist has a rider."""
-    s = SyntheticScenes(SceneConfig(n_future=1), 3, 2)[0]
-    speed = s["boxes"][:, 7:9].norm(dim=1)
-    for lab, sp, a in zip(s["labels"].tolist(), speed.tolist(), s["attributes"].tolist()):
-        want = (("vehicle.moving" if sp > 0.1 else "vehicle.parked") if lab <= 1 else
-                ("pedestrian.moving" if sp > 0.1 else "pedestrian.standing") if lab == 2 else "cycle.with_rider")
-        assert ATTRIBUTE_NAMES[a] == want
-    assert "vehicle.parked" in [ATTRIBUTE_NAMES[a] for a in s["attributes"].tolist()]
+    """A moving vehicle is moving, a still one parked if it is a parked car (the world's `parked`, looked up by
+    the box's track id) and stopped if it stands in traffic; a pedestrian moving or standing; a cyclist has a
+    rider."""
+    ds = SyntheticScenes(SceneConfig(n_future=1), 3, 4)
+    seen = set()
+    for i in range(4):
+        s, parked = ds[i], ds.world(i).parked
+        speed = s["boxes"][:, 7:9].norm(dim=1)
+        for lab, sp, a, tid in zip(s["labels"].tolist(), speed.tolist(), s["attributes"].tolist(),
+                                   s["track_ids"].tolist()):
+            still = "vehicle.parked" if parked[tid] else "vehicle.stopped"
+            want = (("vehicle.moving" if sp > 0.1 else still) if lab <= 1 else
+                    ("pedestrian.moving" if sp > 0.1 else "pedestrian.standing") if lab == 2 else "cycle.with_rider")
+            assert ATTRIBUTE_NAMES[a] == want
+            seen.add(want)
+    assert {"vehicle.parked", "vehicle.moving", "pedestrian.moving"} <= seen
 
 
 def test_focal_loss_against_the_formula():
