@@ -1,18 +1,28 @@
 """The paper's ablation tables in miniature: every row x several training seeds, with paired intervals.
 
     python ablate.py --tiny --table component      # ViDAR -> + radar-enhanced TSA -> + multimodal rendering
-                                                   # -> + enhanced radar encoder (= CRISP), 2 seeds, ~16 min
+                                                   # -> + enhanced radar encoder (= CRISP), 3 seeds
     python ablate.py --tiny --table radar_encoder  # PointPillars -> + Eq. (3) -> + Eq. (4)
     python ablate.py --tiny --table tsa            # standard TSA -> + gated radar conditioning -> + temporal gating
     python ablate.py --tiny --table rendering      # adaptive scalar weight / full gating / innovation gating
     python ablate.py --tiny --table history        # 0 s / 1 s / 3 s of history
+    python ablate.py --tiny --table component --seeds 2 --det_boot 500    # faster, resolves less (see below)
     python ablate.py --ablation --data nuscenes --dataroot /data/nuscenes --table component   # at scale
 
 Each row and seed is pretrained (train.train) on the same pool with the same budget, scored per held-out
 scene (CD, AEE), and its backbone finetuned for detection on a fixed 1/4 of the labels (finetune.train_detector)
-and scored (mAP, NDS, mAVE). The table prints mean +- std over seeds and each row's paired difference from
-the row above with a 95% percentile bootstrap interval over held-out scenes and training seeds jointly.
+and scored (mAP, NDS, mAVE, and mAVE_zero, the mAVE of the same boxes with zero velocity). The table prints
+mean +- std over seeds and each row's paired difference from the row above with two 95% intervals: the
+seed-and-scene t interval (stats.seed_scene_interval), which marks a primary column (PRIMARY) resolved after
+Holm-Bonferroni over the table's primary tests, and the percentile bootstrap over seeds and scenes jointly,
+shown for comparison (with 3 seeds it covers ~80% where seeds matter: test_stats measures both).
 Rows are cached under out_dir/rows/<key>, so tables that share a row train it once.
+
+Time, 2-core CPU: at 2 seeds and 200 detection resamples the component table took 1000-1900 s
+(docs/ablations.md). 3 seeds train 1.5x the row-runs (an estimate, not measured: 25-45 minutes) and the
+detection bootstrap recomputes mAP 2000 times per row and seed.
+--seeds 2 --det_boot 500 is the faster setting; with 2 seeds the seed-to-seed t has 1 degree of freedom
+(quantile 12.7), so only large effects resolve.
 """
 import hashlib
 import json
@@ -25,6 +35,7 @@ import numpy as np
 import torch
 
 from detect import evaluate_detections
+from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
 from checkpoint import CheckpointError, atomic_save, atomic_write_json, git_commit, run_main, write_json
 from finetune import class_names_for, predict_detections, train_detector
 from parallel import cpu_procs, fork_list_map, fork_map
@@ -60,60 +71,70 @@ TABLES = {
         "3 s": dict(history=6),
     },
 }
-# Budget per preset (flags override). tiny: 100 pretraining steps x batch 4 at lr 6e-3 and 40 detection steps
-# per row on 120 scenes, so that a table fits about 15 minutes of 2 CPU cores
-TABLE_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, out_dir="out/ablation"),
-                "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}
+# Budget per preset (flags override). tiny: 100 pretraining steps x batch 4 at lr 6e-3 (the quick start's lr,
+# tuned at its own budget on validation seed 555, carried over unswept) and 40 detection steps at the same lr
+# per row on 120 scenes. 3 training seeds per row: with 2, the seed-to-seed t interval has 1 degree of freedom
+TABLE_BUDGET = {k: dict(v, seeds=3) for k, v in {
+    "tiny": dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, out_dir="out/ablation"),
+    "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}.items()}
 HORIZONS = (1.0, 2.0, 3.0)                           # the paper's CD / AEE columns, s
-
-
-def mean_std(values):
-    """Mean and sample standard deviation (ddof 1; 0 for a single value) of a list of numbers."""
-    v = np.asarray(values, np.float64)
-    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
-
-
-def bootstrap_interval(stat, n_seeds, n_scenes, n_boot=1000, seed=0, level=0.95, procs=1):
-    """Percentile bootstrap interval of stat(seed_idx, scene_idx) (a number, or an array of numbers:
-    one interval each): each resample draws n_seeds training seeds and n_scenes validation scenes with
-    replacement (numpy default_rng(seed): deterministic). procs > 1 evaluates the same resamples in
-    forked processes (for a costly stat): the same interval."""
-    rng = np.random.default_rng(seed)
-    draws = [(rng.integers(n_seeds, size=n_seeds), rng.integers(n_scenes, size=n_scenes)) for _ in range(n_boot)]
-    vals = np.array(fork_list_map(lambda d: stat(*d), draws, procs, "bootstrap"))
-    lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return (float(lo), float(hi)) if vals.ndim == 1 else (lo, hi)
-
-
-def paired_difference(a, b, n_boot=2000, seed=0, level=0.95):
-    """Paired difference b - a of two rows' per-scene metrics a, b (n_seeds, n_scenes) (same seeds, same
-    scenes): (mean, lo, hi), the interval from bootstrap_interval over seeds and scenes jointly."""
-    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
-    if d.ndim != 2:
-        raise ValueError(f"paired_difference: expected (n_seeds, n_scenes) arrays, got shape {d.shape}")
-    return (float(d.mean()),) + bootstrap_interval(lambda si, ni: d[np.ix_(si, ni)].mean(), *d.shape, n_boot,
-                                                   seed, level)
+INTERVAL_NOTE = ("lo, hi, p: 95% seed-and-scene t interval (stats.seed_scene_interval: seed-to-seed and scene "
+                 "standard errors, each times its t quantile, n_seeds - 1 and n_scenes - 1 df, in quadrature); "
+                 "resolved: primary columns only, Holm-Bonferroni over the table's primary tests at alpha 0.05; "
+                 "bootstrap: 95% percentile bootstrap over training seeds and held-out scenes jointly, for "
+                 "comparison (it undercovers with few seeds)")
 
 
 DET_COLUMNS = ("mAP", "NDS", "mAVE")
+# The columns each table is judged on: CD at the paper's horizons and mAP. A primary column is called
+# resolved only after Holm-Bonferroni over every primary test of the table (each step x each primary
+# column, alpha 0.05); every other column is exploratory.
+PRIMARY = ("CD@1s", "CD@2s", "CD@3s", "mAP")
+ALPHA = 0.05
 
 
-def detection_difference(preds_a, preds_b, gts, class_names, n_boot=200, seed=0, level=0.95, procs=1):
-    """Paired differences b - a of the detection columns (mAP, NDS, mAVE are not means over scenes, so
-    they are recomputed on every resample of seeds and scenes). preds_a / preds_b: per seed, a list of
-    per-scene predictions; gts: per-scene ground truth. -> {metric: (difference on all scenes, lo, hi)}.
-    A seed drawn twice in a resample is evaluated once; procs: see bootstrap_interval."""
+def detection_resamples(preds, gts, class_names, draws, procs=1):
+    """The detection columns of every row and training seed, on all held-out scenes and on the scenes of
+    each resample (mAP, NDS, mAVE are not means over scenes: each is recomputed). preds: per row, per seed,
+    the per-scene predictions; gts: the per-scene ground truth; draws: stats.bootstrap_draws. Every seed is
+    evaluated on every resample, so the rows share the resamples. procs: forked processes.
+    -> (full (rows, seeds, columns), resampled (draws, rows, seeds, columns))."""
 
-    def metrics(preds, ni):
-        m = evaluate_detections([preds[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
-        return np.array([m[k] for k in DET_COLUMNS])
+    def on(ni):
+        out = []
+        for row in preds:
+            out.append([])
+            for p in row:
+                m = evaluate_detections([p[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
+                out[-1].append([m[k] for k in DET_COLUMNS])
+        return np.array(out, np.float64)
+    full = on(range(len(gts)))
+    return full, np.array(fork_list_map(lambda d: on(d[1]), draws, procs, "bootstrap"))
 
-    def stat(si, ni):
-        diff = {s: metrics(preds_b[s], ni) - metrics(preds_a[s], ni) for s in set(int(s) for s in si)}
-        return np.mean([diff[int(s)] for s in si], 0)
-    full = stat(range(len(preds_a)), range(len(gts)))
-    lo, hi = bootstrap_interval(stat, len(preds_a), len(gts), n_boot, seed, level, procs)
-    return {k: (float(full[j]), float(lo[j]), float(hi[j])) for j, k in enumerate(DET_COLUMNS)}
+
+def detection_step(full, resampled, draws, a, b, level=0.95):
+    """Row b - row a of detection_resamples' arrays, per detection column: stats.seed_scene_interval of the
+    per-seed differences on all scenes, with scene_var the variance over the resamples of the seed-mean
+    difference (every seed, the resample's scenes), and bootstrap [lo, hi]: the percentile interval of the
+    joint resamples (the mean over the resample's drawn seeds, a seed drawn twice counted twice)."""
+    d_full, d_res = full[b] - full[a], resampled[:, b] - resampled[:, a]          # (seeds, cols), (draws, ..)
+    lo, hi = percentile_interval([d_res[k, si].mean(0) for k, (si, _) in enumerate(draws)], level)
+    n_scenes = len(draws[0][1])
+    out = {}
+    for j, k in enumerate(DET_COLUMNS):
+        out[k] = seed_scene_interval(d_full[:, j], float(d_res[:, :, j].mean(1).var(ddof=1)), n_scenes, level)
+        out[k]["bootstrap"] = [float(lo[j]), float(hi[j])]
+    return out
+
+
+def detection_difference(preds_a, preds_b, gts, class_names, n_boot=2000, seed=0, level=0.95, procs=1):
+    """Paired differences b - a of the detection columns of two rows (preds_a / preds_b: per seed, the
+    per-scene predictions) -> {metric: detection_step's dict}; the resamples are bootstrap_draws(seed)."""
+    if n_boot < 2:
+        raise ValueError(f"detection_difference: expected n_boot >= 2 resamples, got {n_boot}")
+    draws = bootstrap_draws(len(preds_a), len(gts), n_boot, seed)
+    full, res = detection_resamples([preds_a, preds_b], gts, class_names, draws, procs)
+    return detection_step(full, res, draws, 0, 1, level)
 
 
 def with_history(sample, h):
@@ -147,7 +168,7 @@ class HistoryView(torch.utils.data.Dataset):
 
 def _det_metrics(metrics):
     """The detection columns of the ablation tables from evaluate_detector's result."""
-    return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE")}
+    return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mAVE_zero", "mATE", "mASE", "mAOE")}
 
 
 # the files whose code a row's numbers depend on (model, data, training, finetuning, the row itself)
@@ -266,29 +287,51 @@ def table_pools(cfg, tc, rows, log):
 
 
 def summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names):
-    """Per row: mean +- std over seeds of the paper's columns, and the paired difference from the row above."""
+    """Per row: mean +- std over seeds of the paper's columns (and mAVE_zero beside mAVE), and the paired
+    difference from the row above, both intervals per column (stats.paired_summary, detection_step); then
+    resolve() marks the primary columns."""
     names = list(rows)
-    for j, name in enumerate(names):
-        r, per = out_rows[name], out_rows[name]["seeds"]
+    for name in names:
+        per = out_rows[name]["seeds"]
         summ = {}
         for k in cols:
             summ[f"CD@{horizons[k]:g}s"] = mean_std([p["cd"][k] for p in per])
             summ[f"AEE@{horizons[k]:g}s"] = mean_std([p["aee"][k] for p in per])
-        for m in DET_COLUMNS:
+        for m in DET_COLUMNS + ("mAVE_zero",):
             summ[m] = mean_std([p[m] for p in per])
-        r["mean_std"] = summ
-        if j == 0:
-            continue
-        prev = out_rows[names[j - 1]]["seeds"]
+        out_rows[name]["mean_std"] = summ
+    if len(names) < 2:
+        return
+    if tc.det_boot < 2:
+        raise SystemExit(f"--det_boot: expected >= 2 resamples, got {tc.det_boot}")
+    # one set of resamples for every step: each row's metrics are computed once per resample
+    draws = bootstrap_draws(len(preds[names[0]]), len(gts), tc.det_boot, seed=0)
+    full, res = detection_resamples([preds[n] for n in names], gts, class_names, draws, cpu_procs(tc, 2))
+    for j in range(1, len(names)):
+        prev, per = out_rows[names[j - 1]]["seeds"], out_rows[names[j]]["seeds"]
         diff = {}
         for k in cols:
             for metric in ("cd", "aee"):
                 a = np.array([p[f"{metric}_per_scene"][k] for p in prev])
                 b = np.array([p[f"{metric}_per_scene"][k] for p in per])
-                diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_difference(a, b, seed=j)
-        diff.update(detection_difference(preds[names[j - 1]], preds[name], gts, class_names, tc.det_boot, seed=j,
-                                         procs=cpu_procs(tc, 2)))
-        r["diff_vs_previous"] = diff
+                diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_summary(a, b, seed=j)
+        diff.update(detection_step(full, res, draws, j - 1, j))
+        out_rows[names[j]]["diff_vs_previous"] = diff
+    resolve([out_rows[n]["diff_vs_previous"] for n in names[1:]])
+
+
+def resolve(diffs, primary=PRIMARY, alpha=ALPHA):
+    """Holm-Bonferroni over every primary test of a table (each step's primary columns): a primary entry
+    gets role "primary", p_holm and resolved (p_holm <= alpha); every other entry role "exploratory"
+    (its p uncorrected, never called resolved). diffs: per step, {column: dict with p}."""
+    tests = [(d, k) for d in diffs for k in d if k in primary]
+    rejected, adjusted = holm([d[k]["p"] for d, k in tests], alpha)
+    for d in diffs:
+        for e in d.values():
+            e["role"] = "exploratory"
+    for (d, k), r, p in zip(tests, rejected, adjusted):
+        d[k].update(role="primary", p_holm=p, resolved=r)
+    return len([1 for d, k in tests if d[k]["p"] is not None])
 
 
 def check_row_flags(rows, over, log):
@@ -347,36 +390,55 @@ def run_table(cfg, tc, log, t_start, over=()):
     out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
            "static_cd": out_rows[list(rows)[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
            "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
-           "train_scenes": len(pool), "interval": "95% percentile bootstrap over validation scenes and training "
-                                                  "seeds, paired"}
+           "train_scenes": len(pool), "primary": [k for k in PRIMARY if k in out_rows[list(rows)[-1]].get(
+               "diff_vs_previous", {})], "interval": INTERVAL_NOTE}
     write_json(out, os.path.join(tc.out_dir, f"ablation_{tc.table}.json"), log, t_start)
     return out
 
 
 def print_ablation_table(name, rows, cols, horizons, log=print):
-    """Mean +- std over seeds (mAP, NDS in %), then each row minus the row above with its 95% interval;
-    `*` marks an interval that excludes 0 (a resolved effect)."""
-    keys = [f"CD@{horizons[k]:g}s" for k in cols] + [f"AEE@{horizons[k]:g}s" for k in cols] + ["mAP", "NDS", "mAVE"]
+    """Mean +- std over seeds (mAP, NDS in %; mAVE_zero: the mAVE of the same boxes with zero velocity),
+    then each row minus the row above with its seed-and-scene t interval (* = a primary column resolved
+    after Holm), then the same differences with the joint percentile bootstrap, for comparison."""
+    diff_keys = [f"CD@{horizons[k]:g}s" for k in cols] + [f"AEE@{horizons[k]:g}s" for k in cols] + list(DET_COLUMNS)
+    keys = diff_keys + ["mAVE_zero"]
     scale = {"mAP": 100, "NDS": 100}
     n = len(next(iter(rows.values()))["seeds"])
     log(f"Ablation '{name}': mean +- std over {n} seed(s); CD m^2, AEE m (lower is better), mAP / NDS % "
-        f"(higher), mAVE m/s (lower)")
+        f"(higher), mAVE m/s (lower), mAVE_zero m/s: mAVE had every predicted velocity been 0")
     head = f"{'variant':<32s}" + "".join(f"{k:>15s}" for k in keys)
     log(head)
     log("-" * len(head))
     for row, r in rows.items():
         log(f"{row:<32s}" + "".join(f"{r['mean_std'][k][0] * scale.get(k, 1):8.3f}"
                                     f"+-{r['mean_std'][k][1] * scale.get(k, 1):5.3f}" for k in keys))
-    log("Paired difference from the row above, [95% interval]; * = interval excludes 0")
-    log(f"{'variant':<32s}" + "".join(f"{k:>27s}" for k in keys))
-    for row, r in rows.items():
-        if "diff_vs_previous" not in r:
-            continue
-        cells = []
-        for k in keys:
-            d, lo, hi = (v * scale.get(k, 1) for v in r["diff_vs_previous"][k])
-            cells.append(f"{d:+8.3f} [{lo:+7.3f},{hi:+7.3f}]{'*' if lo > 0 or hi < 0 else ' '}")
-        log(f"{row:<32s}" + "".join(cells))
+    steps = {row: r["diff_vs_previous"] for row, r in rows.items() if "diff_vs_previous" in r}
+    if not steps:
+        return
+    n_tests = sum(e.get("p_holm") is not None for d in steps.values() for e in d.values())
+    first = next(iter(steps.values()))
+    labels = [k if first[k]["role"] == "primary" else f"{k} (expl.)" for k in diff_keys]
+    log(f"Paired difference from the row above, [95% seed-and-scene t interval]; * = resolved: a primary column "
+        f"({', '.join(k for k in diff_keys if first[k]['role'] == 'primary')}) whose Holm-adjusted p <= {ALPHA} "
+        f"over the table's {n_tests} primary tests; (expl.) = exploratory, not corrected, never marked"
+        + ("; n/a: one seed gives no seed-to-seed interval" if n < 2 else ""))
+    for title, interval in (("", lambda e: (e["lo"], e["hi"])),
+                            ("The same differences, [95% percentile bootstrap over seeds and scenes jointly]: "
+                             "shown for comparison, it undercovers with few seeds and marks nothing",
+                             lambda e: tuple(e["bootstrap"]))):
+        if title:
+            log(title)
+        log(f"{'variant':<32s}" + "".join(f"{k:>27s}" for k in labels))
+        for row, d in steps.items():
+            log(f"{row:<32s}" + "".join(_diff_cell(d[k], interval(d[k]), scale.get(k, 1), not title)
+                                        for k in diff_keys))
+
+
+def _diff_cell(e, interval, scale, mark):
+    if interval[0] is None:
+        return f"{e['mean'] * scale:+8.3f} {'[n/a]':<17s} "
+    lo, hi = (v * scale for v in interval)
+    return f"{e['mean'] * scale:+8.3f} [{lo:+7.3f},{hi:+7.3f}]{'*' if mark and e.get('resolved') else ' '}"
 
 
 def main(argv=None):

@@ -326,6 +326,10 @@ MEAN_AP_WEIGHT = 5
 N_RECALL = 101                   # recall sampled at 0, 0.01, ..., 1
 TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 TP_FLAT = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
+# not a devkit metric: the velocity error the same matched boxes would have with every predicted velocity 0
+# (|GT velocity|), the floor a detector that learned no velocity reaches (matching never reads velocity)
+VEL_ZERO = "vel_err_zero"
+ERRORS = TP_METRICS + (VEL_ZERO,)                # what accumulate interpolates
 # evaluation range per class: boxes with BEV distance to the ego >= range are dropped, GT and predictions
 CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_vehicle": 50, "pedestrian": 40,
                "motorcycle": 40, "bicycle": 40, "traffic_cone": 30, "barrier": 30}
@@ -378,7 +382,7 @@ def devkit_order(scores):
 def _no_predictions():
     """The devkit's DetectionMetricData.no_predictions(): precision and confidence 0, every TP error 1."""
     z, one = np.zeros(N_RECALL), np.ones(N_RECALL)
-    return {"precision": z, "confidence": z, **{k: one for k in TP_METRICS}}
+    return {"precision": z, "confidence": z, **{k: one for k in ERRORS}}
 
 
 def accumulate(P, G, c, dist_th, period=2 * np.pi):
@@ -390,11 +394,11 @@ def accumulate(P, G, c, dist_th, period=2 * np.pi):
     are sampled at recall r = 0, 0.01, ..., 1 by linear interpolation (np.interp, 0 beyond the highest
     recall). Each TP error: the cummean over the TPs in order, interpolated over the confidence,
     err(r) = interp(conf(r); TP scores, running means). No GT of c, or no TP: _no_predictions().
-    Returns dict(precision, confidence, trans_err, scale_err, orient_err, vel_err, attr_err) of (101,)."""
+    Returns dict(precision, confidence, the TP_METRICS and VEL_ZERO) of (101,)."""
     n_gt = sum(int((g["labels"] == c).sum()) for g in G)
     if n_gt == 0:
         return _no_predictions()
-    scores, tp, err = [], [], {k: [] for k in TP_METRICS}
+    scores, tp, err = [], [], {k: [] for k in ERRORS}
     for p, g in zip(P, G):                                    # per sample: same matches as the global
         pm, gm = np.flatnonzero(p["labels"] == c), np.flatnonzero(g["labels"] == c)   # visit, restricted
         order = devkit_order(p["scores"][pm])                 # to the sample, keeps the global order
@@ -414,16 +418,17 @@ def accumulate(P, G, c, dist_th, period=2 * np.pi):
         e = {"trans_err": np.linalg.norm(q[:, :2] - gb[:, :2], axis=1),
              "scale_err": 1 - scale_iou(gb[:, 3:6], q[:, 3:6]),
              "orient_err": yaw_diff(gb[:, 6], q[:, 6], period),
-             "vel_err": np.linalg.norm(q[:, 7:9] - gb[:, 7:9], axis=1)}
+             "vel_err": np.linalg.norm(q[:, 7:9] - gb[:, 7:9], axis=1), VEL_ZERO: np.linalg.norm(gb[:, 7:9], axis=1)}
         if len(gm):
-            e["vel_err"] = np.where(g["velocity_valid"][gm][np.maximum(match, 0)], e["vel_err"], np.nan)
+            e.update({k: np.where(g["velocity_valid"][gm][np.maximum(match, 0)], e[k], np.nan)
+                      for k in ("vel_err", VEL_ZERO)})
             ga = g["attributes"][gm][np.maximum(match, 0)]    # GT without attribute: NaN (devkit's '')
             e["attr_err"] = np.where(ga < 0, np.nan, (ga != p["attributes"][pm]).astype(np.float64))
         else:
             e["attr_err"] = np.zeros(len(pm))
         scores.append(p["scores"][pm])
         tp.append(hit)
-        for k in TP_METRICS:
+        for k in ERRORS:
             err[k].append(e[k])
     scores = np.concatenate(scores).astype(np.float64)
     order = devkit_order(scores)                              # pooled in sample order, then visited
@@ -436,7 +441,7 @@ def accumulate(P, G, c, dist_th, period=2 * np.pi):
     r = np.linspace(0, 1, N_RECALL)
     out = {"precision": np.interp(r, rec, prec, right=0), "confidence": np.interp(r, rec, conf, right=0)}
     tp_conf = conf[tp]
-    for k in TP_METRICS:
+    for k in ERRORS:
         run = cummean(np.concatenate(err[k])[order][tp])
         # np.interp needs increasing x: both confidence axes reversed, and the result back
         out[k] = np.interp(out["confidence"][::-1], tp_conf[::-1], run[::-1])[::-1]
@@ -534,7 +539,9 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
     Returns the devkit's metrics_summary (label_aps {class: {dist: AP}}, mean_dist_aps, mean_ap,
     label_tp_errors, tp_errors, tp_scores, nd_score), flat mAP, mATE, mASE, mAOE, mAVE, mAAE, NDS, the
     extra nd_score_without_attr / NDS_without_attr = (5 mAP + the 4 scores other than attr) / 9 (a
-    detector without attributes), and n_gt / n_pred {class: count after filtering}."""
+    detector without attributes), the extra mAVE_zero (mAVE of the same matched boxes with every predicted
+    velocity 0: vel_err = |GT velocity|; set beside mAVE it shows how much velocity was learned), and
+    n_gt / n_pred {class: count after filtering}."""
     if len(preds) != len(gts):
         raise ValueError(f"preds and gts: expected one entry per sample, got {len(preds)} and {len(gts)}")
     C = len(class_names)
@@ -556,7 +563,7 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
         cyc = np.array([NUSCENES_NAME.get(n, n) in ("bicycle", "motorcycle") for n in class_names])
         P = [_keep(p, ~(cyc[p["labels"]] & in_boxes(p["boxes"][:, :3], r))) for p, r in zip(P, racks)]
         G = [_keep(g, ~(cyc[g["labels"]] & in_boxes(g["boxes"][:, :3], r))) for g, r in zip(G, racks)]
-    label_aps, label_tp = {}, {}
+    label_aps, label_tp, vel_zero = {}, {}, []
     for c, name in enumerate(class_names):
         rule = NUSCENES_NAME.get(name, name)
         period = np.pi if rule == "barrier" else 2 * np.pi
@@ -564,6 +571,7 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
         label_aps[name] = {t: calc_ap(md) for t, md in mds.items()}
         label_tp[name] = {k: float("nan") if k in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[DIST_TH_TP], k)
                           for k in TP_METRICS}
+        vel_zero.append(float("nan") if "vel_err" in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[DIST_TH_TP], VEL_ZERO))
     mean_dist_aps = {n: float(np.mean(list(v.values()))) for n, v in label_aps.items()}
     mean_ap = float(np.mean(list(mean_dist_aps.values())))
     tp_errors = {k: _nanmean([label_tp[n][k] for n in class_names]) for k in TP_METRICS}
@@ -575,7 +583,7 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
            "nd_score_without_attr": float(nds_na),
            "n_gt": {n: sum(int((g["labels"] == c).sum()) for g in G) for c, n in enumerate(class_names)},
            "n_pred": {n: sum(int((p["labels"] == c).sum()) for p in P) for c, n in enumerate(class_names)}}
-    res.update(mAP=mean_ap, NDS=float(nds), NDS_without_attr=float(nds_na),
+    res.update(mAP=mean_ap, NDS=float(nds), NDS_without_attr=float(nds_na), mAVE_zero=_nanmean(vel_zero),
                **{TP_FLAT[k]: v for k, v in tp_errors.items()})
     return res
 

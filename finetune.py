@@ -101,8 +101,9 @@ def evaluate_detector(model, val_pool, log=print, batch_size=4, score_thresh=0.0
     preds, gts, _ = predict_detections(model, val_pool, batch_size, score_thresh, top_k)
     m = evaluate_detections(preds, gts, class_names=class_names)
     log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {m['mAP']:.4f} "
-        f"mATE {m['mATE']:.3f} mASE {m['mASE']:.3f} mAOE {m['mAOE']:.3f} mAVE {m['mAVE']:.3f} mAAE {m['mAAE']:.3f} "
-        f"NDS {m['NDS']:.4f} (without attributes {m['NDS_without_attr']:.4f})")
+        f"mATE {m['mATE']:.3f} mASE {m['mASE']:.3f} mAOE {m['mAOE']:.3f} mAVE {m['mAVE']:.3f} (zero velocity: "
+        f"{m['mAVE_zero']:.3f}) mAAE {m['mAAE']:.3f} NDS {m['NDS']:.4f} "
+        f"(without attributes {m['NDS_without_attr']:.4f})")
     return m
 
 
@@ -118,17 +119,19 @@ def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 
         for init_name, init, mult in (("scratch", "", 1.0), ("pretrained", ckpt, backbone_lr_mult)):
             _, r = train_detector(cfg, tc, pool, val_pool, init, f, log, mult, class_names=class_names)
             m = r["metrics"]
-            rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "NDS")}
+            rows[f][init_name] = {k: m[k] for k in ("mAP", "mATE", "mASE", "mAOE", "mAVE", "mAVE_zero", "mAAE", "NDS")}
             rows[f][init_name]["labelled_scenes"] = r["labelled_scenes"]
-    head = f"{'labels':>14s} | {'scratch mAP':>11s} {'mAVE':>6s} {'NDS':>6s} | {'CRISP mAP':>11s} {'mAVE':>6s} {'NDS':>6s}"
+    head = (f"{'labels':>14s} | {'scratch mAP':>11s} {'mAVE':>6s} {'0-vel':>6s} {'NDS':>6s} | {'CRISP mAP':>11s} "
+            f"{'mAVE':>6s} {'0-vel':>6s} {'NDS':>6s}")
     log(f"Label efficiency: {tc.steps} finetuning steps x batch {tc.batch_size} each, {len(val_pool)} held-out "
-        f"scenes; CRISP = init from {ckpt}, backbone lr x {backbone_lr_mult:g}")
+        f"scenes; CRISP = init from {ckpt}, backbone lr x {backbone_lr_mult:g}; 0-vel = the mAVE of the same "
+        f"matched boxes with zero predicted velocity")
     log(head)
     log("-" * len(head))
     for f, r in rows.items():
         s, p = r["scratch"], r["pretrained"]
-        log(f"{f:>5g} ({s['labelled_scenes']:3d} sc) | {s['mAP']:11.4f} {s['mAVE']:6.3f} {s['NDS']:6.4f} | "
-            f"{p['mAP']:11.4f} {p['mAVE']:6.3f} {p['NDS']:6.4f}")
+        log(f"{f:>5g} ({s['labelled_scenes']:3d} sc) | {s['mAP']:11.4f} {s['mAVE']:6.3f} {s['mAVE_zero']:6.3f} "
+            f"{s['NDS']:6.4f} | {p['mAP']:11.4f} {p['mAVE']:6.3f} {p['mAVE_zero']:6.3f} {p['NDS']:6.4f}")
     return {"task": "detect_label_efficiency", "init": ckpt, "steps": tc.steps, "backbone_lr_mult": backbone_lr_mult,
             "fractions": list(fractions), "rows": {str(f): r for f, r in rows.items()}}
 
@@ -203,7 +206,7 @@ def eval_detector_only(tc, names, log, t_start):
     metrics = evaluate_detections(preds, gts, class_names=names)
     log(f"evaluated detection on {len(val_pool)} held-out scenes in {time.time() - t0:.1f} s: mAP {metrics['mAP']:.4f} "
         f"NDS {metrics['NDS']:.4f} mATE {metrics['mATE']:.3f} mASE {metrics['mASE']:.3f} mAOE {metrics['mAOE']:.3f} "
-        f"mAVE {metrics['mAVE']:.3f} mAAE {metrics['mAAE']:.3f}")
+        f"mAVE {metrics['mAVE']:.3f} (zero velocity: {metrics['mAVE_zero']:.3f}) mAAE {metrics['mAAE']:.3f}")
     out = {"task": "detect_eval", "init": tc.init, "metrics": metrics, "config": cfg.to_dict(),
            "train_config": asdict(tc), "val_scenes": len(val_pool)}
     if tc.data == "nuscenes":

@@ -1,7 +1,9 @@
-"""Tests of the ablation tables (ablate.py): every row builds the switches it claims, the
-statistics (mean +- std, paired bootstrap intervals) behave as their definitions say, history slicing,
-and one whole table on a very small config (JSON with every row and per-seed numbers, rows cached)."""
+"""Tests of the ablation tables (ablate.py): every row builds the switches it claims, the detection
+intervals and Holm over the primary columns behave as their definitions say, history slicing, one whole
+table on a very small config (JSON with every row and per-seed numbers, rows cached), and train.py's
+multi-seed headline (--seeds). The statistics themselves are tested in test_stats.py."""
 import json
+import math
 import os
 from dataclasses import replace
 
@@ -11,7 +13,7 @@ import torch
 
 import ablate
 import finetune
-from ablate import TABLE_BUDGET, TABLES, bootstrap_interval, mean_std, paired_difference, with_history
+from ablate import TABLE_BUDGET, TABLES, with_history
 from crisp import CRISP, CRISPConfig
 from data import SyntheticScenes, collate
 from train import parse_args, scene_config
@@ -104,51 +106,21 @@ def test_history_rows_and_slicing():
         with_history(s, 3)
 
 
-def test_mean_std():
-    assert mean_std([1.0, 3.0]) == (2.0, pytest.approx(2 ** 0.5))
-    assert mean_std([5.0]) == (5.0, 0.0)
-
-
-def test_paired_bootstrap_covers_the_true_difference_and_is_deterministic():
-    rng = np.random.default_rng(0)
-    true = 0.3
-    covered, widths = 0, []
-    for rep in range(40):
-        scene = rng.normal(0, 1, 30)                                   # shared scene difficulty: pairing helps
-        a = scene + rng.normal(0, 0.2, (3, 30)) + rng.normal(0, 0.01, (3, 1))
-        b = scene + true + rng.normal(0, 0.2, (3, 30)) + rng.normal(0, 0.01, (3, 1))
-        d, lo, hi = paired_difference(a, b, n_boot=400, seed=rep)
-        assert lo <= d <= hi and d == pytest.approx((b - a).mean())
-        covered += lo <= true <= hi
-        widths.append(hi - lo)
-    assert covered >= 34                                               # nominal 95%: 38 of 40
-    # unpaired, the shared scene term (std 1 over 30 scenes) alone would give a width of ~1.0
-    assert np.mean(widths) < 0.35
-    a, b = rng.normal(0, 1, (2, 20)), rng.normal(0, 1, (2, 20))
-    assert paired_difference(a, b, seed=5) == paired_difference(a, b, seed=5)
-    assert paired_difference(a, b, seed=5) != paired_difference(a, b, seed=6)
-    # the interval of a constant difference is that constant; the resampling covers seeds and scenes
-    assert paired_difference(a, a + 1.5, n_boot=50) == pytest.approx((1.5, 1.5, 1.5))
-    seen = set()
-    bootstrap_interval(lambda si, ni: seen.update([(tuple(si), tuple(ni))]) or 0.0, 2, 3, n_boot=30, seed=1)
-    assert len(seen) > 5 and all(len(si) == 2 and len(ni) == 3 for si, ni in seen)
-    with pytest.raises(ValueError, match="n_seeds, n_scenes"):
-        paired_difference(np.zeros(3), np.zeros(3))
-
-
 def table_args(argv):
     return parse_args(argv, TABLE_BUDGET, "ablate.py")
 
 
 def test_each_script_has_its_budget_and_its_flags():
     _, _, tc = table_args(["--tiny", "--table", "tsa"])
-    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 2, 100, 40, 120, 6e-3)
+    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 3, 100, 40, 120, 6e-3)
+    assert tc.det_boot == 2000 and table_args(["--paper", "--table", "tsa"])[2].seeds == 3
     _, _, tc = table_args(["--tiny", "--table", "component", "--steps", "7"])
     assert (tc.table, tc.steps) == ("component", 7)
     _, _, tc = table_args(["--ablation", "--table", "history"])
     assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
-    _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget
-    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr) == (120, 2, 6e-3)
+    _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget, one training seed
+    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr, tc.seeds) == (120, 2, 6e-3, 1)
+    assert parse_args(["--tiny", "--seeds", "3"])[2].seeds == 3           # train.py and ablate.py read --seeds
     _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
     assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
     tc = table_args(["--tiny", "--table", "tsa"])[2]
@@ -160,16 +132,19 @@ def test_each_script_has_its_budget_and_its_flags():
         parse_args(["--tiny", "--table", "tsa"])
     with pytest.raises(SystemExit, match="--label_fraction belong to finetune.py"):
         table_args(["--tiny", "--label_fraction", "0.5"])
+    with pytest.raises(SystemExit, match="--seeds belong to train.py"):
+        parse_args(["--tiny", "--seeds", "2"], finetune.FINETUNE_BUDGET, "finetune.py")
 
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):
     """Two rows x two seeds at 1 step each: the JSON holds every row with per-seed numbers, the rows'
-    differences have intervals, and a second table reuses the row it shares with the first."""
+    differences have both intervals, the primary columns are resolved by Holm and the others labelled
+    exploratory, mAVE_zero stands beside mAVE, and a second table reuses the row it shares with the first."""
     monkeypatch.setitem(TABLES, "tiny_a", {"PointPillars": dict(ego_aware=False, calibrate=False),
                                                     "+ ego": dict(calibrate=False)})
     monkeypatch.setitem(TABLES, "tiny_b", {"+ ego": dict(calibrate=False)})
     flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
-             "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100"]
+             "2", "--seeds", "2", "--out_dir", str(tmp_path), "--log_every", "100", "--det_boot", "40"]
     flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
     ablate.main(flags + ["--table", "tiny_a"])
     out = strict_json(tmp_path / "ablation_tiny_a.json")
@@ -180,10 +155,16 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
         assert [p["seed"] for p in r["seeds"]] == [0, 1]
         for p in r["seeds"]:
             assert len(p["cd_per_scene"]) == 2 and all(len(v) == 2 for v in p["cd_per_scene"])
-            assert all(np.isfinite(p[k]) for k in ("mAP", "NDS", "mAVE")) and p["labelled_scenes"] == 1
+            assert all(np.isfinite(p[k]) for k in ("mAP", "NDS", "mAVE", "mAVE_zero")) and p["labelled_scenes"] == 1
+        assert set(r["mean_std"]) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE", "mAVE_zero"}
     d = out["rows"]["+ ego"]["diff_vs_previous"]
-    assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"}
-    assert all(lo <= hi for _, lo, hi in d.values())
+    assert set(d) == {"CD@1s", "AEE@1s", "mAP", "NDS", "mAVE"} and out["primary"] == ["CD@1s", "mAP"]
+    for k, e in d.items():
+        assert e["lo"] <= e["mean"] <= e["hi"] and e["bootstrap"][0] <= e["bootstrap"][1] and 0 <= e["p"] <= 1
+        assert e["role"] == ("primary" if k in ("CD@1s", "mAP") else "exploratory")
+        assert ("resolved" in e) == (e["role"] == "primary")
+    log = open(tmp_path / "log.txt").read()
+    assert "AEE@1s (expl.)" in log and "mAVE_zero" in log and "over the table's 2 primary tests" in log
     n_rows = len(os.listdir(tmp_path / "rows"))
     assert n_rows == 4                                                 # 2 rows x 2 seeds
     ablate.main(flags + ["--table", "tiny_b"])
@@ -212,10 +193,11 @@ def test_detection_difference_recomputes_the_metric_per_resample():
         bad.append({"boxes": torch.from_numpy(noisy), "scores": torch.rand(n), "labels": torch.from_numpy(labels)})
     classes = ("car",)
     same = detection_difference([bad, bad], [bad, bad], gts, classes, n_boot=20)
-    assert all(v == (0.0, 0.0, 0.0) for v in same.values())
+    assert all(v == {"mean": 0.0, "lo": 0.0, "hi": 0.0, "p": 1.0, "bootstrap": [0.0, 0.0]} for v in same.values())
     d = detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)
     ref = evaluate_detections(good, gts, class_names=classes)["mAP"] - evaluate_detections(bad, gts, class_names=classes)["mAP"]
-    assert d["mAP"][0] == pytest.approx(ref) and d["mAP"][1] > 0 and d["mAVE"][2] < 0
+    assert d["mAP"]["mean"] == pytest.approx(ref) and d["mAP"]["bootstrap"][0] > 0 and d["mAVE"]["bootstrap"][1] < 0
+    assert d["mAP"]["lo"] is None                                      # one seed: no seed-to-seed interval
     assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3)
     # the same resamples evaluated in two forked processes give the same interval
     assert d == detection_difference([bad], [good], gts, classes, n_boot=40, seed=3, procs=2)
@@ -274,41 +256,6 @@ def test_an_interrupted_or_damaged_table_resumes_with_the_same_numbers(tmp_path,
     assert again["rows"]["+ ego"]["diff_vs_previous"] == first["rows"]["+ ego"]["diff_vs_previous"]
 
 
-def naive_paired_interval(d, n_boot, seed, level=0.95):
-    """The docstring's bootstrap, written out: each resample draws n_seeds training seeds, then n_scenes
-    held-out scenes, with replacement from numpy's default_rng(seed); its statistic is the mean of d over every
-    drawn (seed, scene) pair, a seed or scene drawn twice counted twice; the interval is the percentile one."""
-    rng = np.random.default_rng(seed)
-    stats = []
-    for _ in range(n_boot):
-        seeds = rng.integers(d.shape[0], size=d.shape[0])
-        scenes = rng.integers(d.shape[1], size=d.shape[1])
-        total = 0.0
-        for s in seeds:
-            for n in scenes:
-                total += d[s, n]
-        stats.append(total / (len(seeds) * len(scenes)))
-    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
-    return float(np.mean(d)), float(lo), float(hi)
-
-
-def test_paired_difference_is_the_bootstrap_its_docstring_states():
-    rng = np.random.default_rng(5)
-    a = rng.normal(0, 1, (3, 7))
-    b = a + rng.normal(0.3, 0.5, (3, 7)) + np.array([[0.0], [0.4], [-0.2]])      # seeds differ
-    got = paired_difference(a, b, n_boot=300, seed=11)
-    assert got == pytest.approx(naive_paired_interval(b - a, 300, 11), abs=1e-12)
-
-
-def test_an_effect_carried_by_one_seed_widens_the_interval_when_seeds_are_resampled():
-    """Seed 0 alone moves (by 1 at every scene): resampling scenes alone would give the point interval
-    [1/3, 1/3]; resampling seeds spans from no drawn seed 0 (0) to all three draws seed 0 (1)."""
-    d = np.zeros((3, 10))
-    d[0] = 1.0
-    mean, lo, hi = paired_difference(np.zeros_like(d), d, n_boot=2000, seed=0)
-    assert mean == pytest.approx(1 / 3) and lo == 0.0 and hi == 1.0
-
-
 def test_a_seed_drawn_twice_weighs_twice_in_the_detection_difference():
     """detection_difference's interval equals a loop that evaluates the metric for every drawn seed, so a
     seed drawn twice counts twice (evaluated once, but weighted as drawn)."""
@@ -340,7 +287,62 @@ def test_a_seed_drawn_twice_weighs_twice_in_the_detection_difference():
     lo, hi = np.quantile(stats, [0.025, 0.975], axis=0)
     got = detection_difference(preds_a, preds_b, gts, classes, n_boot=25, seed=9)
     for j, k in enumerate(DET_COLUMNS):
-        assert got[k][1:] == pytest.approx((lo[j], hi[j]), abs=1e-12), k
+        assert got[k]["bootstrap"] == pytest.approx([lo[j], hi[j]], abs=1e-12), k
+
+
+def test_the_detection_seed_and_scene_interval_is_its_formula():
+    """detection_step's resolving interval, written out: the per-seed metric differences on all scenes give
+    the seed term; the scene term is the variance, over the resamples' scenes (every seed evaluated, seeds
+    not resampled), of the seed-mean difference; each times its t quantile (S - 1, N - 1 df), in quadrature."""
+    from ablate import DET_COLUMNS, detection_difference
+    from detect import evaluate_detections
+    from stats import t_quantile
+    rng = np.random.default_rng(6)
+    gts, runs = [], [[] for _ in range(6)]
+    for i in range(8):
+        boxes = np.c_[rng.uniform(-15, 15, (3, 2)), np.zeros(3), np.tile([4.5, 1.9, 1.6], (3, 1)),
+                      rng.uniform(-3, 3, 3), rng.normal(0, 3, (3, 2))].astype(np.float32)
+        gts.append({"boxes": torch.from_numpy(boxes), "labels": torch.zeros(3, dtype=torch.long)})
+        for k in range(6):
+            noisy = boxes.copy()
+            noisy[:, :2] += rng.normal(0, 0.3 + 0.4 * k, (3, 2)).astype(np.float32)
+            noisy[:, 7:9] += rng.normal(0, 1.0, (3, 2)).astype(np.float32)
+            runs[k].append({"boxes": torch.from_numpy(noisy), "scores": torch.rand(3),
+                            "labels": torch.zeros(3, dtype=torch.long)})
+    classes = ("car",)
+    preds_a, preds_b = runs[3:], runs[:3]                     # 3 seeds each
+
+    def metric(p, scenes):
+        m = evaluate_detections([p[i] for i in scenes], [gts[i] for i in scenes], class_names=classes)
+        return np.array([m[k] for k in DET_COLUMNS])
+    full = np.array([metric(b, range(8)) - metric(a, range(8)) for a, b in zip(preds_a, preds_b)])
+    draw = np.random.default_rng(2)
+    scene_stats = []
+    for _ in range(30):
+        draw.integers(3, size=3)                              # the seeds drawn (unused here)
+        scenes = draw.integers(8, size=8)
+        scene_stats.append(np.mean([metric(b, scenes) - metric(a, scenes) for a, b in zip(preds_a, preds_b)], 0))
+    got = detection_difference(preds_a, preds_b, gts, classes, n_boot=30, seed=2)
+    for j, k in enumerate(DET_COLUMNS):
+        se_seed2 = full[:, j].var(ddof=1) / 3
+        se_scene2 = np.var([s[j] for s in scene_stats], ddof=1)
+        half = math.sqrt(t_quantile(0.975, 2) ** 2 * se_seed2 + t_quantile(0.975, 7) ** 2 * se_scene2)
+        mean = full[:, j].mean()
+        assert (got[k]["mean"], got[k]["lo"], got[k]["hi"]) == pytest.approx((mean, mean - half, mean + half),
+                                                                             abs=1e-12), k
+
+
+def test_holm_resolves_the_primary_columns_of_a_table_and_only_them():
+    """resolve() pools every step's primary columns into one Holm family: with 2 steps x 2 primary tests at
+    p = 0.01, 0.03 (step 1) and 0.2, 0.012 (step 2), Holm rejects 0.01 (<= 0.05 / 4) and 0.012 (<= 0.05 / 3),
+    not 0.03 (> 0.05 / 2), nor 0.2 after it; an exploratory column at p = 0.0001 is labelled, never resolved."""
+    steps = [{"CD@1s": {"p": 0.01}, "mAP": {"p": 0.03}, "AEE@1s": {"p": 0.0001}},
+             {"CD@1s": {"p": 0.2}, "mAP": {"p": 0.012}, "AEE@1s": {"p": 0.5}}]
+    assert ablate.resolve(steps) == 4
+    assert [steps[0]["CD@1s"]["resolved"], steps[0]["mAP"]["resolved"], steps[1]["CD@1s"]["resolved"],
+            steps[1]["mAP"]["resolved"]] == [True, False, False, True]
+    assert steps[0]["mAP"]["p_holm"] == pytest.approx(0.06) and steps[1]["CD@1s"]["p_holm"] == pytest.approx(0.2)
+    assert all(s["AEE@1s"]["role"] == "exploratory" and "resolved" not in s["AEE@1s"] for s in steps)
 
 
 def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, monkeypatch):
@@ -362,3 +364,37 @@ def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, 
     edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
     monkeypatch.setattr(ablate, "scene_config", lambda c: replace(scene_config(c), lidar_n_beams=5))
     assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited                    # a world setting
+
+
+def test_the_multi_seed_headline(tmp_path):
+    """train.py --seeds 2: seed s is exactly what `train.py --seed s` trains and scores; results.json holds
+    every seed, mean +- std over seeds per method and horizon, and the paired differences CRISP - static and
+    CRISP - camera-only over seeds x scenes with Holm over all of them."""
+    import train
+    flags = ["--tiny", "--steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes", "2", "--log_every",
+             "100", "--procs", "1", "--w_tau", "1,1"] + [x for k, v in SMALL.items() if k != "w_tau"
+                                                         for x in (f"--{k}", str(v))]
+    train.main(flags + ["--seed", "3", "--seeds", "2", "--out_dir", str(tmp_path / "multi")])
+    train.main(flags + ["--seed", "4", "--out_dir", str(tmp_path / "single")])
+    multi, single = strict_json(tmp_path / "multi" / "results.json"), strict_json(tmp_path / "single" / "results.json")
+    assert multi["seeds"] == [3, 4] and multi["commit"] and (tmp_path / "multi" / "seed4" / "ckpt_camera.pt").exists()
+    assert multi["per_seed"]["4"] == single["methods"]
+    for name in ("CRISP", "camera-only", "static"):
+        for metric in ("cd", "aee"):
+            per = np.array([multi["per_seed"][s][name][metric] for s in ("3", "4")])      # (seeds, horizons)
+            assert np.allclose(multi["mean_std"][name][metric], np.c_[per.mean(0), per.std(0, ddof=1)], atol=1e-12)
+    assert list(multi["differences"]) == ["CRISP - static", "CRISP - camera-only"]
+    entries = [e for d in multi["differences"].values() for e in d.values()]
+    assert len(entries) == 2 * 2 * 2                                   # pairs x (CD, AEE) x horizons 0.5, 1 s
+    for pair, ref in (("CRISP - static", "static"), ("CRISP - camera-only", "camera-only")):
+        for k, h in enumerate(("0.5", "1")):
+            d = np.array([np.array(multi["per_seed"][s]["CRISP"]["aee_per_scene"][k]) -
+                          multi["per_seed"][s][ref]["aee_per_scene"][k] for s in ("3", "4")])
+            e = multi["differences"][pair][f"AEE@{h}s"]
+            assert e["mean"] == pytest.approx(d.mean()) and e["lo"] <= e["mean"] <= e["hi"]
+    m = len(entries)
+    for e in entries:                                                  # Holm over the 8: p_holm >= p, <= m p
+        assert e["p"] <= e["p_holm"] <= min(1.0, m * e["p"]) + 1e-12 and e["resolved"] == (e["p_holm"] <= 0.05)
+    with pytest.raises(SystemExit, match="--seeds 2: retrains"):
+        train.main(flags + ["--seeds", "2", "--eval_only", "--init", str(tmp_path / "single" / "ckpt.pt"),
+                            "--out_dir", str(tmp_path / "x")])

@@ -272,6 +272,49 @@ def test_nds_formula_and_a_class_without_gt():
     assert m["tp_scores"]["vel_err"] == 0.0
 
 
+def test_zero_velocity_mave_by_hand():
+    """mAVE_zero is the mAVE of the same matched boxes with every predicted velocity 0: vel_err = |GT velocity|.
+    One car class, GT speeds 5 (A), 3 (B) and an invalid velocity (C, NaN); predictions on each, scores 0.9,
+    0.8, 0.7, all TPs. The running mean of 5, 3, NaN is 5, 4, 4; confidence falls 0.9 -> 0.8 -> 0.7 over
+    recall 1/3 -> 2/3 -> 1, so the error is 5 for r <= 1/3, 5 - 3 (r - 1/3) on (1/3, 2/3) and 4 beyond:
+    over k = 11 .. 100, 23 * 5 + (33 * 5 - 3 (1650 / 100 - 11)) + 34 * 4 = 399.5, mean 399.5 / 90."""
+    gt = sample([box(0, 0, vel=(3, 4)), box(10, 0, vel=(0, 3)), box(20, 0, vel=(6, 8))], [0, 0, 0],
+                velocity_valid=[True, True, False])
+    pred = sample([box(0.1, 0, vel=(1, 1)), box(10.2, 0, vel=(0, 3)), box(20, 0)], [0, 0, 0], [0.9, 0.8, 0.7])
+    m = evaluate_detections([pred], [gt], class_names=("car",))
+    assert m["mAVE_zero"] == pytest.approx(399.5 / 90, abs=1e-12)
+    assert m["mAVE"] < m["mAVE_zero"]                                    # these velocities beat zero
+    still = {**pred, "boxes": pred["boxes"].clone()}
+    still["boxes"][:, 7:9] = 0
+    m0 = evaluate_detections([still], [gt], class_names=("car",))
+    assert m0["mAVE"] == pytest.approx(m["mAVE_zero"], abs=1e-12) and m0["mAVE_zero"] == m["mAVE_zero"]
+    # the devkit's numbers are untouched by the extra: NDS reads the five TP errors only
+    assert set(m["tp_errors"]) == {"trans_err", "scale_err", "orient_err", "vel_err", "attr_err"}
+
+
+def test_zero_velocity_mave_is_mave_with_zeroed_velocities():
+    """On noisy predictions of several classes (a barrier, without velocity error, among them), mAVE_zero
+    equals the mAVE that the same predictions get with their velocities set to 0, whatever velocities
+    they predict."""
+    rng = np.random.default_rng(4)
+    names = ("car", "pedestrian", "barrier")
+    gts, preds = [], []
+    for _ in range(5):
+        n = 6
+        boxes = np.c_[rng.uniform(-20, 20, (n, 2)), np.zeros(n), np.tile([2.0, 1.0, 1.5], (n, 1)),
+                      rng.uniform(-3, 3, n), rng.normal(0, 4, (n, 2))]
+        labels = rng.integers(0, 3, n)
+        gts.append(sample(boxes, labels, velocity_valid=rng.uniform(size=n) > 0.2))
+        noisy = boxes + np.c_[rng.normal(0, 0.8, (n, 2)), np.zeros((n, 5)), rng.normal(0, 3, (n, 2))]
+        preds.append(sample(noisy, labels, rng.uniform(size=n)))
+    m = evaluate_detections(preds, gts, class_names=names)
+    zeroed = [{**p, "boxes": torch.cat([p["boxes"][:, :7], torch.zeros(len(p["boxes"]), 2, dtype=torch.float64)], 1)}
+              for p in preds]
+    m0 = evaluate_detections(zeroed, gts, class_names=names)
+    assert m["mAVE_zero"] == pytest.approx(m0["mAVE"], abs=1e-12) and m["mAVE"] != pytest.approx(m0["mAVE"])
+    assert math.isnan(m["label_tp_errors"]["barrier"]["vel_err"])
+
+
 def test_range_and_point_filters():
     """Before matching: GT and predictions at >= the class range (car 50 m, pedestrian 40 m) from the ego
     are dropped; with num_pts, GT boxes without LiDAR or radar point are dropped (their detection is a FP)."""
@@ -465,6 +508,9 @@ def test_label_efficiency_table(tmp_path):
     res = label_efficiency(cfg, tc, samples, samples, str(path), lines.append, fractions=(0.5, 1.0))
     assert list(res["rows"]) == ["0.5", "1.0"] and res["rows"]["0.5"]["scratch"]["labelled_scenes"] == 1
     assert any("loaded" in l for l in lines) and sum(l.lstrip().startswith(("0.5", "1 ")) for l in lines) == 2
+    # the zero-velocity mAVE beside every mAVE: in each row, in the table's header and in each evaluation line
+    assert all(np.isfinite(r[k]["mAVE_zero"]) for r in res["rows"].values() for k in ("scratch", "pretrained"))
+    assert any("0-vel" in l for l in lines) and any("(zero velocity: " in l for l in lines)
 
 
 def test_bike_rack_filter():

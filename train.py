@@ -1,6 +1,7 @@
 """Pretrain CRISP by forecasting future LiDAR, and evaluate the forecasts against the static world.
 
     python train.py --tiny                          # CPU quick start: CRISP + camera-only + static, ~2 min
+    python train.py --tiny --seed 10 --seeds 3 --out_dir out/tiny_seeds   # retrained at 3 fresh training seeds
     python train.py --eval_only --init out/tiny/ckpt.pt --val_seed 7
     python train.py --tiny --bev_h 40 --bev_w 40 --temporal_gate false   # any config field is a flag
     torchrun --nproc_per_node=8 train.py --paper --data nuscenes --dataroot /data/nuscenes
@@ -30,6 +31,7 @@ from crisp import CRISP, CRISPConfig, image_encoder, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from losses import chamfer_distance, crop_to_range, in_range, occupancy_to_points, points_to_occupancy, ray_aee
 from parallel import StopSignals, cpu_procs, dist_info, fork_list_map, fork_map, sync_batchnorm
+from stats import holm, mean_std, paired_summary
 
 
 @dataclass
@@ -69,15 +71,16 @@ class TrainConfig:
     lidar_sweeps: int = 2            # nuScenes training targets: keyframe + k previous LiDAR sweeps (ViDAR: 2)
     procs: int = 0                   # models trained at once in forked processes, threads split among them
                                      # (0 = auto: 2 on a CPU with >= 2 threads, one process, >= 2 models)
+    seeds: int = 1                   # training seeds --seed, --seed + 1, ...: train.py retrains the quick start
+                                     # at each (run_seeds); ablate.py trains every row at each (its default 3)
     # finetune.py
     label_fraction: float = 1.0      # only the first round(f * train_scenes) scenes carry labels
     label_efficiency: bool = False   # scratch vs --init at 1/4, 1/2 and all labels, --steps steps each
     backbone_lr_mult: float = 1.0    # lr multiplier of a pretrained backbone (the new head gets 1)
     # ablate.py
     table: str = ""                  # a table of ablate.TABLES: component, radar_encoder, tsa, rendering, history
-    seeds: int = 2                   # training seeds per row (--seed, --seed + 1, ...)
     det_steps: int = 0               # detection finetuning steps per row (0 = as many as pretraining)
-    det_boot: int = 200              # bootstrap resamples of the detection differences
+    det_boot: int = 2000             # bootstrap resamples of the detection differences (mAP recomputed on each)
 
 
 # The paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; the ablation setting adds the
@@ -86,14 +89,16 @@ PAPER_RECIPE = dict(lr=2e-4, epochs=24.0, batch_size=8, warmup=500, log_every=50
                     data="nuscenes", out_dir="out/paper", val_scenes=6019, workers=4)
 ABLATION_RECIPE = dict(PAPER_RECIPE, out_dir="out/ablation_preset", pretrain_interval=8, detect_interval=4)
 # Budget per preset of `python train.py` (flags override). tiny: 120 steps x batch 2 at lr 6e-3, about 2 minutes
-# on 2 CPU cores; the lr was picked from 1e-3 ... 1e-2 on validation seed 555 (docs/results.md).
+# on 2 CPU cores; the lr was picked from 1e-3 ... 1e-2 on validation seed 555, the tuning seed, which no
+# reported number uses (docs/results.md).
 # finetune.py and ablate.py define theirs (FINETUNE_BUDGET, TABLE_BUDGET).
 PRETRAIN_BUDGET = {"tiny": dict(batch_size=2, steps=120, lr=6e-3), "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}
 # the flags only one script reads: another script refuses them, naming the one that reads them
 # the camera-only baseline (ViDAR), row 1 of the component ablation: no radar, BEVFormer's standard TSA,
 # ViDAR's latent rendering
 CAMERA_ONLY = dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False)
-SCRIPT_FLAGS = {"train.py": ("stop_at",), "finetune.py": ("label_fraction", "label_efficiency", "backbone_lr_mult"),
+SCRIPT_FLAGS = {"train.py": ("stop_at", "seeds"),
+                "finetune.py": ("label_fraction", "label_efficiency", "backbone_lr_mult"),
                 "ablate.py": ("table", "seeds", "det_steps", "det_boot")}
 
 
@@ -132,14 +137,14 @@ def parse_args(argv=None, budget=None, script="train.py", doc=__doc__):
         over["w_tau"] = [1.0] * (over["n_future"] + 1)
     tover = {k.split(".", 1)[1]: v for k, v in vars(args).items() if k.startswith("train.") and v is not None}
     for owner, names in SCRIPT_FLAGS.items():
-        given = [f"--{k}" for k in names if k in tover]
+        given = [f"--{k}" for k in names if k in tover and k not in SCRIPT_FLAGS.get(script, ())]
         if given and owner != script:
             raise SystemExit(f"{script}: {', '.join(given)} belong to {owner} (python {owner} --help)")
     budget = (PRETRAIN_BUDGET if budget is None else budget).get(preset, {})
     return preset, over, replace(TrainConfig(), **{**budget, **tover})
 
 
-POSITIVE_TRAIN = ("steps", "batch_size", "train_scenes", "val_scenes", "log_every", "grad_accum")
+POSITIVE_TRAIN = ("steps", "batch_size", "train_scenes", "val_scenes", "log_every", "grad_accum", "seeds")
 POSITIVE_MODEL = ("bev_h", "bev_w", "dim", "heads", "n_cam", "img_h", "img_w", "occ_bins", "n_future_eval")
 
 
@@ -177,6 +182,11 @@ def validate_args(tc, cfg, over=(), script="train.py"):
             load_image_backbone(encoder, tc.img_ckpt, tc.img_ckpt_style)
         except (ValueError, OSError) as e:
             raise SystemExit(str(e) if str(e).startswith("--img_ckpt") else f"--img_ckpt {tc.img_ckpt}: {e}") from None
+    if script == "train.py" and tc.seeds > 1 and (tc.eval_only or tc.resume or tc.stop_at or not tc.evaluate
+                                                  or dist_info()[1] > 1):
+        raise SystemExit(f"--seeds {tc.seeds}: retrains and scores the quick start at {tc.seeds} training seeds, in "
+                         f"one process; it takes no --eval_only, --resume, --stop_at, --evaluate false or torchrun "
+                         f"(run one seed for those)")
     if tc.init and not os.path.isfile(tc.init):
         raise SystemExit(f"--init {tc.init}: no such file (expected a checkpoint written by train.py)")
     if tc.init and script != "finetune.py" and not tc.eval_only:
@@ -644,19 +654,106 @@ def load_eval_models(tc, over, preset, log):
     return model.cfg, models
 
 
+def quick_start_jobs(tc):
+    """The quick start's models as train_models jobs: CRISP, and camera-only unless --camera_baseline false."""
+    jobs = [("CRISP", {}, os.path.join(tc.out_dir, "ckpt.pt"))]
+    if tc.camera_baseline:
+        jobs.append(("camera-only", CAMERA_ONLY, os.path.join(tc.out_dir, "ckpt_camera.pt")))
+    return jobs
+
+
+# --------------------------------------------------------------------------- several training seeds
+
+HEADLINE_PAIRS = (("CRISP", "static"), ("CRISP", "camera-only"))     # (model, reference): model - reference
+
+
+def run_seeds(cfg, tc, log, t_start):
+    """--seeds N: the quick start at training seeds --seed ... --seed + N - 1, seed s in out_dir/seed<s>/ exactly
+    as `python train.py --seed s` trains it (s draws the training pool's scenes, the initialisation and the
+    batch order), all scored on the same held-out scenes (--val_seed). results.json: every seed's numbers,
+    and seed_summary's mean +- std over seeds and paired differences."""
+    seeds = [tc.seed + k for k in range(tc.seeds)]
+    horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
+    val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")
+    per_seed, train_s = {}, {}
+    for s in seeds:
+        tc_s = replace(tc, seed=s, out_dir=os.path.join(tc.out_dir, f"seed{s}"))
+        os.makedirs(tc_s.out_dir, exist_ok=True)
+        pool = make_pool(cfg, s, tc.train_scenes, log, tc, "train")
+        models, train_s[str(s)] = train_models(cfg, tc_s, pool, quick_start_jobs(tc_s), log)
+        per_seed[str(s)], example = evaluate(models, val_pool, cfg, log=log, procs=cpu_procs(tc, 2))
+        print_table(per_seed[str(s)], horizons, log, title=f"training seed {s}, held-out scenes (seed {tc.val_seed})")
+        save_figure(example, horizons, os.path.join(tc_s.out_dir, "forecast.png"), cfg.pc_range, log)
+    summary = seed_summary(per_seed, horizons)
+    print_seed_summary(summary, seeds, horizons, log)
+    write_json({"horizons_s": horizons, "seeds": seeds, "per_seed": per_seed, **summary, "config": cfg.to_dict(),
+                "train_config": asdict(tc), "train_seconds": train_s, "val_seed": tc.val_seed,
+                "val_scenes": len(val_pool), "interval": SEEDS_NOTE}, os.path.join(tc.out_dir, "results.json"), log,
+               t_start)
+
+
+SEEDS_NOTE = ("mean_std: mean and sample std over training seeds of each seed's mean over held-out scenes; "
+              "differences: lo, hi, p of the 95% seed-and-scene t interval (stats.seed_scene_interval), resolved "
+              "after Holm-Bonferroni over every difference listed (alpha 0.05); bootstrap: 95% percentile "
+              "bootstrap over seeds and scenes jointly, for comparison")
+
+
+def seed_summary(per_seed, horizons, pairs=HEADLINE_PAIRS, n_boot=2000):
+    """per_seed: {seed: evaluate()'s result}. -> dict(mean_std {method: {cd, aee: [(mean, std) per horizon]}},
+    differences {"model - reference": {"CD@1s" ...: stats.paired_summary + p_holm, resolved}}): the paired
+    differences over seeds x scenes of each pair present, Holm-Bonferroni over all of them (alpha 0.05)."""
+    seeds, horizon_keys = list(per_seed), range(len(horizons))
+    methods = list(per_seed[seeds[0]])
+    spread = {m: {metric: [mean_std([per_seed[s][m][metric][k] for s in seeds]) for k in horizon_keys]
+                  for metric in ("cd", "aee")} for m in methods}
+    diffs = {}
+    for model, ref in pairs:
+        if model in methods and ref in methods:
+            diffs[f"{model} - {ref}"] = {
+                f"{metric.upper()}@{horizons[k]:g}s": paired_summary(
+                    [per_seed[s][ref][f"{metric}_per_scene"][k] for s in seeds],
+                    [per_seed[s][model][f"{metric}_per_scene"][k] for s in seeds], n_boot, seed=k)
+                for metric in ("cd", "aee") for k in horizon_keys}
+    entries = [e for d in diffs.values() for e in d.values()]
+    for e, r, p in zip(entries, *holm([e["p"] for e in entries])):
+        e.update(p_holm=p, resolved=r)
+    return {"mean_std": spread, "differences": diffs}
+
+
+def print_seed_summary(summary, seeds, horizons, log=print):
+    """mean +- std over seeds per method and horizon, then each paired difference with its interval."""
+    log(f"Forecasting over {len(seeds)} training seeds {seeds}: mean +- std over seeds (CD m^2, AEE m; lower is "
+        f"better)")
+    log(f"{'method':<22s}" + "".join(f"{f'{m}@{h:g}s':>14s}" for m in ("CD", "AEE") for h in horizons))
+    for name, r in summary["mean_std"].items():
+        log(f"{name:<22s}" + "".join(f"{v:7.3f}+-{sd:5.3f}" for m in ("cd", "aee") for v, sd in r[m]))
+    n = sum(e["p"] is not None for d in summary["differences"].values() for e in d.values())
+    log(f"Paired differences over seeds x scenes, [95% seed-and-scene t interval]; * = resolved after Holm over "
+        f"the {n} differences below")
+    log(f"{'difference':<28s}" + "".join(f"{f'@{h:g}s':>26s}" for h in horizons))
+    for pair, d in summary["differences"].items():
+        for m in ("CD", "AEE"):
+            log(f"{pair + ' ' + m:<28s}" + "".join(f"{_interval_cell(d[f'{m}@{h:g}s']):>26s}" for h in horizons))
+
+
+def _interval_cell(e):
+    if e["lo"] is None:
+        return f"{e['mean']:+7.3f} [n/a]  "
+    return f"{e['mean']:+7.3f} [{e['lo']:+.3f},{e['hi']:+.3f}]{'*' if e['resolved'] else ' '}"
+
+
 def main(argv=None):
     t_start = time.time()
     cfg, tc, over, preset, log = setup_run(argv, PRETRAIN_BUDGET, "train.py", __doc__)
     rank, world, _ = dist_info()
     train_s = None
+    if tc.seeds > 1:
+        return run_seeds(cfg, tc, log, t_start)
     if tc.eval_only:
         cfg, models = load_eval_models(tc, over, preset, log)
     else:
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train")
-        jobs = [("CRISP", {}, os.path.join(tc.out_dir, "ckpt.pt"))]
-        if tc.camera_baseline:
-            jobs.append(("camera-only", CAMERA_ONLY, os.path.join(tc.out_dir, "ckpt_camera.pt")))
-        models, train_s = train_models(cfg, tc, pool, jobs, log)
+        models, train_s = train_models(cfg, tc, pool, quick_start_jobs(tc), log)
         if tc.stop_at and tc.stop_at < tc.steps:
             log(f"stopped at step {tc.stop_at} (--stop_at); continue with --resume true")
             models = {}
