@@ -205,7 +205,7 @@ def test_detection_difference_recomputes_the_metric_per_resample():
     assert two == detection_difference([bad, good], [good, bad], gts, classes, n_boot=30, seed=4, procs=2)
 
 
-def test_a_table_renders_its_rows_data_settings(monkeypatch):
+def test_a_table_renders_its_rows_data_settings(monkeypatch, tmp_path):
     """The pool is rendered with the data settings the rows switch (here radar_doppler), not the preset's;
     rows that disagree on data (history aside) are refused."""
     seen = []
@@ -214,7 +214,7 @@ def test_a_table_renders_its_rows_data_settings(monkeypatch):
         seen.append(cfg)
         raise RuntimeError("stop after the pool")
     monkeypatch.setattr(ablate, "make_pool", fake_pool)
-    flags = ["--tiny", "--steps", "1", "--out_dir", "/nonexistent/never-written"]
+    flags = ["--tiny", "--steps", "1", "--out_dir", str(tmp_path)]
     monkeypatch.setitem(TABLES, "raw", {"a": dict(radar_doppler="raw", calibrate=False),
                                                  "b": dict(radar_doppler="raw")})
     with pytest.raises(RuntimeError, match="stop after the pool"):
