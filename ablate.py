@@ -34,7 +34,7 @@ from dataclasses import asdict, replace
 import numpy as np
 import torch
 
-from detect import evaluate_detections
+from detect import DetectionMatches
 from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
 from checkpoint import CheckpointError, atomic_save, atomic_write_json, git_commit, run_main, write_json
 from finetune import class_names_for, predict_detections, train_detector
@@ -100,14 +100,11 @@ def detection_resamples(preds, gts, class_names, draws, procs=1):
     evaluated on every resample, so the rows share the resamples. procs: forked processes.
     -> (full (rows, seeds, columns), resampled (draws, rows, seeds, columns))."""
 
+    # each scene's matches are computed once per row and seed (DetectionMatches); a resample only pools them
+    matches = [[DetectionMatches(p, gts, class_names) for p in row] for row in preds]
+
     def on(ni):
-        out = []
-        for row in preds:
-            out.append([])
-            for p in row:
-                m = evaluate_detections([p[i] for i in ni], [gts[i] for i in ni], class_names=class_names)
-                out[-1].append([m[k] for k in DET_COLUMNS])
-        return np.array(out, np.float64)
+        return np.array([[[m.metrics(ni)[k] for k in DET_COLUMNS] for m in row] for row in matches], np.float64)
     full = on(range(len(gts)))
     return full, np.array(fork_list_map(lambda d: on(d[1]), draws, procs, "bootstrap"))
 

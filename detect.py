@@ -385,54 +385,53 @@ def _no_predictions():
     return {"precision": z, "confidence": z, **{k: one for k in ERRORS}}
 
 
-def accumulate(P, G, c, dist_th, period=2 * np.pi):
-    """The devkit's accumulate for class c and one threshold, on samples P / G (evaluate_detections'
-    normalised form). All predictions of class c, pooled over samples in sample order, are visited in
-    devkit_order; each takes the nearest (BEV centre distance; the first GT in sample order on a tie) GT
-    of its sample and class not yet taken, and is a TP if that distance < dist_th. Then, in that order,
-    precision = cum TP / (cum TP + cum FP) and recall = cum TP / n_gt; precision and score (confidence)
-    are sampled at recall r = 0, 0.01, ..., 1 by linear interpolation (np.interp, 0 beyond the highest
-    recall). Each TP error: the cummean over the TPs in order, interpolated over the confidence,
-    err(r) = interp(conf(r); TP scores, running means). No GT of c, or no TP: _no_predictions().
+def match_sample(p, g, c, dist_th, period=2 * np.pi):
+    """One sample's part of the devkit's accumulate for class c at one threshold: its predictions of class c
+    visited in devkit_order, each taking the nearest (BEV centre distance; the first GT on a tie) GT of the
+    sample and class not yet taken, a TP if that distance < dist_th. A GT can only match a prediction of its
+    own sample, so this equals the devkit's global visit restricted to the sample.
+    -> (scores (P_c,), tp (P_c,) bool, {error: (P_c,)} against the matched GT, n_gt of class c)."""
+    pm, gm = np.flatnonzero(p["labels"] == c), np.flatnonzero(g["labels"] == c)
+    order = devkit_order(p["scores"][pm])
+    match = np.full(len(pm), -1)                              # matched GT (index into gm), -1 = FP
+    if len(gm) and len(pm):
+        dist = np.linalg.norm(p["boxes"][pm, None, :2] - g["boxes"][None, gm, :2], axis=-1)  # (P_c, G_c)
+        free = np.ones(len(gm), bool)
+        for n in order:
+            d = np.where(free, dist[n], np.inf)
+            j = int(np.argmin(d))                             # the first minimum, as the devkit's strict <
+            if d[j] < dist_th:
+                match[n], free[j] = j, False
+    # errors against the matched GT; a FP gets a placeholder partner (its errors are never read: only the
+    # TPs enter the running means of pool_matches)
+    q, gb = p["boxes"][pm], g["boxes"][gm][np.maximum(match, 0)] if len(gm) else p["boxes"][pm]
+    e = {"trans_err": np.linalg.norm(q[:, :2] - gb[:, :2], axis=1),
+         "scale_err": 1 - scale_iou(gb[:, 3:6], q[:, 3:6]),
+         "orient_err": yaw_diff(gb[:, 6], q[:, 6], period),
+         "vel_err": np.linalg.norm(q[:, 7:9] - gb[:, 7:9], axis=1), VEL_ZERO: np.linalg.norm(gb[:, 7:9], axis=1)}
+    if len(gm):
+        e.update({k: np.where(g["velocity_valid"][gm][np.maximum(match, 0)], e[k], np.nan)
+                  for k in ("vel_err", VEL_ZERO)})
+        ga = g["attributes"][gm][np.maximum(match, 0)]        # GT without attribute: NaN (devkit's '')
+        e["attr_err"] = np.where(ga < 0, np.nan, (ga != p["attributes"][pm]).astype(np.float64))
+    else:
+        e["attr_err"] = np.zeros(len(pm))
+    return p["scores"][pm], match >= 0, e, len(gm)
+
+
+def pool_matches(matches):
+    """The rest of the devkit's accumulate: the samples' match_sample results, pooled in sample order and
+    visited in devkit_order; precision = cum TP / (cum TP + cum FP) and recall = cum TP / n_gt, precision
+    and score (confidence) sampled at recall r = 0, 0.01, ..., 1 by linear interpolation (np.interp, 0
+    beyond the highest recall). Each TP error: the cummean over the TPs in order, interpolated over the
+    confidence, err(r) = interp(conf(r); TP scores, running means). No GT, or no TP: _no_predictions().
     Returns dict(precision, confidence, the TP_METRICS and VEL_ZERO) of (101,)."""
-    n_gt = sum(int((g["labels"] == c).sum()) for g in G)
+    n_gt = sum(m[3] for m in matches)
     if n_gt == 0:
         return _no_predictions()
-    scores, tp, err = [], [], {k: [] for k in ERRORS}
-    for p, g in zip(P, G):                                    # per sample: same matches as the global
-        pm, gm = np.flatnonzero(p["labels"] == c), np.flatnonzero(g["labels"] == c)   # visit, restricted
-        order = devkit_order(p["scores"][pm])                 # to the sample, keeps the global order
-        match = np.full(len(pm), -1)                          # matched GT (index into gm), -1 = FP
-        if len(gm) and len(pm):
-            dist = np.linalg.norm(p["boxes"][pm, None, :2] - g["boxes"][None, gm, :2], axis=-1)  # (P_c, G_c)
-            free = np.ones(len(gm), bool)
-            for n in order:
-                d = np.where(free, dist[n], np.inf)
-                j = int(np.argmin(d))                         # the first minimum, as the devkit's strict <
-                if d[j] < dist_th:
-                    match[n], free[j] = j, False
-        hit = match >= 0
-        # errors against the matched GT; a FP gets a placeholder partner (its errors are never read: only
-        # the TPs enter the running means below)
-        q, gb = p["boxes"][pm], g["boxes"][gm][np.maximum(match, 0)] if len(gm) else p["boxes"][pm]
-        e = {"trans_err": np.linalg.norm(q[:, :2] - gb[:, :2], axis=1),
-             "scale_err": 1 - scale_iou(gb[:, 3:6], q[:, 3:6]),
-             "orient_err": yaw_diff(gb[:, 6], q[:, 6], period),
-             "vel_err": np.linalg.norm(q[:, 7:9] - gb[:, 7:9], axis=1), VEL_ZERO: np.linalg.norm(gb[:, 7:9], axis=1)}
-        if len(gm):
-            e.update({k: np.where(g["velocity_valid"][gm][np.maximum(match, 0)], e[k], np.nan)
-                      for k in ("vel_err", VEL_ZERO)})
-            ga = g["attributes"][gm][np.maximum(match, 0)]    # GT without attribute: NaN (devkit's '')
-            e["attr_err"] = np.where(ga < 0, np.nan, (ga != p["attributes"][pm]).astype(np.float64))
-        else:
-            e["attr_err"] = np.zeros(len(pm))
-        scores.append(p["scores"][pm])
-        tp.append(hit)
-        for k in ERRORS:
-            err[k].append(e[k])
-    scores = np.concatenate(scores).astype(np.float64)
-    order = devkit_order(scores)                              # pooled in sample order, then visited
-    tp, conf = np.concatenate(tp)[order], scores[order]
+    scores = np.concatenate([m[0] for m in matches]).astype(np.float64)
+    order = devkit_order(scores)
+    tp, conf = np.concatenate([m[1] for m in matches])[order], scores[order]
     if not tp.any():
         return _no_predictions()
     ctp = np.cumsum(tp).astype(np.float64)
@@ -442,10 +441,16 @@ def accumulate(P, G, c, dist_th, period=2 * np.pi):
     out = {"precision": np.interp(r, rec, prec, right=0), "confidence": np.interp(r, rec, conf, right=0)}
     tp_conf = conf[tp]
     for k in ERRORS:
-        run = cummean(np.concatenate(err[k])[order][tp])
+        run = cummean(np.concatenate([m[2][k] for m in matches])[order][tp])
         # np.interp needs increasing x: both confidence axes reversed, and the result back
         out[k] = np.interp(out["confidence"][::-1], tp_conf[::-1], run[::-1])[::-1]
     return out
+
+
+def accumulate(P, G, c, dist_th, period=2 * np.pi):
+    """The devkit's accumulate for class c and one threshold on samples P / G (evaluate_detections'
+    normalised form): match_sample per sample, then pool_matches."""
+    return pool_matches([match_sample(p, g, c, dist_th, period) for p, g in zip(P, G)])
 
 
 def calc_ap(md):
@@ -542,8 +547,56 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
     detector without attributes), the extra mAVE_zero (mAVE of the same matched boxes with every predicted
     velocity 0: vel_err = |GT velocity|; set beside mAVE it shows how much velocity was learned), and
     n_gt / n_pred {class: count after filtering}."""
-    if len(preds) != len(gts):
-        raise ValueError(f"preds and gts: expected one entry per sample, got {len(preds)} and {len(gts)}")
+    return DetectionMatches(preds, gts, class_names, class_range).metrics()
+
+
+class DetectionMatches:
+    """evaluate_detections in two steps: the per-sample work (the devkit's filters and each sample's matches
+    at every class and threshold, match_sample) once, at construction; then metrics(indices) scores any
+    list of those samples (a bootstrap resample; a sample drawn twice counts twice, in the list's order).
+    metrics(range(N)) is evaluate_detections(preds, gts)."""
+
+    def __init__(self, preds, gts, class_names=NUSCENES_CLASSES, class_range=None):
+        if len(preds) != len(gts):
+            raise ValueError(f"preds and gts: expected one entry per sample, got {len(preds)} and {len(gts)}")
+        self.class_names = tuple(class_names)
+        P, G = _filtered(preds, gts, self.class_names, class_range)
+        self.rules = [NUSCENES_NAME.get(n, n) for n in self.class_names]
+        self.n = len(G)
+        # matches[i][c][t]: sample i, class c, threshold t (DIST_THS order)
+        self.matches = [[[match_sample(p, g, c, t, np.pi if rule == "barrier" else 2 * np.pi) for t in DIST_THS]
+                         for c, rule in enumerate(self.rules)] for p, g in zip(P, G)]
+        self.n_pred = [[int((p["labels"] == c).sum()) for c in range(len(self.rules))] for p in P]
+
+    def metrics(self, indices=None):
+        """The metrics of evaluate_detections on the samples `indices` (default all, in order)."""
+        idx = range(self.n) if indices is None else indices
+        names, tp_at = self.class_names, DIST_THS.index(DIST_TH_TP)
+        label_aps, label_tp, vel_zero = {}, {}, []
+        for c, (name, rule) in enumerate(zip(names, self.rules)):
+            mds = [pool_matches([self.matches[i][c][t] for i in idx]) for t in range(len(DIST_THS))]
+            label_aps[name] = {t: calc_ap(md) for t, md in zip(DIST_THS, mds)}
+            label_tp[name] = {k: float("nan") if k in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[tp_at], k)
+                              for k in TP_METRICS}
+            vel_zero.append(float("nan") if "vel_err" in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[tp_at], VEL_ZERO))
+        mean_dist_aps = {n: float(np.mean(list(v.values()))) for n, v in label_aps.items()}
+        mean_ap = float(np.mean(list(mean_dist_aps.values())))
+        tp_errors = {k: _nanmean([label_tp[n][k] for n in names]) for k in TP_METRICS}
+        tp_scores = {k: max(0.0, 1.0 - e) for k, e in tp_errors.items()}     # a NaN error scores 0, as the devkit
+        nds = (MEAN_AP_WEIGHT * mean_ap + sum(tp_scores.values())) / (MEAN_AP_WEIGHT + len(tp_scores))
+        nds_na = (MEAN_AP_WEIGHT * mean_ap + sum(v for k, v in tp_scores.items() if k != "attr_err")) / (MEAN_AP_WEIGHT + 4)
+        res = {"label_aps": label_aps, "mean_dist_aps": mean_dist_aps, "mean_ap": mean_ap, "label_tp_errors": label_tp,
+               "tp_errors": tp_errors, "tp_scores": tp_scores, "nd_score": float(nds),
+               "nd_score_without_attr": float(nds_na),
+               "n_gt": {n: sum(self.matches[i][c][0][3] for i in idx) for c, n in enumerate(names)},
+               "n_pred": {n: sum(self.n_pred[i][c] for i in idx) for c, n in enumerate(names)}}
+        res.update(mAP=mean_ap, NDS=float(nds), NDS_without_attr=float(nds_na), mAVE_zero=_nanmean(vel_zero),
+                   **{TP_FLAT[k]: v for k, v in tp_errors.items()})
+        return res
+
+
+def _filtered(preds, gts, class_names, class_range):
+    """The inputs normalised and filtered as the devkit's filter_eval_boxes (see evaluate_detections)."""
     C = len(class_names)
     P = _normalise(preds, "preds", C, ("boxes", "scores", "labels"))
     racks = []
@@ -563,29 +616,7 @@ def evaluate_detections(preds, gts, class_names=NUSCENES_CLASSES, class_range=No
         cyc = np.array([NUSCENES_NAME.get(n, n) in ("bicycle", "motorcycle") for n in class_names])
         P = [_keep(p, ~(cyc[p["labels"]] & in_boxes(p["boxes"][:, :3], r))) for p, r in zip(P, racks)]
         G = [_keep(g, ~(cyc[g["labels"]] & in_boxes(g["boxes"][:, :3], r))) for g, r in zip(G, racks)]
-    label_aps, label_tp, vel_zero = {}, {}, []
-    for c, name in enumerate(class_names):
-        rule = NUSCENES_NAME.get(name, name)
-        period = np.pi if rule == "barrier" else 2 * np.pi
-        mds = {t: accumulate(P, G, c, t, period) for t in DIST_THS}
-        label_aps[name] = {t: calc_ap(md) for t, md in mds.items()}
-        label_tp[name] = {k: float("nan") if k in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[DIST_TH_TP], k)
-                          for k in TP_METRICS}
-        vel_zero.append(float("nan") if "vel_err" in UNDEFINED_TP.get(rule, ()) else calc_tp(mds[DIST_TH_TP], VEL_ZERO))
-    mean_dist_aps = {n: float(np.mean(list(v.values()))) for n, v in label_aps.items()}
-    mean_ap = float(np.mean(list(mean_dist_aps.values())))
-    tp_errors = {k: _nanmean([label_tp[n][k] for n in class_names]) for k in TP_METRICS}
-    tp_scores = {k: max(0.0, 1.0 - e) for k, e in tp_errors.items()}     # a NaN error scores 0, as the devkit
-    nds = (MEAN_AP_WEIGHT * mean_ap + sum(tp_scores.values())) / (MEAN_AP_WEIGHT + len(tp_scores))
-    nds_na = (MEAN_AP_WEIGHT * mean_ap + sum(v for k, v in tp_scores.items() if k != "attr_err")) / (MEAN_AP_WEIGHT + 4)
-    res = {"label_aps": label_aps, "mean_dist_aps": mean_dist_aps, "mean_ap": mean_ap, "label_tp_errors": label_tp,
-           "tp_errors": tp_errors, "tp_scores": tp_scores, "nd_score": float(nds),
-           "nd_score_without_attr": float(nds_na),
-           "n_gt": {n: sum(int((g["labels"] == c).sum()) for g in G) for c, n in enumerate(class_names)},
-           "n_pred": {n: sum(int((p["labels"] == c).sum()) for p in P) for c, n in enumerate(class_names)}}
-    res.update(mAP=mean_ap, NDS=float(nds), NDS_without_attr=float(nds_na), mAVE_zero=_nanmean(vel_zero),
-               **{TP_FLAT[k]: v for k, v in tp_errors.items()})
-    return res
+    return P, G
 
 
 def matrix_to_quat(r):

@@ -548,3 +548,32 @@ def test_in_boxes_of_a_rack_turned_90_degrees_swaps_x_and_y():
     rack = np.array([[0.0, 0.0, 0.0, 4.0, 1.0, 2.0, math.pi / 2]])            # 4 m along y, 1 m along x
     pts = np.array([[0.0, 1.9, 0.0], [1.9, 0.0, 0.0], [0.45, 0.0, 0.0], [0.55, 0.0, 0.0], [0.0, -2.1, 0.0]])
     assert in_boxes(pts, rack).tolist() == [True, False, True, False, False]
+
+
+def test_detection_matches_pool_to_evaluate_detections_on_any_resample():
+    """DetectionMatches.metrics(indices) equals evaluate_detections on the samples listed (repeats counted,
+    in the list's order): a sample's matches do not depend on the other samples."""
+    from detect import DetectionMatches
+    rng = np.random.default_rng(4)
+    names = ("car", "pedestrian", "barrier")
+    preds, gts = [], []
+    for i in range(7):
+        k, m = int(rng.integers(0, 6)), int(rng.integers(1, 8))
+        gb = np.c_[rng.uniform(-45, 45, (k, 2)), rng.normal(0, 1, k), rng.uniform(0.5, 5, (k, 3)),
+                   rng.uniform(-3, 3, k), rng.normal(0, 2, (k, 2))]
+        pb = np.c_[rng.uniform(-45, 45, (m, 2)), rng.normal(0, 1, m), rng.uniform(0.5, 5, (m, 3)),
+                   rng.uniform(-3, 3, m), rng.normal(0, 2, (m, 2))]
+        near = rng.random(m) < 0.6                                   # some predictions sit near a GT
+        if k:
+            pb[near, :2] = gb[rng.integers(0, k, near.sum()), :2] + rng.normal(0, 0.7, (near.sum(), 2))
+        gts.append({"boxes": torch.tensor(gb, dtype=torch.float32), "labels": torch.tensor(rng.integers(0, 3, k)),
+                    "attributes": torch.tensor(rng.integers(-1, 8, k)), "velocity_valid": torch.tensor(rng.random(k) < 0.8),
+                    "num_pts": torch.tensor(rng.integers(0, 3, k))})
+        preds.append({"boxes": torch.tensor(pb, dtype=torch.float32), "scores": torch.tensor(rng.random(m).round(1)),
+                      "labels": torch.tensor(rng.integers(0, 3, m)), "attributes": torch.tensor(rng.integers(0, 8, m))})
+    dm = DetectionMatches(preds, gts, names)
+    for idx in ([0, 1, 2, 3, 4, 5, 6], [3, 3, 0, 6, 6, 6, 1], [5, 2, 2, 4, 0, 1, 0]):
+        want = evaluate_detections([preds[i] for i in idx], [gts[i] for i in idx], class_names=names)
+        got = dm.metrics(idx)
+        for key in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE", "mAAE", "mAVE_zero", "n_gt", "n_pred", "label_aps"):
+            assert got[key] == want[key] or (np.isnan(got[key]) and np.isnan(want[key])), key
