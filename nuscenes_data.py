@@ -2,7 +2,8 @@
 
 Layout under `dataroot` (paths of files come from sample_data.filename, relative to dataroot):
     <version>/*.json        the 13 tables; the reader loads scene, sample, sample_data, ego_pose,
-                            calibrated_sensor, sensor, sample_annotation, instance, category
+                            calibrated_sensor, sensor, sample_annotation, instance, category, attribute, log
+    maps/expansion/<location>.json   the map expansion (v1.3) of each log location, for map_masks
     samples/<CHANNEL>/...   keyframes (is_key_frame): CAM_* .jpg, LIDAR_TOP .pcd.bin, RADAR_* .pcd
     sweeps/<CHANNEL>/...    the sample_data between keyframes (radar sweeps at ~13 Hz, LiDAR at 20 Hz)
 
@@ -53,6 +54,28 @@ Sample fields: the dict of data.SyntheticScenes.__getitem__ (shapes in its docst
               a nuScenes submission needs (detect.nuscenes_submission).
 - scene_seed  the dataset index.
 
+Downstream targets (targets.py, UniAD's definitions; the synthetic world's fields, in ego(t_frame)):
+- track_ids   (K,) per box, its instance's index in instance.json (stable over a scene).
+- future_centres, future_valid   (K, 12, 2), (K, 12): PredictHelper.get_future_for_agent(instance, sample,
+              seconds=6, in_agent_frame=False) moved into ego(t_frame): the next annotations of the box's
+              `next` chain, at most 12, while their sample is less than 6 s + 0.15 s (the devkit's BUFFER)
+              after the current one, in chain order; the rest masked. As in the devkit (and UniAD's GT), an
+              instance missing from a keyframe does not leave a gap: its later annotations move up a step.
+              The chain must stay with its instance in the scene and go forward in time (ValueError), and
+              each `next` must exist (MissingRecord).
+- occ_boxes, occ_ids, occ_valid   per keyframe k .. k + 4 of the scene (OCC_FRAMES): (K_f, 7) x, y, z, l, w,
+              h, yaw of its annotations of UniAD's 7 vehicle classes (OCC_CLASSES; uncropped), their track
+              ids; occ_valid False (and no boxes) for a keyframe past the scene's end.
+- ego_future, ego_future_valid, command   (6, 2), (6,): the LIDAR_TOP ego_pose of the next 6 keyframes
+              (sample.next), zero and masked past the scene's end; command = targets.driving_command.
+- map_masks   (5, H, W) bool, map_hw = (H, W) cells over pc_range (MAP_LAYERS; see MapExpansion), from
+              maps/expansion/<location>.json (the scene's log location) placed at the keyframe's ego pose
+              (x, y, yaw of its ego_pose); map_hw=None: no map_masks and no map file needed.
+- scene_index, frame_index   the scene's index (scenes in name order, scene_samples) and the keyframe's
+              index in its scene; scene_token (nuScenes only).
+The transforms are the full ego poses (as for boxes); UniAD and the devkit use the yaw alone
+(convert_global_coords_to_local, patch_angle): equal on level poses, centimetres apart on a slope.
+
 Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyError) / ValueError
 naming the file or token. The tests read a small dataset in this layout written by nuscenes_fixture.py
 (`python nuscenes_fixture.py --write_fixture DIR`); the official devkit opens it too.
@@ -71,11 +94,13 @@ import numpy as np
 import torch
 
 from data import ATTRIBUTE_NAMES, F32
+from targets import (LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, OCC_FRAMES, PLAN_STEPS, driving_command,
+                     map_vectors, overlap_filter, rasterize_lines, rasterize_polygons, subtract_holes, to_ego)
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 READ_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
-               "instance", "category", "attribute")
+               "instance", "category", "attribute", "log")
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
 NUSCENES_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
@@ -87,6 +112,11 @@ CATEGORY_TO_CLASS = {  # the devkit's detection mapping (eval/detection); every 
     "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
     "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
     "movable_object.trafficcone": "traffic_cone"}
+# UniAD's occupancy classes: the 7 vehicle detection classes (occflow_label.py), no pedestrians
+OCC_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle")
+PREDICT_HZ, PREDICT_BUFFER = 2, 0.15          # the devkit's PredictHelper: 2 samples / s, 0.15 s time tolerance
+MAP_VERSION = (1, 3)                           # the devkit's NuScenesMap refuses older map expansions
+MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 EGO_BOX = (-1.0, -1.1, -1.0, 3.6, 1.1, 2.0)   # x, y, z min then max in the ego frame, m
 EGO_DT = 0.25                                  # s, spacing of the poses differentiated for ego_state
@@ -208,6 +238,168 @@ class Tables:
         return rec
 
 
+# ----------------------------------------------------------------------------- map expansion
+def _dilate(mask, r):
+    """mask (H, W) bool dilated by the disc of radius r cells (the cells within r of a set cell)."""
+    k = int(np.floor(r + 1e-9))
+    H, W = mask.shape
+    p, out = np.pad(mask, k), np.zeros_like(mask)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            if dx * dx + dy * dy <= r * r + 1e-9:
+                out |= p[k + dy:k + dy + H, k + dx:k + dx + W]
+    return out
+
+
+class MapExpansion:
+    """One location's map expansion (maps/expansion/<location>.json, v1.3 or later) as the geometry UniAD's
+    map layers read, in global coordinates (metres), each record with its bounding box, and its masks:
+    - drivable  the polygons of every drivable_area record (exterior, holes), in file order;
+    - segments  the polygons of road_segment and lane (what UniAD's contour is the boundary of);
+    - crossing  the two longest edges of each ped_crossing polygon's closed exterior ring (UniAD's
+                get_ped_crossing_line: squared lengths, np.argsort's last two);
+    - divider   the lines of road_divider and lane_divider.
+    Polygons with fewer than 3 nodes, lines with fewer than 2 and empty holes are skipped (the devkit's
+    NuScenesMapExplorer skips empty lines and holes). FileNotFoundError / ValueError name the file on a
+    missing file, bad JSON, a missing layer or a version before MAP_VERSION (the devkit: a file without
+    `version` is 1.0); MissingRecord names a node, line or polygon token that the file lacks.
+
+    masks(): drivable as the devkit's get_map_mask fills drivable_area (each polygon in file order: its
+    exterior set, then its holes cleared, targets.subtract_holes); divider and crossing as UniAD's map
+    vectors (targets.map_vectors, rasterize_lines); contour, without shapely, from the union of the
+    road_segment and lane polygons filled on the grid: each polygon's outline (exterior and holes) where it
+    is not interior to the union, thickened to the line width (UniAD: the union's rings as vectors, so ring
+    points every 1 m and a ring's last partial metre are not reproduced); then targets.overlap_filter.
+    Known differences: the devkit's get_map_mask places its polygon raster half a cell off ours (its pixel
+    centres are at half-integers of ours); the devkit skips road_segment / lane polygons that shapely finds
+    invalid (a self-touching ring), this reader draws them; UniAD places its drivable mask at the LiDAR pose
+    (its things at the ego pose), this reader all layers at the ego pose."""
+
+    LAYERS = ("node", "line", "polygon", "drivable_area", "road_segment", "lane", "ped_crossing", "road_divider",
+              "lane_divider")
+
+    def __init__(self, path):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"no map expansion file {path}: map_masks need the nuScenes map expansion "
+                                    f"v{MAP_VERSION[0]}.{MAP_VERSION[1]} (maps/expansion/<location>.json under the "
+                                    f"dataroot), or a reader with map_hw=None")
+        self.path = path
+        with open(path) as f:
+            try:
+                m = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}: not a JSON map expansion ({e})") from None
+        if not isinstance(m, dict):
+            raise ValueError(f"{path}: expected a JSON object of map layers, got {type(m).__name__}")
+        version = str(m.get("version", "1.0"))
+        try:
+            v = tuple(int(p) for p in version.split("."))
+        except ValueError:
+            raise ValueError(f"{path}: map expansion version {version!r} is not a dotted number") from None
+        if v < MAP_VERSION:
+            raise ValueError(f"{path}: map expansion version {version}; expected v{MAP_VERSION[0]}.{MAP_VERSION[1]} or "
+                             f"later (the devkit's NuScenesMap refuses older maps: download the map expansion "
+                             f"v{MAP_VERSION[0]}.{MAP_VERSION[1]} from nuscenes.org)")
+        self.version = version
+        missing = [k for k in self.LAYERS if k not in m]
+        if missing:
+            raise ValueError(f"{path}: map expansion v{version} lacks the layers {missing}")
+        node = {r["token"]: (r["x"], r["y"]) for r in m["node"]}
+        line = {r["token"]: r["node_tokens"] for r in m["line"]}
+        poly = {r["token"]: r for r in m["polygon"]}
+
+        def get(table, tok, ref):
+            if tok not in table:
+                raise MissingRecord(f"{path} has no {ref.split()[0]} record with token {tok!r} (from {ref})")
+            return table[tok]
+
+        def pts(tokens, ref):
+            return np.array([get(node, t, f"node of {ref}") for t in tokens], np.float64).reshape(-1, 2)
+
+        def polygon(tok, ref):
+            rec = get(poly, tok, f"polygon of {ref}")
+            holes = [pts(h["node_tokens"], f"polygon {tok!r}") for h in rec["holes"]]
+            return pts(rec["exterior_node_tokens"], f"polygon {tok!r}"), [h for h in holes if len(h) >= 3]
+
+        def lines(layer):
+            out = [pts(get(line, r["line_token"], f"line of {layer} {r['token']!r}"), f"line {r['line_token']!r}")
+                   for r in m[layer]]
+            return [p for p in out if len(p) >= 2]
+
+        self.drivable = [polygon(t, f"drivable_area {r['token']!r}") for r in m["drivable_area"]
+                         for t in r["polygon_tokens"]]
+        self.segments = [polygon(r["polygon_token"], f"{layer} {r['token']!r}") for layer in ("road_segment", "lane")
+                         for r in m[layer]]
+        self.drivable = [p for p in self.drivable if len(p[0]) >= 3]
+        self.segments = [p for p in self.segments if len(p[0]) >= 3]
+        self.crossing = []
+        for r in m["ped_crossing"]:
+            ext = polygon(r["polygon_token"], f"ped_crossing {r['token']!r}")[0]
+            if len(ext) < 3:
+                continue
+            ring = ext if (ext[0] == ext[-1]).all() else np.concatenate([ext, ext[:1]])   # shapely closes it
+            for k in np.argsort(np.square(ring[1:] - ring[:-1]).sum(1))[-2:]:
+                self.crossing.append(ring[k:k + 2])
+        self.divider = lines("road_divider") + lines("lane_divider")
+        self.boxes = {name: np.array([(*g.min(0), *g.max(0)) for g in
+                                      ([p[0] for p in geo] if name in ("drivable", "segments") else geo)]).reshape(-1, 4)
+                      for name, geo in (("drivable", self.drivable), ("segments", self.segments),
+                                        ("crossing", self.crossing), ("divider", self.divider))}
+
+    def masks(self, pose, pc_range, hw, width=LINE_WIDTH):
+        """-> (5, H, W) bool, MAP_LAYERS order, on the BEV grid of pc_range (targets.py's cell convention) in
+        the ego frame of pose (x, y, yaw) in the map (global) frame; see NuScenesScenes' docstring."""
+        x0, y0, z0, x1, y1, z1 = pc_range
+        H, W = hw
+        dx, dy = (x1 - x0) / W, (y1 - y0) / H
+        t = max(1, int(round(width / dx)))                                # line width, cells
+        pad = (t + 4) // 2 + 2                  # cells around the grid: contour rings that reach it when widened
+        mx, my = (pad + 1) * dx + width, (pad + 1) * dy + width
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        corners = np.array([[x0 - mx, y0 - my], [x1 + mx, y0 - my], [x1 + mx, y1 + my], [x0 - mx, y1 + my]])
+        g = corners @ np.array([[c, s], [-s, c]]) + pose[:2]             # ego -> global
+        lo, hi = g.min(0), g.max(0)
+
+        def near(name):
+            b = self.boxes[name]
+            return np.flatnonzero((b[:, 0] <= hi[0]) & (b[:, 2] >= lo[0]) & (b[:, 1] <= hi[1]) & (b[:, 3] >= lo[1]))
+
+        def ego(p):
+            return to_ego(p, pose)
+
+        out, run = np.zeros((len(MAP_LAYERS), H, W), bool), []
+        for k in near("drivable"):              # in order, each polygon its exterior set then its holes cleared
+            ext, holes = self.drivable[k]       # (the devkit: a later polygon may fill an earlier one's hole)
+            run.append(ego(ext))
+            if holes:
+                out[0] = subtract_holes(out[0] | rasterize_polygons(run, pc_range, hw), [ego(h) for h in holes],
+                                        pc_range, hw)
+                run = []
+        out[0] |= rasterize_polygons(run, pc_range, hw)
+        vectors = [map_vectors([ego(self.divider[k]) for k in near("divider")], pc_range),
+                   map_vectors([ego(self.crossing[k]) for k in near("crossing")], pc_range)]
+        out[1] = rasterize_lines(vectors[0], pc_range, hw, width)
+        out[2] = rasterize_lines(vectors[1], pc_range, hw, width)
+        # contour: the rings of union(road_segment, lane), on the grid grown by `pad` cells (the grid's edge is
+        # no ring): each polygon's outline (exterior and holes, 1-cell lines) where it is not interior to the
+        # union (a cell whose 8 neighbours are all in it), thickened by a disc of radius t / 2 cells
+        big = (x0 - pad * dx, y0 - pad * dy, z0, x1 + pad * dx, y1 + pad * dy, z1)
+        seg = [self.segments[k] for k in near("segments")]
+        shape = (H + 2 * pad, W + 2 * pad)
+        u = rasterize_polygons([ego(e) for e, h in seg if not h], big, shape)   # a union: each polygon less its holes
+        for e, h in seg:
+            if h:
+                u |= rasterize_polygons([ego(e)], big, shape) & ~rasterize_polygons([ego(q) for q in h], big, shape)
+        rings = [np.concatenate([q, q[:1]]) for e, h in seg for q in [ego(e)] + [ego(x) for x in h]]
+        ring = rasterize_lines(rings, big, shape, width=dx) & _dilate(~u, 1.5)    # 1.5: the 8 neighbours
+        out[3] = _dilate(ring, t / 2)[pad:pad + H, pad:pad + W]
+        wide = [rasterize_lines(v, pc_range, hw, width + 4 * dx) for v in vectors[:2]] + \
+               [_dilate(ring, (t + 4) / 2)[pad:pad + H, pad:pad + W]]
+        out[1:4] = overlap_filter(out[1:4], np.stack(wide))
+        out[4] = out[1] | out[2] | out[3]
+        return out
+
+
 # ----------------------------------------------------------------------------- reader
 class NuScenesScenes(torch.utils.data.Dataset):
     """Keyframes with `history` previous (padded at a scene start with pad_history) and `n_future` next
@@ -226,17 +418,24 @@ class NuScenesScenes(torch.utils.data.Dataset):
     n_future = 0 gives no future frames: fut_cur_to_prev (0, 4, 4), lidar_points / lidar_origin of the
     current keyframe alone. pad_history=True with n_future=0 indexes every keyframe of the scenes:
     the detection evaluation's index (a nuScenes submission needs every sample of the split, and the
-    detector reads no future frame)."""
+    detector reads no future frame).
+
+    Scenes: n_scenes, scene_samples(s) (dataset indices in time order), chains[s] (the scene's sample
+    tokens, sample.next from first_sample_token; ValueError if the chain leaves its scene, does not go
+    forward in time or misses last_sample_token), index_frame[i] = (scene index, keyframe index).
+    map_hw: the map_masks grid over pc_range ((200, 200): UniAD's canvas; nuscenes_pool passes the model's
+    bev_h, bev_w); every location's map file must exist (FileNotFoundError at construction), None for no
+    map_masks."""
 
     def __init__(self, dataroot, version="v1.0-trainval", history=1, n_future=6, img_hw=(256, 704), n_sweeps=6,
                  pc_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), radar_filters=True, cameras=CAMERAS,
                  radars=RADARS, ego_box=EGO_BOX, img_mean=IMAGENET_MEAN, img_std=IMAGENET_STD, scenes=None,
-                 lidar_sweeps=0, img_bgr=False, radar_doppler="compensated", pad_history=False):
+                 lidar_sweeps=0, img_bgr=False, radar_doppler="compensated", pad_history=False, map_hw=(200, 200)):
         if history < 0 or n_future < 0 or n_sweeps < 1 or len(img_hw) != 2 or min(img_hw) < 1 or not cameras \
-                or lidar_sweeps < 0:
-            raise ValueError(f"need history >= 0, n_future >= 0, n_sweeps >= 1, img_hw (H, W) >= 1, a camera and "
-                             f"lidar_sweeps >= 0; got {history}, {n_future}, {n_sweeps}, {img_hw}, {cameras}, "
-                             f"{lidar_sweeps}")
+                or lidar_sweeps < 0 or (map_hw is not None and (len(map_hw) != 2 or min(map_hw) < 1)):
+            raise ValueError(f"need history >= 0, n_future >= 0, n_sweeps >= 1, img_hw (H, W) >= 1, a camera, "
+                             f"lidar_sweeps >= 0 and map_hw (H, W) >= 1 or None; got {history}, {n_future}, {n_sweeps}, "
+                             f"{img_hw}, {cameras}, {lidar_sweeps}, {map_hw}")
         if len(pc_range) != 6 or len(ego_box) != 6:
             raise ValueError(f"pc_range and ego_box must be [x_min, y_min, z_min, x_max, y_max, z_max], got "
                              f"{pc_range}, {ego_box}")
@@ -246,6 +445,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         self.radar_filters, self.cameras, self.radars = radar_filters, tuple(cameras), tuple(radars)
         self.mean, self.std = np.asarray(img_mean, F32), np.asarray(img_std, F32)
         self.lidar_sweeps, self.img_bgr = lidar_sweeps, img_bgr
+        self.map_hw = None if map_hw is None else tuple(int(v) for v in map_hw)
         if radar_doppler not in ("compensated", "raw"):
             raise ValueError(f"radar_doppler: expected 'compensated' or 'raw', got {radar_doppler!r}")
         # the velocity fields read: vx_comp / vy_comp, or the raw Doppler vx / vy (relative to the sensor)
@@ -263,17 +463,62 @@ class NuScenesScenes(torch.utils.data.Dataset):
         for ann in db.t["sample_annotation"].values():
             self.anns[ann["sample_token"]].append(ann["token"])
         self.index, self.index_scene = [], []                          # sample tokens, scene name (class docstring)
+        self.scene_tokens, self.chains, self.index_frame, self._scene_index = [], [], [], []
+        self.frame_of, self.location = {}, []                          # sample -> (scene index, keyframe index)
         for scene in sorted(db.t["scene"].values(), key=lambda r: r["name"]):
             if scenes is not None and scene["name"] not in scenes:
                 continue
-            chain, tok = [], scene["first_sample_token"]
-            while tok:
-                chain.append(tok)
-                tok = db.get("sample", tok, f"scene {scene['name']!r}")["next"]
+            chain = self._scene_chain(scene)
+            si = len(self.chains)
+            self.scene_tokens.append(scene["token"])
+            self.chains.append(chain)
+            log = db.get("log", scene["log_token"], f"log_token of scene {scene['name']!r}")
+            self.location.append(log.get("location"))
+            self.frame_of.update({tok: (si, k) for k, tok in enumerate(chain)})
+            self._scene_index.append([])
             for k in range(0 if pad_history else history, len(chain) - n_future):
+                self._scene_index[si].append(len(self.index))
                 self.index.append([chain[max(0, k - history + j)] for j in range(history + 1)]
                                   + chain[k + 1:k + 1 + n_future])
                 self.index_scene.append(scene["name"])
+                self.index_frame.append((si, k))
+        self.instance_index = {tok: n for n, tok in enumerate(db.t["instance"])}   # track ids: instance.json order
+        self.maps, self._occ_class = {}, {}
+        if self.map_hw is not None:                                    # fail early on a missing map file
+            for si, loc in enumerate(self.location):
+                if loc not in MAP_LOCATIONS:
+                    raise ValueError(f"log {db.t['scene'][self.scene_tokens[si]]['log_token']!r} of scene "
+                                     f"{db.t['scene'][self.scene_tokens[si]]['name']!r}: location {loc!r} is not a "
+                                     f"nuScenes map location {MAP_LOCATIONS}")
+                if not os.path.isfile(self._map_path(loc)):
+                    MapExpansion(self._map_path(loc))                  # raises FileNotFoundError naming the file
+
+    def _scene_chain(self, scene):
+        """A scene's sample tokens in time order (sample.next from first_sample_token); ValueError if a sample
+        is of another scene or not later than the previous one, or the chain misses last_sample_token."""
+        chain, tok, t_prev = [], scene["first_sample_token"], -math.inf
+        while tok:
+            rec = self.db.get("sample", tok, f"sample chain of scene {scene['name']!r}")
+            if rec["scene_token"] != scene["token"] or rec["timestamp"] <= t_prev:
+                raise ValueError(f"sample {tok!r} in the sample.next chain of scene {scene['name']!r}: expected a "
+                                 f"sample of that scene later than {t_prev} us, got scene {rec['scene_token']!r} at "
+                                 f"{rec['timestamp']} us")
+            chain.append(tok)
+            t_prev, tok = rec["timestamp"], rec["next"]
+        if scene.get("last_sample_token", chain[-1]) != chain[-1]:
+            raise ValueError(f"scene {scene['name']!r}: its sample.next chain ends at {chain[-1]!r}, not at its "
+                             f"last_sample_token {scene['last_sample_token']!r}")
+        return chain
+
+    @property
+    def n_scenes(self):
+        return len(self.chains)
+
+    def scene_samples(self, scene_index):
+        """The dataset indices of scene `scene_index` (0 .. n_scenes - 1, scenes in name order) in time order."""
+        if not 0 <= scene_index < len(self.chains):
+            raise IndexError(f"scene index {scene_index} out of range [0, {len(self.chains)})")
+        return list(self._scene_index[scene_index])
 
     def __len__(self):
         return len(self.index)
@@ -413,7 +658,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         devkit's evaluation fields: attributes (K,) ATTRIBUTE_NAMES index (-1: none), num_pts (K,)
         num_lidar_pts + num_radar_pts, velocity_valid (K,) (box_velocity was not NaN); and bike_racks
         (R, 7) x, y, z, l, w, h, yaw of the sample's static_object.bicycle_rack annotations (all, uncropped)."""
-        inv, rows, labels, extra, racks = np.linalg.inv(frame_pose), [], [], [], []
+        inv, rows, labels, extra, racks, toks = np.linalg.inv(frame_pose), [], [], [], [], []
         for tok in self.anns.get(sample, []):
             ann = self.db.t["sample_annotation"][tok]
             inst = self.db.get("instance", ann["instance_token"], f"sample_annotation {tok!r}")
@@ -430,6 +675,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             w, l, h = ann["size"]
             rows.append([*c, l, w, h, math.atan2(r[1, 0], r[0, 0]), v[0], v[1]])
             labels.append(NUSCENES_CLASSES.index(CATEGORY_TO_CLASS[name]))
+            toks.append(tok)
             attrs = [self.db.get("attribute", a, f"sample_annotation {tok!r}")["name"] for a in ann["attribute_tokens"]]
             if len(attrs) > 1:                                          # as the devkit's load_gt
                 raise ValueError(f"sample_annotation {tok!r}: expected at most one attribute, got {attrs}")
@@ -443,7 +689,109 @@ class NuScenesScenes(torch.utils.data.Dataset):
                 {"attributes": torch.from_numpy(attr[keep].astype(np.int64)),
                  "num_pts": torch.from_numpy(num_pts[keep].astype(np.int64)),
                  "velocity_valid": torch.from_numpy(vel_ok[keep].astype(bool)),
-                 "bike_racks": torch.from_numpy(np.asarray(racks, np.float64).reshape(-1, 7).astype(F32))})
+                 "bike_racks": torch.from_numpy(np.asarray(racks, np.float64).reshape(-1, 7).astype(F32))},
+                [t for t, k in zip(toks, keep) if k])
+
+    # ---- downstream targets (UniAD's motion, occupancy, planning and map GT)
+    def _track_id(self, ann):
+        tok = ann["instance_token"]
+        if tok not in self.instance_index:
+            raise MissingRecord(f"instance.json in {self.db.dir} has no record with token {tok!r} (from "
+                                f"sample_annotation {ann['token']!r})")
+        return self.instance_index[tok]
+
+    def _future_annotations(self, ann):
+        """The annotations PredictHelper.get_future_for_agent(seconds=MOTION_STEPS / PREDICT_HZ) returns: the
+        `next` chain's records, at most MOTION_STEPS, while their sample is less than that many seconds + the
+        devkit's 0.15 s buffer after ann's sample (sample timestamps). MissingRecord on a `next` token that
+        sample_annotation.json lacks, ValueError on a chain that changes instance or scene or does not go
+        forward in time."""
+        sample = self.db.get("sample", ann["sample_token"], f"sample_annotation {ann['token']!r}")
+        t0, limit, out, cur = sample["timestamp"], MOTION_STEPS / PREDICT_HZ + PREDICT_BUFFER, [], ann
+        t_cur = t0
+        while len(out) < MOTION_STEPS and cur["next"]:
+            nxt = self.db.get("sample_annotation", cur["next"], f"next of sample_annotation {cur['token']!r}")
+            rec = self.db.get("sample", nxt["sample_token"], f"sample_annotation {nxt['token']!r}")
+            if nxt["instance_token"] != ann["instance_token"] or rec["scene_token"] != sample["scene_token"] \
+                    or rec["timestamp"] <= t_cur:
+                raise ValueError(
+                    f"sample_annotation {nxt['token']!r}, next of {cur['token']!r}: an instance's chain must stay "
+                    f"with its instance {ann['instance_token']!r} in scene {sample['scene_token']!r} and go forward "
+                    f"in time (after {t_cur} us); got instance {nxt['instance_token']!r}, scene "
+                    f"{rec['scene_token']!r} at {rec['timestamp']} us")
+            if (rec["timestamp"] - t0) * 1e-6 >= limit:                 # the devkit keeps t - t0 < seconds + buffer
+                break
+            out.append(nxt)
+            cur, t_cur = nxt, rec["timestamp"]
+        return out
+
+    def _occ_boxes(self, sample, inv):
+        """-> (K_f, 7) x, y, z, l, w, h, yaw (the ego frame of inv = ego_from_global) and (K_f,) track ids of
+        a keyframe's annotations of the OCC_CLASSES, every one (uncropped)."""
+        rows, ids = [], []
+        for tok in self.anns.get(sample, []):
+            ann = self.db.t["sample_annotation"][tok]
+            inst = ann["instance_token"]
+            if inst not in self._occ_class:
+                rec = self.db.get("instance", inst, f"sample_annotation {tok!r}")
+                name = self.db.get("category", rec["category_token"], f"instance {inst!r}")["name"]
+                self._occ_class[inst] = CATEGORY_TO_CLASS.get(name) in OCC_CLASSES
+            if not self._occ_class[inst]:
+                continue
+            c = inv[:3, :3] @ ann["translation"] + inv[:3, 3]
+            r = inv[:3, :3] @ quat_to_matrix(ann["rotation"])
+            w, l, h = ann["size"]
+            rows.append([*c, l, w, h, math.atan2(r[1, 0], r[0, 0])])
+            ids.append(self._track_id(ann))
+        return (torch.from_numpy(np.asarray(rows, np.float64).reshape(-1, 7).astype(F32)),
+                torch.tensor(ids, dtype=torch.int64))
+
+    def _map(self, location):
+        if location not in self.maps:
+            self.maps[location] = MapExpansion(self._map_path(location))
+        return self.maps[location]
+
+    def _map_path(self, location):
+        return os.path.join(self.root, "maps", "expansion", f"{location}.json")
+
+    def _downstream(self, sample, frame_pose, ann_toks):
+        """The downstream fields of keyframe `sample` (module docstring) for the boxes' annotations ann_toks."""
+        si, k = self.frame_of[sample]
+        chain, inv = self.chains[si], np.linalg.inv(frame_pose)
+        fut = np.zeros((len(ann_toks), MOTION_STEPS, 2))
+        fut_ok = np.zeros((len(ann_toks), MOTION_STEPS), bool)
+        ids = []
+        for n, tok in enumerate(ann_toks):
+            ann = self.db.t["sample_annotation"][tok]
+            ids.append(self._track_id(ann))
+            for j, a in enumerate(self._future_annotations(ann)):
+                fut[n, j] = (inv[:3, :3] @ a["translation"] + inv[:3, 3])[:2]
+                fut_ok[n, j] = True
+        occ = [self._occ_boxes(chain[k + j], inv) if k + j < len(chain) else
+               (torch.zeros(0, 7), torch.zeros(0, dtype=torch.int64)) for j in range(OCC_FRAMES)]
+        ego = np.zeros((PLAN_STEPS, 2))
+        ego_ok = np.arange(1, PLAN_STEPS + 1) + k < len(chain)
+        for j in np.flatnonzero(ego_ok):
+            ego[j] = (inv @ self._pose(self._key_sd(chain[k + 1 + j], "LIDAR_TOP"))[:, 3])[:2]
+        out = {
+            "track_ids": torch.tensor(ids, dtype=torch.int64),
+            "future_centres": torch.from_numpy(fut.astype(F32)),
+            "future_valid": torch.from_numpy(fut_ok),
+            "occ_boxes": [b for b, _ in occ],
+            "occ_ids": [i for _, i in occ],
+            "occ_valid": torch.from_numpy(k + np.arange(OCC_FRAMES) < len(chain)),
+            "ego_future": torch.from_numpy(ego.astype(F32)),
+            "ego_future_valid": torch.from_numpy(ego_ok),
+            "command": torch.tensor(driving_command(ego, ego_ok), dtype=torch.int64),
+            "scene_index": si,
+            "frame_index": k,
+            "scene_token": self.scene_tokens[si],
+        }
+        if self.map_hw is not None:
+            pose = (frame_pose[0, 3], frame_pose[1, 3], math.atan2(frame_pose[1, 0], frame_pose[0, 0]))
+            out["map_masks"] = torch.from_numpy(self._map(self.location[si]).masks(np.asarray(pose), self.pc_range,
+                                                                                   self.map_hw))
+        return out
 
     def __getitem__(self, i):
         return self.sample(i, self.lidar_sweeps)
@@ -471,7 +819,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             radar.append(self._radar(frames[j], P[j], lidar_sd[j]["timestamp"]))
             ego.append(self._ego_state(lidar_sd[j]))
         lidar = [self._lidar(sd, lidar_sweeps) for sd in lidar_sd[T_in - 1:]]
-        boxes, labels, box_eval = self._boxes(frames[T_in - 1], P[T_in - 1])
+        boxes, labels, box_eval, ann_toks = self._boxes(frames[T_in - 1], P[T_in - 1])
         return {
             "images": torch.from_numpy(images),                                         # (T_in, N_cam, 3, H, W)
             "lidar2img": torch.from_numpy(l2i.astype(F32)),                             # (T_in, N_cam, 4, 4)
@@ -488,6 +836,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "sample_token": frames[T_in - 1],                            # for a nuScenes submission
             "ego_to_global": torch.from_numpy(P[T_in - 1]),             # (4, 4) float64, LIDAR_TOP ego pose
             "scene_seed": i,
+            **self._downstream(frames[T_in - 1], P[T_in - 1], ann_toks),
         }
 
 
@@ -571,14 +920,15 @@ def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=Fa
                          f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
     n_future = 0 if every_keyframe else max(cfg.n_future, cfg.n_future_eval)
     key = (tc.dataroot, tc.version, cfg.history, n_future, every_keyframe, cfg.img_h, cfg.img_w, cfg.n_sweeps,
-           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler)
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler, cfg.bev_h, cfg.bev_w)
     if key not in _NUSCENES:                             # train and val share one reader
         # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
         norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
             if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
         _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history, n_future=n_future,
                                         img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
-                                        radar_doppler=cfg.radar_doppler, pad_history=every_keyframe, **norm)
+                                        radar_doppler=cfg.radar_doppler, pad_history=every_keyframe,
+                                        map_hw=(cfg.bev_h, cfg.bev_w), **norm)     # map_masks on the BEV grid
     ds = _NUSCENES[key]
     scene_name = {r["token"]: r["name"] for r in ds.db.t["scene"].values()}
     unknown = sorted(val - set(scene_name.values())) if tc.val_scene_list else []

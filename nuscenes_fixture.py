@@ -2,9 +2,11 @@
 
     python nuscenes_fixture.py --write_fixture DIR [--version v1.0-mini --n_scenes 2 --n_keyframes 9]
 
-`write_fixture` writes the 13 JSON tables, camera JPEGs, LIDAR_TOP .pcd.bin keyframes and sweeps, and
-RADAR_* .pcd keyframes and sweeps of a few SyntheticScenes worlds, as nuscenes_data.py reads them and the
-official devkit opens them. Test-side code: nothing in the model or the scripts imports it.
+`write_fixture` writes the 13 JSON tables, camera JPEGs, LIDAR_TOP .pcd.bin keyframes and sweeps,
+RADAR_* .pcd keyframes and sweeps of a few SyntheticScenes worlds, and a map expansion v1.3 file per
+location (maps/expansion/<location>.json: the synthetic road as drivable area, road segments, lanes,
+dividers and ped crossings), as nuscenes_data.py reads them and the official devkit (NuScenesMap,
+PredictHelper) opens them. Test-side code: nothing in the model or the scripts imports it.
 """
 import hashlib
 import json
@@ -57,6 +59,9 @@ SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "veh
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
               "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
 FIXTURE_T0_US = 1_533_000_000_000_000
+FIXTURE_LOCATIONS = ("singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage")
+MAP_CANVAS_EDGE = {"singapore-onenorth": [1585.6, 2025.0], "singapore-hollandvillage": [2808.3, 2922.9],
+                   "singapore-queenstown": [3228.6, 3687.1], "boston-seaport": [2979.5, 2118.1]}  # the devkit's map_dims
 
 
 def token(*parts):
@@ -66,13 +71,102 @@ def token(*parts):
 
 def fixture_config(n_keyframes, img_hw=(90, 160)):
     """The SceneConfig of the fixture's worlds: scene s is SyntheticScenes(cfg, seed, n_scenes).world(s),
-    keyframe k at world time 0.5 k (world time 0 = the first keyframe)."""
-    return SceneConfig(history=0, n_future=n_keyframes - 1, n_cam=6, img_hw=tuple(img_hw), n_sweeps=8)
+    keyframe k at world time 0.5 k (world time 0 = the first keyframe). n_keyframes: an int, or one per
+    scene (the worlds are those of the longest scene)."""
+    return SceneConfig(history=0, n_future=max(scene_keyframes(n_keyframes, 1)) - 1, n_cam=6, img_hw=tuple(img_hw),
+                       n_sweeps=8)
+
+
+def scene_keyframes(n_keyframes, n_scenes):
+    """n_keyframes (an int for every scene, or one per scene) -> list of n_scenes ints (each >= 2)."""
+    ks = [int(n_keyframes)] * n_scenes if np.ndim(n_keyframes) == 0 else [int(k) for k in n_keyframes]
+    if (np.ndim(n_keyframes) and n_scenes > 1 and len(ks) != n_scenes) or min(ks) < 2:
+        raise ValueError(f"n_keyframes: expected an int >= 2 or one per scene ({n_scenes}), got {n_keyframes}")
+    return ks
 
 
 def fixture_world_to_global(s):
     """(4, 4) world -> global of fixture scene s (a rotation about z and a shift, like a map frame)."""
     return yaw_matrix(400.0 + 350 * s, 1100.0 - 250 * s, 0.0, 0.6 + 1.1 * s)
+
+
+# The fixture's map in world coordinates (metres; the synthetic road runs along x, |y| <= 7): polygons as
+# (exterior, holes), lines as vertex lists. The global map is fixture_world_to_global(s) of it.
+MAP_ISLAND = [(23.0, -0.6), (35.0, -0.6), (35.0, 0.6), (23.0, 0.6)]           # a median: a hole in the road
+MAP_SIDE_STREET = [(50.0, 7.0), (68.0, 7.0), (80.0, 70.0), (62.0, 70.0)]
+MAP_DRIVABLE = [   # drivable_area records, each a list of polygons
+    [([(-80.0, -7.0), (200.0, -7.0), (200.0, 7.0), (-80.0, 7.0)], [MAP_ISLAND]), (MAP_SIDE_STREET, [])],
+    [([(-30.0, -12.0), (-5.0, -12.0), (-5.0, -30.0), (-18.0, -36.0), (-30.0, -30.0)],     # a car park with a hole
+      [[(-20.0, -20.0), (-14.0, -20.0), (-14.0, -25.0), (-20.0, -25.0)]])]]
+MAP_ROAD_SEGMENTS = [([(-80.0, -7.0), (20.0, -7.0), (20.0, 7.0), (-80.0, 7.0)], []),
+                     ([(20.0, -7.0), (50.0, -7.0), (50.0, 7.0), (20.0, 7.0)], [MAP_ISLAND]),
+                     ([(50.0, -7.0), (200.0, -7.0), (200.0, 7.0), (50.0, 7.0)], []),
+                     (MAP_SIDE_STREET, [])]
+MAP_LANES = [([(-80.0, 3.5), (200.0, 3.5), (200.0, 7.0), (-80.0, 7.0)], []),
+             ([(-80.0, -7.0), (200.0, -7.0), (200.0, -3.5), (-80.0, -3.5)], []),
+             ([(100.0, -7.0), (130.0, -7.0), (125.0, -10.0), (105.0, -10.0)], []),      # a slip lane off the road
+             ([(52.0, 7.0), (60.0, 7.0), (72.0, 70.0), (64.0, 70.0)], [])]
+MAP_ROAD_DIVIDERS = [[(x, 0.0) for x in np.linspace(-80.0, 20.0, 6)], [(x, 0.0) for x in np.linspace(38.0, 200.0, 7)]]
+MAP_LANE_DIVIDERS = [[(x, y) for x in np.linspace(-80.0, 200.0, 9)] for y in (-3.5, 3.5)] + \
+                    [[(56.0, 7.0), (59.0, 25.0), (64.0, 48.0), (71.0, 70.0)]]
+MAP_PED_CROSSINGS = [[(10.0, -7.0), (14.0, -7.0), (14.0, 7.0), (10.0, 7.0), (10.0, 2.0)],   # longest: 14 m, 9 m
+                     [(53.0, 30.0), (71.0, 30.0), (72.0, 33.0), (54.0, 33.0)],
+                     [(44.0, -7.0), (47.0, -7.0), (47.0, 7.0), (44.0, 7.0)]]
+
+
+def map_expansion(scenes, version="1.3"):
+    """The map expansion JSON (the v1.3 layout the devkit's NuScenesMap loads) of one location holding the
+    fixture map of each (scene index, world -> global (4, 4)) in `scenes`: nodes, lines, polygons and the
+    drivable_area, road_segment, lane, ped_crossing, road_divider and lane_divider records (empty
+    road_block, walkway, stop_line, carpark_area, traffic_light, lane_connector)."""
+    m = {"version": version, "canvas_edge": [2000.0, 2000.0], "node": [], "line": [], "polygon": [],
+         **{k: [] for k in ("drivable_area", "road_segment", "road_block", "lane", "ped_crossing", "walkway",
+                            "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light",
+                            "lane_connector")}, "arcline_path_3": {}, "connectivity": {}}
+    for s, g in scenes:
+        def nodes(pts, tag):
+            xy = np.asarray(pts, np.float64) @ g[:2, :2].T + g[:2, 3]
+            toks = [token("map", s, tag, "node", k) for k in range(len(xy))]
+            m["node"].extend({"token": t, "x": float(x), "y": float(y)} for t, (x, y) in zip(toks, xy))
+            return toks
+
+        def polygon(ext, holes, tag):
+            tok = token("map", s, tag, "polygon")
+            m["polygon"].append({"token": tok, "exterior_node_tokens": nodes(ext, tag),
+                                 "holes": [{"node_tokens": nodes(h, f"{tag}/hole{k}")} for k, h in enumerate(holes)]})
+            return tok
+
+        def line(pts, tag):
+            tok = token("map", s, tag, "line")
+            m["line"].append({"token": tok, "node_tokens": nodes(pts, tag)})
+            return tok
+
+        da = [token("map", s, "drivable_area", r) for r in range(len(MAP_DRIVABLE))]
+        for r, polys in enumerate(MAP_DRIVABLE):
+            m["drivable_area"].append({"token": da[r], "polygon_tokens": [polygon(e, h, f"da{r}/{k}")
+                                                                          for k, (e, h) in enumerate(polys)]})
+        seg = [token("map", s, "road_segment", k) for k in range(len(MAP_ROAD_SEGMENTS))]
+        for k, (e, h) in enumerate(MAP_ROAD_SEGMENTS):
+            m["road_segment"].append({"token": seg[k], "polygon_token": polygon(e, h, f"seg{k}"),
+                                      "is_intersection": False, "drivable_area_token": da[0]})
+        for k, (e, h) in enumerate(MAP_LANES):
+            tok, edge = token("map", s, "lane", k), [line(e[:2], f"lane{k}/from"), line(e[2:4], f"lane{k}/to")]
+            m["lane"].append({"token": tok, "polygon_token": polygon(e, h, f"lane{k}"), "lane_type": "CAR",
+                              "from_edge_line_token": edge[0], "to_edge_line_token": edge[1],
+                              "left_lane_divider_segments": [], "right_lane_divider_segments": []})
+            m["connectivity"][tok] = {"incoming": [], "outgoing": []}
+        for k, pts in enumerate(MAP_ROAD_DIVIDERS):
+            m["road_divider"].append({"token": token("map", s, "road_divider", k),
+                                      "line_token": line(pts, f"rdiv{k}"), "road_segment_token": seg[2 * k]})
+        for k, pts in enumerate(MAP_LANE_DIVIDERS):
+            lt = line(pts, f"ldiv{k}")
+            m["lane_divider"].append({"token": token("map", s, "lane_divider", k), "line_token": lt,
+                                      "lane_divider_segments": [{"node_token": t, "segment_type": "DOUBLE_DASHED_WHITE"}
+                                                                for t in m["line"][-1]["node_tokens"]]})
+        for k, pts in enumerate(MAP_PED_CROSSINGS):
+            m["ped_crossing"].append({"token": token("map", s, "ped_crossing", k),
+                                      "polygon_token": polygon(pts, [], f"ped{k}"), "road_segment_token": seg[1]})
+    return m
 
 
 def fixture_lidar(ds, wd, t):
@@ -119,13 +213,15 @@ def fixture_scene_names(version, n_scenes):
 
 def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, img_hw=(90, 160), scene_names=None):
     """Write a tiny nuScenes dataset rendered from SyntheticScenes under root: n_scenes scenes of n_keyframes
-    keyframes (2 Hz); 6 cameras (keyframe JPEGs, CAM_OFFSET_US after the LiDAR); LIDAR_TOP at 10 Hz
-    (noise-free, plus 40 ego-body points per scan); 5 radars at 13 Hz from 6/13 s before the first
-    keyframe (the synthetic world's 5 radars, v_comp and raw v rotated into the sensor frame,
-    10% flagged invalid_state 1); all 13 tables, a map png. Scene names: `scene_names` or
+    keyframes (2 Hz; an int, or one per scene); 6 cameras (keyframe JPEGs, CAM_OFFSET_US after the LiDAR);
+    LIDAR_TOP at 10 Hz (noise-free, plus 40 ego-body points per scan); 5 radars at 13 Hz from 6/13 s before
+    the first keyframe (the synthetic world's 5 radars, v_comp and raw v rotated into the sensor frame,
+    10% flagged invalid_state 1); all 13 tables, a map png; scene s's log at FIXTURE_LOCATIONS[s % 4] and
+    the map expansion v1.3 of each location (map_expansion). Scene names: `scene_names` or
     fixture_scene_names(version, n_scenes). -> {table: record count, ...}."""
     from PIL import Image
-    cfg = fixture_config(n_keyframes, img_hw)
+    n_kf = scene_keyframes(n_keyframes, n_scenes)
+    cfg = fixture_config(n_kf, img_hw)
     ds = SyntheticScenes(cfg, seed, n_scenes)
     tab = {name: [] for name in TABLES}
     tab["category"] = [{"token": token("category", c), "name": c, "description": f"nuScenes category {c}",
@@ -145,7 +241,7 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
         m[:3, :3] = [[math.sin(yaw), 0, math.cos(yaw)], [-math.cos(yaw), 0, math.sin(yaw)], [0, -1, 0]]
         m[2, 3] = cfg.cam_height
         mounts[c] = m
-    os.makedirs(os.path.join(root, "maps"), exist_ok=True)
+    os.makedirs(os.path.join(root, "maps", "expansion"), exist_ok=True)
     for c, _ in channels:
         for top in ("samples", "sweeps"):
             os.makedirs(os.path.join(root, top, c), exist_ok=True)
@@ -153,7 +249,13 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
     if len(names) != n_scenes or len(set(names)) != n_scenes:
         raise ValueError(f"scene_names: expected {n_scenes} distinct names, got {names}")
     for s in range(n_scenes):
-        _write_scene(root, tab, ds, s, mounts, intrinsic, Image, names[s])
+        _write_scene(root, tab, ds, s, n_kf[s], mounts, intrinsic, Image, names[s])
+    for loc in FIXTURE_LOCATIONS[:n_scenes]:
+        m = map_expansion([(s, fixture_world_to_global(s)) for s in range(n_scenes)
+                           if FIXTURE_LOCATIONS[s % len(FIXTURE_LOCATIONS)] == loc])
+        m["canvas_edge"] = MAP_CANVAS_EDGE[loc]
+        with open(os.path.join(root, "maps", "expansion", loc + ".json"), "w") as fh:
+            json.dump(m, fh)
     map_tok = token("map", seed)
     Image.new("L", (8, 8)).save(os.path.join(root, "maps", map_tok + ".png"))
     tab["map"] = [{"token": map_tok, "log_tokens": [r["token"] for r in tab["log"]], "category": "semantic_prior",
@@ -165,14 +267,14 @@ def write_fixture(root, version="v1.0-mini", n_scenes=2, n_keyframes=9, seed=0, 
     return {"root": root, "version": version, **{name: len(recs) for name, recs in tab.items()}}
 
 
-def _write_scene(root, tab, ds, s, mounts, intrinsic, Image, name):
-    """Tables and files of fixture scene s (see write_fixture)."""
+def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
+    """Tables and files of fixture scene s, n_kf keyframes (see write_fixture)."""
     cfg, wd, rng = ds.cfg, ds.world(s), np.random.default_rng([ds.seed, s, 7])
-    n_kf, g = cfg.n_future + 1, fixture_world_to_global(s)
+    g = fixture_world_to_global(s)
     log, scene, base = token("log", s), token("scene", s), FIXTURE_T0_US + s * 3_600_000_000
     logname = f"n{s:03d}-2018-07-24-11-22-45+0800"
     tab["log"].append({"token": log, "logfile": logname, "vehicle": "n015", "date_captured": "2018-07-24",
-                       "location": "singapore-onenorth"})
+                       "location": FIXTURE_LOCATIONS[s % len(FIXTURE_LOCATIONS)]})
     key_us = [base + 500_000 * k for k in range(n_kf)]
     samples = [token("sample", s, k) for k in range(n_kf)]
     for k, tok in enumerate(samples):
@@ -275,10 +377,11 @@ def main(argv=None):
     ap.add_argument("--version", default="v1.0-mini")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--n_scenes", type=int, default=2)
-    ap.add_argument("--n_keyframes", type=int, default=9)
+    ap.add_argument("--n_keyframes", default="9", help="keyframes per scene: one int, or one per scene (14,9)")
     args = ap.parse_args(argv)
     print(write_fixture(args.write_fixture, version=args.version, n_scenes=args.n_scenes,
-                        n_keyframes=args.n_keyframes, seed=args.seed))
+                        n_keyframes=[int(k) for k in args.n_keyframes.split(",")] if "," in args.n_keyframes
+                        else int(args.n_keyframes), seed=args.seed))
 
 
 if __name__ == "__main__":

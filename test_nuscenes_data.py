@@ -12,13 +12,19 @@ import torch
 
 import nuscenes_data as nus
 import nuscenes_fixture as fx
+import targets
 import train as train_mod
 from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
 
 
-NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = 9, 0, (90, 160), "v1.0-mini"
+NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = (14, 9), 0, (90, 160), "v1.0-mini"   # keyframes per scene
+NUS_VAL_KF = NUS_N_KF[1]                                              # scene 1: the fixture's mini_val scene
 NUS_PC = (-25.6, -25.6, -2.0, 25.6, 25.6, 4.0)
+NUS_MAP_HW = (100, 100)                                               # 0.512 m cells, UniAD's
 SYNTH_TO_NUS = [nus.NUSCENES_CLASSES.index(c) for c in ("car", "truck", "pedestrian", "bicycle")]
+# the downstream targets (targets.py), the same fields as the synthetic world's
+DOWNSTREAM = {"track_ids", "future_centres", "future_valid", "occ_boxes", "occ_ids", "occ_valid", "ego_future",
+              "ego_future_valid", "command", "map_masks", "scene_index", "frame_index"}
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +41,7 @@ def nus_synth():
 
 def nus_reader(nus_root, **kw):
     return nus.NuScenesScenes(nus_root, **{"version": NUS_VERSION, "history": 1, "n_future": 6, "img_hw": NUS_HW,
-                                       "pc_range": NUS_PC, **kw})
+                                           "pc_range": NUS_PC, "map_hw": NUS_MAP_HW, **kw})
 
 
 def nus_world_time(ds, sample_token, us=None):
@@ -72,12 +78,15 @@ def nus_derived(nus_root, tmp_path, edit):
 
 def test_fields_and_shapes_equal_synthetic_scenes_and_collate(nus_root):
     ds = nus_reader(nus_root)
-    assert len(ds) == 2 * (NUS_N_KF - 7)                                   # windows of 8 keyframes per scene
+    assert len(ds) == sum(k - 7 for k in NUS_N_KF)                      # windows of 8 keyframes per scene
     ref = SyntheticScenes(SceneConfig(history=1, n_future=6, n_cam=6, img_hw=NUS_HW, n_sweeps=6), 0, 1)[0]
     got = ds[1]
-    # plus what only a nuScenes evaluation / submission needs
-    assert got.keys() == ref.keys() | {"num_pts", "velocity_valid", "bike_racks", "sample_token", "ego_to_global"}
+    # plus the downstream targets and what only a nuScenes evaluation / submission needs
+    assert got.keys() == ref.keys() | DOWNSTREAM | {"num_pts", "velocity_valid", "bike_racks", "sample_token",
+                                                    "ego_to_global", "scene_token"}
     for k, r in ref.items():
+        if k in DOWNSTREAM:                                            # their own tests below
+            continue
         g = got[k]
         if torch.is_tensor(r):
             assert g.dtype == r.dtype and g.shape[1:] == r.shape[1:], k
@@ -203,7 +212,7 @@ def test_ego_state_and_relative_ego_motion_match_the_world(nus_root, nus_synth):
         assert np.allclose(sample["fut_cur_to_prev"], cur_to_prev[1:], atol=1e-4)
         # the reader differentiates the polynomial through the LIDAR_TOP poses (10 Hz) nearest EGO_DT
         # before / after (two on one side at a chain end): transcribed here on the world's poses
-        chain = 0.1 * np.arange(10 * 0.5 * (NUS_N_KF - 1) + 1)
+        chain = 0.1 * np.arange(10 * 0.5 * (NUS_N_KF[s] - 1) + 1)
         for j, t in enumerate(times[:2]):
             before, after = chain[chain <= t - nus.EGO_DT + 1e-9], chain[chain >= t + nus.EGO_DT - 1e-9]
             nodes = ([before[-1]] if len(before) else []) + [t] + ([after[0]] if len(after) else [])
@@ -430,20 +439,20 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
     res, sub, log = run(tmp_path / "all", 1000)
     assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
     assert set(sub["meta"]) == {"use_camera", "use_lidar", "use_radar", "use_map", "use_external"}
-    assert set(sub["results"]) == set(val_tokens) and len(val_tokens) == NUS_N_KF
-    assert res["submission_covers_split"] is True and res["val_scenes"] == NUS_N_KF
-    assert f"nuScenes submission ({NUS_N_KF} samples: every sample of the {NUS_VERSION} val split" in log
+    assert set(sub["results"]) == set(val_tokens) and len(val_tokens) == NUS_VAL_KF
+    assert res["submission_covers_split"] is True and res["val_scenes"] == NUS_VAL_KF
+    assert f"nuScenes submission ({NUS_VAL_KF} samples: every sample of the {NUS_VERSION} val split" in log
     keys = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name", "detection_score",
             "attribute_name"}
     assert sum(map(len, sub["results"].values())) > 0
     assert all(set(b) == keys and b["sample_token"] == t for t, boxes in sub["results"].items() for b in boxes)
     # --val_scenes 3: three evenly spaced keyframes (first, middle, last), and the log says the devkit refuses it
     res, sub, log = run(tmp_path / "some", 3)
-    assert list(sub["results"]) == [val_tokens[0], val_tokens[NUS_N_KF // 2], val_tokens[-1]]
+    assert list(sub["results"]) == [val_tokens[0], val_tokens[NUS_VAL_KF // 2], val_tokens[-1]]
     assert res["submission_covers_split"] is False
-    assert f"nuScenes submission (3 of the {NUS_N_KF} samples of the {NUS_VERSION} val split)" in log
+    assert f"nuScenes submission (3 of the {NUS_VAL_KF} samples of the {NUS_VERSION} val split)" in log
     assert "NOT every sample of the split, so the devkit's DetectionEval refuses it" in log
-    assert f"--val_scenes {NUS_N_KF} holds them all" in log
+    assert f"--val_scenes {NUS_VAL_KF} holds them all" in log
 
 
 # ----------------------------------------------------------------------------- official split, LiDAR sweeps
@@ -581,3 +590,315 @@ def test_a_custom_val_list_gives_disjoint_splits_that_cover_the_data(nus_root, t
     lst.write_text("\n".join(listed + ["scene-9999"]))
     with pytest.raises(ValueError, match=r"--val_scene_list .*: 1 scene\(s\) not in .*: scene-9999"):
         nus.nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
+
+
+# ----------------------------------------------------------------------------- downstream targets
+
+def nus_annotated(wd, n_kf):
+    """{agent: its annotated keyframes} of a fixture world: the labelled agents within 60 m of the ego
+    (nuscenes_fixture._write_annotations), from the world itself."""
+    out = {}
+    for k in range(n_kf):
+        c, _, _ = wd.boxes_in_ego(0.5 * k)
+        for a in np.flatnonzero((wd.label >= 0) & (np.hypot(c[:, 0], c[:, 1]) < 60)):
+            out.setdefault(int(a), []).append(k)
+    return out
+
+
+def nus_world_to_ego(xy, pose):
+    """World points (..., 2) -> the ego frame of pose (x, y, yaw)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    d = np.asarray(xy, np.float64) - pose[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def nus_box_agents(boxes, wd, t):
+    """The world agent of each box (K, >= 2) of the ego frame at time t (its centre, to 1 mm)."""
+    c, _, _ = wd.boxes_in_ego(t)
+    d = np.linalg.norm(boxes[:, None, :2].double().numpy() - c[None, :, :2], axis=-1)
+    assert (d.min(1) < 1e-3).all()
+    return d.argmin(1)
+
+
+def test_scene_order_lists_each_scenes_samples_in_time_order(nus_root):
+    ds = nus_reader(nus_root)
+    chains = nus_scene_chains(nus_root)
+    assert ds.n_scenes == 2 and [ds.scene_samples(s) for s in range(2)] == [list(range(7)), [7, 8]]
+    for s, name in enumerate(sorted(chains)):
+        for i in ds.scene_samples(s):
+            smp = ds[i] if i in (0, 6, 8) else None
+            si, k = ds.index_frame[i]
+            assert si == s and ds.index[i][1] == chains[name][k] and k == ds.scene_samples(s).index(i) + 1
+            if smp is not None:
+                assert (smp["scene_index"], smp["frame_index"]) == (s, k) and type(smp["frame_index"]) is int
+                assert smp["scene_token"] == ds.db.t["sample"][smp["sample_token"]]["scene_token"]
+    pad = nus_reader(nus_root, history=2, n_future=0, pad_history=True)   # every keyframe: frame 0 .. L - 1
+    assert [pad.index_frame[i][1] for i in pad.scene_samples(0)] == list(range(NUS_N_KF[0]))
+    with pytest.raises(IndexError, match="scene index 2"):
+        ds.scene_samples(2)
+
+
+def test_track_ids_and_futures_are_the_synthetic_agents_annotation_chains(nus_root, nus_synth):
+    """Track ids: the instance.json index of each box's instance, stable over a scene and one per agent.
+    Futures: PredictHelper's rule on the fixture's chains (each agent annotated at the keyframes where it is
+    within 60 m): the next <= 12 annotations less than 6.15 s ahead, the world's positions in the current
+    ego frame, masked past the chain end (a scene end, or an agent out of range)."""
+    ds = nus_reader(nus_root, history=0, n_future=0)
+    with open(os.path.join(nus_root, NUS_VERSION, "instance.json")) as f:
+        inst_index = {r["token"]: n for n, r in enumerate(json.load(f))}
+    id_of = {}
+    partial = full = 0
+    for i in range(len(ds)):
+        s, k = ds.index_frame[i]
+        if k % 3 and k != NUS_N_KF[s] - 1:
+            continue                                                  # a third of the keyframes, and each last
+        wd, smp = nus_synth.world(s), ds[i]
+        agents = nus_box_agents(smp["boxes"], wd, 0.5 * k)
+        chains, pose = nus_annotated(wd, NUS_N_KF[s]), wd.ego_pose(0.5 * k)
+        anns = {ds.db.t["sample_annotation"][t]["instance_token"] for t in ds.anns[smp["sample_token"]]}
+        assert set(smp["track_ids"].tolist()) <= {inst_index[t] for t in anns}
+        assert smp["future_centres"].shape == (len(agents), 12, 2) and smp["future_valid"].dtype == torch.bool
+        for n, a in enumerate(agents):
+            assert id_of.setdefault((s, a), int(smp["track_ids"][n])) == smp["track_ids"][n]
+            nxt = [q for q in chains[a] if q > k][:12]
+            nxt = [q for q in nxt if 0.5 * (q - k) < 6 + 0.15]
+            want = np.zeros((12, 2))
+            if nxt:
+                want[:len(nxt)] = nus_world_to_ego(np.stack([wd.boxes_at(0.5 * q)[0][a, :2] for q in nxt]), pose)
+            assert smp["future_valid"][n].tolist() == [j < len(nxt) for j in range(12)]
+            assert np.allclose(smp["future_centres"][n].numpy(), want, atol=1e-3)
+            full, partial = full + (len(nxt) == 12), partial + (0 < len(nxt) < 12)
+    assert len(set(id_of.values())) == len(id_of) and full > 0 and partial > 0   # one id per agent
+
+
+def test_occupancy_boxes_are_the_vehicles_of_the_next_keyframes_in_the_current_frame(nus_root, nus_synth):
+    """occ_boxes[j]: the vehicle agents (car, truck, cyclist: no pedestrians) annotated at keyframe k + j,
+    j = 0 .. 4, as x, y, z, l, w, h, yaw in the current ego frame, ids their track ids; frames past the
+    scene end are empty and occ_valid False."""
+    ds = nus_reader(nus_root, history=0, n_future=0)
+    for i in (0, len(ds) - 3):                                        # scene 0 from its start; scene 1 near its end
+        s, k = ds.index_frame[i]
+        wd, smp = nus_synth.world(s), ds[i]
+        chains, pose = nus_annotated(wd, NUS_N_KF[s]), wd.ego_pose(0.5 * k)
+        assert smp["occ_valid"].tolist() == [k + j < NUS_N_KF[s] for j in range(5)]
+        track = dict(zip(nus_box_agents(smp["boxes"], wd, 0.5 * k).tolist(), smp["track_ids"].tolist()))
+        for j in range(5):
+            got, ids = smp["occ_boxes"][j].double().numpy(), smp["occ_ids"][j]
+            want = [a for a, ks in chains.items() if k + j in ks and wd.label[a] != 2]
+            assert got.shape == (len(want), 7) and ids.shape == (len(want),) and ids.dtype == torch.int64
+            if not want:
+                assert not smp["occ_valid"][j] or not len(got)
+                continue
+            cen, yaw = wd.boxes_at(0.5 * (k + j))
+            ref = np.concatenate([nus_world_to_ego(cen[want, :2], pose), cen[want, 2:], 2 * wd.half[want],
+                                  wrap_angle(yaw[want] - pose[2])[:, None]], 1)
+            o, r = np.lexsort(got[:, :2].T), np.lexsort(ref[:, :2].T)
+            assert np.allclose(got[o][:, :6], ref[r][:, :6], atol=1e-3)
+            assert np.allclose(wrap_angle(got[o][:, 6] - ref[r][:, 6]), 0, atol=1e-5)
+            assert all(track.get(a, int(q)) == int(q) for a, q in zip(np.array(want)[r], ids.numpy()[o]))
+    assert not any(len(b) for b in ds[len(ds) - 1]["occ_boxes"][1:])   # the last keyframe: no future
+
+
+def test_ego_future_and_command_are_the_worlds_next_poses(nus_root, nus_synth):
+    ds = nus_reader(nus_root, history=0, n_future=0)
+    commands = set()
+    for i in range(0, len(ds), 2):
+        s, k = ds.index_frame[i]
+        wd, smp = nus_synth.world(s), ds[i]
+        valid = [k + j < NUS_N_KF[s] for j in range(1, 7)]
+        want = np.zeros((6, 2))
+        for j in range(6):
+            if valid[j]:
+                want[j] = nus_world_to_ego(wd.ego_pose(0.5 * (k + j + 1))[:2], wd.ego_pose(0.5 * k))
+        assert smp["ego_future_valid"].tolist() == valid
+        assert np.allclose(smp["ego_future"].numpy(), want, atol=1e-3)
+        assert smp["command"].dtype == torch.int64 and smp["command"].shape == ()
+        assert int(smp["command"]) == targets.driving_command(want, np.array(valid))
+        commands.add(int(smp["command"]))
+    assert len(commands) >= 2                                        # the fixture turns: not all "forward"
+
+
+def nus_map_world(ds, smp, wd, t):
+    """(H, W, 2) world coordinates of the map cells' centres of a sample at world time t."""
+    H, W = NUS_MAP_HW
+    x0, y0, _, x1, y1, _ = NUS_PC
+    X, Y = np.meshgrid(x0 + (np.arange(W) + 0.5) * (x1 - x0) / W, y0 + (np.arange(H) + 0.5) * (y1 - y0) / H)
+    ex, ey, eyaw = wd.ego_pose(t)
+    c, s = math.cos(eyaw), math.sin(eyaw)
+    return np.stack([ex + c * X - s * Y, ey + s * X + c * Y], -1)
+
+
+def nus_seg_dist(P, segs):
+    """Distance (...) from points P (..., 2) to the nearest of segments (S, 2, 2)."""
+    segs = np.asarray(segs, np.float64)
+    a, d = segs[:, 0], segs[:, 1] - segs[:, 0]
+    u = np.clip(((P[..., None, :] - a) * d).sum(-1) / (d * d).sum(-1), 0, 1)
+    return np.linalg.norm(P[..., None, :] - a - u[..., None] * d, axis=-1).min(-1)
+
+
+def nus_inside(P, ring):
+    """Even-odd point-in-polygon of points P (..., 2) in the ring (N, 2)."""
+    ring = np.asarray(ring, np.float64)
+    out = np.zeros(P.shape[:-1], bool)
+    for (xa, ya), (xb, yb) in zip(ring, np.roll(ring, -1, 0)):
+        cross = (ya > P[..., 1]) != (yb > P[..., 1])
+        x = xa + (P[..., 1] - ya) * (xb - xa) / np.where(yb != ya, yb - ya, 1)
+        out ^= cross & (P[..., 0] < x)
+    return out
+
+
+def nus_edges(ring, closed=True):
+    ring = np.asarray(ring, np.float64)
+    nxt = np.roll(ring, -1, 0) if closed else ring[1:]
+    return np.stack([ring[:len(nxt)], nxt], 1)
+
+
+def test_map_masks_are_the_fixture_map_in_the_ego_frame(nus_root, nus_synth):
+    """The layers against the fixture's map geometry (nuscenes_fixture.MAP_*, world coordinates) at the
+    world's ego pose, away from the cells a rasterisation may put either way: drivable = inside a
+    drivable polygon and none of its holes; divider / crossing cells near a divider / the two longest
+    edges of a crossing (the third longest absent); contour on the union's boundary (the road edges, the
+    island) and not on the seams inside it; lanes their union."""
+    ds = nus_reader(nus_root, history=0, n_future=0)
+    cell = (NUS_PC[3] - NUS_PC[0]) / NUS_MAP_HW[1]
+    dividers = np.concatenate([nus_edges(p, False) for p in fx.MAP_ROAD_DIVIDERS + fx.MAP_LANE_DIVIDERS])
+    ped = [nus_edges(p) for p in fx.MAP_PED_CROSSINGS]
+    longest = np.concatenate([e[np.argsort(np.linalg.norm(e[:, 1] - e[:, 0], axis=1))[-2:]] for e in ped])
+    third = ped[0][3:4]                                               # (10, 7) - (10, 2): 5 m, not drawn
+    polys = [p for rec in fx.MAP_DRIVABLE for p in rec]
+    drv_edges = np.concatenate([nus_edges(r) for e, h in polys for r in [e] + h])
+    boundary = np.concatenate([nus_edges([(-80, 7), (50, 7)], False), nus_edges([(-80, -7), (100, -7)], False),
+                               nus_edges(fx.MAP_ISLAND)])            # on the union of road_segment and lane
+    seams = np.array([[(20, -3), (20, 3)], [(-80, 3.5), (8, 3.5)], [(16, 3.5), (50, 3.5)],
+                      [(-80, -3.5), (8, -3.5)], [(16, -3.5), (42, -3.5)]], np.float64)
+    cover = {k: [0, 0] for k in ("divider", "crossing", "contour")}   # cells on the geometry: set, all
+    sure_cells = 0
+    for i in range(0, len(ds), 4):
+        s, k = ds.index_frame[i]
+        wd, smp = nus_synth.world(s), ds[i]
+        m = smp["map_masks"].numpy()
+        assert m.shape == (5, *NUS_MAP_HW) and m.dtype == bool and (m[4] == m[1] | m[2] | m[3]).all()
+        P = nus_map_world(ds, smp, wd, 0.5 * k)
+        inside = np.zeros(P.shape[:2], bool)
+        for e, h in polys:
+            inside |= nus_inside(P, e) & ~np.any([nus_inside(P, q) for q in h] or [np.zeros_like(inside)], 0)
+        sure = nus_seg_dist(P, drv_edges) > 1.5 * cell
+        assert (m[0] == inside)[sure].all()
+        sure_cells += sure.sum()
+        d_div, d_long = nus_seg_dist(P, dividers), nus_seg_dist(P, longest)
+        near_contour = nus_seg_dist(P, np.concatenate([boundary, nus_edges(fx.MAP_SIDE_STREET)])) < 4 * cell
+        assert (d_div[m[1]] < 2.5 * cell).all() and (d_long[m[2]] < 2.5 * cell).all()
+        assert not m[2][(nus_seg_dist(P, third) < 0.3 * cell) & (d_long > 3 * cell)].any()
+        off = (nus_seg_dist(P, seams) < 0.5 * cell) & (nus_seg_dist(P, boundary) > 4 * cell)
+        assert not m[3][off].any()
+        for name, layer, on in (("divider", m[1], (d_div < 0.3 * cell) & (d_long > 5 * cell) & ~near_contour),
+                                ("crossing", m[2], (d_long < 0.3 * cell) & ~near_contour),   # clear of the filter
+                                ("contour", m[3], nus_seg_dist(P, boundary) < 0.3 * cell)):
+            cover[name][0] += layer[on].sum()
+            cover[name][1] += on.sum()
+    assert sure_cells > 10_000 and all(n > 20 and hit > 0.9 * n for hit, n in cover.values()), cover
+
+
+def test_map_errors_name_the_file_and_no_map_without_map_hw(nus_root, tmp_path):
+    import shutil
+
+    def copy_maps(new):
+        os.unlink(new / "maps")
+        shutil.copytree(os.path.join(nus_root, "maps"), new / "maps")
+
+    def no_map(tables, new):
+        copy_maps(new)
+        os.remove(new / "maps" / "expansion" / "boston-seaport.json")
+
+    root = nus_derived(nus_root, tmp_path / "a", no_map)
+    with pytest.raises(FileNotFoundError, match=re.escape(os.path.join(root, "maps", "expansion",
+                                                                       "boston-seaport.json")) + ".*v1.3"):
+        nus_reader(root)
+    ds = nus_reader(root, map_hw=None)                               # no map_masks, no map needed
+    assert "map_masks" not in ds[0] and ds[0]["track_ids"].shape == ds[0]["labels"].shape
+
+    def old_map(tables, new):
+        copy_maps(new)
+        path = new / "maps" / "expansion" / "boston-seaport.json"
+        m = json.loads(path.read_text())
+        m["version"] = "1.2"
+        path.write_text(json.dumps(m))
+
+    root = nus_derived(nus_root, tmp_path / "b", old_map)
+    ds = nus_reader(root)
+    ds[0]                                                             # scene-0061: singapore-onenorth, v1.3
+    with pytest.raises(ValueError, match=r"boston-seaport.json: map expansion version 1.2; expected v1.3"):
+        ds[ds.scene_samples(1)[0]]
+    assert nus.MapExpansion(os.path.join(nus_root, "maps", "expansion", "boston-seaport.json")).version == "1.3"
+
+    def bad_location(tables, new):
+        tables["log"][0]["location"] = "atlantis"
+
+    with pytest.raises(ValueError, match="location 'atlantis' is not a nuScenes map location"):
+        nus_reader(nus_derived(nus_root, tmp_path / "c", bad_location))
+
+
+def nus_first_box_annotation(ds, i):
+    """The sample_annotation record of sample i's first box."""
+    sample = ds.index[i][-1 - ds.n_future]
+    toks = ds._boxes(sample, ds._pose(ds._key_sd(sample, "LIDAR_TOP")))[3]
+    return ds.db.t["sample_annotation"][toks[0]]
+
+
+def test_future_follows_the_devkit_on_a_gap_and_refuses_broken_chains(nus_root, tmp_path):
+    """PredictHelper takes the next annotations of the chain whatever keyframes they skip, while less than
+    6 s + 0.15 s after the sample: an agent annotated at keyframes 0, 2, ..., 12, 13 has from keyframe 0 the
+    6 futures of 2 .. 12 (13 is 6.5 s ahead). A `next` token that does not exist, or that leads into
+    another scene or back in time, is refused by name."""
+    ds0 = nus_reader(nus_root, history=0, n_future=0)
+    chains = {}
+    for a in ds0.db.t["sample_annotation"].values():
+        chains.setdefault(a["instance_token"], []).append(a)
+    first = ds0.db.t["sample"][ds0.index[0][0]]
+    full = [c for c in chains.values() if len(c) == NUS_N_KF[0] and c[0]["sample_token"] == first["token"]
+            and ds0.db.t["sample"][c[0]["sample_token"]]["scene_token"] == first["scene_token"]]
+    ref = ds0[0]
+    inst = next(c[0]["instance_token"] for c in full if ds0.instance_index[c[0]["instance_token"]] in ref["track_ids"])
+    n = ref["track_ids"].tolist().index(ds0.instance_index[inst])
+    assert ref["future_valid"][n].all()
+
+    def gap(tables, new):
+        recs = {r["sample_token"]: r for r in tables["sample_annotation"] if r["instance_token"] == inst}
+        keep = [recs[t] for t in nus_scene_chains(nus_root)["scene-0061"]]
+        keep = [r for q, r in enumerate(keep) if q % 2 == 0 or q == len(keep) - 1]   # 0, 2, .., 12, 13
+        drop = {r["token"] for r in recs.values()} - {r["token"] for r in keep}
+        tables["sample_annotation"] = [r for r in tables["sample_annotation"] if r["token"] not in drop]
+        for q, r in enumerate(keep):
+            r["prev"], r["next"] = keep[q - 1]["token"] if q else "", keep[q + 1]["token"] if q + 1 < len(keep) else ""
+        rec = next(r for r in tables["instance"] if r["token"] == inst)
+        rec["nbr_annotations"], rec["last_annotation_token"] = len(keep), keep[-1]["token"]
+
+    got = nus_reader(nus_derived(nus_root, tmp_path / "gap", gap), history=0, n_future=0)[0]
+    m = got["track_ids"].tolist().index(ds0.instance_index[inst])
+    assert got["future_valid"][m].tolist() == [True] * 6 + [False] * 6
+    assert torch.allclose(got["future_centres"][m, :6], ref["future_centres"][n, 1:12:2])
+    assert (got["future_centres"][m, 6:] == 0).all()
+
+    ann = nus_first_box_annotation(ds0, 0)
+    other = next(a for a in ds0.db.t["sample_annotation"].values()
+                 if ds0.db.t["sample"][a["sample_token"]]["scene_token"] != first["scene_token"])
+    for name, target, err, match in (("missing", "f" * 32, KeyError, "f" * 32),
+                                     ("scene", other["token"], ValueError, "stay with its instance"),
+                                     ("time", ann["token"], ValueError, "go forward in time")):
+        def edit(tables, new, target=target):
+            for r in tables["sample_annotation"]:
+                if r["token"] == ann["token"]:
+                    r["next"] = target
+                if name == "scene" and r["token"] == target:
+                    r["instance_token"] = ann["instance_token"]          # the same instance, in the other scene
+
+        ds = nus_reader(nus_derived(nus_root, tmp_path / name, edit), history=0, n_future=0)
+        with pytest.raises(err, match=match):
+            ds[0]
+
+
+def test_the_pool_reads_map_masks_on_the_models_bev_grid(nus_root):
+    cfg = _cfg()
+    cfg.bev_h, cfg.bev_w = 20, 24
+    pool = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)
+    assert pool.dataset.map_hw == (20, 24) and pool[0]["map_masks"].shape == (5, 20, 24)

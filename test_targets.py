@@ -77,3 +77,56 @@ def test_to_ego_inverts_the_pose():
     back = np.stack([c * e[:, 0] - s * e[:, 1] + 3.0, s * e[:, 0] + c * e[:, 1] - 2.0], 1)
     assert np.allclose(back, p)
     assert np.allclose(to_ego([[3.0 + c, -2.0 + s]], pose), [[1.0, 0.0]])
+
+
+def test_line_cells_are_opencvs_8_connected_line():
+    # cv2.line's LineIterator from the left end, err = dx - 2 dy (the emulation matched OpenCV 4.11's
+    # cv2.line / cv2.fillPoly cell for cell on 500 random lines and polygons inside the grid)
+    from targets import _line_cells
+    c = _line_cells(np.array([[4, 2]]), np.array([[0, 0]]), (8, 16))
+    assert sorted(map(tuple, c.tolist())) == [(0, 0), (1, 0), (2, 1), (3, 1), (4, 2)]
+    c = _line_cells(np.array([[1, 1]]), np.array([[2, 6]]), (8, 16))           # steep: one cell per row
+    assert sorted(map(tuple, c.tolist())) == [(1, 1), (1, 2), (1, 3), (2, 4), (2, 5), (2, 6)]
+
+
+def test_thick_lines_cover_three_cells_across_and_are_clipped_to_the_grid():
+    m = rasterize_lines([np.array([[-20.0, 0.5], [20.0, 0.5]])], PC, HW, width=2.0)   # t = 2 cells, off-grid ends
+    X, Y = centres()
+    assert (m == (np.abs(Y - 0.5) <= 1.0)).all()                      # rows y = -0.5, 0.5, 1.5, every column
+
+
+def test_polygon_off_the_grid_is_clipped_and_a_cut_hole_keeps_its_inner_edges():
+    from targets import subtract_holes
+    big = np.array([[-20.0, -20.0], [20.0, -20.0], [20.0, 20.0], [-20.0, 20.0]])
+    assert rasterize_polygons([big], PC, HW).all()
+    hole = np.array([[4.2, -1.2], [12.0, -1.2], [12.0, 1.8], [4.2, 1.8]])   # cut by the grid's right edge
+    X, Y = centres()
+    inner = (X >= 4.5) & (np.abs(Y - 0.0) <= 1.5)                    # snapped: x 4.5 .., y -1.5 .. 1.5
+    got = subtract_holes(np.ones(HW, bool), [hole], PC, HW)
+    edge = inner & ((X == 4.5) | (Y == -1.5) | (Y == 1.5))           # the hole's edges inside the grid
+    assert (got == (~inner | edge)).all()
+    inside = np.array([[-4.2, -1.2], [-1.8, -1.2], [-1.8, 1.8], [-4.2, 1.8]])   # wholly inside: cleared
+    got = subtract_holes(np.ones(HW, bool), [inside], PC, HW)
+    assert (got == ~((X >= -4.5) & (X <= -1.5) & (np.abs(Y) <= 1.5))).all()
+
+
+def test_map_vectors_clip_and_resample_every_metre_without_the_end():
+    from targets import clip_polyline, map_vectors, resample_polyline
+    q = resample_polyline(np.array([[0.0, 0.0], [2.5, 0.0], [2.5, 2.0]]))
+    assert np.allclose(q, [[0, 0], [1, 0], [2, 0], [2.5, 0.5], [2.5, 1.5]])     # 4.5 m: the last 0.5 m dropped
+    zig = np.array([[-10.0, 0.0], [-6.0, 0.0], [-6.0, 9.0], [6.0, 9.0], [6.0, 0.0], [10.0, 0.0]])
+    pieces = clip_polyline(zig, (-8.0, -4.0, 8.0, 4.0))               # leaves the grid and comes back
+    assert len(pieces) == 2 and np.allclose(pieces[0], [[-8, 0], [-6, 0], [-6, 4]])
+    assert np.allclose(pieces[1], [[6, 4], [6, 0], [8, 0]])
+    assert [len(v) for v in map_vectors([zig], PC)] == [6, 6] and map_vectors([[(0, 0), (0.5, 0)]], PC) == []
+
+
+def test_overlap_filter_erases_the_lower_classes_near_a_higher_one():
+    from targets import overlap_filter
+    lines = np.zeros((3,) + HW, bool)
+    lines[:, 4] = True                                                # all three classes on row 4
+    wide = np.zeros_like(lines)
+    wide[2, :, :3], wide[1, :, 10:] = True, True                      # contour left, crossing right
+    out = overlap_filter(lines, wide)
+    assert out[2, 4].all() and (out[1, 4] == (np.arange(16) >= 3)).all()
+    assert (out[0, 4] == ((np.arange(16) >= 3) & (np.arange(16) < 10))).all()
