@@ -19,6 +19,8 @@ polygon vertices snap to the nearest cell centre (np.round, the devkit's int_coo
 cell they fall in (the int32 truncation of UniAD's and the devkit's pixel coordinates, which are ours + 1/2).
 The devkit's own polygon raster sits half a cell off ours (its pixel centres are at half-integers of ours).
 """
+import math
+
 import numpy as np
 
 MAP_CLASSES = ("drivable", "divider", "crossing", "contour")
@@ -200,25 +202,36 @@ def rasterize_lines(lines, pc_range, hw, width=LINE_WIDTH):
         out[c[:, 1], c[:, 0]] = True
         return out
     r, rc = px / 2 + 0.5, px / 2                                          # band and cap radii, cells
-    k = int(np.ceil(r + 1))
-    seg, i = _ragged(np.abs(b - a).max(1) + 1)                            # <= 1 cell apart along each segment
-    n = np.abs(b - a).max(1)[seg]
-    q = np.round(a[seg] + (i / np.maximum(n, 1))[:, None] * (b - a)[seg]).astype(np.int64)
-    inside = (q[:, 0] >= -k) & (q[:, 0] < hw[1] + k) & (q[:, 1] >= -k) & (q[:, 1] < hw[0] + k)
-    q, seg = q[inside], seg[inside]
-    off = np.stack(np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1)), -1).reshape(-1, 2)
-    cells = (q[:, None] + off[None]).reshape(-1, 2)                       # candidates around each sample
-    seg = np.repeat(seg, len(off))
-    ok = (cells[:, 0] >= 0) & (cells[:, 0] < hw[1]) & (cells[:, 1] >= 0) & (cells[:, 1] < hw[0])
-    cells, seg = cells[ok], seg[ok]
-    d, p0, p1 = (b - a)[seg].astype(np.float64), a[seg], b[seg]
-    L = (d * d).sum(1)
-    u = ((cells - p0) * d).sum(1) / np.where(L > 0, L, 1)
-    e = cells - p0 - u[:, None] * d
-    hit = (L > 0) & (u >= 0) & (u <= 1) & ((e * e).sum(1) <= r * r + 1e-9)       # the band along the segment
-    for p in (p0, p1):                                                        # the round caps
-        hit |= ((cells - p) ** 2).sum(1) <= rc * rc + 1e-9
-    out[cells[hit, 1], cells[hit, 0]] = True
+    # candidates: the cells near points every `step` cells along each segment (a cell within r of the
+    # segment is within sqrt(r^2 + step^2 / 4) of one, and the rounding adds at most 1/sqrt(2))
+    step = max(1.0, 2 * r)
+    win = math.sqrt(r * r + step * step / 4) + 0.71
+    k = int(np.ceil(win))
+    oy, ox = np.mgrid[-k:k + 1, -k:k + 1]
+    keep = ox * ox + oy * oy <= win * win
+    ox, oy = ox[keep], oy[keep]
+    d = (b - a).astype(np.float64)
+    n = np.ceil(np.hypot(d[:, 0], d[:, 1]) / step).astype(np.int64) + 1
+    seg, i = _ragged(n)
+    f = i / np.maximum(n[seg] - 1, 1)
+    qx = np.round(a[seg, 0] + f * d[seg, 0]).astype(np.int64)
+    qy = np.round(a[seg, 1] + f * d[seg, 1]).astype(np.int64)
+    near = (qx >= -k) & (qx < hw[1] + k) & (qy >= -k) & (qy < hw[0] + k)
+    qx, qy, seg = qx[near], qy[near], seg[near]
+    cx, cy = (qx[:, None] + ox[None]).ravel(), (qy[:, None] + oy[None]).ravel()
+    seg = np.repeat(seg, len(ox))
+    ok = (cx >= 0) & (cx < hw[1]) & (cy >= 0) & (cy < hw[0])
+    cx, cy, seg = cx[ok], cy[ok], seg[ok]
+    ax, ay, dx, dy = a[seg, 0], a[seg, 1], d[seg, 0], d[seg, 1]
+    L = dx * dx + dy * dy
+    ux, uy = cx - ax, cy - ay
+    u = (ux * dx + uy * dy) / np.where(L > 0, L, 1)
+    ex, ey = ux - u * dx, uy - u * dy
+    hit = (L > 0) & (u >= 0) & (u <= 1) & (ex * ex + ey * ey <= r * r + 1e-9)   # the band along the segment
+    hit |= ux * ux + uy * uy <= rc * rc + 1e-9                                  # the round caps
+    vx, vy = cx - b[seg, 0], cy - b[seg, 1]
+    hit |= vx * vx + vy * vy <= rc * rc + 1e-9
+    out[cy[hit], cx[hit]] = True
     return out
 
 
