@@ -891,7 +891,7 @@ def _first_names(names, k=5):
     return ", ".join(names[:k]) + (", ..." if len(names) > k else "")
 
 
-def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=False):
+def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=False, maps=False):
     """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: a TrainConfig): the keyframes of one split,
     read lazily. Scenes: the official train / val lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json),
     or --val_scene_list (val; train is every other scene), required for other versions. train: every
@@ -902,7 +902,8 @@ def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=Fa
     every_keyframe=False: samples with cfg.history real previous and max(n_future, n_future_eval) future
     keyframes (pretraining, forecasting). True: every keyframe of the split, history padded at a scene start
     and no future frames (NuScenesScenes' pad_history, n_future=0): the detection evaluation's index, which a
-    nuScenes submission needs.
+    nuScenes submission needs. maps=True: samples carry map_masks on the model's BEV grid (needs the map
+    expansion files); pretraining and detection read no map.
 
     A scene of the data in neither official list (e.g. a custom scene in a v1.0-mini folder) is in neither
     pool; the log line names such scenes rather than refusing them: the official lists are authoritative for
@@ -920,7 +921,7 @@ def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=Fa
                          f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
     n_future = 0 if every_keyframe else max(cfg.n_future, cfg.n_future_eval)
     key = (tc.dataroot, tc.version, cfg.history, n_future, every_keyframe, cfg.img_h, cfg.img_w, cfg.n_sweeps,
-           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler, cfg.bev_h, cfg.bev_w)
+           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler, cfg.bev_h, cfg.bev_w, maps)
     if key not in _NUSCENES:                             # train and val share one reader
         # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
         norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
@@ -928,7 +929,7 @@ def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=Fa
         _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history, n_future=n_future,
                                         img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
                                         radar_doppler=cfg.radar_doppler, pad_history=every_keyframe,
-                                        map_hw=(cfg.bev_h, cfg.bev_w), **norm)     # map_masks on the BEV grid
+                                        map_hw=(cfg.bev_h, cfg.bev_w) if maps else None, **norm)
     ds = _NUSCENES[key]
     scene_name = {r["token"]: r["name"] for r in ds.db.t["scene"].values()}
     unknown = sorted(val - set(scene_name.values())) if tc.val_scene_list else []
