@@ -900,5 +900,7 @@ def test_future_follows_the_devkit_on_a_gap_and_refuses_broken_chains(nus_root, 
 def test_the_pool_reads_map_masks_on_the_models_bev_grid(nus_root):
     cfg = _cfg()
     cfg.bev_h, cfg.bev_w = 20, 24
-    pool = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)
+    pool = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None, maps=True)
     assert pool.dataset.map_hw == (20, 24) and pool[0]["map_masks"].shape == (5, 20, 24)
+    plain = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)     # pretraining: no map read
+    assert plain.dataset.map_hw is None and "map_masks" not in plain[0]
