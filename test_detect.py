@@ -272,6 +272,49 @@ def test_nds_formula_and_a_class_without_gt():
     assert m["tp_scores"]["vel_err"] == 0.0
 
 
+def test_zero_velocity_mave_by_hand():
+    """mAVE_zero is the mAVE of the same matched boxes with every predicted velocity 0: vel_err = |GT velocity|.
+    One car class, GT speeds 5 (A), 3 (B) and an invalid velocity (C, NaN); predictions on each, scores 0.9,
+    0.8, 0.7, all TPs. The running mean of 5, 3, NaN is 5, 4, 4; confidence falls 0.9 -> 0.8 -> 0.7 over
+    recall 1/3 -> 2/3 -> 1, so the error is 5 for r <= 1/3, 5 - 3 (r - 1/3) on (1/3, 2/3) and 4 beyond:
+    over k = 11 .. 100, 23 * 5 + (33 * 5 - 3 (1650 / 100 - 11)) + 34 * 4 = 399.5, mean 399.5 / 90."""
+    gt = sample([box(0, 0, vel=(3, 4)), box(10, 0, vel=(0, 3)), box(20, 0, vel=(6, 8))], [0, 0, 0],
+                velocity_valid=[True, True, False])
+    pred = sample([box(0.1, 0, vel=(1, 1)), box(10.2, 0, vel=(0, 3)), box(20, 0)], [0, 0, 0], [0.9, 0.8, 0.7])
+    m = evaluate_detections([pred], [gt], class_names=("car",))
+    assert m["mAVE_zero"] == pytest.approx(399.5 / 90, abs=1e-12)
+    assert m["mAVE"] < m["mAVE_zero"]                                    # these velocities beat zero
+    still = {**pred, "boxes": pred["boxes"].clone()}
+    still["boxes"][:, 7:9] = 0
+    m0 = evaluate_detections([still], [gt], class_names=("car",))
+    assert m0["mAVE"] == pytest.approx(m["mAVE_zero"], abs=1e-12) and m0["mAVE_zero"] == m["mAVE_zero"]
+    # the devkit's numbers are untouched by the extra: NDS reads the five TP errors only
+    assert set(m["tp_errors"]) == {"trans_err", "scale_err", "orient_err", "vel_err", "attr_err"}
+
+
+def test_zero_velocity_mave_is_mave_with_zeroed_velocities():
+    """On noisy predictions of several classes (a barrier, without velocity error, among them), mAVE_zero
+    equals the mAVE that the same predictions get with their velocities set to 0, whatever velocities
+    they predict."""
+    rng = np.random.default_rng(4)
+    names = ("car", "pedestrian", "barrier")
+    gts, preds = [], []
+    for _ in range(5):
+        n = 6
+        boxes = np.c_[rng.uniform(-20, 20, (n, 2)), np.zeros(n), np.tile([2.0, 1.0, 1.5], (n, 1)),
+                      rng.uniform(-3, 3, n), rng.normal(0, 4, (n, 2))]
+        labels = rng.integers(0, 3, n)
+        gts.append(sample(boxes, labels, velocity_valid=rng.uniform(size=n) > 0.2))
+        noisy = boxes + np.c_[rng.normal(0, 0.8, (n, 2)), np.zeros((n, 5)), rng.normal(0, 3, (n, 2))]
+        preds.append(sample(noisy, labels, rng.uniform(size=n)))
+    m = evaluate_detections(preds, gts, class_names=names)
+    zeroed = [{**p, "boxes": torch.cat([p["boxes"][:, :7], torch.zeros(len(p["boxes"]), 2, dtype=torch.float64)], 1)}
+              for p in preds]
+    m0 = evaluate_detections(zeroed, gts, class_names=names)
+    assert m["mAVE_zero"] == pytest.approx(m0["mAVE"], abs=1e-12) and m["mAVE"] != pytest.approx(m0["mAVE"])
+    assert math.isnan(m["label_tp_errors"]["barrier"]["vel_err"])
+
+
 def test_range_and_point_filters():
     """Before matching: GT and predictions at >= the class range (car 50 m, pedestrian 40 m) from the ego
     are dropped; with num_pts, GT boxes without LiDAR or radar point are dropped (their detection is a FP)."""
@@ -473,6 +516,9 @@ def test_label_efficiency_table(tmp_path):
     res = label_efficiency(cfg, tc, samples, samples, str(path), lines.append, fractions=(0.5, 1.0))
     assert list(res["rows"]) == ["0.5", "1.0"] and res["rows"]["0.5"]["scratch"]["labelled_scenes"] == 1
     assert any("loaded" in l for l in lines) and sum(l.lstrip().startswith(("0.5", "1 ")) for l in lines) == 2
+    # the zero-velocity mAVE beside every mAVE: in each row, in the table's header and in each evaluation line
+    assert all(np.isfinite(r[k]["mAVE_zero"]) for r in res["rows"].values() for k in ("scratch", "pretrained"))
+    assert any("0-vel" in l for l in lines) and any("(zero velocity: " in l for l in lines)
 
 
 def test_bike_rack_filter():
@@ -510,3 +556,32 @@ def test_in_boxes_of_a_rack_turned_90_degrees_swaps_x_and_y():
     rack = np.array([[0.0, 0.0, 0.0, 4.0, 1.0, 2.0, math.pi / 2]])            # 4 m along y, 1 m along x
     pts = np.array([[0.0, 1.9, 0.0], [1.9, 0.0, 0.0], [0.45, 0.0, 0.0], [0.55, 0.0, 0.0], [0.0, -2.1, 0.0]])
     assert in_boxes(pts, rack).tolist() == [True, False, True, False, False]
+
+
+def test_detection_matches_pool_to_evaluate_detections_on_any_resample():
+    """DetectionMatches.metrics(indices) equals evaluate_detections on the samples listed (repeats counted,
+    in the list's order): a sample's matches do not depend on the other samples."""
+    from detect import DetectionMatches
+    rng = np.random.default_rng(4)
+    names = ("car", "pedestrian", "barrier")
+    preds, gts = [], []
+    for i in range(7):
+        k, m = int(rng.integers(0, 6)), int(rng.integers(1, 8))
+        gb = np.c_[rng.uniform(-45, 45, (k, 2)), rng.normal(0, 1, k), rng.uniform(0.5, 5, (k, 3)),
+                   rng.uniform(-3, 3, k), rng.normal(0, 2, (k, 2))]
+        pb = np.c_[rng.uniform(-45, 45, (m, 2)), rng.normal(0, 1, m), rng.uniform(0.5, 5, (m, 3)),
+                   rng.uniform(-3, 3, m), rng.normal(0, 2, (m, 2))]
+        near = rng.random(m) < 0.6                                   # some predictions sit near a GT
+        if k:
+            pb[near, :2] = gb[rng.integers(0, k, near.sum()), :2] + rng.normal(0, 0.7, (near.sum(), 2))
+        gts.append({"boxes": torch.tensor(gb, dtype=torch.float32), "labels": torch.tensor(rng.integers(0, 3, k)),
+                    "attributes": torch.tensor(rng.integers(-1, 8, k)), "velocity_valid": torch.tensor(rng.random(k) < 0.8),
+                    "num_pts": torch.tensor(rng.integers(0, 3, k))})
+        preds.append({"boxes": torch.tensor(pb, dtype=torch.float32), "scores": torch.tensor(rng.random(m).round(1)),
+                      "labels": torch.tensor(rng.integers(0, 3, m)), "attributes": torch.tensor(rng.integers(0, 8, m))})
+    dm = DetectionMatches(preds, gts, names)
+    for idx in ([0, 1, 2, 3, 4, 5, 6], [3, 3, 0, 6, 6, 6, 1], [5, 2, 2, 4, 0, 1, 0]):
+        want = evaluate_detections([preds[i] for i in idx], [gts[i] for i in idx], class_names=names)
+        got = dm.metrics(idx)
+        for key in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE", "mAAE", "mAVE_zero", "n_gt", "n_pred", "label_aps"):
+            assert got[key] == want[key] or (np.isnan(got[key]) and np.isnan(want[key])), key
