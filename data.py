@@ -82,7 +82,8 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
 - command     int64 (): targets.driving_command(ego_future, ego_future_valid), an index into COMMANDS.
 - map_masks   bool (5, H_m, W_m): targets.MAP_LAYERS (drivable, divider, crossing, contour, lanes) on the BEV
               grid over pc_range in ego frame t (row = y, column = x), H_m x W_m = map_hw.
-- scene, keyframe  int: the scene index and the keyframe index k of frame t.
+- scene_index, frame_index  int: the scene index and the keyframe index k of frame t (as the nuScenes
+              reader's).
 - scene_seed  int: seed * 2**32 + i, i the sample index (decode with divmod(scene_seed, 2**32)).
 
 `python data.py --preview out.png` draws the cameras and a BEV of LiDAR, radar and the map.
@@ -461,7 +462,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             "lidar_origin": torch.tensor([[0.0, 0.0, cfg.lidar_height]] * (T_f + 1), dtype=torch.float32),
         }
         out.update(scene_targets(wd, cfg, k))
-        out.update(scene=scene, keyframe=k, scene_seed=self.seed * 2 ** 32 + i)
+        out.update(scene_index=scene, frame_index=k, scene_seed=self.seed * 2 ** 32 + i)
         return out
 
 
@@ -545,7 +546,7 @@ def collate(samples):
             batch[k] = torch.stack([s[k] for s in samples])
     batch["img_shape"] = shapes.pop()
     batch["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples], dtype=torch.int64)
-    for k in ("scene", "keyframe"):
+    for k in ("scene_index", "frame_index"):
         if all(k in s for s in samples):
             batch[k] = torch.tensor([s[k] for s in samples], dtype=torch.int64)
     return batch
@@ -597,8 +598,8 @@ def preview(path, seed=0, index=0):
     for h in ax.legend(loc="upper right", fontsize=8).legend_handles:
         if hasattr(h, "set_sizes"):
             h.set_sizes([30])
-    ax.set_title(f"BEV in frame t (scene {s['scene']}, keyframe {s['keyframe']}); arrows: 0.5 s of v_comp (blue), "
-                 "box velocity (red); purple: 6 s futures")
+    ax.set_title(f"BEV in frame t (scene {s['scene_index']}, keyframe {s['frame_index']}); arrows: 0.5 s of v_comp "
+                 "(blue), box velocity (red); purple: 6 s futures")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
 

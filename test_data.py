@@ -592,7 +592,7 @@ def test_windows_of_a_scene_share_frames_and_ids():
     the same id at keyframe k moved by the world (its future centre of 0.5 s, in frame k)."""
     ds = SyntheticScenes(SHORT, SEED, 2, stride=1)
     a, b = ds[ds.scene_samples(1)[0]], ds[ds.scene_samples(1)[1]]
-    assert (a["scene"], a["keyframe"], b["scene"], b["keyframe"]) == (1, 1, 1, 2)
+    assert (a["scene_index"], a["frame_index"], b["scene_index"], b["frame_index"]) == (1, 1, 1, 2)
     assert torch.equal(a["images"][-1], b["images"][-2]) and torch.equal(a["radar"][-1], b["radar"][-2])
     assert torch.equal(a["lidar_points"][1], b["lidar_points"][0]) and torch.equal(a["lidar_points"][2], b["lidar_points"][1])
     assert not torch.equal(a["lidar_points"][0], b["lidar_points"][0])
@@ -605,7 +605,7 @@ def test_windows_of_a_scene_share_frames_and_ids():
         np.testing.assert_allclose(p, a["future_centres"][ia, 0].double().numpy(), atol=1e-4)
         assert a["labels"][ia] == b["labels"][ib]
     batch = collate([a, b])
-    assert batch["scene"].tolist() == [1, 1] and batch["keyframe"].tolist() == [1, 2]
+    assert batch["scene_index"].tolist() == [1, 1] and batch["frame_index"].tolist() == [1, 2]
 
 
 def _hand_scene(kappa=0.05, v0=10.0):
@@ -750,7 +750,7 @@ def test_image_ground_colour_matches_the_drivable_raster():
     agree = n_road = n_off = 0
     for i in [j for j in range(12) if ds.world(j).map.junction is not None][:3] + [0]:
         s, wd = ds[i], ds.world(i)
-        t = 0.5 * s["keyframe"]
+        t = 0.5 * s["frame_index"]
         pose = euler_pose(wd, t)
         cen_w, yaw_w = wd.boxes_at(t)
         drv = s["map_masks"][0].numpy()

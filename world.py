@@ -907,7 +907,8 @@ CATEGORY_P = (0.14, 0.42, 0.1, 0.07, 0.13, 0.14)
 
 def _agents(rng, n, t, t_last, ego_xy, roi, mp):
     """n candidate agents (CATEGORIES) with their trajectories on the grid t: parked cars in the parking
-    strips (clear of the junction mouth and the crossings); main-road traffic in the 4 lanes (30% of it
+    strips (clear of the junction mouth and the crossings); main-road traffic in the 4 lanes (each vehicle
+    keeps an offset of N(0, 0.12 m), within 0.25 m, from its lane's centre; 30% of it
     changing lanes; with a junction 30% turning into a side road, right from the near lane, left from the
     inner one); side-road traffic turning onto the main road; cyclists at the kerb side of the near lane;
     pedestrians crossing at a crossing (waiting at the kerb, then across, then along the far sidewalk) or
@@ -945,6 +946,7 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
     tau_c, walked = rng.uniform(-6.0, t_last, n), rng.random(n)
     w_y, w_dir = rng.choice([-1.0, 1.0], n) * rng.uniform(KERB_Y + 0.6, WALK_Y - 0.6, n), rng.choice([0.0, np.pi], n)
     x_park, y_park = rng.uniform(*roi, n), rng.choice([-PARK_Y, PARK_Y], n)
+    off = np.clip(rng.normal(0.0, 0.12, n), -0.25, 0.25)                 # nobody keeps exactly to a line
     brake, up = rng.uniform(2.0, 3.0, n), rng.uniform(1.0, 2.0, n)
     # speed caps: turns slow to v_turn from t_turn over the arc; a crossing pedestrian waits until tau_c
     turning = turn_side != 0
@@ -974,9 +976,9 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
     if junction is not None:
         parked_bad |= (np.abs(x_park - junction[0]) < SIDE_WALK + 3.0) & np.isin(np.sign(y_park), junction[1])
     keep = ~(parked & parked_bad)
-    anchor[parked] = np.stack([np.zeros(n), x_park, y_park, np.where(y_park < 0, 0.0, np.pi)], 1)[parked]
+    anchor[parked] = np.stack([np.zeros(n), x_park, y_park + off, np.where(y_park < 0, 0.0, np.pi)], 1)[parked]
     straight = ((cat == 1) & ~main_turn) | (cat == 3)
-    anchor[straight] = np.stack([tau, x_meet, np.where(cat == 1, lane, -6.2 * direction), yaw_lane], 1)[straight]
+    anchor[straight] = np.stack([tau, x_meet, np.where(cat == 1, lane, -6.2 * direction) + off, yaw_lane], 1)[straight]
     walk = cat == 5
     anchor[walk] = np.stack([tau, x_meet, w_y, w_dir], 1)[walk]
     for a in np.flatnonzero(lc):                                          # a lane change after the meeting
@@ -988,11 +990,11 @@ def _agents(rng, n, t, t_last, ego_xy, roi, mp):
         du = turn_offset(radius[a], turn_side[a])[0]
         if cat[a] == 1:                                                   # into branch b's lane driving away
             x0 = xj + 1.75 * b[a] - direction[a] * du
-            anchor[a] = (t_turn[a], x0, direction[a] * (-5.25 if turn_side[a] < 0 else -1.75), yaw_lane[a])
+            anchor[a] = (t_turn[a], x0, direction[a] * (-5.25 if turn_side[a] < 0 else -1.75) + off[a], yaw_lane[a])
         else:                                                             # out of branch b, heading -b
             after = -1.0 if (turn_side[a] < 0) == (b[a] > 0) else 1.0     # +x after the turn: the y < 0 lanes
             y_t = -after * (5.25 if turn_side[a] < 0 else 1.75)
-            anchor[a] = (t_turn[a], xj - 1.75 * b[a], y_t + b[a] * du, -b[a] * np.pi / 2)
+            anchor[a] = (t_turn[a], xj - 1.75 * b[a] + off[a], y_t + b[a] * du, -b[a] * np.pi / 2)
         s_knots[a], k_knots[a] = turn_knots(s_at(a, t_turn[a]), radius[a], turn_side[a])
     for a in np.flatnonzero(cat == 4):                                    # crossing at a crossing
         lo, hi = mp.crossing[c_idx[a]].min(0), mp.crossing[c_idx[a]].max(0)
