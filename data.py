@@ -82,8 +82,8 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
 - command     int64 (): targets.driving_command(ego_future, ego_future_valid), an index into COMMANDS.
 - map_masks   bool (5, H_m, W_m): targets.MAP_LAYERS (drivable, divider, crossing, contour, lanes) on the BEV
               grid over pc_range in ego frame t (row = y, column = x), H_m x W_m = map_hw.
-- scene_index, frame_index  int: the scene index and the keyframe index k of frame t (as the nuScenes
-              reader's).
+- scene_index, frame_index  int: the scene index and the keyframe index k of frame t (the real-data
+              reader's keys).
 - scene_seed  int: seed * 2**32 + i, i the sample index (decode with divmod(scene_seed, 2**32)).
 
 `python data.py --preview out.png` draws the cameras and a BEV of LiDAR, radar and the map.
