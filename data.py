@@ -81,7 +81,8 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
               ego_future_valid bool (6,) (False past the last keyframe; 0 there).
 - command     int64 (): targets.driving_command(ego_future, ego_future_valid), an index into COMMANDS.
 - map_masks   bool (5, H_m, W_m): targets.MAP_LAYERS (drivable, divider, crossing, contour, lanes) on the BEV
-              grid over pc_range in ego frame t (row = y, column = x), H_m x W_m = map_hw.
+              grid over pc_range in ego frame t (row = y, column = x), H_m x W_m = map_hw; only with map_hw
+              set (targets.map_masks costs about as much as a LiDAR frame: the pretraining pools skip it).
 - scene_index, frame_index  int: the scene index and the keyframe index k of frame t (the real-data
               reader's keys).
 - scene_seed  int: seed * 2**32 + i, i the sample index (decode with divmod(scene_seed, 2**32)).
@@ -91,7 +92,7 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
 import argparse
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -118,7 +119,8 @@ class SceneConfig:
     n_future: int = 6            # T_f future frames
     frame_dt: float = 0.5
     n_keyframes: int = 20        # keyframes per scene (frame_dt apart): the scene lasts (n_keyframes - 1) frame_dt
-    map_hw: Tuple[int, int] = (32, 32)   # map_masks grid over pc_range (train.scene_config: the model's BEV grid)
+    map_hw: Optional[Tuple[int, int]] = None   # map_masks grid over pc_range (train.scene_config: the model's
+                                 # BEV grid); None: no map_masks (the pretraining pools, as make_pool asks)
     n_cam: int = 4               # camera yaws 2 pi k / n_cam, 0 = forward
     img_hw: Tuple[int, int] = (48, 96)
     cam_hfov_deg: float = 100.0
@@ -152,8 +154,8 @@ class SceneConfig:
             raise ValueError(f"frame_dt: expected > 0 s, got {self.frame_dt}")
         for name in ("img_hw", "map_hw"):
             hw = getattr(self, name)
-            if len(hw) != 2 or min(hw) < 1:
-                raise ValueError(f"{name} must be (H, W) >= 1, got {hw}")
+            if (hw is not None or name == "img_hw") and (hw is None or len(hw) != 2 or min(hw) < 1):
+                raise ValueError(f"{name} must be (H, W) >= 1{' or None' if name == 'map_hw' else ''}, got {hw}")
         if not 0 < self.cam_hfov_deg < 180:
             raise ValueError(f"cam_hfov_deg: expected 0 < cam_hfov_deg < 180, got {self.cam_hfov_deg}")
         if self.radar_doppler not in ("compensated", "raw"):
@@ -502,7 +504,7 @@ def scene_targets(wd, cfg, k):
     ego_fut = np.zeros((targets.PLAN_STEPS, 2), F32)
     ego_fut[ego_valid] = targets.to_ego(wd.ego_pose(ego_t[ego_valid])[:, :2], pose)
     boxes = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]  # (K, 9)
-    return {
+    out = {
         "boxes": torch.from_numpy(boxes.astype(F32)),
         "labels": torch.from_numpy(wd.label[keep].astype(np.int64)),
         "attributes": torch.from_numpy(wd.attributes_at(t)[keep]),
@@ -515,8 +517,10 @@ def scene_targets(wd, cfg, k):
         "ego_future": torch.from_numpy(ego_fut),
         "ego_future_valid": torch.from_numpy(ego_valid),
         "command": torch.tensor(targets.driving_command(ego_fut, ego_valid), dtype=torch.int64),
-        "map_masks": torch.from_numpy(wd.map.masks(pose, cfg.pc_range, cfg.map_hw)),
     }
+    if cfg.map_hw is not None:
+        out["map_masks"] = torch.from_numpy(wd.map.masks(pose, cfg.pc_range, cfg.map_hw))
+    return out
 
 
 # keys some datasets' samples carry (detection GT extras, sample_token, ego_to_global; the downstream targets

@@ -291,19 +291,21 @@ class TrainCollate:
         return batch
 
 
-def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=None):
+def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=None, maps=False):
     """Render `n` synthetic samples once (shared by every model trained in this run): one keyframe window
     from each of n independent scenes (SyntheticScenes stride 0: scene i at its (i mod 13)-th sample keyframe
     with the tiny config, so the pool cycles through the scenes' phases and stays as diverse as n worlds);
     with --data nuscenes the keyframes of the split instead, read lazily (val: at most n, evenly spaced;
-    train: every `interval`-th, default --pretrain_interval)."""
+    train: every `interval`-th, default --pretrain_interval). maps=True: the samples carry map_masks on the
+    model's BEV grid (pretraining and detection need none)."""
     if tc is not None and tc.data == "nuscenes":
         from nuscenes_data import nuscenes_pool
-        return nuscenes_pool(cfg, tc, split, n, log, interval)
+        return nuscenes_pool(cfg, tc, split, n, log, interval, maps=maps)
     if tc is not None and tc.data != "synthetic":
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")
     t0 = time.time()
-    ds = SyntheticScenes(scene_config(cfg), seed=seed, n_scenes=n)
+    sc = scene_config(cfg)
+    ds = SyntheticScenes(sc if maps else replace(sc, map_hw=None), seed=seed, n_scenes=n)
     # numpy rendering is single-threaded: share the scenes out to forked processes on a CPU
     pool = fork_list_map(ds.__getitem__, list(range(n)), cpu_procs(tc, n // 8) if tc is not None else 1, "render")
     log(f"rendered {n} synthetic samples (one keyframe of each of {n} scenes, seed {seed}) in {time.time() - t0:.1f} s")
