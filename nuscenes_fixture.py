@@ -16,7 +16,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from data import F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
+from data import ATTRIBUTE_NAMES, F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
 from detect import matrix_to_quat
 from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
                            TABLES, yaw_matrix)
@@ -336,33 +336,34 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
 
 
 def _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g):
-    """sample_annotation / instance records of the agents within 60 m of the ego at each keyframe;
-    num_lidar_pts from the keyframe scan, num_radar_pts = keyframe radar returns in the footprint + 0.5 m."""
+    """sample_annotation / instance records of the agents within 60 m of the ego at each keyframe k (world
+    time 0.5 k): the agent's box, heading and attribute (World.attributes_at) at that time; num_lidar_pts
+    from the keyframe scan, num_radar_pts = keyframe radar returns in the footprint + 0.5 m."""
     yaw_g = math.atan2(g[1, 0], g[0, 0])
     per_agent = defaultdict(list)
     for k, sample in enumerate(samples):
-        cen, _ = wd.boxes_at(0.5 * k)
-        c_ego, yaw, _ = wd.boxes_in_ego(0.5 * k)
+        t = 0.5 * k                                                              # keyframe k's world time
+        cen, yaw_w = wd.boxes_at(t)
+        attr = wd.attributes_at(t)                                               # ATTRIBUTE_NAMES index
+        c_ego, yaw, _ = wd.boxes_in_ego(t)
         rel = np.concatenate(key_radar[k])[None] - c_ego[:, None, :2]            # (K, N, 2) radar xy - centre
         c, si = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         local = np.stack([c * rel[..., 0] + si * rel[..., 1], -si * rel[..., 0] + c * rel[..., 1]], -1)
         n_rad = (np.abs(local) <= wd.half[:, None, :2] + 0.5).all(-1).sum(1)      # (K,)
         n_lid = np.bincount(key_lidar[k][key_lidar[k] >= 0], minlength=len(wd.label))
         for a in np.flatnonzero((wd.label >= 0) & (np.hypot(*(c_ego[:, :2].T)) < 60)):
-            per_agent[a].append((k, sample, cen[a], int(n_lid[a]), int(n_rad[a])))
+            per_agent[a].append((k, sample, cen[a], float(yaw_w[a]), ATTRIBUTE_NAMES[attr[a]], int(n_lid[a]),
+                                 int(n_rad[a])))
     for a, anns in per_agent.items():
         inst, lab = token("instance", s, a), int(wd.label[a])
-        moving = bool(np.hypot(*wd.vel[a]) > 0.1)
-        attr = ("vehicle.moving" if moving else "vehicle.parked", "vehicle.moving" if moving else "vehicle.parked",
-                "pedestrian.moving" if moving else "pedestrian.standing", "cycle.with_rider")[lab]
         toks = [token("sample_annotation", s, a, k) for k, *_ in anns]
-        for n, (k, sample, c, n_lid, n_rad) in enumerate(anns):
+        for n, (k, sample, c, yaw_a, attr, n_lid, n_rad) in enumerate(anns):
             xyz = g[:3, :3] @ c + g[:3, 3]
             tab["sample_annotation"].append({
                 "token": toks[n], "sample_token": sample, "instance_token": inst, "visibility_token": "4",
                 "attribute_tokens": [token("attribute", attr)], "translation": xyz.tolist(),
                 "size": [2 * wd.half[a, 1], 2 * wd.half[a, 0], 2 * wd.half[a, 2]],          # w, l, h
-                "rotation": matrix_to_quat(yaw_matrix(0, 0, 0, yaw_g + wd.yaw[a])[:3, :3]).tolist(),
+                "rotation": matrix_to_quat(yaw_matrix(0, 0, 0, yaw_g + yaw_a)[:3, :3]).tolist(),
                 "prev": toks[n - 1] if n else "", "next": toks[n + 1] if n + 1 < len(toks) else "",
                 "num_lidar_pts": n_lid, "num_radar_pts": n_rad})
         tab["instance"].append({"token": inst, "category_token": token("category", SYNTH_CATEGORY[lab]),

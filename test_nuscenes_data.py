@@ -17,7 +17,9 @@ import train as train_mod
 from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
 
 
-NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = (14, 9), 0, (90, 160), "v1.0-mini"   # keyframes per scene
+# seed 5: both egos move from their first keyframe; scene 0's ego turns left at its junction within a
+# planning horizon (test_ego_future_and_command_are_the_worlds_next_poses)
+NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = (14, 9), 5, (90, 160), "v1.0-mini"   # keyframes per scene
 NUS_VAL_KF = NUS_N_KF[1]                                              # scene 1: the fixture's mini_val scene
 NUS_PC = (-25.6, -25.6, -2.0, 25.6, 25.6, 4.0)
 NUS_MAP_HW = (100, 100)                                               # 0.512 m cells, UniAD's
@@ -181,13 +183,43 @@ def test_radar_sweeps_and_time_lags(nus_root):
                                                                    dtype=torch.float64), atol=1e-6)
 
 
+def nus_devkit_velocity(wd, n_kf, a, k, prev=True, next=True):
+    """The devkit's box_velocity of agent a's annotation at keyframe k, from the world's positions, in the
+    ego frame of keyframe k (2,): the difference of the positions at its prev / next annotations' keyframes
+    (the annotation itself for a missing one; prev / next False: as if that link were cut) over their time
+    gap; NaN without a neighbour or past the gap limit (1.5 s one-sided, 3 s centred). The fixture annotates
+    the agents within 60 m (nus_annotated), so a chain may skip keyframes."""
+    ks = nus_annotated(wd, n_kf)[a]
+    n = ks.index(k)
+    q0 = ks[n - 1] if prev and n > 0 else k
+    q1 = ks[n + 1] if next and n + 1 < len(ks) else k
+    gap = 0.5 * (q1 - q0)
+    if q0 == q1 or gap > 1.5 * (2 if q0 < k < q1 else 1):
+        return np.full(2, np.nan)
+    v = (wd.boxes_at(0.5 * q1)[0][a, :2] - wd.boxes_at(0.5 * q0)[0][a, :2]) / gap      # world frame
+    yaw = wd.ego_pose(0.5 * k)[2]
+    return np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]) @ v
+
+
 def test_boxes_are_the_synthetic_agents_in_the_ego_frame(nus_root, nus_synth):
+    """Centre, size and heading: the world's at the keyframe; velocity: the devkit's box_velocity rule on the
+    world's positions at the neighbouring annotations (not the world's instantaneous velocity: the agents
+    accelerate and turn), which stays near the world's velocity."""
     ds = nus_reader(nus_root)
+    checked = 0
     for i in range(len(ds)):
         s, t = nus_world_time(ds, ds.index[i][1])
+        k = round(2 * t)
         wd = nus_synth.world(s)
-        cen, yaw, vel = wd.boxes_in_ego(t)
+        cen, yaw, vel_world = wd.boxes_in_ego(t)
         keep = (wd.label >= 0) & (np.abs(cen[:, 0]) <= 25.6) & (np.abs(cen[:, 1]) <= 25.6)
+        vel = np.full((len(cen), 2), np.nan)
+        for a in np.flatnonzero(keep):
+            vel[a] = nus_devkit_velocity(wd, NUS_N_KF[s], a, k)
+        moving = keep & np.isfinite(vel).all(1) & (np.hypot(*vel_world.T) > 1)
+        assert np.allclose(vel[moving], vel_world[moving], atol=2.5)       # a 0.5-1 s difference of a smooth path
+        checked += moving.sum()
+        vel = np.nan_to_num(vel)                                           # no velocity -> 0, as the reader
         ref = np.concatenate([cen, 2 * wd.half, yaw[:, None], vel], 1)[keep]
         ref_labels = np.array(SYNTH_TO_NUS)[wd.label[keep]]
         sample = ds[i]
@@ -196,6 +228,7 @@ def test_boxes_are_the_synthetic_agents_in_the_ego_frame(nus_root, nus_synth):
         assert len(got) == len(ref) > 0 and (labels[o] == ref_labels[r]).all()
         assert np.allclose(got[o][:, [0, 1, 2, 3, 4, 5, 7, 8]], ref[r][:, [0, 1, 2, 3, 4, 5, 7, 8]], atol=1e-3)
         assert np.allclose(wrap_angle(got[o][:, 6] - ref[r][:, 6]), 0, atol=1e-5)
+    assert checked > 0
 
 
 def test_ego_state_and_relative_ego_motion_match_the_world(nus_root, nus_synth):
@@ -249,11 +282,18 @@ def test_images_and_lidar2img_match_the_synthetic_cameras(nus_root, nus_synth):
                           rtol=1e-4, atol=1e-3)
 
 
-def test_box_velocity_one_sided_and_missing(nus_root, tmp_path):
+def test_box_velocity_one_sided_and_missing(nus_root, nus_synth, tmp_path):
+    """The devkit's box_velocity: a box whose prev link is cut gets the one-sided difference to its next
+    annotation (the world's positions, transcribed in nus_devkit_velocity), one with neither link none (0)."""
     everywhere = (-1e3, -1e3, -10, 1e3, 1e3, 10)                         # keep every box: order = annotations
     ds0 = nus_reader(nus_root, pc_range=everywhere)
     ref, toks = ds0[0]["boxes"], ds0.anns[ds0.index[0][1]]
-    a, b = [k for k, box in enumerate(ref) if box[7:9].norm() > 1][:2]
+    s, t = nus_world_time(ds0, ds0.index[0][1])
+    wd, k = nus_synth.world(s), round(2 * t)
+    agents = nus_box_agents(ref, wd, t)
+    a, b = [n for n, box in enumerate(ref) if box[7:9].norm() > 1][:2]
+    one_sided = nus_devkit_velocity(wd, NUS_N_KF[s], agents[a], k, prev=False)
+    assert np.isfinite(one_sided).all()
 
     def edit(tables, new):
         for r in tables["sample_annotation"]:
@@ -263,7 +303,8 @@ def test_box_velocity_one_sided_and_missing(nus_root, tmp_path):
                 r["next"] = ""                                          # b: no neighbour, no velocity
 
     got = nus_reader(nus_derived(nus_root, tmp_path, edit), pc_range=everywhere)[0]["boxes"]
-    assert torch.allclose(got[a], ref[a], atol=1e-4)                    # constant velocity: same estimate
+    assert torch.allclose(got[a, :7], ref[a, :7])
+    assert np.allclose(got[a, 7:9].double().numpy(), one_sided, atol=1e-3)   # the forward difference
     assert (got[b, 7:9] == 0).all() and torch.allclose(got[b, :7], ref[b, :7])
 
 
@@ -346,7 +387,7 @@ def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_
         wd = nus_synth.world(s)
         cen, _, _ = wd.boxes_in_ego(t)
         keep = (wd.label >= 0) & (np.abs(cen[:, 0]) <= 25.6) & (np.abs(cen[:, 1]) <= 25.6)
-        want = agent_attributes(wd.label[keep], wd.vel[keep])
+        want = agent_attributes(wd.label[keep], wd.velocity_at(t)[keep], parked=wd.parked[keep])   # at t
         o, r = np.argsort(sample["boxes"][:, 0].numpy()), np.argsort(cen[keep][:, 0])
         assert (sample["attributes"].numpy()[o] == want[r]).all()
         pts = sorted(a["num_lidar_pts"] + a["num_radar_pts"] for a in anns[tok]
@@ -370,30 +411,37 @@ def nus_scene_chains(nus_root):
     return chains
 
 
-def test_padded_history_repeats_the_first_keyframe_and_every_keyframe_is_a_sample(nus_root):
+def test_padded_history_repeats_the_first_keyframe_and_every_keyframe_is_a_sample(nus_root, nus_synth):
     """pad_history=True, n_future=0: one sample per keyframe; at a scene start the missing history is the
     scene's first keyframe again (the same images, radar, ego_state; hist_cur_to_prev the identity), and
-    from keyframe `history` on a sample is the unpadded reader's."""
+    from keyframe `history` on a sample is the unpadded reader's. Checked on a scene whose ego moves between
+    its first two keyframes (the world says which), so the real motion differs from the padding."""
     pad = nus_reader(nus_root, history=2, n_future=0, pad_history=True)
-    real = nus_reader(nus_root, history=2, n_future=1)                 # real[0]: keyframes 0, 1, 2 (+ 3)
-    alone = nus_reader(nus_root, history=0, n_future=0)                # alone[k]: keyframe k by itself
+    real = nus_reader(nus_root, history=2, n_future=1)                 # a scene's first: keyframes 0, 1, 2 (+ 3)
+    alone = nus_reader(nus_root, history=0, n_future=0)                # keyframe k by itself
     chains = nus_scene_chains(nus_root)
-    assert [ix[-1] for ix in pad.index] == [t for name in sorted(chains) for t in chains[name]]
-    c = chains[sorted(chains)[0]]
-    assert pad.index[:3] == [[c[0]] * 3, [c[0], c[0], c[1]], c[:3]] and real.index[0] == c[:4]
-    first, second, third = pad[0], pad[1], pad[2]
-    key0 = alone[0]
+    names = sorted(chains)                                             # the readers' scene order
+    assert [ix[-1] for ix in pad.index] == [t for name in names for t in chains[name]]
+    world_of = fx.fixture_scene_names(NUS_VERSION, 2).index            # scene name -> fixture scene
+    step = [np.hypot(*np.diff(nus_synth.world(world_of(n)).ego_pose([0.0, 0.5])[:, :2], axis=0)[0]) for n in names]
+    sc = int(np.argmax(step))
+    assert step[sc] > 1.0                                              # this scene's ego moves 1 m or more
+    c = chains[names[sc]]
+    p0, r0, a0 = pad.scene_samples(sc)[0], real.scene_samples(sc)[0], alone.scene_samples(sc)[0]
+    assert pad.index[p0:p0 + 3] == [[c[0]] * 3, [c[0], c[0], c[1]], c[:3]] and real.index[r0] == c[:4]
+    first, second, third = pad[p0], pad[p0 + 1], pad[p0 + 2]
+    key0 = alone[a0]
     assert first["sample_token"] == c[0] and torch.equal(first["hist_cur_to_prev"], torch.eye(4).expand(3, 4, 4))
     for j in range(3):
         assert torch.equal(first["images"][j], key0["images"][0]) and torch.equal(first["lidar2img"][j], key0["lidar2img"][0])
         assert torch.equal(first["radar"][j], key0["radar"][0]) and torch.equal(first["ego_state"][j], key0["ego_state"][0])
     # keyframe 1: history (0, 0, 1): one repeated step, then the real motion 1 -> 0
     assert torch.equal(second["hist_cur_to_prev"][1], torch.eye(4))
-    assert torch.equal(second["hist_cur_to_prev"][2], real[0]["hist_cur_to_prev"][1])
+    ref = real[r0]
+    assert torch.equal(second["hist_cur_to_prev"][2], ref["hist_cur_to_prev"][1])
     assert not torch.allclose(second["hist_cur_to_prev"][2], torch.eye(4), atol=1e-3)   # the ego moves
-    assert torch.equal(second["images"][1], key0["images"][0]) and torch.equal(second["images"][2], real[0]["images"][1])
+    assert torch.equal(second["images"][1], key0["images"][0]) and torch.equal(second["images"][2], ref["images"][1])
     # keyframe 2 has its real history: the unpadded reader's sample, less the future
-    ref = real[0]
     for k in ("images", "lidar2img", "ego_state", "hist_cur_to_prev", "boxes", "labels", "ego_to_global"):
         assert torch.equal(third[k], ref[k]), k
     assert third["sample_token"] == ref["sample_token"] == c[2]
@@ -401,9 +449,10 @@ def test_padded_history_repeats_the_first_keyframe_and_every_keyframe_is_a_sampl
     # no future: the current keyframe's LiDAR alone
     assert first["fut_cur_to_prev"].shape == (0, 4, 4) and first["lidar_origin"].shape == (1, 3)
     assert len(first["lidar_points"]) == 1 and torch.equal(first["lidar_points"][0], key0["lidar_points"][0])
-    last = pad[len(c) - 1]
+    last = pad[p0 + len(c) - 1]
     assert last["sample_token"] == c[-1] and not torch.equal(last["images"][-1], last["images"][-2])
-    batch = collate([pad[0], pad[len(c)]])                             # the second scene's first keyframe
+    assert pad.scene_samples(1)[0] == len(chains[names[0]])
+    batch = collate([pad[0], pad[len(chains[names[0]])]])              # the second scene's first keyframe
     assert batch["images"].shape == (2, 3, 6, 3, *NUS_HW) and batch["fut_cur_to_prev"].shape == (2, 0, 4, 4)
 
 
@@ -700,8 +749,12 @@ def test_occupancy_boxes_are_the_vehicles_of_the_next_keyframes_in_the_current_f
 
 
 def test_ego_future_and_command_are_the_worlds_next_poses(nus_root, nus_synth):
+    """ego_future: the world's next 6 keyframe positions in the current ego frame; command: UniAD's 2 m rule
+    on them (targets.driving_command). The fixture's scene 0 ego turns left at its junction, so a turn
+    gives a left / right command: the last waypoint 2 m or more aside, the heading turned past 45 degrees
+    to that side."""
     ds = nus_reader(nus_root, history=0, n_future=0)
-    commands = set()
+    commands, turns = set(), set()
     for i in range(0, len(ds), 2):
         s, k = ds.index_frame[i]
         wd, smp = nus_synth.world(s), ds[i]
@@ -715,7 +768,13 @@ def test_ego_future_and_command_are_the_worlds_next_poses(nus_root, nus_synth):
         assert smp["command"].dtype == torch.int64 and smp["command"].shape == ()
         assert int(smp["command"]) == targets.driving_command(want, np.array(valid))
         commands.add(int(smp["command"]))
+        if any(valid):
+            last = wd.ego_pose(0.5 * (k + 1 + np.flatnonzero(valid)[-1]))
+            turned = wrap_angle(last[2] - wd.ego_pose(0.5 * k)[2])
+            if abs(turned) > math.pi / 4:                               # a turn within the horizon
+                turns.add((int(smp["command"]), int(np.sign(turned))))
     assert len(commands) >= 2                                        # the fixture turns: not all "forward"
+    assert (targets.COMMANDS.index("left"), 1) in turns or (targets.COMMANDS.index("right"), -1) in turns, turns
 
 
 def nus_map_world(ds, smp, wd, t):
