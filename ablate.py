@@ -168,10 +168,30 @@ def _det_metrics(metrics):
     return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mAVE_zero", "mATE", "mASE", "mAOE")}
 
 
-# the files whose code a row's numbers depend on (model, data, training, finetuning, the row itself)
-ROW_SOURCES = ("backbone.py", "bev.py", "crisp.py", "data.py", "decoder.py", "detect.py", "losses.py", "radar.py",
-               "nuscenes_data.py", "train.py", "finetune.py", "ablate.py")
 SOURCE_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def local_imports(start="ablate.py", root=SOURCE_DIR):
+    """The repository files that `start` imports, directly or through each other (itself included), sorted:
+    every file whose code a row's numbers can depend on, so that a new module cannot be left out by hand."""
+    import ast
+    seen, todo = set(), [start]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        with open(os.path.join(root, name)) as f:
+            tree = ast.parse(f.read())
+        for n in ast.walk(tree):
+            mods = [a.name for a in n.names] if isinstance(n, ast.Import) else \
+                [n.module] if isinstance(n, ast.ImportFrom) and n.module and not n.level else []
+            todo += [m.split(".")[0] + ".py" for m in mods if os.path.exists(os.path.join(root, m.split(".")[0] + ".py"))]
+    return tuple(sorted(seen))
+
+
+# the files whose code a row's numbers depend on: model, data, world, training, finetuning, the row itself
+ROW_SOURCES = local_imports()
 
 
 def source_hash(files=ROW_SOURCES):

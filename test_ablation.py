@@ -345,6 +345,11 @@ def test_holm_resolves_the_primary_columns_of_a_table_and_only_them():
     assert all(s["AEE@1s"]["role"] == "exploratory" and "resolved" not in s["AEE@1s"] for s in steps)
 
 
+def test_the_row_sources_are_every_local_import():
+    assert {"world.py", "targets.py", "data.py", "bev.py", "stats.py", "ablate.py"} <= set(ablate.ROW_SOURCES)
+    assert not any(f.startswith("test_") or f in ("bench.py", "naive.py") for f in ablate.ROW_SOURCES)
+
+
 def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, monkeypatch):
     """A row is reused only when nothing it depends on changed: editing a model file (in a copy of the
     sources), the world config or the detection label fraction gives a new key, and so a retrained row."""
@@ -361,6 +366,10 @@ def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, 
     with open(tmp_path / "radar.py", "a") as f:
         f.write("\n# an edit\n")
     assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != key                       # the code
+    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    with open(tmp_path / "world.py", "a") as f:                                      # reached through data.py
+        f.write("\n# an edit\n")
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited
     edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
     monkeypatch.setattr(ablate, "scene_config", lambda c: replace(scene_config(c), lidar_n_beams=5))
     assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited                    # a world setting
