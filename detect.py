@@ -186,6 +186,20 @@ def gather_at(maps, ind):
     return flat.gather(2, ind[:, None].expand(B, d, ind.shape[1])).transpose(1, 2)
 
 
+def bev_at(bev, xy, pc_range):
+    """Bilinear read of a BEV map at metric points: bev (B, C, H, W), xy (B, A, 2) ego-frame (x, y) in metres
+    -> (B, A, C). bev.py's grid convention (cell centre x = x_min + (w + 0.5) dx), so grid_sample with
+    align_corners=False; points outside the grid read zeros. The downstream heads' agent feature: an agent's
+    BEV feature at its centre, as CenterPoint reads its second-stage features at box centres."""
+    if bev.dim() != 4 or xy.dim() != 3 or xy.shape[-1] != 2 or xy.shape[0] != bev.shape[0]:
+        raise ValueError(f"bev_at: expected bev (B, C, H, W) and xy (B, A, 2), got {tuple(bev.shape)} and "
+                         f"{tuple(xy.shape)}")
+    x0, y0, _, x1, y1, _ = pc_range
+    lo, span = xy.new_tensor([x0, y0]), xy.new_tensor([x1 - x0, y1 - y0])
+    grid = (2 * (xy - lo) / span - 1).to(bev.dtype)[:, :, None]                     # (B, A, 1, 2) in [-1, 1]
+    return F.grid_sample(bev, grid, align_corners=False).squeeze(-1).transpose(1, 2)   # (B, A, C)
+
+
 def detection_loss(pred, targets, reg_weights=None, reg_loss_weight=REG_LOSS_WEIGHT, attr_loss_weight=ATTR_LOSS_WEIGHT):
     """Focal heatmap loss + weighted L1 regression at the centre cells, both normalised by the number of
     objects in the batch, + attribute cross-entropy at the centre cells of the objects that have one,

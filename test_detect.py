@@ -585,3 +585,20 @@ def test_detection_matches_pool_to_evaluate_detections_on_any_resample():
         got = dm.metrics(idx)
         for key in ("mAP", "NDS", "mAVE", "mATE", "mASE", "mAOE", "mAAE", "mAVE_zero", "n_gt", "n_pred", "label_aps"):
             assert got[key] == want[key] or (np.isnan(got[key]) and np.isnan(want[key])), key
+
+
+def test_bev_at_reads_cell_centres_and_interpolates():
+    """bev_at at a cell centre is that cell's value (bev.py's convention); midway between two cells it is
+    their mean; on a non-square grid with batch 2."""
+    from detect import bev_at
+    pc = (-4.0, -3.0, -1.0, 4.0, 3.0, 1.0)                       # 8 x 6 m over W = 4, H = 3: 2 m cells
+    bev = torch.randn(2, 5, 3, 4, dtype=torch.float64)
+    h, w = torch.tensor([0, 2, 1]), torch.tensor([3, 0, 1])
+    xy = torch.stack([-4.0 + (w + 0.5) * 2.0, -3.0 + (h + 0.5) * 2.0], -1).double()
+    out = bev_at(bev, xy[None].expand(2, 3, 2), pc)
+    assert out.shape == (2, 3, 5)
+    assert torch.allclose(out, bev[:, :, h, w].transpose(1, 2))
+    mid = bev_at(bev, torch.tensor([[[-2.0, -2.0]]] * 2, dtype=torch.float64), pc)   # between cells (0,0),(0,1)
+    assert torch.allclose(mid[:, 0], 0.5 * (bev[:, :, 0, 0] + bev[:, :, 0, 1]))
+    with pytest.raises(ValueError, match="xy"):
+        bev_at(bev, xy, pc)
