@@ -73,10 +73,13 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
 - future_centres float32 (K, MOTION_STEPS = 12, 2): each box's centre (x, y) at t + 0.5 j, j = 1..12, in ego
               frame t (m); 0 where not valid. future_valid bool (K, 12): False past the scene's last
               keyframe (masked, not invented; agents never leave the world).
-- occ_boxes   list of OCC_FRAMES = 5 float32 (K_f, 7): x, y, z, l, w, h, yaw in ego frame t of the vehicles
-              (car, truck, cyclist; no pedestrians) at t + 0.5 f, f = 0..4, whose footprint's bounding
-              circle reaches pc_range (x, y) in ego frame t; occ_ids list of 5 int64 (K_f,) their instance
-              ids; occ_valid bool (5,): False (and no boxes) for a frame past the scene's last keyframe.
+- occ_boxes   list of OCC_GT_FRAMES = 7 float32 (K_f, 7): x, y, z, l, w, h, yaw in ego frame t of the vehicles
+              (car, truck, cyclist; no pedestrians) at t + 0.5 f, f = 0..6, whose footprint's bounding
+              circle reaches pc_range (x, y) in ego frame t; occ_ids list of 7 int64 (K_f,) their instance
+              ids; occ_valid bool (7,): False (and no boxes) for a frame past the scene's last keyframe.
+              Occupancy scores frames 0..4 (OCC_FRAMES); planning's collision rate reads frames 1..6.
+- ego_to_global float64 (4, 4): the ego pose of frame t in the scene's world frame (the tracker's and the
+              tracking metric's common frame; the real-data reader's global pose).
 - ego_future  float32 (PLAN_STEPS = 6, 2): the ego's positions at t + 0.5 j, j = 1..6, in ego frame t (m);
               ego_future_valid bool (6,) (False past the last keyframe; 0 there).
 - command     int64 (): targets.driving_command(ego_future, ego_future_valid), an index into COMMANDS.
@@ -462,6 +465,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             "fut_cur_to_prev": torch.from_numpy(cur_to_prev[T_in - 1:].astype(F32)),
             "lidar_points": [torch.from_numpy(p.astype(F32)) for p in lidar],
             "lidar_origin": torch.tensor([[0.0, 0.0, cfg.lidar_height]] * (T_f + 1), dtype=torch.float32),
+            "ego_to_global": torch.from_numpy(m[T_in - 1]),                  # float64, as the reader
         }
         out.update(scene_targets(wd, cfg, k))
         out.update(scene_index=scene, frame_index=k, scene_seed=self.seed * 2 ** 32 + i)
@@ -484,10 +488,10 @@ def scene_targets(wd, cfg, k):
     fut_valid = np.repeat(in_scene[None], len(ids), 0)
     fut = np.zeros((len(ids), targets.MOTION_STEPS, 2), F32)
     fut[:, in_scene] = targets.to_ego(wd.poses_at(steps[in_scene])[ids, :, :2], pose)
-    occ_t = t + TARGET_DT * np.arange(targets.OCC_FRAMES)
+    occ_t = t + TARGET_DT * np.arange(targets.OCC_GT_FRAMES)
     occ_valid = occ_t <= t_last + 1e-9
-    occ_boxes = [torch.zeros((0, 7))] * targets.OCC_FRAMES
-    occ_ids = [torch.zeros(0, dtype=torch.int64)] * targets.OCC_FRAMES
+    occ_boxes = [torch.zeros((0, 7))] * targets.OCC_GT_FRAMES
+    occ_ids = [torch.zeros(0, dtype=torch.int64)] * targets.OCC_GT_FRAMES
     vehicle = np.flatnonzero(np.isin(wd.label, VEHICLE_CLASSES))
     reach = np.hypot(wd.half[vehicle, 0], wd.half[vehicle, 1])
     poses = wd.poses_at(occ_t[occ_valid])[vehicle]                         # (V, F', 3)

@@ -63,7 +63,7 @@ Downstream targets (targets.py, UniAD's definitions; the synthetic world's field
               instance missing from a keyframe does not leave a gap: its later annotations move up a step.
               The chain must stay with its instance in the scene and go forward in time (ValueError), and
               each `next` must exist (MissingRecord).
-- occ_boxes, occ_ids, occ_valid   per keyframe k .. k + 4 of the scene (OCC_FRAMES): (K_f, 7) x, y, z, l, w,
+- occ_boxes, occ_ids, occ_valid   per keyframe k .. k + 6 of the scene (OCC_GT_FRAMES): (K_f, 7) x, y, z, l, w,
               h, yaw of its annotations of UniAD's 7 vehicle classes (OCC_CLASSES; uncropped), their track
               ids; occ_valid False (and no boxes) for a keyframe past the scene's end.
 - ego_future, ego_future_valid, command   (6, 2), (6,): the LIDAR_TOP ego_pose of the next 6 keyframes
@@ -94,7 +94,7 @@ import numpy as np
 import torch
 
 from data import ATTRIBUTE_NAMES, F32
-from targets import (LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, OCC_FRAMES, PLAN_STEPS, driving_command,
+from targets import (LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, OCC_GT_FRAMES, PLAN_STEPS, driving_command,
                      map_vectors, overlap_filter, rasterize_lines, rasterize_polygons, subtract_holes, to_ego)
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -768,7 +768,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
                 fut[n, j] = (inv[:3, :3] @ a["translation"] + inv[:3, 3])[:2]
                 fut_ok[n, j] = True
         occ = [self._occ_boxes(chain[k + j], inv) if k + j < len(chain) else
-               (torch.zeros(0, 7), torch.zeros(0, dtype=torch.int64)) for j in range(OCC_FRAMES)]
+               (torch.zeros(0, 7), torch.zeros(0, dtype=torch.int64)) for j in range(OCC_GT_FRAMES)]
         ego = np.zeros((PLAN_STEPS, 2))
         ego_ok = np.arange(1, PLAN_STEPS + 1) + k < len(chain)
         for j in np.flatnonzero(ego_ok):
@@ -779,7 +779,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "future_valid": torch.from_numpy(fut_ok),
             "occ_boxes": [b for b, _ in occ],
             "occ_ids": [i for _, i in occ],
-            "occ_valid": torch.from_numpy(k + np.arange(OCC_FRAMES) < len(chain)),
+            "occ_valid": torch.from_numpy(k + np.arange(OCC_GT_FRAMES) < len(chain)),
             "ego_future": torch.from_numpy(ego.astype(F32)),
             "ego_future_valid": torch.from_numpy(ego_ok),
             "command": torch.tensor(driving_command(ego, ego_ok), dtype=torch.int64),

@@ -648,8 +648,9 @@ def test_future_centres_occupancy_and_masks_of_hand_agents():
     np.testing.assert_allclose(tg["future_centres"].numpy()[:, valid], want[:, valid], atol=2e-3)
     assert (tg["future_centres"].numpy()[:, ~valid] == 0).all()
     np.testing.assert_allclose(tg["boxes"][:, :2].numpy(), to_ego(pose, np.c_[pos + vel, np.zeros(4)])[:, :2], atol=2e-3)
-    assert tg["occ_valid"].tolist() == [True] * 5
-    for f, (b, ids) in enumerate(zip(tg["occ_boxes"], tg["occ_ids"])):
+    assert tg["occ_valid"].tolist() == [True] * 6 + [False]                 # t = 1.0 .. 4.0 s, the scene ends at 3.5 s
+    assert len(tg["occ_boxes"][6]) == len(tg["occ_ids"][6]) == 0
+    for f, (b, ids) in enumerate(zip(tg["occ_boxes"][:6], tg["occ_ids"][:6])):
         assert ids.tolist() == [0, 2, 3]
         c = to_ego(pose, np.c_[pos[[0, 2, 3]] + vel[[0, 2, 3]] * (1.0 + 0.5 * f), np.zeros(3)])
         np.testing.assert_allclose(b[:, :2].numpy(), c[:, :2], atol=2e-3)
@@ -657,8 +658,8 @@ def test_future_centres_occupancy_and_masks_of_hand_agents():
         heading = np.array([math.pi, 0.0, 0.0])                            # the oncoming car faces -x
         np.testing.assert_allclose(np.cos(b[:, 6].numpy() - (heading - pose[2])), 1, atol=1e-6)
     late = scene_targets(wd, SHORT, 6)
-    assert late["occ_valid"].tolist() == [True, True, False, False, False]
-    assert [len(b) for b in late["occ_boxes"][2:]] == [0, 0, 0] and late["future_valid"].sum(1).max() == 1
+    assert late["occ_valid"].tolist() == [True, True] + [False] * 5
+    assert [len(b) for b in late["occ_boxes"][2:]] == [0] * 5 and late["future_valid"].sum(1).max() == 1
     assert late["ego_future_valid"].tolist() == [True] + [False] * 5
     assert wd.attributes_at(1.0)[[0, 1, 2, 3]].tolist() == [ATTR.index(a) for a in (
         "vehicle.moving", "pedestrian.moving", "cycle.with_rider", "vehicle.parked")]
@@ -711,7 +712,7 @@ def test_targets_of_drawn_scenes_match_the_world():
                     np.testing.assert_allclose(tg["future_centres"][:, j].numpy(), c, atol=1e-4)
             v_ego = to_ego((0, 0, pose[2]), np.c_[wd.velocity_at(t)[ids], np.zeros(K)])[:, :2]
             np.testing.assert_allclose(tg["boxes"][:, 7:9].numpy(), v_ego, atol=1e-4)
-            for f in range(5):
+            for f in range(7):
                 tf = t + 0.5 * f
                 assert tg["occ_valid"][f] == (tf <= 9.5 + 1e-9)
                 occ, oid = tg["occ_boxes"][f].numpy(), tg["occ_ids"][f].numpy()
@@ -733,9 +734,14 @@ def test_targets_of_drawn_scenes_match_the_world():
             assert tg["map_masks"].dtype == torch.bool and (tg["map_masks"].numpy() == want).all()
             assert tg["map_masks"][0].any()                               # the ego stands on the road
     batch = collate([ds[0], ds[1]])
+    for b in range(2):                                    # the sample's world pose: ego frame t -> the scene frame
+        s, k = ds.sample_keyframe(b)
+        x, y, yaw = ds.world(s).ego_pose(0.5 * k)
+        want = np.array([[np.cos(yaw), -np.sin(yaw), 0, x], [np.sin(yaw), np.cos(yaw), 0, y], [0, 0, 1, 0], [0, 0, 0, 1]])
+        np.testing.assert_allclose(batch["ego_to_global"][b].numpy(), want, atol=1e-4)
     assert batch["map_masks"].shape == (2, 5, 32, 32) and batch["ego_future"].shape == (2, 6, 2)
-    assert batch["command"].shape == (2,) and batch["occ_valid"].shape == (2, 5)
-    assert len(batch["occ_boxes"]) == 2 and len(batch["occ_boxes"][0]) == 5 and len(batch["future_centres"]) == 2
+    assert batch["command"].shape == (2,) and batch["occ_valid"].shape == (2, 7)
+    assert len(batch["occ_boxes"]) == 2 and len(batch["occ_boxes"][0]) == 7 and len(batch["future_centres"]) == 2
 
 
 def test_image_ground_colour_matches_the_drivable_raster():

@@ -722,16 +722,16 @@ def test_track_ids_and_futures_are_the_synthetic_agents_annotation_chains(nus_ro
 
 def test_occupancy_boxes_are_the_vehicles_of_the_next_keyframes_in_the_current_frame(nus_root, nus_synth):
     """occ_boxes[j]: the vehicle agents (car, truck, cyclist: no pedestrians) annotated at keyframe k + j,
-    j = 0 .. 4, as x, y, z, l, w, h, yaw in the current ego frame, ids their track ids; frames past the
+    j = 0 .. 6, as x, y, z, l, w, h, yaw in the current ego frame, ids their track ids; frames past the
     scene end are empty and occ_valid False."""
     ds = nus_reader(nus_root, history=0, n_future=0)
     for i in (0, len(ds) - 3):                                        # scene 0 from its start; scene 1 near its end
         s, k = ds.index_frame[i]
         wd, smp = nus_synth.world(s), ds[i]
         chains, pose = nus_annotated(wd, NUS_N_KF[s]), wd.ego_pose(0.5 * k)
-        assert smp["occ_valid"].tolist() == [k + j < NUS_N_KF[s] for j in range(5)]
+        assert smp["occ_valid"].tolist() == [k + j < NUS_N_KF[s] for j in range(7)]
         track = dict(zip(nus_box_agents(smp["boxes"], wd, 0.5 * k).tolist(), smp["track_ids"].tolist()))
-        for j in range(5):
+        for j in range(7):
             got, ids = smp["occ_boxes"][j].double().numpy(), smp["occ_ids"][j]
             want = [a for a, ks in chains.items() if k + j in ks and wd.label[a] != 2]
             assert got.shape == (len(want), 7) and ids.shape == (len(want),) and ids.dtype == torch.int64
