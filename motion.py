@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from detect import MIN_RECALL, N_RECALL, bev_at, calc_tp, cummean, devkit_order
+from detect import N_RECALL, bev_at, calc_tp, cummean, devkit_order
 from targets import MOTION_STEPS
 
 MOTION_DT = 0.5                       # s between future steps (2 Hz)
@@ -77,6 +77,8 @@ class MotionHead(nn.Module):
         return xy[:, :, None, None] + off.cumsum(3)                               # (B, A, K, T, 2)
 
     def forward(self, agent_feat, agent_state, bev, pc_range, agent_mask=None, map_probs=None):
+        if agent_feat.dim() != 3:
+            raise ValueError(f"MotionHead: expected agent_feat (B, A, {self.dim}), got {tuple(agent_feat.shape)}")
         B, A = agent_feat.shape[:2]
         if agent_feat.shape != (B, A, self.dim) or agent_state.shape != (B, A, self.state_dim):
             raise ValueError(f"MotionHead: expected agent_feat (B, A, {self.dim}) and agent_state "
@@ -88,11 +90,13 @@ class MotionHead(nn.Module):
                              f"{'None' if self.map_dim == 0 else f'({B}, {self.map_dim}, Hm, Wm)'}, got "
                              f"{None if map_probs is None else tuple(map_probs.shape)}")
         if map_probs is not None and (map_probs.dim() != 4 or map_probs.shape[:2] != (B, self.map_dim)):
-            raise ValueError(f"MotionHead: expected map_probs ({B}, {self.map_dim}, Hm, Wm), got {tuple(map_probs.shape)}")
+            raise ValueError(f"MotionHead: expected map_probs ({B}, {self.map_dim}, Hm, Wm), got "
+                             f"{tuple(map_probs.shape)}")
         mask = torch.ones(B, A, dtype=torch.bool, device=bev.device) if agent_mask is None else agent_mask.bool()
         if mask.shape != (B, A):
             raise ValueError(f"MotionHead: expected agent_mask ({B}, {A}), got {tuple(mask.shape)}")
-        for name, t in (("agent_feat", agent_feat), ("agent_state", agent_state), ("bev", bev), ("map_probs", map_probs)):
+        inputs = (("agent_feat", agent_feat), ("agent_state", agent_state), ("bev", bev), ("map_probs", map_probs))
+        for name, t in inputs:
             if t is not None:
                 _finite(f"MotionHead {name}", t)
         m = mask[..., None].to(agent_feat.dtype)
@@ -119,8 +123,8 @@ class MotionHead(nn.Module):
         return {"traj": traj * m[..., None, None], "logits": logits * m}
 
 
-def _forecast_dists(traj, future, valid):
-    """traj (.., K, T, 2), future (.., T, 2), valid (.., T) -> L2 per mode and step (.., K, T)."""
+def _forecast_dists(traj, future):
+    """traj (.., K, T, 2), future (.., T, 2) -> L2 per mode and step (.., K, T)."""
     return torch.linalg.vector_norm(traj - future[..., None, :, :], dim=-1)
 
 
@@ -152,7 +156,7 @@ def motion_loss(pred, gt_future, gt_valid, agent_mask, w_reg=0.5, w_cls=0.5, w_f
     n_valid = valid.sum(-1)                                                       # (B, A)
     has = n_valid > 0
     w = has.to(traj.dtype) / has.sum().clamp(min=1)                               # per-agent weight, sums to 1
-    d = _forecast_dists(traj, gt_future, valid) * valid[:, :, None]               # (B, A, K, T)
+    d = _forecast_dists(traj, gt_future) * valid[:, :, None]               # (B, A, K, T)
     # traj_loss.py:97-121 (min_ade): mean L2 over valid steps, argmin over modes
     ade_k = d.sum(-1) / n_valid[..., None].clamp(min=1)                           # (B, A, K)
     ade, best = ade_k.min(-1)                                                     # (B, A)
@@ -307,14 +311,15 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0):
       "epa":        centre < dist_th and traj_fde < 2 m (evaluate_epa, :640-708);
     greedy score-ordered matching within a sample (_match); per match forecast_errors (a GT without future: 0
     error; it fails the traj_fde gate, so it is never an EPA hit); minADE, minFDE, MR = calc_tp of their running
-    means on the recall curve (_curve; 1 where the matching has no match or never reaches recall 0.1).
+    means on the recall curve (_curve); as in UniAD, 1 where the matching has no match or never reaches recall 0.1.
       EPA = (hits - 0.5 FP) / (N_GT + 1e-5) (nuscenes_eval_motion.py:666): hits = the "epa" matches, FP = the
     unmatched predictions of the group in the "standard" (plain detection) matching at dist_th, all scores
     counted; FP = 0 where that matching has no match at all (eval_utils.py:671-672 returns 0 counts), so a group
     without any match gets 0, never below. EPA is one number per group, repeated in each table.
-    The headline table is "standard": UniAD's motion numbers (Table VI's minADE / minFDE / MR) are the
-    TP errors of the plain 2 m detection matching, the first table its evaluation prints; "motion_map" and "epa"
-    gate matches on the forecast itself. Returns dict(standard={group: dict(minADE, minFDE, MR, EPA, n_gt,
+    The headline table is "standard" (which of the three a paper quotes is not established): its matching is the
+    plain 2 m detection matching, independent of the forecast, and it is the first table UniAD's evaluation
+    prints; "motion_map" and "epa" admit only matches whose forecast already has FDE < 2 m, so their minADE /
+    minFDE / MR average over the good forecasts alone and flatter a poor forecaster. Returns dict(standard={group: dict(minADE, minFDE, MR, EPA, n_gt,
     n_match, n_fp)}, motion_map=..., epa=...); a group without GT is None."""
     groups = dict(MOTION_GROUPS if groups is None else groups)
     if len(preds) != len(gts) or not len(gts):

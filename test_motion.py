@@ -119,6 +119,8 @@ def test_head_rejects_bad_input():
     head = MotionHead(16, hidden=32)
     with pytest.raises(ValueError, match="agent_state"):
         head(feat, state[..., :7], bev, PC)
+    with pytest.raises(ValueError, match="agent_feat"):
+        head(feat[0], state, bev, PC)
     with pytest.raises(ValueError, match="bev"):
         head(feat, state, bev[:, :8], PC)
     with pytest.raises(ValueError, match="agent_mask"):
@@ -206,7 +208,8 @@ def test_loss_gradient_finite_at_the_exact_answer():
 
 def test_loss_rejects_bad_input():
     pred = {"traj": torch.zeros(1, 2, 3, 12, 2), "logits": torch.zeros(1, 2, 3)}
-    gt, valid, mask = torch.zeros(1, 2, 12, 2), torch.ones(1, 2, 12, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool)
+    gt, valid = torch.zeros(1, 2, 12, 2), torch.ones(1, 2, 12, dtype=torch.bool)
+    mask = torch.ones(1, 2, dtype=torch.bool)
     with pytest.raises(ValueError, match="gt_future"):
         motion_loss(pred, gt[:, :, :6], valid, mask)
     with pytest.raises(ValueError, match="logits"):
@@ -491,6 +494,9 @@ def test_evaluate_rejects_bad_input():
         evaluate_motion([p], [{k: v for k, v in g.items() if k != "future_valid"}])
     with pytest.raises(ValueError, match="future"):
         evaluate_motion([p], [dict(g, future=g["future"][:, :6])])
+    with pytest.raises(ValueError, match="in both"):
+        evaluate_motion([p], [g], groups={"car": (0, 1, 3), "vehicle": (1,), "pedestrian": (2,)})
+    assert evaluate_motion([p], [g], groups={"all": (0, 1, 2, 3)})["standard"]["all"]["n_match"] == 2
     # an empty sample is fine: no predictions there
     empty = pred_sample(np.zeros((0, 2)), [], [], np.zeros((0, 1, 12, 2)))
     assert evaluate_motion([p, empty], [g, g])["standard"]["car"]["n_match"] == 2
