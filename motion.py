@@ -358,7 +358,9 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0):
             for v in variants:
                 out[v][name] = None
             continue
+        # eval_utils.py:671-672: a detection matching without any match returns 0 FP
         det_fp = res["standard"]["n_fp"] if res["standard"]["n_match"] else 0
+        # nuscenes_eval_motion.py:666: EPA = (forecast hits - 0.5 detection FP) / (N_GT + 1e-5)
         epa = (res["epa"]["n_match"] - EPA_FP_WEIGHT * det_fp) / (n_gt + 1e-5)
         for v in variants:
             out[v][name] = {"minADE": res[v]["minADE"], "minFDE": res[v]["minFDE"], "MR": res[v]["MR"],
