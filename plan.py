@@ -83,7 +83,8 @@ class PlanHead(nn.Module):
             if agent_mask is None:
                 agent_mask = torch.ones(B, A, dtype=torch.bool, device=bev.device)
             if agent_mask.shape != (B, A) or agent_mask.dtype != torch.bool:
-                raise ValueError(f"agent_mask: expected bool ({B}, {A}), got {agent_mask.dtype} {tuple(agent_mask.shape)}")
+                raise ValueError(f"agent_mask: expected bool ({B}, {A}), got {agent_mask.dtype} "
+                                 f"{tuple(agent_mask.shape)}")
         # BEV tokens plus an encoding of the cell centres, normalised to [-1, 1] (x, y)
         xs = (torch.arange(W, device=bev.device, dtype=bev.dtype) + 0.5) / W * 2 - 1
         ys = (torch.arange(H, device=bev.device, dtype=bev.dtype) + 0.5) / H * 2 - 1
@@ -91,7 +92,7 @@ class PlanHead(nn.Module):
         pos = self.bev_pos(torch.stack([xx, yy], -1).reshape(H * W, 2))               # (HW, hidden)
         tokens = self.bev_proj(bev.flatten(2).transpose(1, 2)) + pos                   # (B, HW, hidden)
         if agent_feat is not None:
-            agents = torch.cat([self.null_agent.expand(B, 1, -1), self.agent_proj(agent_feat)], 1)   # (B, 1 + A, hidden)
+            agents = torch.cat([self.null_agent.expand(B, 1, -1), self.agent_proj(agent_feat)], 1)  # (B, 1+A, hidden)
             pad = torch.cat([torch.zeros(B, 1, dtype=torch.bool, device=bev.device), ~agent_mask], 1)
         q = (self.ego_query + self.navi_embed(command))[:, None]                       # (B, 1, hidden)
         for i, attn in enumerate(self.bev_attn):
@@ -106,12 +107,13 @@ class PlanHead(nn.Module):
 
 class EgoStatusMLP(nn.Module):
     """The ego-status shortcut: waypoints from the current (vx, vy, ax, ay, yaw_rate) and the command alone,
-    never the sensors (an MLP on ego status rivals the planners that see them)."""
+    never the sensors (on nuScenes an MLP on ego status alone is competitive with planners that see them)."""
 
     def __init__(self, state_dim=5, steps=6, n_commands=3, hidden=64):
         super().__init__()
         if steps < 1 or n_commands < 1 or state_dim < 1:
-            raise ValueError(f"EgoStatusMLP: expected steps, n_commands, state_dim >= 1, got {steps}, {n_commands}, {state_dim}")
+            raise ValueError(f"EgoStatusMLP: expected steps, n_commands, state_dim >= 1, got {steps}, {n_commands}, "
+                             f"{state_dim}")
         self.state_dim, self.steps, self.n_commands = state_dim, steps, n_commands
         self.inp = nn.Linear(state_dim, hidden)
         self.navi_embed = nn.Embedding(n_commands, hidden)
@@ -171,6 +173,7 @@ def plan_loss(pred, gt, valid, boxes=None, box_mask=None, gt_yaw=None, col_weigh
         yaw = pred.new_zeros(B, T) if gt_yaw is None else gt_yaw
         if yaw.shape != (B, T):
             raise ValueError(f"gt_yaw: expected ({B}, {T}), got {tuple(yaw.shape)}")
+        _check_finite("gt_yaw", yaw)
         if len(deltas) != len(weights):
             raise ValueError(f"deltas, weights: expected equal lengths, got {len(deltas)} and {len(weights)}")
 
@@ -262,7 +265,8 @@ def plan_from_counts(counts, definition="uniad"):
         raise ValueError(f"definition: expected one of {tuple(DEFINITIONS)}, got {definition!r}")
     l2, col = np.asarray(counts["l2"], np.float64), np.asarray(counts["col"])
     if l2.ndim != 2 or col.shape != l2.shape or l2.shape[1] <= max(REPORT_STEPS):
-        raise ValueError(f"counts: expected l2 and col (N, T >= {max(REPORT_STEPS) + 1}), got {l2.shape} and {col.shape}")
+        raise ValueError(f"counts: expected l2 and col (N, T >= {max(REPORT_STEPS) + 1}), got {l2.shape} and "
+                         f"{col.shape}")
     if not len(l2):
         raise ValueError("counts: expected at least one sample, got none")
     out = {"definition": DEFINITIONS[definition], "n": len(l2)}
