@@ -33,7 +33,8 @@ def _conv_bn_relu(c_in, c_out):
 
 
 class MapHead(nn.Module):
-    """conv3x3 at the BEV resolution -> bilinear resize to out_hw (any ratio, per axis) -> conv3x3 ->
+    """Dense per-class map segmentation (BEVFusion / ST-P3 style) in place of UniAD's Panoptic SegFormer queries:
+    conv3x3 at the BEV resolution -> bilinear resize to out_hw (any ratio, per axis) -> conv3x3 ->
     conv1x1 to n_classes logits. forward(bev (B, dim, H, W)) -> (B, n_classes, Ho, Wo)."""
 
     def __init__(self, dim, out_hw, n_classes=len(MAP_CLASSES), hidden=32):

@@ -1,7 +1,7 @@
 """Future instance occupancy: UniAD's OccFormer task in miniature, its targets, loss, decoding, a
 constant-velocity baseline and UniAD's metrics (IoU and VPQ, near and far).
 
-    bev (B, C, H, W), agent_feat (B, A, C) (detect.bev_at at each track's centre), agent_pos (B, A, 2)
+    bev (B, C, H, W), agent_feat (B, A, C) (detect.bev_at at each track's centre), agent_pos (B, A, 2) (grid_pos)
         --> OccHead --> mask logits (B, A, F, Ho, Wo), F = OCC_FRAMES (the current frame + 4 future, 0 to 2 s)
         --> decode_occupancy: sigmoid x track score, max over agents > 0.1, argmax agent's id --> (F, Ho, Wo)
         --> OccMetrics: IoU and VPQ in percent over the near (central 30 %) and far (whole grid) regions

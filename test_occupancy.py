@@ -239,6 +239,7 @@ def test_near_and_far_crop_before_matching_on_a_non_square_grid():
     hw = (24, 40)
     assert near_region(hw) == (8, 16, 14, 26)
     assert near_region((200, 200)) == (70, 130, 70, 130) and near_region((64, 64)) == (22, 42, 22, 42)
+    assert near_region((14, 64)) == (5, 9, 22, 42)          # 14: 4.9 rounds to 5, 4 cells (0.3 x 14 = 4.2)
     gt = inst(hw, 1, (0, 1, 10, 12, 12, 18), (0, 2, 0, 2, 0, 4))          # id 1 straddles the near edge (col 14)
     pred = inst(hw, 1, (0, 9, 10, 12, 14, 18))                             # only id 1's near part
     m = OccMetrics((-16.0, -9.6, -2.0, 16.0, 9.6, 4.0), hw, n_frames=1)
