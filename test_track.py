@@ -248,7 +248,7 @@ def test_lsap_is_min_cost_against_brute_force():
     import itertools
     rng = np.random.default_rng(0)
     for _ in range(60):
-        r, c = rng.integers(1, 5, 2)
+        r, c = (int(v) for v in rng.integers(1, 5, 2))
         m = rng.random((r, c)) if rng.random() < 0.5 else rng.integers(0, 3, (r, c)).astype(np.float64)
         rows, cols = track._lsap(m)
         assert len(rows) == min(r, c) and len(set(rows)) == len(set(cols)) == min(r, c)
