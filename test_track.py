@@ -67,7 +67,8 @@ def ids_by_name(outs, names):
 
 def test_tracker_hand_scenario_ids_scores_feats():
     dets, names, c2p = scenario(EGO_1)
-    feats = [torch.arange(len(d["scores"]) * 3, dtype=torch.float32).reshape(-1, 3) + 100 * f for f, d in enumerate(dets)]
+    feats = [torch.arange(len(d["scores"]) * 3, dtype=torch.float32).reshape(-1, 3) + 100 * f
+             for f, d in enumerate(dets)]
     outs = track_scene(Tracker(CLASSES), dets, c2p, DT, feats)
     assert ids_by_name(outs, names) == EXPECTED
     for o, d, ft in zip(outs, dets, feats):
@@ -168,8 +169,10 @@ def frames(xs, ids, scores=None, label=CAR):
 
 def test_interpolation_reversed_weights():
     # a GT track at x = 0 (f0) and x = 3 (f3): the devkit fills f1, f2 with 2, 1 (loaders.py:85)
-    G = [(np.array([[0.0, 0.0]]), np.array([0]), np.array([7]), None), (np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), None),
-         (np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), None), (np.array([[3.0, 0.0]]), np.array([0]), np.array([7]), None)]
+    def frame(x):
+        return (np.array([[x, 0.0]]), np.array([0]), np.array([7]), None) if x is not None else \
+            (np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), None)
+    G = [frame(0.0), frame(None), frame(None), frame(3.0)]
     filled = track._interpolate(G, [0, 1, 2, 3])
     assert [f[0][:, 0].tolist() for f in filled] == [[0.0], [2.0], [1.0], [3.0]]
     # through the metric: predictions at 2, 1 in the gap sit exactly on the interpolated GT (MOTP 0);

@@ -150,7 +150,7 @@ class Tracker:
         m = track_of >= 0
         tb[track_of[m]], score[track_of[m]] = b[m], s[m]
         tb[free, :2] += tb[free, 7:9] * dt
-        misses = np.where(score >= self.new_score, 0, self.misses + (score < self.miss_score))
+        misses = np.where(score >= self.new_score, 0, self.misses + ((score < self.miss_score) | free))
         feats_t = self.feats
         if feats is not None:
             feats_t = feats.new_zeros((len(tb), feats.shape[1])) if feats_t is None else feats_t.clone()
