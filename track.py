@@ -22,7 +22,7 @@ import torch
 
 from detect import NUSCENES_NAME, _np, matrix_to_quat
 
-# UniAD life cycle (cfg2:110-111; tracker.py:16-41): a track is born at score >= 0.4; a live track scoring
+# UniAD life cycle (stage2_e2e/base_e2e.py:110-111; track_head_plugin/tracker.py:16-41): a track is born at score >= 0.4; a live track scoring
 # < 0.35 counts a miss (a score >= 0.4 clears the count); it dies at 5 misses; output = id >= 0, score >= 0.35
 NEW_SCORE, MISS_SCORE, MAX_MISSES = 0.4, 0.35, 5
 # CenterPoint's matching distance per class, m (pub_tracker.py NUSCENE_CLS_VELOCITY_ERROR: the 99.9th
@@ -184,6 +184,8 @@ def track_scene(tracker, dets_per_frame, cur_to_prev_per_frame, dt, feats_per_fr
     """Runs tracker over one scene (after reset): step f gets dets_per_frame[f], cur_to_prev_per_frame[f]
     (ignored at f = 0), dt (seconds; one number or one per frame) and frame = f. -> list of step outputs."""
     F = len(dets_per_frame)
+    if F == 0:
+        raise ValueError("dets_per_frame: expected at least one frame, got none")
     dts = [dt] * F if np.ndim(dt) == 0 else list(dt)
     feats = [None] * F if feats_per_frame is None else list(feats_per_frame)
     if not (len(cur_to_prev_per_frame) == len(dts) == len(feats) == F):
