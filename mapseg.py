@@ -117,6 +117,13 @@ def map_iou_per_sample(pred, gt):
     return inter, union
 
 
+def iou_from_counts(inter, union):
+    """Summed map_iou_per_sample counts (5,) -> {lanes, drivable, divider, crossing, contour}: Sigma inter /
+    Sigma union, None for a class with Sigma union = 0 (absent from GT and prediction alike)."""
+    out = {k: (float(inter[i] / union[i]) if union[i] > 0 else None) for i, k in enumerate(IOU_KEYS)}
+    return {k: out[k] for k in ("lanes",) + MAP_CLASSES}
+
+
 class MapIoU:
     """UniAD's map IoU over a validation set (panseg_head.py:1024-1038, nuscenes_e2e_dataset.py:1064-1090):
     per class, sum of intersections / sum of unions over all samples (not a mean of per-sample IoUs), as a
@@ -142,9 +149,7 @@ class MapIoU:
     def compute(self):
         if self.n == 0:
             raise ValueError("MapIoU.compute: expected at least one sample, got an empty validation set")
-        out = {k: (float(self.inter[i] / self.union[i]) if self.union[i] > 0 else None)
-               for i, k in enumerate(IOU_KEYS)}
-        out = {k: out[k] for k in ("lanes",) + MAP_CLASSES}
+        out = iou_from_counts(self.inter, self.union)
         out["absent"] = [k for i, k in enumerate(IOU_KEYS) if self.union[i] == 0]
         out["gt_absent"] = [k for i, k in enumerate(IOU_KEYS) if self.gt_count[i] == 0]
         return out

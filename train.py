@@ -81,6 +81,8 @@ class TrainConfig:
     table: str = ""                  # a table of ablate.TABLES: component, radar_encoder, tsa, rendering, history
     det_steps: int = 0               # detection finetuning steps per row (0 = as many as pretraining)
     det_boot: int = 2000             # bootstrap resamples of the detection differences (mAP recomputed on each)
+    # downstream.py
+    plan_metric: str = "uniad"       # planning L2 / collision: "uniad" (value at t) | "stp3" (mean up to t)
 
 
 # The paper's recipe (Sec. 4.1.2): AdamW, lr 2e-4, 24 epochs, 8 GPUs x 1 sample; the ablation setting adds the
@@ -99,7 +101,8 @@ PRETRAIN_BUDGET = {"tiny": dict(batch_size=2, steps=120, lr=6e-3), "paper": PAPE
 CAMERA_ONLY = dict(modality="camera", rendering="latent", radar_prime=False, temporal_gate=False)
 SCRIPT_FLAGS = {"train.py": ("stop_at", "seeds"),
                 "finetune.py": ("label_fraction", "label_efficiency", "backbone_lr_mult"),
-                "ablate.py": ("table", "seeds", "det_steps", "det_boot")}
+                "ablate.py": ("table", "seeds", "det_steps", "det_boot"),
+                "downstream.py": ("table", "seeds", "det_boot", "plan_metric")}
 
 
 # --------------------------------------------------------------------------- command line
@@ -189,11 +192,11 @@ def validate_args(tc, cfg, over=(), script="train.py"):
                          f"(run one seed for those)")
     if tc.init and not os.path.isfile(tc.init):
         raise SystemExit(f"--init {tc.init}: no such file (expected a checkpoint written by train.py)")
-    if tc.init and script != "finetune.py" and not tc.eval_only:
+    if tc.init and script not in ("finetune.py", "downstream.py") and not tc.eval_only:
         raise SystemExit("--init: pretraining starts from scratch and does not read --init (it is for --eval_only "
                          "and finetune.py); --resume continues a run from --out_dir, --img_ckpt initialises "
                          "the image encoder")
-    if tc.init and script == "finetune.py" and not tc.eval_only:
+    if tc.init and script in ("finetune.py", "downstream.py") and not tc.eval_only:
         load_checkpoint(tc.init, flag="--init")          # a pretraining checkpoint, else a one-line error
     if script == "finetune.py" and tc.eval_only and not tc.init:
         raise SystemExit("finetune.py --eval_only needs --init CKPT (a ckpt_detect.pt written by finetune.py)")
@@ -204,6 +207,8 @@ def validate_args(tc, cfg, over=(), script="train.py"):
         if not found:
             raise SystemExit(f"--resume: no checkpoint (ckpt*.pt) in {tc.out_dir} to resume from; drop --resume "
                              f"to start a new run, or pass the --out_dir of the interrupted run")
+    if tc.plan_metric not in ("uniad", "stp3"):
+        raise SystemExit(f"--plan_metric: expected uniad (value at t) or stp3 (mean up to t), got {tc.plan_metric!r}")
     return cfg, notes
 
 

@@ -1,0 +1,151 @@
+"""The driving stack on the CRISP backbone: UniAD's chain of heads in miniature.
+
+    B_t^fused = CRISP backbone (camera branch, radar encoder, BEV encoder; no decoder)
+      -> detection (detect.CenterHead) -> tracking (track.Tracker, through a scene in time order)
+      -> per tracked agent: its BEV feature at its centre (detect.bev_at), carried with its track
+      -> map segmentation (mapseg.MapHead) on B_t^fused
+      -> motion forecasting (motion.MotionHead: agent feature + BEV + the map head's probabilities)
+      -> future occupancy (occupancy.OccHead: one mask per tracked vehicle, 5 frames)
+      -> planning (plan.PlanHead: ego query + command over the BEV and the agents)
+
+UniAD trains the chain end to end with track queries; in miniature the heads are trained jointly with the
+backbone on ground-truth agents (teacher forcing: the agent feature is read at each GT box centre, the agent
+state is the GT box), and at inference they run on the tracker's agents. docs/differences.md lists this.
+Loss (DownstreamConfig's weights, all 1 unless stated; not tuned):
+    L = L_det + w_map L_map + w_motion L_motion + w_occ L_occ + w_plan L_plan
+"""
+from dataclasses import dataclass
+from typing import Tuple
+
+import torch
+import torch.nn as nn
+
+from crisp import CRISPConfig
+from detect import CRISPDetector, bev_at, decode
+from track import Tracker
+from mapseg import MapHead, decode_map, map_loss
+from motion import MotionHead, agent_state, motion_loss
+from occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_loss
+from plan import PlanHead, plan_loss
+from targets import MAP_CLASSES
+
+VEHICLE_LABELS = (0, 1, 3)       # car, truck, cyclist: the occupancy classes (UniAD: the vehicle classes)
+
+
+@dataclass
+class DownstreamConfig:
+    down_hw: Tuple[int, int] = (64, 64)   # map / occupancy / collision grid over pc_range (tiny: 0.8 m cells)
+    w_map: float = 1.0
+    w_motion: float = 0.1                 # the motion loss is in metres (ADE of 6 s futures): scaled to ~1
+    w_occ: float = 1.0
+    w_plan: float = 0.5                   # masked L2 of 3 s of waypoints, metres
+    score_thresh: float = 0.1             # decoded detections handed to the tracker
+    new_score: float = 0.4                # the tracker's life cycle: UniAD's birth and miss scores (track.py)
+    miss_score: float = 0.35
+
+
+def pad_agents(rows, width):
+    """list of B tensors (K_b, *width) -> (B, A, *width) zero-padded, mask (B, A) bool; A = max(1, max K_b)
+    (one padded agent when no sample has any, so the heads see a non-empty set)."""
+    B, A = len(rows), max([1] + [len(r) for r in rows])
+    ref = next((r for r in rows if len(r)), None)
+    dtype = ref.dtype if ref is not None else torch.float32
+    device = ref.device if ref is not None else "cpu"
+    out = torch.zeros((B, A) + tuple(width), dtype=dtype, device=device)
+    mask = torch.zeros(B, A, dtype=torch.bool, device=device)
+    for b, r in enumerate(rows):
+        if len(r):
+            out[b, :len(r)] = r
+            mask[b, :len(r)] = True
+    return out, mask
+
+
+class CRISPStack(nn.Module):
+    """CRISPDetector (backbone + CenterHead) + the map, motion, occupancy and planning heads."""
+
+    def __init__(self, cfg: CRISPConfig, class_names, dc: DownstreamConfig = DownstreamConfig()):
+        super().__init__()
+        self.cfg, self.dc, self.class_names = cfg, dc, tuple(class_names)
+        self.detector = CRISPDetector(cfg, class_names=class_names)
+        self.map = MapHead(cfg.dim, dc.down_hw, n_classes=len(MAP_CLASSES))
+        self.motion = MotionHead(cfg.dim, map_dim=len(MAP_CLASSES))
+        self.occ = OccHead(cfg.dim, dc.down_hw, n_frames=OCC_FRAMES)
+        self.plan = PlanHead(cfg.dim)
+
+    def load_pretrained(self, path):
+        return self.detector.load_pretrained(path)
+
+    def tracker(self):
+        """A fresh track.Tracker with this stack's life-cycle scores (one per scene)."""
+        return Tracker(self.class_names, new_score=self.dc.new_score, miss_score=self.dc.miss_score)
+
+    def _heads(self, bev, xy, state, mask, command):
+        """The heads after detection, on agents at xy (B, A, 2) with box states `state` (B, A, 8)."""
+        pr = self.cfg.pc_range
+        feat = bev_at(bev, xy, pr)                                              # (B, A, C)
+        map_logits = self.map(bev)                                              # (B, 4, Hm, Wm)
+        mot = self.motion(feat, state, bev, pr, mask, map_probs=torch.sigmoid(map_logits))
+        occ_logits = self.occ(feat, bev)                                        # (B, A, F, Hm, Wm)
+        way = self.plan(bev, command, feat, mask)                               # (B, 6, 2)
+        return feat, map_logits, mot, occ_logits, way
+
+    def loss(self, batch):
+        """Joint loss on ground-truth agents (teacher forcing); returns the terms with "loss" the total."""
+        pr, dc = self.cfg.pc_range, self.dc
+        bev = self.detector.crisp.backbone(batch)
+        out = {"det": self.detector.loss(batch, self.detector.head(bev))["loss"]}
+        boxes, mask = pad_agents(batch["boxes"], (9,))                          # (B, A, 9)
+        _, map_logits, mot, occ_logits, way = self._heads(bev, boxes[..., :2], agent_state(boxes), mask,
+                                                           batch["command"])
+        out["map"] = map_loss(map_logits, batch["map_masks"][:, :len(MAP_CLASSES)])["loss"]
+        fut, _ = pad_agents(batch["future_centres"], (mot["traj"].shape[-2], 2))
+        fut_ok, _ = pad_agents(batch["future_valid"], (mot["traj"].shape[-2],))
+        out["motion"] = motion_loss(mot, fut, fut_ok, mask)["loss"]
+        # occupancy targets: each GT vehicle's footprint in frames 0..4, by its instance id
+        labels, _ = pad_agents(batch["labels"], ())
+        ids, _ = pad_agents(batch["track_ids"], ())
+        veh = mask & torch.isin(labels, torch.tensor(VEHICLE_LABELS, device=labels.device))
+        tgt = torch.zeros(occ_logits.shape, dtype=torch.bool, device=bev.device)
+        for b in range(len(batch["boxes"])):
+            a = int(mask[b].sum())
+            if a:
+                m = agent_masks(batch["occ_boxes"][b][:OCC_FRAMES], batch["occ_ids"][b][:OCC_FRAMES], ids[b, :a],
+                                pr, dc.down_hw)
+                tgt[b, :a] = torch.as_tensor(m, device=bev.device)
+        out["occ"] = occ_loss(occ_logits, tgt, veh, batch["occ_valid"][:, :OCC_FRAMES])["loss"]
+        out["plan"] = plan_loss(way, batch["ego_future"], batch["ego_future_valid"])["loss"]
+        out["loss"] = (out["det"] + dc.w_map * out["map"] + dc.w_motion * out["motion"] + dc.w_occ * out["occ"]
+                       + dc.w_plan * out["plan"])
+        return out
+
+    @torch.no_grad()
+    def infer(self, batch, tracker, cur_to_prev, dt, frame=None):
+        """One frame of one scene (batch of 1, frames in time order): detect, track, then the heads on the
+        tracked agents. tracker: a track.Tracker reset at the scene's start; cur_to_prev (4, 4): this frame's
+        ego frame -> the previous frame's (ignored on a scene's first frame). Returns a dict of numpy-free
+        CPU tensors: dets, tracks (track.Tracker.step's output), map (4, Hm, Wm) bool, traj (M, K, T, 2),
+        mode_scores (M, K), occ (F, Hm, Wm) int64 instance ids (-1 empty), plan (6, 2)."""
+        if len(batch["boxes"]) != 1:
+            raise ValueError(f"infer: expected one sample per call (a scene frame by frame), got {len(batch['boxes'])}")
+        pr = self.cfg.pc_range
+        bev = self.detector.crisp.backbone(batch)
+        dets = decode(self.detector.head(bev), pr, self.dc.score_thresh, 100, self.class_names)[0]
+        feats = bev_at(bev, dets["boxes"][None, :, :2], pr)[0]                  # (N, C)
+        tr = tracker.step(dets, cur_to_prev, dt, feats=feats, frame=frame)
+        boxes = tr["boxes"][None]                                               # (1, M, 9)
+        mask = torch.ones(boxes.shape[:2], dtype=torch.bool, device=bev.device)
+        if boxes.shape[1] == 0:                                                 # no agent: one padded
+            boxes, mask = torch.zeros(1, 1, 9, device=bev.device), torch.zeros(1, 1, dtype=torch.bool, device=bev.device)
+        # the tracked agents' features, carried with their tracks (= the BEV feature at the current box)
+        feat = tr["feats"][None] if tr["feats"] is not None and len(tr["feats"]) else bev_at(bev, boxes[..., :2], pr)
+        map_logits = self.map(bev)
+        mot = self.motion(feat, agent_state(boxes), bev, pr, mask, map_probs=torch.sigmoid(map_logits))
+        occ_logits = self.occ(feat, bev)[0]                                     # (M, F, Hm, Wm)
+        way = self.plan(bev, batch["command"], feat, mask)[0]
+        M = len(tr["boxes"])
+        veh = torch.isin(tr["labels"], torch.tensor(VEHICLE_LABELS, device=tr["labels"].device))
+        occ = decode_occupancy(occ_logits[:M][veh], tr["scores"][veh], tr["track_ids"][veh])
+        return {"dets": {k: v.cpu() for k, v in dets.items()}, "tracks": {k: (v.cpu() if v is not None else None)
+                for k, v in tr.items()}, "map": decode_map(map_logits)[0].cpu(), "traj": mot["traj"][0, :M].cpu(),
+                "mode_scores": mot["logits"][0, :M].softmax(-1).cpu(), "occ": torch.as_tensor(occ).cpu(),
+                "plan": way.cpu()}
