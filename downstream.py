@@ -21,7 +21,6 @@ constant-velocity motion and occupancy baselines (on each row's own tracks) and 
 """
 import hashlib
 import json
-import math
 import os
 import time
 from dataclasses import asdict, replace
@@ -30,18 +29,19 @@ import numpy as np
 import torch
 
 import ablate
-from checkpoint import atomic_save, git_commit, run_main, write_json
+from checkpoint import atomic_save, atomic_write_json, run_main, write_json
+from crisp import CRISPConfig
 from data import CLASSES, SyntheticScenes
 from detect import DetectionMatches
-from e2e import VEHICLE_LABELS, CRISPStack, DownstreamConfig
-from finetune import detector_collate
+from e2e import CRISPStack, DownstreamConfig, motion_groups, vehicle_labels
+from finetune import class_names_for, detector_collate
 from mapseg import iou_from_counts, map_iou_per_sample
 from motion import cv_forecast, evaluate_motion
 from occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
 from parallel import cpu_procs, fork_list_map, fork_map
 from plan import EgoStatusMLP, plan_counts, plan_from_counts, plan_loss
 from stats import bootstrap_draws, mean_std, percentile_interval
-from track import evaluate_tracking
+from track import evaluate_tracking, tracking_submission
 from train import ABLATION_RECIPE, CAMERA_ONLY, PAPER_RECIPE, TrainConfig, fit, make_pool, scene_config, setup_run
 
 # Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on the 120 training
@@ -105,7 +105,7 @@ def downstream_pools(cfg, tc, dc, log):
 def finetune_stack(cfg, tc, dc, pool, init, seed, name, log):
     """CRISPStack finetuned for tc.steps steps at training seed `seed` (init: a pretraining checkpoint or "")."""
     torch.manual_seed(seed)
-    model = CRISPStack(cfg, CLASSES, dc)
+    model = CRISPStack(cfg, class_names_for(tc), dc)
     if init:
         load = model.load_pretrained(init)
         log(f"[{name}] loaded {load['loaded']} backbone tensors from {init}")
@@ -146,16 +146,18 @@ def run_scenes(model, val, groups, dt, ego_mlp=None):
             o = model.infer(detector_collate([s]), tracker, cur_to_prev, dt, frame=int(s["frame_index"]))
             if ego_mlp is not None:
                 o["ego_plan"] = ego_mlp(s["ego_state"][None, -1], s["command"][None])[0]
-            recs.append(frame_record(o, s, pr, hw, dt, figure=not out and n == len(g) // 2))
+            recs.append(frame_record(o, s, pr, hw, dt, model.class_names, figure=not out and n == len(g) // 2))
         out.append(recs)
     return out
 
 
-def frame_record(o, s, pc_range, hw, dt, figure=False):
+def frame_record(o, s, pc_range, hw, dt, class_names, figure=False):
     """What the metrics read of one frame: the predictions `o` (CRISPStack.infer's dict, + "ego_plan" of the
     ego-status MLP) beside sample s's targets, reduced to additive counts where the metric allows."""
     tr = o["tracks"]
-    veh = torch.isin(tr["labels"], torch.tensor(VEHICLE_LABELS))
+    veh = torch.isin(tr["labels"], torch.tensor(vehicle_labels(class_names)))
+    groups = torch.tensor(sum(motion_groups(class_names).values(), ()))
+    mp, mg = torch.isin(tr["labels"], groups), torch.isin(s["labels"], groups)   # UniAD's motion classes
     occ_ok = bool(s["occ_valid"][:OCC_FRAMES].all())                  # UniAD skips samples missing a frame
     gt_occ = instance_map(s["occ_boxes"][:OCC_FRAMES], s["occ_ids"][:OCC_FRAMES], pc_range, hw)
     # planning's collision: the GT vehicle occupancy of future frames 1..6
@@ -166,11 +168,13 @@ def frame_record(o, s, pc_range, hw, dt, figure=False):
         "track": (dict(agents, track_ids=tr["track_ids"]),
                   {"boxes": s["boxes"], "labels": s["labels"], "track_ids": s["track_ids"],
                    "ego_to_global": s["ego_to_global"]}),
-        "motion": (dict(agents, traj=o["traj"], mode_scores=o["mode_scores"]),
-                   {"boxes": s["boxes"], "labels": s["labels"], "future": s["future_centres"],
-                    "future_valid": s["future_valid"]}),
-        "cv_motion": dict(agents, traj=cv_forecast(tr["boxes"], steps=s["future_centres"].shape[1], dt=dt),
-                          mode_scores=torch.ones(len(tr["boxes"]), 1)),
+        "motion": ({k: v[mp] for k, v in dict(agents, traj=o["traj"], mode_scores=o["mode_scores"]).items()},
+                   {"boxes": s["boxes"][mg], "labels": s["labels"][mg], "future": s["future_centres"][mg],
+                    "future_valid": s["future_valid"][mg]}),
+        "cv_motion": {k: v[mp] for k, v in dict(agents, traj=cv_forecast(tr["boxes"], steps=s["future_centres"].shape[1],
+                                                                          dt=dt),
+                                                 mode_scores=torch.ones(len(tr["boxes"]), 1)).items()},
+        "meta": {k: s[k] for k in ("sample_token", "scene_index", "frame_index") if k in s},
         "map": map_iou_per_sample(o["map"][None], s["map_masks"][None, :4]),
         "occ": occ_counts_both(o["occ"], gt_occ, hw) if occ_ok else None,
         "cv_occ": occ_counts_both(cv_occupancy(tr["boxes"][veh], tr["track_ids"][veh], OCC_FRAMES, dt, pc_range, hw),
@@ -206,21 +210,21 @@ def _cat_counts(items):
     return {k: np.concatenate([c[k] for c in items]) for k in items[0]}
 
 
-def metrics_on(scenes, plan_metric="uniad", motion_key="motion", occ_key="occ", plan_key="plan"):
+def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="motion", occ_key="occ", plan_key="plan"):
     """Every column on a list of scenes' records (a resample may repeat a scene) -> {column: value}; each
     metric is computed from the pooled records, as the official code pools its validation set."""
     frames = [r for sc in scenes for r in sc]
     out = {}
     if "det" in frames[0]:
-        m = DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], CLASSES).metrics()
+        m = DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names).metrics()
         out.update({"mAP": 100 * m["mAP"], "NDS": 100 * m["NDS"]})
         t = evaluate_tracking([[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
-                              CLASSES)
+                              class_names)
         out.update({"AMOTA": 100 * t["AMOTA"], "AMOTP": t["AMOTP"], "Recall": t["RECALL"]})
         iou = iou_from_counts(sum(r["map"][0].sum(0) for r in frames), sum(r["map"][1].sum(0) for r in frames))
         out.update({k: (None if iou[k] is None else 100 * iou[k]) for k in ("lanes", "drivable", "divider", "crossing")})
     mo = evaluate_motion([r[motion_key][0] if isinstance(r[motion_key], tuple) else r[motion_key] for r in frames],
-                         [r["motion"][1] for r in frames])["standard"][MOTION_GROUP]
+                         [r["motion"][1] for r in frames], motion_groups(class_names))["standard"][MOTION_GROUP]
     out.update({k: (None if mo is None else mo[k]) for k in ("minADE", "minFDE", "MR", "EPA")})
     for region, suffix in (("near", "n"), ("far", "f")):
         c = _sum_counts([r[occ_key][region] for r in frames if r[occ_key] is not None])
@@ -232,24 +236,25 @@ def metrics_on(scenes, plan_metric="uniad", motion_key="motion", occ_key="occ", 
     return out
 
 
-def baselines_on(scenes, plan_metric):
+def baselines_on(scenes, plan_metric, class_names=CLASSES):
     """The constant baselines on the same scenes: CV motion and CV occupancy from the row's own tracks, and
     the ego-status MLP's plan (where trained)."""
-    out = {f"CV {k}": v for k, v in metrics_on_part(scenes, plan_metric, "cv_motion", "cv_occ").items()}
+    out = {f"CV {k}": v for k, v in metrics_on_part(scenes, plan_metric, class_names, "cv_motion",
+                                                                   "cv_occ").items()}
     if "ego_mlp" in scenes[0][0]:
         p = plan_from_counts(_cat_counts([r["ego_mlp"] for sc in scenes for r in sc]), plan_metric)
         out.update({"ego-MLP L2 avg": p["L2_avg"], "ego-MLP Col avg": p["col_avg"]})
     return out
 
 
-def metrics_on_part(scenes, plan_metric, motion_key, occ_key):
+def metrics_on_part(scenes, plan_metric, class_names, motion_key, occ_key):
     stripped = [[{k: v for k, v in r.items() if k != "det"} for r in sc] for sc in scenes]
-    m = metrics_on(stripped, plan_metric, motion_key, occ_key)
+    m = metrics_on(stripped, plan_metric, class_names, motion_key, occ_key)
     return {k: m[k] for k in ("minADE", "minFDE", "MR", "EPA", "IoU-n", "IoU-f", "VPQ-n", "VPQ-f")}
 
 
-def per_scene(scenes, plan_metric):
-    return [metrics_on([sc], plan_metric) for sc in scenes]
+def per_scene(scenes, plan_metric, class_names=CLASSES):
+    return [metrics_on([sc], plan_metric, class_names) for sc in scenes]
 
 
 # --------------------------------------------------------------------------- one run, the table
@@ -260,15 +265,44 @@ def source_key(*parts):
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
-def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=False):
-    """Finetune + run the held-out scenes (cached under out_dir/rows/<key>) -> per-scene records."""
+STACK_FORMAT = "crisp-stack-1"
+
+
+def save_stack(model, path):
+    atomic_save({"format": STACK_FORMAT, "model": model.state_dict(), "config": model.cfg.to_dict(),
+                 "downstream_config": asdict(model.dc), "class_names": list(model.class_names)}, path)
+
+
+def load_stack(path):
+    """A CRISPStack saved by save_stack (downstream.py writes out_dir/ckpt_stack.pt)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:                               # not a torch file, truncated, ...
+        raise SystemExit(f"--init {path}: expected a stack checkpoint written by downstream.py, could not read it "
+                         f"({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != STACK_FORMAT:
+        raise SystemExit(f"--init {path}: expected a stack checkpoint written by downstream.py (format "
+                         f"{STACK_FORMAT!r}), got {type(ckpt).__name__} with format {ckpt.get('format') if isinstance(ckpt, dict) else None!r}")
+    dc = ckpt["downstream_config"]
+    model = CRISPStack(CRISPConfig.from_dict(ckpt["config"]), ckpt["class_names"],
+                       DownstreamConfig(**{**dc, "down_hw": tuple(dc["down_hw"])}))
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=False, save_path=None):
+    """Finetune + run the held-out scenes (cached under out_dir/rows/<key>) -> per-scene records;
+    save_path: also write the finetuned stack there (save_stack)."""
     key = source_key(cfg.to_dict(), asdict(tc), asdict(dc), init and file_sha(init), seed,
                      tc.val_scenes, with_ego_mlp)
     path = os.path.join(tc.out_dir, "rows", key, "records.pt")
-    if os.path.exists(path):
+    if os.path.exists(path) and (save_path is None or os.path.exists(save_path)):
         log(f"[{name}] cached: {path}")
         return torch.load(path, weights_only=False)
     model, train_s = finetune_stack(cfg, tc, dc, pool, init, seed, name, log)
+    if save_path:
+        save_stack(model, save_path)
+        log(f"[{name}] stack -> {save_path}")
     ego = train_ego_mlp(tc, pool, seed, f"{name} ego-MLP", log) if with_ego_mlp else None
     t0 = time.time()
     recs = run_scenes(model, val, groups, 0.5, ego)
@@ -309,11 +343,11 @@ def file_sha(path):
     return h.hexdigest()
 
 
-def summarise(records, rows, seeds, n_boot, plan_metric, log):
+def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSES):
     """mean +- std per row and column; the paired difference from the row above (and CRISP - scratch) with a
     95% percentile bootstrap over seeds and scenes jointly, every metric recomputed per resample."""
     names = [c[1] for c in COLUMNS]
-    full = {r: [metrics_on(records[r, s], plan_metric) for s in seeds] for r in rows}
+    full = {r: [metrics_on(records[r, s], plan_metric, class_names) for s in seeds] for r in rows}
     out = {r: {"mean_std": {k: mean_std([m[k] for m in full[r] if m[k] is not None]) if any(
         m[k] is not None for m in full[r]) else None for k in names}, "per_seed": full[r]} for r in rows}
     n_scenes = len(records[rows[0], seeds[0]])
@@ -321,7 +355,8 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log):
 
     def on(draw):
         si, ci = draw
-        return {r: [metrics_on([records[r, seeds[k]][c] for c in ci], plan_metric) for k in si] for r in rows}
+        return {r: [metrics_on([records[r, seeds[k]][c] for c in ci], plan_metric, class_names) for k in si]
+                for r in rows}
     t0 = time.time()
     res = fork_list_map(on, draws, 2, "bootstrap")
     log(f"bootstrap: {n_boot} resamples of seeds and scenes in {time.time() - t0:.1f} s")
@@ -434,13 +469,40 @@ def save_figure(fig_rec, path, pc_range, title, log=print):
     log(f"figure -> {path}")
 
 
+def eval_only(tc, log, t_start):
+    """--eval_only --init ckpt_stack.pt: the saved stack on the held-out scenes; the metrics, and a nuScenes
+    tracking submission (out_dir/tracking_results.json) when the samples carry sample tokens."""
+    if not tc.init:
+        raise SystemExit("downstream.py --eval_only needs --init CKPT (a ckpt_stack.pt written by downstream.py)")
+    model = load_stack(tc.init)
+    cfg, dc, names = model.cfg, model.dc, model.class_names
+    _, val, groups = downstream_pools(cfg, replace(tc, train_scenes=1), dc, log)
+    recs = run_scenes(model, val, groups, 0.5)
+    m = metrics_on(recs, tc.plan_metric, names)
+    log("eval_only: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} absent" for k, v in m.items()))
+    out = {"metrics": m, "per_scene": per_scene(recs, tc.plan_metric, names), "init": tc.init,
+           "plan_metric": tc.plan_metric, "val_scenes": len(groups)}
+    if all("sample_token" in r["meta"] for sc in recs for r in sc):
+        sub = tracking_submission([[r["track"][0] for r in sc] for sc in recs],
+                                  [[r["meta"]["sample_token"] for r in sc] for sc in recs],
+                                  [[r["track"][1]["ego_to_global"] for r in sc] for sc in recs], names,
+                                  {"use_camera": True, "use_lidar": False, "use_radar": cfg.modality != "camera",
+                                   "use_map": False, "use_external": False})
+        atomic_write_json(sub, os.path.join(tc.out_dir, "tracking_results.json"))
+        log(f"nuScenes tracking submission -> {os.path.join(tc.out_dir, 'tracking_results.json')}")
+    write_json(out, os.path.join(tc.out_dir, "downstream_eval.json"), log, t_start)
+    return out
+
+
 def main(argv=None):
     t_start = time.time()
     cfg, tc, over, preset, log = setup_run(argv, DOWNSTREAM_BUDGET, "downstream.py", __doc__)
     dc = DownstreamConfig() if tc.data == "synthetic" else DownstreamConfig(down_hw=(cfg.bev_h, cfg.bev_w))
     if tc.table not in ("", "downstream"):
         raise SystemExit(f"--table: downstream.py has one table, 'downstream'; got {tc.table!r}")
-    plan_metric = tc.plan_metric
+    if tc.eval_only:
+        return eval_only(tc, log, t_start)
+    plan_metric, class_names = tc.plan_metric, class_names_for(tc)
     pool, val, groups = downstream_pools(cfg, tc, dc, log)
     if not groups:
         raise SystemExit("no held-out scene to evaluate (--val_scenes)")
@@ -452,13 +514,14 @@ def main(argv=None):
     else:
         rows = ["pretrained" if tc.init else "scratch"]
         jobs = {(rows[0], s): (cfg, tc.init) for s in seeds}
+    save = None if tc.table or tc.seeds > 1 else os.path.join(tc.out_dir, "ckpt_stack.pt")
     tasks = [(f"{r} s{s}", lambda lg, r=r, s=s: run_one(*jobs[r, s][:1], tc, dc, pool, val, groups, jobs[r, s][1], s,
-                                                         f"{r} s{s}", lg, with_ego_mlp=True))
+                                                         f"{r} s{s}", lg, with_ego_mlp=True, save_path=save))
              for r, s in jobs]
     done = fork_map(tasks, cpu_procs(tc, len(tasks)), log)
     records = {(r, s): done[f"{r} s{s}"] for r, s in jobs}
-    summary = summarise(records, rows, seeds, tc.det_boot, plan_metric, log)
-    baselines = {r: baselines_on(records[r, seeds[0]], plan_metric) for r in rows}
+    summary = summarise(records, rows, seeds, tc.det_boot, plan_metric, log, class_names)
+    baselines = {r: baselines_on(records[r, seeds[0]], plan_metric, class_names) for r in rows}
     print_table(summary, rows, baselines, plan_metric, log)
     last = records[rows[-1], seeds[0]][0]
     fig_rec = next(r["figure"] for r in last if "figure" in r)
@@ -468,7 +531,7 @@ def main(argv=None):
         for rec in records[r, s][0]:
             rec.pop("figure", None)
     out = {"rows": summary, "baselines_seed0": baselines, "seeds": seeds, "plan_metric": plan_metric,
-           "per_scene": {f"{r} s{s}": per_scene(records[r, s], plan_metric) for r, s in records},
+           "per_scene": {f"{r} s{s}": per_scene(records[r, s], plan_metric, class_names) for r, s in records},
            "columns": COLUMNS, "paper": PAPER, "config": cfg.to_dict(), "downstream_config": asdict(dc),
            "train_config": asdict(tc), "val_scenes": len(groups), "val_samples": sum(map(len, groups)),
            "train_samples": len(pool)}

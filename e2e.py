@@ -29,7 +29,19 @@ from occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_lo
 from plan import PlanHead, plan_loss
 from targets import MAP_CLASSES
 
-VEHICLE_LABELS = (0, 1, 3)       # car, truck, cyclist: the occupancy classes (UniAD: the vehicle classes)
+# UniAD's vehicle classes: occupancy's instances and motion's "car" group (our "cyclist" is nuScenes' bicycle)
+VEHICLE_NAMES = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle", "cyclist")
+
+
+def vehicle_labels(class_names):
+    return tuple(i for i, n in enumerate(class_names) if n in VEHICLE_NAMES)
+
+
+def motion_groups(class_names):
+    """UniAD's motion class groups as label tuples: "car" = the vehicle classes, "pedestrian"; the other
+    classes (barrier, traffic_cone) are in neither, so UniAD's motion evaluation does not score them."""
+    return {"car": vehicle_labels(class_names),
+            "pedestrian": tuple(i for i, n in enumerate(class_names) if n == "pedestrian")}
 
 
 @dataclass
@@ -40,8 +52,10 @@ class DownstreamConfig:
     w_occ: float = 1.0
     w_plan: float = 0.5                   # masked L2 of 3 s of waypoints, metres
     score_thresh: float = 0.1             # decoded detections handed to the tracker
-    new_score: float = 0.4                # the tracker's life cycle: UniAD's birth and miss scores (track.py)
-    miss_score: float = 0.35
+    # the tracker's life cycle (track.py): UniAD's birth / miss scores are 0.4 / 0.35; both lowered by 0.1 for
+    # the miniature's CenterHead scores, picked on the tuning seed (docs/downstream.md)
+    new_score: float = 0.3
+    miss_score: float = 0.25
 
 
 def pad_agents(rows, width):
@@ -66,6 +80,7 @@ class CRISPStack(nn.Module):
     def __init__(self, cfg: CRISPConfig, class_names, dc: DownstreamConfig = DownstreamConfig()):
         super().__init__()
         self.cfg, self.dc, self.class_names = cfg, dc, tuple(class_names)
+        self.vehicles = vehicle_labels(class_names)
         self.detector = CRISPDetector(cfg, class_names=class_names)
         self.map = MapHead(cfg.dim, dc.down_hw, n_classes=len(MAP_CLASSES))
         self.motion = MotionHead(cfg.dim, map_dim=len(MAP_CLASSES))
@@ -104,7 +119,7 @@ class CRISPStack(nn.Module):
         # occupancy targets: each GT vehicle's footprint in frames 0..4, by its instance id
         labels, _ = pad_agents(batch["labels"], ())
         ids, _ = pad_agents(batch["track_ids"], ())
-        veh = mask & torch.isin(labels, torch.tensor(VEHICLE_LABELS, device=labels.device))
+        veh = mask & torch.isin(labels, torch.tensor(self.vehicles, device=labels.device))
         tgt = torch.zeros(occ_logits.shape, dtype=torch.bool, device=bev.device)
         for b in range(len(batch["boxes"])):
             a = int(mask[b].sum())
@@ -143,7 +158,7 @@ class CRISPStack(nn.Module):
         occ_logits = self.occ(feat, bev)[0]                                     # (M, F, Hm, Wm)
         way = self.plan(bev, batch["command"], feat, mask)[0]
         M = len(tr["boxes"])
-        veh = torch.isin(tr["labels"], torch.tensor(VEHICLE_LABELS, device=tr["labels"].device))
+        veh = torch.isin(tr["labels"], torch.tensor(self.vehicles, device=tr["labels"].device))
         occ = decode_occupancy(occ_logits[:M][veh], tr["scores"][veh], tr["track_ids"][veh])
         return {"dets": {k: v.cpu() for k, v in dets.items()}, "tracks": {k: (v.cpu() if v is not None else None)
                 for k, v in tr.items()}, "map": decode_map(map_logits)[0].cpu(), "traj": mot["traj"][0, :M].cpu(),

@@ -97,7 +97,7 @@ def test_oracle_records_give_the_identities_of_every_metric(scene):
     difference of two identical rows is exactly 0 with a zero-width interval, not resolved."""
     cfg, scenes = scene
     pr = cfg.pc_range
-    recs = [[downstream.frame_record(oracle_output(s, HW, pr), s, pr, HW, 0.5) for s in sc] for sc in scenes]
+    recs = [[downstream.frame_record(oracle_output(s, HW, pr), s, pr, HW, 0.5, CLASSES) for s in sc] for sc in scenes]
     m = downstream.metrics_on(recs)
     assert m["AMOTA"] == pytest.approx(100, abs=1e-6) and m["AMOTP"] == pytest.approx(0, abs=1e-6)
     assert m["Recall"] == pytest.approx(1)
@@ -123,5 +123,14 @@ def test_command_writes_results_and_figure(tmp_path, one_thread):
     assert res["commit"] and res["val_scenes"] == 1 and list(res["rows"]) == ["scratch"]
     assert len(res["per_scene"]["scratch s0"]) == 1 and set(res["per_scene"]["scratch s0"][0]) == set(out["rows"]["scratch"]["mean_std"])
     assert os.path.getsize(tmp_path / "downstream.png") > 10_000
+    # --eval_only on the saved stack: the same held-out scenes give the same numbers
+    ev = downstream.main(["--tiny", "--eval_only", "--init", str(tmp_path / "ckpt_stack.pt"), "--val_scenes", "1",
+                          "--out_dir", str(tmp_path / "eval")])
+    same = out["rows"]["scratch"]["per_seed"][0]
+    assert ev["metrics"].keys() == same.keys()
+    assert all(ev["metrics"][k] == pytest.approx(same[k], abs=1e-6) for k in same if same[k] is not None)
+    with pytest.raises(SystemExit, match="stack checkpoint"):
+        downstream.main(["--tiny", "--eval_only", "--init", str(tmp_path / "downstream.json"), "--out_dir",
+                         str(tmp_path / "eval2")])
     with pytest.raises(SystemExit, match="--plan_metric"):
         downstream.main(["--tiny", "--plan_metric", "l1", "--out_dir", str(tmp_path / "x")])
