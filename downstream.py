@@ -45,12 +45,13 @@ from track import evaluate_tracking, tracking_submission
 from train import ABLATION_RECIPE, CAMERA_ONLY, PAPER_RECIPE, TrainConfig, fit, make_pool, scene_config, setup_run
 
 # Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on the 120 training
-# scenes of ablate.py's tiny tables (the pretrained rows are theirs), 8 held-out scenes of 18 keyframes each.
-# Not tuned: a fixed choice, no reported number picked it.
+# scenes of ablate.py's tiny tables (the pretrained rows are theirs), 8 held-out scenes of 18 keyframes each,
+# 100 bootstrap resamples (each recomputes every metric, tracking's too). A fixed choice, not tuned.
+# (The tracker's scores were picked on the tuning seed 555: e2e.DownstreamConfig.)
 DOWNSTREAM_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=2e-3, batch_size=4, train_scenes=120, val_scenes=8,
-                                  seeds=2, det_boot=200, out_dir="out/downstream"),
-                     "paper": dict(PAPER_RECIPE, seeds=1, det_boot=200, out_dir="out/downstream_paper"),
-                     "ablation": dict(ABLATION_RECIPE, seeds=1, det_boot=200, out_dir="out/downstream_ablation")}
+                                  seeds=2, det_boot=100, out_dir="out/downstream"),
+                     "paper": dict(PAPER_RECIPE, seeds=1, det_boot=100, out_dir="out/downstream_paper"),
+                     "ablation": dict(ABLATION_RECIPE, seeds=1, det_boot=100, out_dir="out/downstream_ablation")}
 # rows of --table downstream: the pretraining (None = none) and the model switches (camera-only: no radar)
 ROWS = {"scratch": (None, {}), "camera-only (ViDAR)": ("ViDAR (camera-only)", CAMERA_ONLY),
         "CRISP": ("+ enhanced radar encoder", {})}
@@ -210,13 +211,15 @@ def _cat_counts(items):
     return {k: np.concatenate([c[k] for c in items]) for k in items[0]}
 
 
-def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="motion", occ_key="occ", plan_key="plan"):
+def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="motion", occ_key="occ", plan_key="plan",
+               det=None):
     """Every column on a list of scenes' records (a resample may repeat a scene) -> {column: value}; each
-    metric is computed from the pooled records, as the official code pools its validation set."""
+    metric is computed from the pooled records, as the official code pools its validation set. det: the
+    detection metrics when known (a resample: DetectionMatches of the row, computed once, on its frames)."""
     frames = [r for sc in scenes for r in sc]
     out = {}
     if "det" in frames[0]:
-        m = DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names).metrics()
+        m = det or DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names).metrics()
         out.update({"mAP": 100 * m["mAP"], "NDS": 100 * m["NDS"]})
         t = evaluate_tracking([[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
                               class_names)
@@ -293,8 +296,9 @@ def load_stack(path):
 def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=False, save_path=None):
     """Finetune + run the held-out scenes (cached under out_dir/rows/<key>) -> per-scene records;
     save_path: also write the finetuned stack there (save_stack)."""
-    key = source_key(cfg.to_dict(), asdict(tc), asdict(dc), init and file_sha(init), seed,
-                     tc.val_scenes, with_ego_mlp)
+    skip = ("seeds", "det_boot", "table", "procs", "out_dir", "log_every", "plan_metric", "seed")
+    key = source_key(cfg.to_dict(), {k: v for k, v in asdict(tc).items() if k not in skip}, asdict(dc),
+                     init and file_sha(init), seed, with_ego_mlp)
     path = os.path.join(tc.out_dir, "rows", key, "records.pt")
     if os.path.exists(path) and (save_path is None or os.path.exists(save_path)):
         log(f"[{name}] cached: {path}")
@@ -352,11 +356,16 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
         m[k] is not None for m in full[r]) else None for k in names}, "per_seed": full[r]} for r in rows}
     n_scenes = len(records[rows[0], seeds[0]])
     draws = bootstrap_draws(len(seeds), n_scenes, n_boot, 0)
+    # each row's and seed's detection matches once; a resample pools the frames of its scenes
+    matches = {k: DetectionMatches([r["det"][0] for sc in v for r in sc], [r["det"][1] for sc in v for r in sc],
+                                   class_names) for k, v in records.items()}
+    first = np.cumsum([0] + [len(sc) for sc in records[rows[0], seeds[0]]])
 
     def on(draw):
         si, ci = draw
-        return {r: [metrics_on([records[r, seeds[k]][c] for c in ci], plan_metric, class_names) for k in si]
-                for r in rows}
+        frames = [i for c in ci for i in range(first[c], first[c + 1])]
+        return {r: [metrics_on([records[r, seeds[k]][c] for c in ci], plan_metric, class_names,
+                               det=matches[r, seeds[k]].metrics(frames)) for k in si] for r in rows}
     t0 = time.time()
     res = fork_list_map(on, draws, 2, "bootstrap")
     log(f"bootstrap: {n_boot} resamples of seeds and scenes in {time.time() - t0:.1f} s")
