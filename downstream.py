@@ -41,7 +41,8 @@ from occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_c
 from parallel import cpu_procs, fork_list_map, fork_map
 from plan import EgoStatusMLP, plan_counts, plan_from_counts, plan_loss
 from stats import bootstrap_draws, mean_std, percentile_interval
-from track import evaluate_tracking, tracking_submission
+from track import TRACKING_RANGE, evaluate_tracking, tracking_submission
+from detect import NUSCENES_NAME
 from train import ABLATION_RECIPE, CAMERA_ONLY, PAPER_RECIPE, TrainConfig, fit, make_pool, scene_config, setup_run
 
 # Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on the 120 training
@@ -81,13 +82,13 @@ def downstream_pools(cfg, tc, dc, log):
     keyframe of each of train_scenes scenes, seed --seed) with map_masks on dc.down_hw; held out: every
     keyframe (SyntheticScenes stride 1, one LiDAR frame, no future) of val_scenes scenes of --val_seed,
     groups[s] = scene s's sample indices in time order."""
-    if tc.data == "nuscenes":
+    if tc.data == "nuscenes":                            # every val keyframe, each scene in time order
+        from nuscenes_data import nuscenes_pool
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train", interval=tc.detect_interval, maps=True)
-        val = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val", maps=True)
-        if not hasattr(val, "scene_samples"):
-            raise SystemExit("--data nuscenes: the val pool must list its scenes' samples in time order")
-        groups = [g for g in (val.scene_samples(s) for s in range(val.n_scenes)) if len(g)]
-        return pool, val, groups
+        val = nuscenes_pool(cfg, tc, "val", 10 ** 9, log, every_keyframe=True, maps=True)
+        pos = {d: p for p, d in enumerate(val.indices)}  # reader index -> pool position
+        groups = [[pos[i] for i in val.dataset.scene_samples(s) if i in pos] for s in range(val.dataset.n_scenes)]
+        return pool, val, [g for g in groups if g]
     t0 = time.time()
     sc = replace(scene_config(cfg), map_hw=tuple(dc.down_hw))
     ds = SyntheticScenes(sc, seed=tc.seed, n_scenes=tc.train_scenes)
@@ -152,6 +153,22 @@ def run_scenes(model, val, groups, dt, ego_mlp=None):
     return out
 
 
+def tracking_classes(class_names):
+    """The devkit's tracking classes among class_names (tracking_nips_2019: 7 classes; barrier, traffic cone and
+    construction vehicle are not scored) -> (their names, old label -> new label, -1 for the others)."""
+    keep = [i for i, n in enumerate(class_names) if NUSCENES_NAME.get(n, n) in TRACKING_RANGE]
+    new = torch.full((len(class_names),), -1, dtype=torch.int64)
+    new[keep] = torch.arange(len(keep))
+    return tuple(class_names[i] for i in keep), new
+
+
+def _tracking_view(d, new):
+    """A frame's boxes of the tracking classes only, labels renumbered (tracking_classes)."""
+    lab = new[d["labels"]]
+    return {k: (lab[lab >= 0] if k == "labels" else v[lab >= 0] if k in ("boxes", "scores", "track_ids") else v)
+            for k, v in d.items()}
+
+
 def frame_record(o, s, pc_range, hw, dt, class_names, figure=False):
     """What the metrics read of one frame: the predictions `o` (CRISPStack.infer's dict, + "ego_plan" of the
     ego-status MLP) beside sample s's targets, reduced to additive counts where the metric allows."""
@@ -159,6 +176,7 @@ def frame_record(o, s, pc_range, hw, dt, class_names, figure=False):
     veh = torch.isin(tr["labels"], torch.tensor(vehicle_labels(class_names)))
     groups = torch.tensor(sum(motion_groups(class_names).values(), ()))
     mp, mg = torch.isin(tr["labels"], groups), torch.isin(s["labels"], groups)   # UniAD's motion classes
+    _, tc_new = tracking_classes(class_names)
     occ_ok = bool(s["occ_valid"][:OCC_FRAMES].all())                  # UniAD skips samples missing a frame
     gt_occ = instance_map(s["occ_boxes"][:OCC_FRAMES], s["occ_ids"][:OCC_FRAMES], pc_range, hw)
     # planning's collision: the GT vehicle occupancy of future frames 1..6
@@ -166,9 +184,9 @@ def frame_record(o, s, pc_range, hw, dt, class_names, figure=False):
     agents = {"boxes": tr["boxes"], "scores": tr["scores"], "labels": tr["labels"]}
     rec = {
         "det": (o["dets"], {k: s[k] for k in ("boxes", "labels", "attributes")}),
-        "track": (dict(agents, track_ids=tr["track_ids"]),
-                  {"boxes": s["boxes"], "labels": s["labels"], "track_ids": s["track_ids"],
-                   "ego_to_global": s["ego_to_global"]}),
+        "track": (_tracking_view(dict(agents, track_ids=tr["track_ids"]), tc_new),
+                  _tracking_view({"boxes": s["boxes"], "labels": s["labels"], "track_ids": s["track_ids"],
+                                  "ego_to_global": s["ego_to_global"]}, tc_new)),
         "motion": ({k: v[mp] for k, v in dict(agents, traj=o["traj"], mode_scores=o["mode_scores"]).items()},
                    {"boxes": s["boxes"][mg], "labels": s["labels"][mg], "future": s["future_centres"][mg],
                     "future_valid": s["future_valid"][mg]}),
@@ -222,7 +240,7 @@ def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="mot
         m = det or DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names).metrics()
         out.update({"mAP": 100 * m["mAP"], "NDS": 100 * m["NDS"]})
         t = evaluate_tracking([[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
-                              class_names)
+                              tracking_classes(class_names)[0])
         out.update({"AMOTA": 100 * t["AMOTA"], "AMOTP": t["AMOTP"], "Recall": t["RECALL"]})
         iou = iou_from_counts(sum(r["map"][0].sum(0) for r in frames), sum(r["map"][1].sum(0) for r in frames))
         out.update({k: (None if iou[k] is None else 100 * iou[k]) for k in ("lanes", "drivable", "divider", "crossing")})
@@ -494,7 +512,8 @@ def eval_only(tc, log, t_start):
     if all("sample_token" in r["meta"] for sc in recs for r in sc):
         sub = tracking_submission([[r["track"][0] for r in sc] for sc in recs],
                                   [[r["meta"]["sample_token"] for r in sc] for sc in recs],
-                                  [[r["track"][1]["ego_to_global"] for r in sc] for sc in recs], names,
+                                  [[r["track"][1]["ego_to_global"] for r in sc] for sc in recs],
+                                  tracking_classes(names)[0],
                                   {"use_camera": True, "use_lidar": False, "use_radar": cfg.modality != "camera",
                                    "use_map": False, "use_external": False})
         atomic_write_json(sub, os.path.join(tc.out_dir, "tracking_results.json"))

@@ -22,7 +22,7 @@ import torch.nn as nn
 
 from crisp import CRISPConfig
 from detect import CRISPDetector, bev_at, decode
-from track import Tracker
+from track import CENTERPOINT_DIST, Tracker
 from mapseg import MapHead, decode_map, map_loss
 from motion import MotionHead, agent_state, motion_loss
 from occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_loss
@@ -31,6 +31,11 @@ from targets import MAP_CLASSES
 
 # UniAD's vehicle classes: occupancy's instances and motion's "car" group (our "cyclist" is nuScenes' bicycle)
 VEHICLE_NAMES = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle", "cyclist")
+
+
+# matching distances (m per frame) of the detection classes that are not CenterPoint tracking classes, our
+# choice: construction vehicles as trucks, the static barrier and traffic cone as a pedestrian's 1 m
+EXTRA_MATCH_DIST = {"construction_vehicle": 4.0, "barrier": 1.0, "traffic_cone": 1.0}
 
 
 def vehicle_labels(class_names):
@@ -92,7 +97,9 @@ class CRISPStack(nn.Module):
 
     def tracker(self):
         """A fresh track.Tracker with this stack's life-cycle scores (one per scene)."""
-        return Tracker(self.class_names, new_score=self.dc.new_score, miss_score=self.dc.miss_score)
+        dist = {**CENTERPOINT_DIST, "cyclist": CENTERPOINT_DIST["bicycle"], **EXTRA_MATCH_DIST}
+        return Tracker(self.class_names, new_score=self.dc.new_score, miss_score=self.dc.miss_score,
+                       match_dist={n: dist[n] for n in self.class_names})
 
     def _heads(self, bev, xy, state, mask, command):
         """The heads after detection, on agents at xy (B, A, 2) with box states `state` (B, A, 8)."""

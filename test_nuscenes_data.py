@@ -963,3 +963,24 @@ def test_the_pool_reads_map_masks_on_the_models_bev_grid(nus_root):
     assert pool.dataset.map_hw == (20, 24) and pool[0]["map_masks"].shape == (5, 20, 24)
     plain = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)     # pretraining: no map read
     assert plain.dataset.map_hw is None and "map_masks" not in plain[0]
+
+
+def test_downstream_stack_on_the_nuscenes_fixture(nus_root, tmp_path):
+    """`downstream.py --data nuscenes` end to end at reduced width: one step of the stack with the nuScenes
+    classes on every val keyframe in time order; --eval_only writes the devkit's tracking submission, one
+    entry per val sample token."""
+    import json
+
+    import downstream
+    flags = ["--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32", "--mig_groups", "2",
+             "--occ_bins", "4", "--radar_pfn_dim", "8", "--img_h", "90", "--img_w", "160", "--n_cam", "6",
+             "--n_sweeps", "6", "--data", "nuscenes", "--dataroot", nus_root, "--version", NUS_VERSION]
+    out = downstream.main(["--tiny", *flags, "--steps", "1", "--warmup", "1", "--batch_size", "2", "--seeds", "1",
+                           "--det_boot", "2", "--out_dir", str(tmp_path)])
+    assert out["val_scenes"] == 1 and out["val_samples"] == NUS_VAL_KF
+    ev = downstream.main(["--tiny", *flags, "--eval_only", "--init", str(tmp_path / "ckpt_stack.pt"),
+                          "--out_dir", str(tmp_path / "eval")])
+    with open(tmp_path / "eval" / "tracking_results.json") as f:
+        sub = json.load(f)
+    assert len(sub["results"]) == NUS_VAL_KF and sub["meta"]["use_radar"]
+    assert ev["metrics"].keys() == out["rows"]["scratch"]["per_seed"][0].keys()
