@@ -20,6 +20,13 @@ MODEL_FILES = {
     "decoder.py": ("bev.py",),
     "crisp.py": ("backbone.py", "bev.py", "decoder.py", "losses.py", "radar.py"),
     "detect.py": ("crisp.py",),
+    "targets.py": (),
+    "track.py": ("detect.py",),
+    "mapseg.py": ("targets.py",),
+    "occupancy.py": ("targets.py",),
+    "motion.py": ("detect.py", "targets.py"),
+    "plan.py": (),
+    "e2e.py": ("crisp.py", "detect.py", "mapseg.py", "motion.py", "occupancy.py", "plan.py", "targets.py", "track.py"),
 }
 THIRD_PARTY = {"torch", "numpy"}
 
