@@ -21,14 +21,6 @@ HW = (40, 48)                                       # non-square dense grid, 1.2
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
 def scene():
     """One synthetic scene of 6 keyframes with every downstream target: its 4 samples in time order."""
     cfg = CRISPConfig.preset("tiny")

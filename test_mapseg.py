@@ -8,13 +8,7 @@ from mapseg import IOU_KEYS, MapHead, MapIoU, decode_map, map_iou_per_sample, ma
 from targets import MAP_CLASSES
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two threads on a shared two-core machine make these small convolutions 30x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")          # conftest.py
 
 
 def test_head_shapes_and_gradients_on_a_non_square_grid():

@@ -13,13 +13,7 @@ PC = (-4.0, -2.0, -2.0, 4.0, 2.0, 4.0)     # 8 x 4 m, 1 m cells: cell (r, c) cen
 HW = (4, 8)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two threads on a shared two-core machine make these small convolutions 30x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")          # conftest.py
 
 
 def box(x, y, l, w, yaw):

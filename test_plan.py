@@ -12,13 +12,7 @@ HW = (24, 40)
 DX, DY = 1.28, 1.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # the tiny heads run fastest on one thread on a shared machine; restored afterwards
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")          # conftest.py
 
 
 def occ_with(cells, N=1, T=1):
