@@ -18,9 +18,8 @@ Holm-Bonferroni over the table's primary tests, and the percentile bootstrap ove
 shown for comparison (with 3 seeds it covers ~80% where seeds matter: test_stats measures both).
 Rows are cached under out_dir/rows/<key>, so tables that share a row train it once.
 
-Time, 2-core CPU: at 2 seeds and 200 detection resamples the component table took 1000-1900 s
-(docs/ablations.md). 3 seeds train 1.5x the row-runs (an estimate, not measured: 25-45 minutes) and the
-detection bootstrap recomputes mAP 2000 times per row and seed.
+Time, 2-core CPU, at the defaults (3 seeds, 2000 detection resamples, the bootstrap recomputing mAP on
+each): 25-35 minutes a table, 34 for the component table (docs/ablations.md).
 --seeds 2 --det_boot 500 is the faster setting; with 2 seeds the seed-to-seed t has 1 degree of freedom
 (quantile 12.7), so only large effects resolve.
 """

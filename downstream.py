@@ -372,6 +372,9 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
     full = {r: [metrics_on(records[r, s], plan_metric, class_names) for s in seeds] for r in rows}
     out = {r: {"mean_std": {k: mean_std([m[k] for m in full[r] if m[k] is not None]) if any(
         m[k] is not None for m in full[r]) else None for k in names}, "per_seed": full[r]} for r in rows}
+    pairs = [(rows[i - 1], rows[i]) for i in range(1, len(rows))] + ([(rows[0], rows[-1])] if len(rows) > 2 else [])
+    if not pairs:                                        # one row: nothing to compare, no resampling
+        return out
     n_scenes = len(records[rows[0], seeds[0]])
     draws = bootstrap_draws(len(seeds), n_scenes, n_boot, 0)
     # each row's and seed's detection matches once; a resample pools the frames of its scenes
@@ -387,7 +390,6 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
     t0 = time.time()
     res = fork_list_map(on, draws, 2, "bootstrap")
     log(f"bootstrap: {n_boot} resamples of seeds and scenes in {time.time() - t0:.1f} s")
-    pairs = [(rows[i - 1], rows[i]) for i in range(1, len(rows))] + ([(rows[0], rows[-1])] if len(rows) > 2 else [])
     for a, b in pairs:
         diff = {}
         for k in names:
@@ -542,9 +544,11 @@ def main(argv=None):
     else:
         rows = ["pretrained" if tc.init else "scratch"]
         jobs = {(rows[0], s): (cfg, tc.init) for s in seeds}
-    save = None if tc.table or tc.seeds > 1 else os.path.join(tc.out_dir, "ckpt_stack.pt")
+    # a single run keeps its first seed's stack for --eval_only
+    save = None if tc.table else os.path.join(tc.out_dir, "ckpt_stack.pt")
     tasks = [(f"{r} s{s}", lambda lg, r=r, s=s: run_one(*jobs[r, s][:1], tc, dc, pool, val, groups, jobs[r, s][1], s,
-                                                         f"{r} s{s}", lg, with_ego_mlp=True, save_path=save))
+                                                         f"{r} s{s}", lg, with_ego_mlp=True,
+                                                         save_path=save if s == seeds[0] else None))
              for r, s in jobs]
     done = fork_map(tasks, cpu_procs(tc, len(tasks)), log)
     records = {(r, s): done[f"{r} s{s}"] for r, s in jobs}
