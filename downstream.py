@@ -352,9 +352,18 @@ def pretrained_rows(cfg, tc, preset, pool, seeds, log):
             os.makedirs(d, exist_ok=True)
             jobs.append((f"pretrain {pre} s{s}", lambda lg, c=row_cfg, s=s, p=ckpt, n=pre:
                          ablate.train_row(c, tc_pre, s, pool, f"{n} s{s}", p, lg) and None))
-    if jobs:                                             # a finished checkpoint resumes with 0 steps to go
-        fork_map(jobs, cpu_procs(tc, len(jobs)), log)
+    run_jobs(jobs, tc, log)                              # a finished checkpoint resumes with 0 steps to go
     return ckpts
+
+
+def run_jobs(tasks, tc, log):
+    """[(name, fn(log))] -> {name: result}: side by side in forked 1-thread processes on a CPU when there are
+    two or more (parallel.fork_map), else here. A fork with the parent's full thread pool can deadlock in
+    the child's first parallel op, so a single job never forks."""
+    procs = cpu_procs(tc, len(tasks))
+    if procs > 1 and tc.device == "cpu":
+        return fork_map(tasks, procs, log)
+    return {name: fn(log) for name, fn in tasks}
 
 
 def file_sha(path):
@@ -550,7 +559,7 @@ def main(argv=None):
                                                          f"{r} s{s}", lg, with_ego_mlp=True,
                                                          save_path=save if s == seeds[0] else None))
              for r, s in jobs]
-    done = fork_map(tasks, cpu_procs(tc, len(tasks)), log)
+    done = run_jobs(tasks, tc, log)
     records = {(r, s): done[f"{r} s{s}"] for r, s in jobs}
     summary = summarise(records, rows, seeds, tc.det_boot, plan_metric, log, class_names)
     baselines = {r: baselines_on(records[r, seeds[0]], plan_metric, class_names) for r in rows}
