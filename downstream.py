@@ -357,13 +357,9 @@ def pretrained_rows(cfg, tc, preset, pool, seeds, log):
 
 
 def run_jobs(tasks, tc, log):
-    """[(name, fn(log))] -> {name: result}: side by side in forked 1-thread processes on a CPU when there are
-    two or more (parallel.fork_map), else here. A fork with the parent's full thread pool can deadlock in
-    the child's first parallel op, so a single job never forks."""
-    procs = cpu_procs(tc, len(tasks))
-    if procs > 1 and tc.device == "cpu":
-        return fork_map(tasks, procs, log)
-    return {name: fn(log) for name, fn in tasks}
+    """[(name, fn(log))] -> {name: result}: side by side in forked processes on a CPU (parallel.fork_map),
+    one job or a GPU in this process."""
+    return fork_map(tasks, cpu_procs(tc, len(tasks)) if tc.device == "cpu" else 1, log)
 
 
 def file_sha(path):

@@ -128,7 +128,10 @@ def fork_map(tasks, procs, log=print):
     pools copy-on-write; each task is a pure function of its seeds, as in one process. The one-line
     errors of a run (CheckpointError, DivergedError, Interrupted, SystemExit) are re-raised in the parent,
     after the other jobs were sent SIGTERM and have ended (a training job saves its checkpoint first).
-    A SIGTERM / SIGINT of the parent is passed on to the running jobs."""
+    A SIGTERM / SIGINT of the parent is passed on to the running jobs. procs <= 1: the tasks run here, in
+    turn: a fork that keeps the parent's whole thread pool can deadlock in the child's first parallel op."""
+    if procs <= 1:
+        return {name: fn(log) for name, fn in tasks}
     import multiprocessing as mp
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
