@@ -11,7 +11,7 @@ import torch
 
 import downstream
 from crisp import CRISPConfig
-from data import CLASSES, SceneConfig, SyntheticScenes
+from data import CLASSES, SyntheticScenes
 from e2e import CRISPStack, DownstreamConfig, pad_agents
 from finetune import detector_collate
 from occupancy import instance_map
