@@ -609,6 +609,20 @@ class DetectionMatches:
         return res
 
 
+def class_ranges(class_names, table, class_range=None, what="evaluation"):
+    """(C,) evaluation range per class (m): class_range {name: metres}, else the devkit's `table` by nuScenes
+    name ("cyclist" as "bicycle"); a class in neither is refused."""
+    if class_range is None:
+        unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in table]
+        if unknown:
+            raise ValueError(f"no {what} range for classes {unknown}: pass class_range {{name: metres}}")
+        class_range = {n: table[NUSCENES_NAME.get(n, n)] for n in class_names}
+    missing = [n for n in class_names if n not in class_range]
+    if missing:
+        raise ValueError(f"class_range: expected a range for every class, missing {missing}")
+    return np.array([float(class_range[n]) for n in class_names])
+
+
 def _filtered(preds, gts, class_names, class_range):
     """The inputs normalised and filtered as the devkit's filter_eval_boxes (see evaluate_detections)."""
     C = len(class_names)
@@ -617,12 +631,7 @@ def _filtered(preds, gts, class_names, class_range):
     G = _normalise(gts, "gts", C, ("boxes", "labels"), racks)
     if racks and len(racks) != len(G):
         raise ValueError(f"gts: bike_racks given for {len(racks)} of {len(G)} samples (all or none)")
-    if class_range is None:
-        unknown = [n for n in class_names if NUSCENES_NAME.get(n, n) not in CLASS_RANGE]
-        if unknown:
-            raise ValueError(f"no evaluation range for classes {unknown}: pass class_range {{name: metres}}")
-        class_range = {n: CLASS_RANGE[NUSCENES_NAME.get(n, n)] for n in class_names}
-    rng = np.array([float(class_range[n]) for n in class_names])
+    rng = class_ranges(class_names, CLASS_RANGE, class_range)
     P = [_keep(p, np.hypot(p["boxes"][:, 0], p["boxes"][:, 1]) < rng[p["labels"]]) for p in P]
     G = [_keep(g, (np.hypot(g["boxes"][:, 0], g["boxes"][:, 1]) < rng[g["labels"]]) &
                (g["num_pts"] != 0 if "num_pts" in g else True)) for g in G]

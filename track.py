@@ -20,7 +20,7 @@ from bisect import bisect
 import numpy as np
 import torch
 
-from detect import NUSCENES_NAME, _np, matrix_to_quat
+from detect import NUSCENES_NAME, _np, class_ranges, matrix_to_quat
 
 # UniAD life cycle (stage2_e2e/base_e2e.py:110-111; track_head_plugin/tracker.py:16-41): a track is born at score >= 0.4; a live track scoring
 # < 0.35 counts a miss (a score >= 0.4 clears the count); it dies at 5 misses; output = id >= 0, score >= 0.35
@@ -477,15 +477,7 @@ def evaluate_tracking(preds, gts, class_names, class_range=None):
         raise ValueError("class_names: expected at least one class, got none")
     if len(preds) != len(gts) or not gts:
         raise ValueError(f"preds and gts: expected the same number (>= 1) of scenes, got {len(preds)} and {len(gts)}")
-    if class_range is None:
-        unknown = [n for n in names if NUSCENES_NAME.get(n, n) not in TRACKING_RANGE]
-        if unknown:
-            raise ValueError(f"no tracking evaluation range for classes {unknown}: pass class_range {{name: metres}}")
-        class_range = {n: TRACKING_RANGE[NUSCENES_NAME.get(n, n)] for n in names}
-    missing = [n for n in names if n not in class_range]
-    if missing:
-        raise ValueError(f"class_range: expected a range for every class, missing {missing}")
-    rng = np.array([float(class_range[n]) for n in names])
+    rng = class_ranges(names, TRACKING_RANGE, class_range, "tracking evaluation")
     scenes = [_scene(p, g, i, len(names), rng) for i, (p, g) in enumerate(zip(preds, gts))]
     per_class = {n: _class_metrics(scenes, c) for c, n in enumerate(names)}
     res = {}
