@@ -33,7 +33,7 @@ from dataclasses import asdict, replace
 import numpy as np
 import torch
 
-from detect import DetectionMatches
+from heads.nuscenes_eval import DetectionMatches
 from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
 from checkpoint import CheckpointError, atomic_save, atomic_write_json, git_commit, run_main, write_json
 from finetune import class_names_for, predict_detections, train_detector
@@ -171,9 +171,18 @@ SOURCE_DIR = os.path.dirname(os.path.abspath(__file__))
 
 
 def local_imports(start="ablate.py", root=SOURCE_DIR):
-    """The repository files that `start` imports, directly or through each other (itself included), sorted:
-    every file whose code a row's numbers can depend on, so that a new module cannot be left out by hand."""
+    """The repository files that `start` imports, directly or through each other (itself included), as paths
+    relative to root (a head is "heads/track.py"), sorted: every file whose code a row's numbers can depend on,
+    so that a new or moved module cannot be left out by hand."""
     import ast
+
+    def files_of(node):                                # the candidate files of one import statement
+        if isinstance(node, ast.Import):
+            return [a.name.replace(".", "/") + ".py" for a in node.names]
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            base = node.module.replace(".", "/")
+            return [base + ".py"] + [f"{base}/{a.name}.py" for a in node.names]   # `from heads import track`
+        return []
     seen, todo = set(), [start]
     while todo:
         name = todo.pop()
@@ -182,10 +191,7 @@ def local_imports(start="ablate.py", root=SOURCE_DIR):
         seen.add(name)
         with open(os.path.join(root, name)) as f:
             tree = ast.parse(f.read())
-        for n in ast.walk(tree):
-            mods = [a.name for a in n.names] if isinstance(n, ast.Import) else \
-                [n.module] if isinstance(n, ast.ImportFrom) and n.module and not n.level else []
-            todo += [m.split(".")[0] + ".py" for m in mods if os.path.exists(os.path.join(root, m.split(".")[0] + ".py"))]
+        todo += [p for n in ast.walk(tree) for p in files_of(n) if os.path.isfile(os.path.join(root, p))]
     return tuple(sorted(seen))
 
 

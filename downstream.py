@@ -32,17 +32,17 @@ import ablate
 from checkpoint import atomic_save, atomic_write_json, run_main, write_json
 from crisp import CRISPConfig
 from data import CLASSES, SyntheticScenes
-from detect import DetectionMatches
-from e2e import CRISPStack, DownstreamConfig, motion_groups, vehicle_labels
+from heads.nuscenes_eval import DetectionMatches
+from e2e import CRISPStack, DownstreamConfig, motion_groups
 from finetune import class_names_for, detector_collate
-from mapseg import iou_from_counts, map_iou_per_sample
-from motion import cv_forecast, evaluate_motion
-from occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
+from heads.mapseg import iou_from_counts, map_iou_per_sample
+from heads.motion import cv_forecast, evaluate_motion
+from heads.occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
 from parallel import cpu_procs, fork_list_map, fork_map
-from plan import EgoStatusMLP, plan_counts, plan_from_counts, plan_loss
+from heads.plan import EgoStatusMLP, plan_counts, plan_from_counts, plan_loss
 from stats import bootstrap_draws, mean_std, percentile_interval
-from track import TRACKING_RANGE, evaluate_tracking, tracking_submission
-from detect import NUSCENES_NAME
+from heads.track import TRACKING_RANGE, evaluate_tracking, tracking_submission
+from targets import nuscenes_name, vehicle_labels
 from train import ABLATION_RECIPE, CAMERA_ONLY, PAPER_RECIPE, TrainConfig, fit, make_pool, scene_config, setup_run
 
 # Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on the 120 training
@@ -156,7 +156,7 @@ def run_scenes(model, val, groups, dt, ego_mlp=None):
 def tracking_classes(class_names):
     """The devkit's tracking classes among class_names (tracking_nips_2019: 7 classes; barrier, traffic cone and
     construction vehicle are not scored) -> (their names, old label -> new label, -1 for the others)."""
-    keep = [i for i, n in enumerate(class_names) if NUSCENES_NAME.get(n, n) in TRACKING_RANGE]
+    keep = [i for i, n in enumerate(class_names) if nuscenes_name(n) in TRACKING_RANGE]
     new = torch.full((len(class_names),), -1, dtype=torch.int64)
     new[keep] = torch.arange(len(keep))
     return tuple(class_names[i] for i in keep), new

@@ -1,12 +1,12 @@
 """The driving stack on the CRISP backbone: UniAD's chain of heads in miniature.
 
     B_t^fused = CRISP backbone (camera branch, radar encoder, BEV encoder; no decoder)
-      -> detection (detect.CenterHead) -> tracking (track.Tracker, through a scene in time order)
-      -> per tracked agent: its BEV feature at its centre (detect.bev_at), carried with its track
-      -> map segmentation (mapseg.MapHead) on B_t^fused
-      -> motion forecasting (motion.MotionHead: agent feature + BEV + the map head's probabilities)
-      -> future occupancy (occupancy.OccHead: one mask per tracked vehicle, 5 frames)
-      -> planning (plan.PlanHead: ego query + command over the BEV and the agents)
+      -> detection (heads.detect.CenterHead) -> tracking (heads.track.Tracker, through a scene in time order)
+      -> per tracked agent: its BEV feature at its centre (heads.detect.bev_at), carried with its track
+      -> map segmentation (heads.mapseg.MapHead) on B_t^fused
+      -> motion forecasting (heads.motion.MotionHead: agent feature + BEV + the map head's probabilities)
+      -> future occupancy (heads.occupancy.OccHead: one mask per tracked vehicle, 5 frames)
+      -> planning (heads.plan.PlanHead: ego query + command over the BEV and the agents)
 
 UniAD trains the chain end to end with track queries; in miniature the heads are trained jointly with the
 backbone on ground-truth agents (teacher forcing: the agent feature is read at each GT box centre, the agent
@@ -20,26 +20,18 @@ from typing import Tuple
 import torch
 import torch.nn as nn
 
-from crisp import CRISPConfig
-from detect import CRISPDetector, bev_at, decode
-from track import CENTERPOINT_DIST, Tracker
-from mapseg import MapHead, decode_map, map_loss
-from motion import MotionHead, agent_state, motion_loss
-from occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_loss
-from plan import PlanHead, plan_loss
-from targets import MAP_CLASSES
-
-# UniAD's vehicle classes: occupancy's instances and motion's "car" group (our "cyclist" is nuScenes' bicycle)
-VEHICLE_NAMES = ("car", "truck", "bus", "trailer", "construction_vehicle", "motorcycle", "bicycle", "cyclist")
-
+from crisp import CRISP, CRISPConfig
+from heads.detect import CenterHead, attribute_mask, bev_at, decode, detection_loss, detection_targets
+from heads.track import CENTERPOINT_DIST, Tracker
+from heads.mapseg import MapHead, decode_map, map_loss
+from heads.motion import MotionHead, agent_state, motion_loss
+from heads.occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_loss
+from heads.plan import PlanHead, plan_loss
+from targets import MAP_CLASSES, NUSCENES_CLASSES, vehicle_labels
 
 # matching distances (m per frame) of the detection classes that are not CenterPoint tracking classes, our
 # choice: construction vehicles as trucks, the static barrier and traffic cone as a pedestrian's 1 m
 EXTRA_MATCH_DIST = {"construction_vehicle": 4.0, "barrier": 1.0, "traffic_cone": 1.0}
-
-
-def vehicle_labels(class_names):
-    return tuple(i for i, n in enumerate(class_names) if n in VEHICLE_NAMES)
 
 
 def motion_groups(class_names):
@@ -48,6 +40,80 @@ def motion_groups(class_names):
     return {"car": vehicle_labels(class_names),
             "pedestrian": tuple(i for i, n in enumerate(class_names) if n == "pedestrian")}
 
+
+# --------------------------------------------------------------------------- the detector
+
+# CRISPConfig fields that determine backbone weights or the meaning of the BEV grid: a checkpoint
+# that differs in any of them cannot initialise the detector. Input-side fields (image size, cameras,
+# history, radar sweeps) may differ, as in any finetuning; load_pretrained reports them.
+BACKBONE_FIELDS = ("pc_range", "bev_h", "bev_w", "dim", "heads", "layers", "n_levels", "n_heights",
+                   "tsa_points", "sca_points", "rca_points", "ffn_dim", "modality", "radar_prime",
+                   "temporal_gate", "rendering", "fusion", "mig_groups", "latent_bins", "ego_aware", "calibrate",
+                   "radar_pfn_dim", "radar_max_points", "img_backbone", "render_layer")
+INPUT_FIELDS = ("img_h", "img_w", "n_cam", "history", "n_sweeps")
+
+
+class CRISPDetector(nn.Module):
+    """CRISP backbone (camera branch, radar encoder, BEV encoder; no decoder) + CenterHead.
+    forward(batch) -> head outputs on B_t^fused; LiDAR is never read (the batch may omit it)."""
+
+    def __init__(self, cfg: CRISPConfig, n_classes=None, head_dim=64, class_names=NUSCENES_CLASSES):
+        super().__init__()
+        n_classes = len(class_names) if n_classes is None else n_classes
+        if n_classes != len(class_names):
+            raise ValueError(f"n_classes {n_classes} != len(class_names) {len(class_names)} ({class_names})")
+        attribute_mask(class_names)                                       # fail early on an unknown class
+        self.cfg, self.class_names = cfg, tuple(class_names)
+        self.crisp = CRISP(cfg, with_decoder=False)
+        self.head = CenterHead(cfg.dim, n_classes, head_dim)
+
+    def forward(self, batch):
+        return self.head(self.crisp.backbone(batch))
+
+    def loss(self, batch, pred=None):
+        pred = self(batch) if pred is None else pred
+        t = detection_targets(batch["boxes"], batch["labels"], self.cfg.pc_range, (self.cfg.bev_h, self.cfg.bev_w),
+                              self.head.n_classes, attributes=batch.get("attributes"))
+        return detection_loss(pred, t)
+
+    @torch.no_grad()
+    def predict(self, batch, score_thresh=0.05, top_k=100):
+        return decode(self(batch), self.cfg.pc_range, score_thresh, top_k, self.class_names)
+
+    def load_pretrained(self, path):
+        """Initialise self.crisp from a pretraining checkpoint (train.py's save_checkpoint: key "model" =
+        CRISP state dict, "config" = CRISPConfig dict). Loads every key starting with CRISP.BACKBONE_PREFIXES,
+        strictly: each backbone weight of the detector must be in the checkpoint with the same shape, and
+        the checkpoint may hold no backbone weight the detector lacks. Decoder keys are skipped. Raises
+        ValueError on a config that differs in BACKBONE_FIELDS or on any key / shape mismatch.
+        Returns dict(loaded, skipped_decoder, skipped_other, loaded_keys, input_differences)."""
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+            raise ValueError(f"{path}: expected a pretraining checkpoint with keys 'model' and 'config'")
+        pre = CRISPConfig.from_dict(ckpt["config"])
+        diff = {f: (getattr(pre, f), getattr(self.cfg, f)) for f in BACKBONE_FIELDS
+                if getattr(pre, f) != getattr(self.cfg, f)}
+        if diff:
+            raise ValueError(f"{path}: backbone config differs from the detector's (checkpoint vs detector): " +
+                             ", ".join(f"{k}: {a!r} vs {b!r}" for k, (a, b) in diff.items()))
+        state = ckpt["model"]
+        back = {k: v for k, v in state.items() if k.startswith(CRISP.BACKBONE_PREFIXES)}
+        own = self.crisp.state_dict()
+        missing, unexpected = sorted(set(own) - set(back)), sorted(set(back) - set(own))
+        bad = [k for k in own if k in back and back[k].shape != own[k].shape]
+        if missing or unexpected or bad:
+            raise ValueError(f"{path}: backbone weights do not match the detector: missing {missing[:5]} "
+                             f"({len(missing)}), unexpected {unexpected[:5]} ({len(unexpected)}), "
+                             f"shape mismatch {bad[:5]} ({len(bad)})")
+        self.crisp.load_state_dict(back, strict=True)
+        n_dec = sum(k.startswith("decoder.") for k in state)
+        return {"loaded": len(back), "skipped_decoder": n_dec, "skipped_other": len(state) - len(back) - n_dec,
+                "loaded_keys": sorted(back),
+                "input_differences": {f: (getattr(pre, f), getattr(self.cfg, f)) for f in INPUT_FIELDS
+                                      if getattr(pre, f) != getattr(self.cfg, f)}}
+
+
+# --------------------------------------------------------------------------- the stack
 
 @dataclass
 class DownstreamConfig:

@@ -19,7 +19,8 @@ from checkpoint import (CHECKPOINT_FORMAT, CheckpointError, _describe_file, _des
                         atomic_write_json, check_format, run_main, write_json)
 from crisp import CRISPConfig, param_count
 from data import CLASSES, collate
-from detect import CRISPDetector, evaluate_detections, nuscenes_submission
+from e2e import CRISPDetector
+from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
 from train import ABLATION_RECIPE, PAPER_RECIPE, fit, make_pool, setup_run, to_device
 
 # budget per preset (flags override): tiny is TrainConfig's, 200 steps x batch 4 at lr 1e-3

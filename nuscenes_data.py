@@ -64,7 +64,7 @@ Downstream targets (targets.py, UniAD's definitions; the synthetic world's field
               The chain must stay with its instance in the scene and go forward in time (ValueError), and
               each `next` must exist (MissingRecord).
 - occ_boxes, occ_ids, occ_valid   per keyframe k .. k + 6 of the scene (OCC_GT_FRAMES): (K_f, 7) x, y, z, l, w,
-              h, yaw of its annotations of UniAD's 7 vehicle classes (OCC_CLASSES; uncropped), their track
+              h, yaw of its annotations of UniAD's 7 vehicle classes (VEHICLE_NAMES; uncropped), their track
               ids; occ_valid False (and no boxes) for a keyframe past the scene's end.
 - ego_future, ego_future_valid, command   (6, 2), (6,): the LIDAR_TOP ego_pose of the next 6 keyframes
               (sample.next), zero and masked past the scene's end; command = targets.driving_command.
@@ -93,8 +93,9 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from data import ATTRIBUTE_NAMES, F32
-from targets import (LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, OCC_GT_FRAMES, PLAN_STEPS, driving_command,
+from data import F32
+from targets import (ATTRIBUTE_NAMES, LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, NUSCENES_CLASSES, OCC_GT_FRAMES,
+                     PLAN_STEPS, VEHICLE_NAMES, driving_command,
                      map_vectors, overlap_filter, rasterize_lines, rasterize_polygons, subtract_holes, to_ego)
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -103,8 +104,6 @@ READ_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor"
                "instance", "category", "attribute", "log")
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
-NUSCENES_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
-                    "pedestrian", "traffic_cone")
 CATEGORY_TO_CLASS = {  # the devkit's detection mapping (eval/detection); every other category is dropped
     "vehicle.car": "car", "vehicle.truck": "truck", "vehicle.construction": "construction_vehicle",
     "vehicle.bus.bendy": "bus", "vehicle.bus.rigid": "bus", "vehicle.trailer": "trailer",
@@ -112,8 +111,6 @@ CATEGORY_TO_CLASS = {  # the devkit's detection mapping (eval/detection); every 
     "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
     "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
     "movable_object.trafficcone": "traffic_cone"}
-# UniAD's occupancy classes: the 7 vehicle detection classes (occflow_label.py), no pedestrians
-OCC_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle")
 PREDICT_HZ, PREDICT_BUFFER = 2, 0.15          # the devkit's PredictHelper: 2 samples / s, 0.15 s time tolerance
 MAP_VERSION = (1, 3)                           # the devkit's NuScenesMap refuses older map expansions
 MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
@@ -727,7 +724,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
 
     def _occ_boxes(self, sample, inv):
         """-> (K_f, 7) x, y, z, l, w, h, yaw (the ego frame of inv = ego_from_global) and (K_f,) track ids of
-        a keyframe's annotations of the OCC_CLASSES, every one (uncropped)."""
+        a keyframe's annotations of the VEHICLE_NAMES, every one (uncropped)."""
         rows, ids = [], []
         for tok in self.anns.get(sample, []):
             ann = self.db.t["sample_annotation"][tok]
@@ -735,7 +732,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             if inst not in self._occ_class:
                 rec = self.db.get("instance", inst, f"sample_annotation {tok!r}")
                 name = self.db.get("category", rec["category_token"], f"instance {inst!r}")["name"]
-                self._occ_class[inst] = CATEGORY_TO_CLASS.get(name) in OCC_CLASSES
+                self._occ_class[inst] = CATEGORY_TO_CLASS.get(name) in VEHICLE_NAMES
             if not self._occ_class[inst]:
                 continue
             c = inv[:3, :3] @ ann["translation"] + inv[:3, 3]

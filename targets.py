@@ -35,6 +35,35 @@ LINE_WIDTH = 1.0                             # m: UniAD draws map lines 2 px wid
 SAMPLE_DIST = 1.0                            # m: UniAD's map vectors, points every 1 m along each line
 CONTOUR_MARGIN = 0.2                         # m: UniAD clips contours to the patch shrunk by 0.2 m
 
+# The nuScenes vocabulary, one definition for the readers, the heads and the metrics: the detection classes
+# and attributes in the devkit's order (eval/detection), the attributes each class may take, the synthetic
+# classes' nuScenes counterparts, and UniAD's vehicle group (motion's "car" group, occupancy's 7 classes).
+NUSCENES_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
+                    "pedestrian", "traffic_cone")
+ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
+                   "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
+VEHICLE_ATTRIBUTES = ("vehicle.moving", "vehicle.parked", "vehicle.stopped")
+CYCLE_ATTRIBUTES = ("cycle.with_rider", "cycle.without_rider")
+CLASS_ATTRIBUTES = {"car": VEHICLE_ATTRIBUTES, "truck": VEHICLE_ATTRIBUTES, "bus": VEHICLE_ATTRIBUTES,
+                    "trailer": VEHICLE_ATTRIBUTES, "construction_vehicle": VEHICLE_ATTRIBUTES,
+                    "motorcycle": CYCLE_ATTRIBUTES, "bicycle": CYCLE_ATTRIBUTES,
+                    "pedestrian": ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing"),
+                    "barrier": (), "traffic_cone": ()}
+NUSCENES_NAME = {"cyclist": "bicycle"}   # the synthetic classes' nuScenes counterparts for the class rules
+# UniAD's 7 vehicle classes (occupancy's OCC_CLASSES, motion's vehicle group): bicycles in, pedestrians out
+VEHICLE_NAMES = ("car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle")
+
+
+def nuscenes_name(name):
+    """A class name as the devkit's rules know it ("cyclist" -> "bicycle", the others unchanged)."""
+    return NUSCENES_NAME.get(name, name)
+
+
+def vehicle_labels(class_names):
+    """Indices of the classes in UniAD's vehicle group ("cyclist" counts as "bicycle")."""
+    return tuple(i for i, n in enumerate(class_names) if nuscenes_name(n) in VEHICLE_NAMES)
+
+
 
 def bev_pixels(xy, pc_range, hw):
     """Ego-frame points (..., 2) metres -> continuous pixel coordinates (..., 2) (column, row) of the BEV

@@ -42,12 +42,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from targets import ATTRIBUTE_NAMES, vehicle_labels
+
 F32 = np.float32
 CLASSES = ("car", "truck", "pedestrian", "cyclist")
-VEHICLE_CLASSES = (0, 1, 3)     # occupancy: UniAD's 7 vehicle classes include bicycles, not pedestrians
-# the 8 detection attribute names (the detection devkit's order); agent_attributes gives each agent one
-ATTRIBUTE_NAMES = ("pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
-                   "cycle.without_rider", "vehicle.moving", "vehicle.parked", "vehicle.stopped")
+VEHICLE_CLASSES = vehicle_labels(CLASSES)   # UniAD's vehicle group: car, truck, cyclist (as bicycle)
 SIZES = np.array([[4.5, 1.9, 1.6], [8.0, 2.5, 3.0], [0.6, 0.6, 1.8], [1.8, 0.6, 1.7]])  # l, w, h
 PALETTE = (  # a few colours per class; an agent draws one (never from its speed)
     [(0.75, 0.1, 0.1), (0.1, 0.2, 0.7), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.2, 0.55, 0.25)],

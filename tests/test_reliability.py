@@ -22,7 +22,7 @@ import train as train_mod
 from crisp import CRISP, CRISPConfig
 from data import SceneConfig, SyntheticScenes, collate
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the repository root
 MODEL = dict(bev_h=8, bev_w=8, dim=16, heads=2, layers=1, ffn_dim=32, mig_groups=2, latent_bins=4, occ_bins=4,
              radar_pfn_dim=8, img_h=16, img_w=32, n_cam=2, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
 FLAGS = ["--tiny", "--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2", "--layers", "1", "--ffn_dim", "32",
@@ -412,7 +412,7 @@ def test_diverging_finetuning_stops_and_keeps_the_previous_detector(tmp_path):
 
 
 def test_nan_in_training_boxes_is_refused_by_name():
-    from detect import detection_targets
+    from heads.detect import detection_targets
     boxes = torch.tensor([[1.0, 2.0, 0.5, 4.0, 2.0, 1.5, 0.1, float("nan"), 0.0]])
     with pytest.raises(ValueError, match=r"^boxes: sample 0: expected finite values"):
         detection_targets([boxes], [torch.zeros(1, dtype=torch.long)], [-8, -8, -2, 8, 8, 4], (8, 8), 4)

@@ -14,7 +14,7 @@ from crisp import CRISPConfig
 from data import CLASSES, SyntheticScenes
 from e2e import CRISPStack, DownstreamConfig, pad_agents
 from finetune import detector_collate
-from occupancy import instance_map
+from heads.occupancy import instance_map
 from train import scene_config
 
 HW = (40, 48)                                       # non-square dense grid, 1.28 x 1.07 m cells

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from motion import (MotionHead, agent_state, cv_forecast, evaluate_motion, forecast_errors, motion_loss,
+from heads.motion import (MotionHead, agent_state, cv_forecast, evaluate_motion, forecast_errors, motion_loss,
                     traj_fde)
 
 PC = [-25.6, -25.6, -2.0, 25.6, 25.6, 4.0]

@@ -20,13 +20,15 @@ from bisect import bisect
 import numpy as np
 import torch
 
-from detect import NUSCENES_NAME, _np, class_ranges, matrix_to_quat
+from heads.nuscenes_eval import class_ranges, matrix_to_quat, to_numpy
+
+from targets import nuscenes_name
 
 # UniAD life cycle (stage2_e2e/base_e2e.py:110-111; track_head_plugin/tracker.py:16-41): a track is born at score >= 0.4; a live track scoring
 # < 0.35 counts a miss (a score >= 0.4 clears the count); it dies at 5 misses; output = id >= 0, score >= 0.35
 NEW_SCORE, MISS_SCORE, MAX_MISSES = 0.4, 0.35, 5
 # CenterPoint's matching distance per class, m (pub_tracker.py NUSCENE_CLS_VELOCITY_ERROR: the 99.9th
-# percentile of the velocity error over 0.5 s); our cyclist is nuScenes' bicycle (detect.NUSCENES_NAME)
+# percentile of the velocity error over 0.5 s); our cyclist is nuScenes' bicycle (targets.nuscenes_name)
 CENTERPOINT_DIST = {"car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "pedestrian": 1.0, "motorcycle": 13.0,
                     "bicycle": 3.0}
 # devkit tracking_nips_2019: the 7 tracking classes and their evaluation ranges (m), the match threshold,
@@ -38,7 +40,7 @@ SUMMED = ("TP", "FP", "FN", "IDS", "FRAG")   # devkit TrackingMetrics.compute_me
 
 
 def _check_pose(T, what):
-    T = _np(T).astype(np.float64)
+    T = to_numpy(T).astype(np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"{what}: expected a finite (4, 4) rigid transform, got shape {T.shape}")
     return T
@@ -48,7 +50,7 @@ def _check_dets(dets, n_classes, feats):
     missing = [k for k in ("boxes", "scores", "labels") if k not in dets]
     if missing:
         raise ValueError(f"dets: missing {missing} (expected boxes (N, 9), scores (N,), labels (N,))")
-    b, s, lab = (_np(dets[k]) for k in ("boxes", "scores", "labels"))
+    b, s, lab = (to_numpy(dets[k]) for k in ("boxes", "scores", "labels"))
     N = len(s.reshape(-1))
     if b.shape != (N, 9) or s.shape != (N,) or lab.shape != (N,):
         raise ValueError(f"dets: expected boxes (N, 9), scores (N,), labels (N,), got {b.shape}, {s.shape}, {lab.shape}")
@@ -87,10 +89,10 @@ class Tracker:
         if int(max_misses) != max_misses or max_misses < 1:
             raise ValueError(f"max_misses: expected an integer >= 1, got {max_misses}")
         if match_dist is None:
-            unknown = [n for n in self.class_names if NUSCENES_NAME.get(n, n) not in CENTERPOINT_DIST]
+            unknown = [n for n in self.class_names if nuscenes_name(n) not in CENTERPOINT_DIST]
             if unknown:
                 raise ValueError(f"no CenterPoint matching distance for classes {unknown}: pass match_dist")
-            match_dist = {n: CENTERPOINT_DIST[NUSCENES_NAME.get(n, n)] for n in self.class_names}
+            match_dist = {n: CENTERPOINT_DIST[nuscenes_name(n)] for n in self.class_names}
         missing = [n for n in self.class_names if n not in match_dist]
         if missing:
             raise ValueError(f"match_dist: expected a distance for every class, missing {missing}")
@@ -289,8 +291,8 @@ def _frame(d, what, n_classes, scores):
     missing = [k for k in keys if k not in d]
     if missing:
         raise ValueError(f"{what}: missing {missing} (expected keys {keys})")
-    b = _np(d["boxes"]).astype(np.float64)
-    lab, ids = _np(d["labels"]).reshape(-1), _np(d["track_ids"]).reshape(-1)
+    b = to_numpy(d["boxes"]).astype(np.float64)
+    lab, ids = to_numpy(d["labels"]).reshape(-1), to_numpy(d["track_ids"]).reshape(-1)
     K = len(lab)
     b = b.reshape(0, 2) if b.size == 0 else b
     if b.ndim != 2 or b.shape[0] != K or b.shape[1] < 2 or len(ids) != K:
@@ -308,7 +310,7 @@ def _frame(d, what, n_classes, scores):
     xyz = np.concatenate([b[:, :3], np.zeros((K, 3 - min(3, b.shape[1])))], 1)
     s = None
     if scores:
-        s = _np(d["scores"]).astype(np.float64).reshape(-1)
+        s = to_numpy(d["scores"]).astype(np.float64).reshape(-1)
         if len(s) != K or not np.isfinite(s).all():
             raise ValueError(f"{what}: expected finite scores ({K},), got {len(s)} values")
     return xyz, lab.astype(np.int64), ids, s
@@ -362,7 +364,7 @@ def _scene(pred, gt, si, n_classes, rng):
                 raise ValueError(f"{what}: {len(lab)} boxes, the devkit accepts at most {MAX_BOXES} per sample")
             keep = np.hypot(xyz[:, 0], xyz[:, 1]) < rng[lab]
             if out is G and "num_pts" in d:
-                keep &= _np(d["num_pts"]).reshape(-1) != 0
+                keep &= to_numpy(d["num_pts"]).reshape(-1) != 0
             xy = (xyz[keep] @ T[:2, :3].T + T[:2, 3]) if T is not None else xyz[keep, :2]
             out.append((xy, lab[keep], ids[keep], None if s is None else s[keep]))
     by_id = {}
@@ -494,7 +496,7 @@ def tracking_submission(preds, sample_tokens, ego_to_global, class_names, meta):
     Tracker.step's: boxes (N, 9) ego frame, scores, labels, track_ids; ego_to_global (4, 4) global_from_ego).
     Each box in the GLOBAL frame: translation (x, y, z), size (w, l, h), rotation (w, x, y, z) quaternion,
     velocity (vx, vy), tracking_id (the scene's track id as a string; the devkit groups ids per scene),
-    tracking_name (nuScenes name, detect.NUSCENES_NAME), tracking_score (the box score, as UniAD).
+    tracking_name (nuScenes name, targets.nuscenes_name), tracking_score (the box score, as UniAD).
     Only the 7 tracking classes are written (UniAD nuscenes_e2e_dataset.py:797-826); boxes of other
     classes are left out, as the devkit would refuse them."""
     if not len(preds) == len(sample_tokens) == len(ego_to_global):
@@ -508,16 +510,16 @@ def tracking_submission(preds, sample_tokens, ego_to_global, class_names, meta):
         for f, (p, tok, T) in enumerate(zip(scene, toks, poses)):
             what = f"preds[{si}][{f}]"
             _frame(p, what, len(class_names), True)
-            b = _np(p["boxes"]).astype(np.float64)
+            b = to_numpy(p["boxes"]).astype(np.float64)
             if b.size and (b.ndim != 2 or b.shape[1] != 9):
                 raise ValueError(f"{what}: expected boxes (N, 9), got {tuple(b.shape)}")
             T = _check_pose(T, f"ego_to_global[{si}][{f}]")
             if tok in results:
                 raise ValueError(f"sample token {tok!r} appears twice")
             boxes = []
-            for bx, s, c, i in zip(b.reshape(-1, 9), _np(p["scores"]).reshape(-1), _np(p["labels"]).reshape(-1),
-                                   _np(p["track_ids"]).reshape(-1)):
-                name = NUSCENES_NAME.get(class_names[int(c)], class_names[int(c)])
+            for bx, s, c, i in zip(b.reshape(-1, 9), to_numpy(p["scores"]).reshape(-1), to_numpy(p["labels"]).reshape(-1),
+                                   to_numpy(p["track_ids"]).reshape(-1)):
+                name = nuscenes_name(class_names[int(c)])
                 if name not in TRACKING_RANGE:
                     continue
                 cy, sy = math.cos(bx[6]), math.sin(bx[6])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-import plan
+from heads import plan
 
 # a non-square grid with non-square cells: W = 40 columns of 1.28 m along x, H = 24 rows of 1.0 m along y
 PC = [-25.6, -12.0, -2.0, 25.6, 12.0, 4.0]

@@ -13,7 +13,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from detect import N_RECALL, bev_at, calc_tp, cummean, devkit_order
+from heads.detect import bev_at
+
+from heads.nuscenes_eval import calc_tp, cummean, devkit_order, N_RECALL
 from targets import MOTION_STEPS
 
 MOTION_DT = 0.5                       # s between future steps (2 Hz)

@@ -17,7 +17,7 @@ from collections import defaultdict
 import numpy as np
 
 from data import ATTRIBUTE_NAMES, F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
-from detect import matrix_to_quat
+from heads.nuscenes_eval import matrix_to_quat
 from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
                            TABLES, yaw_matrix)
 

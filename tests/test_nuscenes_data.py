@@ -458,7 +458,7 @@ def test_padded_history_repeats_the_first_keyframe_and_every_keyframe_is_a_sampl
 
 def _write_detector(tmp_path):
     from crisp import CRISPConfig
-    from detect import CRISPDetector
+    from e2e import CRISPDetector
     cfg = CRISPConfig.preset("tiny", bev_h=8, bev_w=8, dim=16, heads=2, layers=1, ffn_dim=32, mig_groups=2, occ_bins=4,
                              radar_pfn_dim=8, img_h=90, img_w=160, n_cam=6, n_sweeps=2, n_future=1, n_future_eval=1,
                              w_tau=[1.0, 1.0])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from occupancy import (OCC_FRAMES, OccHead, OccMetrics, agent_masks, cv_occupancy, decode_occupancy, grid_pos,
+from heads.occupancy import (OCC_FRAMES, OccHead, OccMetrics, agent_masks, cv_occupancy, decode_occupancy, grid_pos,
                        instance_map, near_region, occ_counts, occ_from_counts, occ_loss)
 
 PC = (-4.0, -2.0, -2.0, 4.0, 2.0, 4.0)     # 8 x 4 m, 1 m cells: cell (r, c) centred at (c - 3.5, r - 1.5)

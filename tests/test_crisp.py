@@ -501,7 +501,7 @@ def test_torchrun_two_ranks_match_one_process(tmp_path):
         port = sock.getsockname()[1]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
            "train.py", "--tiny", *SMALL_FLAGS, "--steps", "2", "--dropout", "0", "--out_dir", str(tmp_path / "two")]
-    proc = subprocess.run(cmd, cwd=os.path.dirname(os.path.abspath(__file__)), env=env, capture_output=True,
+    proc = subprocess.run(cmd, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env=env, capture_output=True,
                           text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     two = torch.load(tmp_path / "two" / "ckpt.pt", weights_only=True)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-import track
-from track import Tracker, evaluate_tracking, track_scene, tracking_submission
+from heads import track
+from heads.track import Tracker, evaluate_tracking, track_scene, tracking_submission
 
 CLASSES = ("car", "truck", "pedestrian", "cyclist")
 CAR, TRUCK, PED = 0, 1, 2

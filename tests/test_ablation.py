@@ -176,7 +176,7 @@ def test_one_small_table_end_to_end(tmp_path, monkeypatch):
 def test_detection_difference_recomputes_the_metric_per_resample():
     """Identical predictions differ by exactly 0; predictions equal to the ground truth beat noisy
     ones on mAP by an interval that excludes 0; the full-sample difference is evaluate_detections'."""
-    from detect import evaluate_detections
+    from heads.nuscenes_eval import evaluate_detections
     from ablate import detection_difference
     rng = np.random.default_rng(0)
     gts, good, bad = [], [], []
@@ -260,7 +260,7 @@ def test_a_seed_drawn_twice_weighs_twice_in_the_detection_difference():
     """detection_difference's interval equals a loop that evaluates the metric for every drawn seed, so a
     seed drawn twice counts twice (evaluated once, but weighted as drawn)."""
     from ablate import DET_COLUMNS, detection_difference
-    from detect import evaluate_detections
+    from heads.nuscenes_eval import evaluate_detections
     rng = np.random.default_rng(2)
     gts, runs = [], [[], [], []]
     for i in range(6):
@@ -295,7 +295,7 @@ def test_the_detection_seed_and_scene_interval_is_its_formula():
     the seed term; the scene term is the variance, over the resamples' scenes (every seed evaluated, seeds
     not resampled), of the seed-mean difference; each times its t quantile (S - 1, N - 1 df), in quadrature."""
     from ablate import DET_COLUMNS, detection_difference
-    from detect import evaluate_detections
+    from heads.nuscenes_eval import evaluate_detections
     from stats import t_quantile
     rng = np.random.default_rng(6)
     gts, runs = [], [[] for _ in range(6)]
@@ -346,7 +346,8 @@ def test_holm_resolves_the_primary_columns_of_a_table_and_only_them():
 
 
 def test_the_row_sources_are_every_local_import():
-    assert {"world.py", "targets.py", "data.py", "bev.py", "stats.py", "ablate.py"} <= set(ablate.ROW_SOURCES)
+    assert {"world.py", "targets.py", "data.py", "bev.py", "stats.py", "ablate.py", "heads/detect.py",
+            "heads/nuscenes_eval.py"} <= set(ablate.ROW_SOURCES)
     assert not any(f.startswith("test_") or f in ("bench.py", "naive.py") for f in ablate.ROW_SOURCES)
 
 
@@ -355,7 +356,8 @@ def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, 
     sources), the world config or the detection label fraction gives a new key, and so a retrained row."""
     import shutil
     for f in ablate.ROW_SOURCES:
-        shutil.copy(os.path.join(os.path.dirname(ablate.__file__), f), tmp_path / f)
+        (tmp_path / f).parent.mkdir(exist_ok=True)
+        shutil.copy(os.path.join(ablate.SOURCE_DIR, f), tmp_path / f)
     monkeypatch.setattr(ablate, "SOURCE_DIR", str(tmp_path))
     cfg = CRISPConfig.preset("tiny", **SMALL)
     tc = table_args(["--tiny", "--table", "tsa"])[2]
@@ -368,6 +370,10 @@ def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, 
     assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != key                       # the code
     edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
     with open(tmp_path / "world.py", "a") as f:                                      # reached through data.py
+        f.write("\n# an edit\n")
+    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited
+    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    with open(tmp_path / "heads" / "detect.py", "a") as f:                           # a head, in its folder
         f.write("\n# an edit\n")
     assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited
     edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)

@@ -14,9 +14,11 @@ import checkpoint
 import train as train_mod
 from crisp import CRISP
 from data import ATTRIBUTE_NAMES, CLASSES, SceneConfig, SyntheticScenes
-from detect import (CenterHead, CRISPDetector, REG_DIMS, decode, detection_loss, detection_targets,
-                    evaluate_detections, gaussian_radius, nuscenes_submission)
-from nuscenes_data import NUSCENES_CLASSES, quat_to_matrix
+from e2e import CRISPDetector
+from heads.detect import decode, detection_loss, detection_targets, gaussian_radius, CenterHead, REG_DIMS
+from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
+from nuscenes_data import quat_to_matrix
+from targets import NUSCENES_CLASSES
 from finetune import label_efficiency, train_detector
 from test_crisp import small_batch, small_cfg
 
@@ -536,7 +538,7 @@ def test_bike_rack_filter():
 def test_in_boxes_of_a_rotated_rack_by_hand():
     """A rack yawed by 30 deg (l 4, w 1, h 2 at (2, -1, 0.5)): offsets from its centre, in the world frame,
     worked out by hand in its frame (lx = c dx + s dy, ly = -s dx + c dy with c = cos 30, s = sin 30)."""
-    from detect import in_boxes
+    from heads.nuscenes_eval import in_boxes
     c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)
     rack = np.array([[2.0, -1.0, 0.5, 4.0, 1.0, 2.0, math.pi / 6]])
     # (offset in the world frame, inside?)
@@ -552,7 +554,7 @@ def test_in_boxes_of_a_rotated_rack_by_hand():
 
 
 def test_in_boxes_of_a_rack_turned_90_degrees_swaps_x_and_y():
-    from detect import in_boxes
+    from heads.nuscenes_eval import in_boxes
     rack = np.array([[0.0, 0.0, 0.0, 4.0, 1.0, 2.0, math.pi / 2]])            # 4 m along y, 1 m along x
     pts = np.array([[0.0, 1.9, 0.0], [1.9, 0.0, 0.0], [0.45, 0.0, 0.0], [0.55, 0.0, 0.0], [0.0, -2.1, 0.0]])
     assert in_boxes(pts, rack).tolist() == [True, False, True, False, False]
@@ -561,7 +563,7 @@ def test_in_boxes_of_a_rack_turned_90_degrees_swaps_x_and_y():
 def test_detection_matches_pool_to_evaluate_detections_on_any_resample():
     """DetectionMatches.metrics(indices) equals evaluate_detections on the samples listed (repeats counted,
     in the list's order): a sample's matches do not depend on the other samples."""
-    from detect import DetectionMatches
+    from heads.nuscenes_eval import DetectionMatches
     rng = np.random.default_rng(4)
     names = ("car", "pedestrian", "barrier")
     preds, gts = [], []
@@ -590,7 +592,7 @@ def test_detection_matches_pool_to_evaluate_detections_on_any_resample():
 def test_bev_at_reads_cell_centres_and_interpolates():
     """bev_at at a cell centre is that cell's value (bev.py's convention); midway between two cells it is
     their mean; on a non-square grid with batch 2."""
-    from detect import bev_at
+    from heads.detect import bev_at
     pc = (-4.0, -3.0, -1.0, 4.0, 3.0, 1.0)                       # 8 x 6 m over W = 4, H = 3: 2 m cells
     bev = torch.randn(2, 5, 3, 4, dtype=torch.float64)
     h, w = torch.tensor([0, 2, 1]), torch.tensor([3, 0, 1])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from mapseg import IOU_KEYS, MapHead, MapIoU, decode_map, map_iou_per_sample, map_loss
+from heads.mapseg import IOU_KEYS, MapHead, MapIoU, decode_map, map_iou_per_sample, map_loss
 from targets import MAP_CLASSES
 
 
