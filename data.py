@@ -1,15 +1,15 @@
 """SyntheticScenes: a tiny procedural driving world for CRISP, deterministic from a seed.
 
-The world (world.py: the road map, the agents' and the ego's control profiles, make_world): a main road along x
-(4 lanes, parking strips, sidewalks, lane markings), in some scenes a junction with a perpendicular side road
-(T or cross), zebra crossings; the ego and the vehicles follow speed profiles (cruise, accelerate, brake,
-stop and hold) along paths with lane changes and 90 degree turns at the junction, cyclists ride at the kerb
-side, pedestrians cross at the crossings (waiting, stopping and starting) or walk the sidewalks, parked cars
-stand in the parking strips; static structures (buildings, poles; never in `boxes`); nothing overlaps
-anything (or the ego) over the sensor span. Everything is an oriented box; one vectorised ray caster
-(`cast_rays`) renders cameras, LiDAR and radar visibility; the ground colour comes from the same Map as the
-map targets. Images carry no motion cue (no blur, colour independent of speed): only radar Doppler and the
-frame history reveal motion, so forecasting is earned.
+The world (world.py and its rooms roads.py, profiles.py, road_users.py: the road map, the movers' control
+profiles, the agents, make_world): a main road along x (4 lanes, parking strips, sidewalks, lane markings), in
+some scenes a junction with a perpendicular side road (T or cross), zebra crossings; the ego and the vehicles
+follow speed profiles (cruise, accelerate, brake, stop and hold) along paths with lane changes and 90 degree
+turns at the junction, cyclists ride at the kerb side, pedestrians cross at the crossings (waiting, stopping
+and starting) or walk the sidewalks, parked cars stand in the parking strips; static structures (buildings,
+poles; never in `boxes`); nothing overlaps anything (or the ego) over the sensor span. Everything is an
+oriented box; one vectorised ray caster (`cast_rays`) renders cameras, LiDAR and radar visibility; the ground
+colour comes from the same Map as the map targets. Images carry no motion cue (no blur, colour independent of
+speed): only radar Doppler and the frame history reveal motion, so forecasting is earned.
 
 Scenes and samples: a scene is one world with n_keyframes keyframes frame_dt apart (keyframe k at world time
 t = k frame_dt); a sample is the window around one keyframe k (its "current" frame t): input frames
@@ -67,7 +67,7 @@ N_cam cameras; "ego frame t" = the ego frame of the current keyframe (x forward,
               centre is inside pc_range (x, y) at frame t, in ego frame t (velocity = the agent's
               instantaneous world velocity rotated into that frame, m/s).
 - labels      int64 (K,): index into CLASSES.
-- attributes  int64 (K,): index into ATTRIBUTE_NAMES from the agent's state at t (world.agent_attributes:
+- attributes  int64 (K,): index into ATTRIBUTE_NAMES from the agent's state at t (road_users.agent_attributes:
               a still vehicle is vehicle.parked if it is a parked car, vehicle.stopped in traffic).
 - track_ids   int64 (K,): each box's instance id, stable within the scene.
 - future_centres float32 (K, MOTION_STEPS = 12, 2): each box's centre (x, y) at t + 0.5 j, j = 1..12, in ego
@@ -101,9 +101,10 @@ import numpy as np
 import torch
 
 import targets
-from world import (ATTRIBUTE_NAMES, CLASSES, EGO_DT, EGO_HALF, EGO_T_LO, F32, LANES_Y, PALETTE, RCS, SIZES,  # noqa: F401
-                   STRUCT_PALETTE, VEHICLE_CLASSES, Map, Profile, World, _pairwise_overlap, agent_attributes,
-                   box_corners_xy, build_map, integrate_profile, make_world, pose_matrix, static_world, wrap_angle)
+from road_users import CLASSES, VEHICLE_CLASSES
+from world import box_corners_xy, make_world, pose_matrix, wrap_angle
+
+F32 = np.float32
 
 SUN = np.array([0.4, 0.3, 0.866]) / np.linalg.norm([0.4, 0.3, 0.866])  # world frame
 SKY = np.array([0.65, 0.78, 0.95], np.float32)

@@ -31,7 +31,7 @@ import torch
 import ablate
 from checkpoint import atomic_save, atomic_write_json, run_main, write_json
 from crisp import CRISPConfig
-from data import CLASSES, SyntheticScenes
+from data import SyntheticScenes
 from heads.nuscenes_eval import DetectionMatches
 from e2e import CRISPStack, DownstreamConfig, motion_groups
 from finetune import class_names_for, detector_collate
@@ -39,6 +39,7 @@ from heads.mapseg import iou_from_counts, map_iou_per_sample
 from heads.motion import cv_forecast, evaluate_motion
 from heads.occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
 from parallel import cpu_procs, fork_list_map, fork_map
+from road_users import CLASSES
 from heads.plan import EgoStatusMLP, plan_counts, plan_from_counts, plan_loss
 from stats import bootstrap_draws, mean_std, percentile_interval
 from heads.track import TRACKING_RANGE, evaluate_tracking, tracking_submission

@@ -18,9 +18,10 @@ import torch
 from checkpoint import (CHECKPOINT_FORMAT, CheckpointError, _describe_file, _describe_loaded, atomic_save,
                         atomic_write_json, check_format, run_main, write_json)
 from crisp import CRISPConfig, param_count
-from data import CLASSES, collate
+from data import collate
 from e2e import CRISPDetector
 from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
+from road_users import CLASSES
 from train import ABLATION_RECIPE, PAPER_RECIPE, fit, make_pool, setup_run, to_device
 
 # budget per preset (flags override): tiny is TrainConfig's, 200 steps x batch 4 at lr 1e-3

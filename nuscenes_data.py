@@ -93,11 +93,11 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from data import F32
 from targets import (ATTRIBUTE_NAMES, LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, NUSCENES_CLASSES, OCC_GT_FRAMES,
                      PLAN_STEPS, VEHICLE_NAMES, driving_command,
                      map_vectors, overlap_filter, rasterize_lines, rasterize_polygons, subtract_holes, to_ego)
 
+F32 = np.float32
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 READ_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",

@@ -16,10 +16,12 @@ from collections import defaultdict
 
 import numpy as np
 
-from data import ATTRIBUTE_NAMES, F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
+from data import F32, SceneConfig, SyntheticScenes, cast_rays
 from heads.nuscenes_eval import matrix_to_quat
 from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
                            TABLES, yaw_matrix)
+from targets import ATTRIBUTE_NAMES
+from world import pose_matrix
 
 
 def write_radar_pcd(path, pts):
@@ -55,7 +57,7 @@ CATEGORIES = ("animal", "human.pedestrian.adult", "human.pedestrian.child", "hum
               "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
               "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
               "vehicle.truck")   # the 23 annotated categories, in their lidarseg index order 1..23
-SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "vehicle.bicycle")  # data.CLASSES
+SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "vehicle.bicycle")  # road_users.CLASSES
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
               "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
 FIXTURE_T0_US = 1_533_000_000_000_000

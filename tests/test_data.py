@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from data import CLASSES, RADAR_MOUNTS, SceneConfig, SyntheticScenes, cast_rays, collate
+from data import RADAR_MOUNTS, SceneConfig, SyntheticScenes, cast_rays, collate
+from road_users import CLASSES
+from targets import ATTRIBUTE_NAMES
 
 
 CFG = SceneConfig()
@@ -29,14 +31,14 @@ def euler_pose(wd, t, steps_per_s=4000):
     v(t) = min(interp(t; knots), cap(t)) (averaged over 21 taps across `smooth` s) written out from the
     Profile's definition, arc length s by the
     trapezoid rule, yaw' = kappa(s) v with kappa = interp(s; s knots) (s = 0 at t = 0), x' = v cos yaw,
-    y' = v sin yaw by forward Euler on a fine grid from data.EGO_T_LO, rebased so that the pose at the
+    y' = v sin yaw by forward Euler on a fine grid from profiles.EGO_T_LO, rebased so that the pose at the
     anchor time is the anchor pose."""
     return _euler_track(wd.knots, steps_per_s)(t)
 
 
 @functools.lru_cache(maxsize=None)
 def _euler_track(p, steps_per_s):
-    from data import EGO_T_LO
+    from profiles import EGO_T_LO
     dt = 1.0 / steps_per_s
     t = EGO_T_LO + dt * np.arange(int(14 / dt))
     taps = t[:, None] + (np.linspace(-p.smooth / 2, p.smooth / 2, 21) if p.smooth else np.zeros(1))
@@ -365,7 +367,8 @@ def hand_world(v0=10.0, kappa=0.05, agents=(((8.0, 9.0), (3.0, -1.0)),), accel=0
     """A world built here: constant speed v0 (or acceleration accel from v0 at t = -2 s) and path curvature
     kappa (yaw rate v0 kappa), one car per ((x, y), (vx, vy)) in `agents` (world frame at t = 0, constant
     world velocity), no structures."""
-    from data import Profile, static_world
+    from profiles import Profile
+    from world import static_world
     ego = Profile(t=(-2.0, 20.0), v=(v0, v0 + 22 * accel), s=(0.0,), k=(kappa,))
     n = len(agents)
     return static_world(ego, np.zeros(n, np.int64), [p for p, _ in agents], np.tile([2.25, 0.95, 0.8], (n, 1)),
@@ -464,7 +467,7 @@ def test_radar_mounts_are_the_nuscenes_fixture_mounts():
 def test_ego_profile_braking_stopping_turning():
     """Integrated profiles against closed forms: constant deceleration, a stop that holds, a circle, a speed
     cap (a turn's: v <= cap_v from cap_t0 to cap_t1, approached and left at the cap's rates)."""
-    from data import EGO_DT, Profile, integrate_profile
+    from profiles import EGO_DT, Profile, integrate_profile
     # brake at -2 m/s^2 from 8 m/s: v(t) = 8 - 2 (t + 2) until 0 at t = 2, then stays 0 (no reversing)
     t, pose, st = integrate_profile(Profile(t=(-2.0, 2.0, 20.0), v=(8.0, 0.0, 0.0)), 6.0)
     v_ref = np.clip(8 - 2 * (t + 2), 0, None)
@@ -546,13 +549,13 @@ def _rects_overlap_naive(ca, ya, ha, cb, yb, hb):
 def test_pairwise_overlap_matches_naive_geometry():
     """make_world's clash matrix (rectangles overlapping at any time) against corner-in-box and
     edge-crossing tests pair by pair: symmetric, nothing clashes with itself."""
-    from data import _pairwise_overlap
+    from world import pairwise_overlap
     rng = np.random.default_rng(3)
     for _ in range(4):
         N, T = 14, 3
         cen = rng.uniform(-8, 8, (N, T, 2))
         yaw, half = rng.uniform(-4, 4, (N, T)), rng.uniform(0.2, 3, (N, 2))
-        got = _pairwise_overlap(cen, yaw, half)
+        got = pairwise_overlap(cen, yaw, half)
         want = np.array([[i != j and any(_rects_overlap_naive(cen[i, t], yaw[i, t], half[i], cen[j, t], yaw[j, t],
                                                               half[j]) for t in range(T))
                           for j in range(N)] for i in range(N)])
@@ -612,7 +615,8 @@ def _hand_scene(kappa=0.05, v0=10.0):
     """A world built here: the ego at v0 on a circle of curvature kappa from the origin heading +x; a car
     oncoming at (30, 3) at -5 m/s, a pedestrian crossing at (15, -8) at 1.2 m/s, a cyclist at (5, -6) at 4 m/s,
     a parked car at (-10, 8); all in the world frame at t = 0, constant velocity."""
-    from data import Profile, static_world
+    from profiles import Profile
+    from world import static_world
     ego = Profile(t=(-2.0, 20.0), v=(v0, v0), s=(0.0,), k=(kappa,))
     pos = np.array([[30.0, 3.0], [15.0, -8.0], [5.0, -6.0], [-10.0, 8.0]])
     vel = np.array([[-5.0, 0.0], [0.0, 1.2], [4.0, 0.0], [0.0, 0.0]])
@@ -661,11 +665,8 @@ def test_future_centres_occupancy_and_masks_of_hand_agents():
     assert late["occ_valid"].tolist() == [True, True] + [False] * 5
     assert [len(b) for b in late["occ_boxes"][2:]] == [0] * 5 and late["future_valid"].sum(1).max() == 1
     assert late["ego_future_valid"].tolist() == [True] + [False] * 5
-    assert wd.attributes_at(1.0)[[0, 1, 2, 3]].tolist() == [ATTR.index(a) for a in (
+    assert wd.attributes_at(1.0)[[0, 1, 2, 3]].tolist() == [ATTRIBUTE_NAMES.index(a) for a in (
         "vehicle.moving", "pedestrian.moving", "cycle.with_rider", "vehicle.parked")]
-
-
-ATTR = __import__("data").ATTRIBUTE_NAMES
 
 
 @pytest.mark.parametrize("kappa,v0,command", [(0.0, 10.0, "forward"), (0.02, 10.0, "left"), (-0.02, 10.0, "right"),
@@ -692,7 +693,8 @@ def test_targets_of_drawn_scenes_match_the_world():
     """In drawn scenes every target is the world moved into the current frame (computed here): boxes with
     the instantaneous velocity, future centres, occupancy (vehicles only, ids stable), the ego's future and the
     map masks (the map moved into the frame); shapes, dtypes and collate."""
-    from data import VEHICLE_CLASSES, scene_targets
+    from data import scene_targets
+    from road_users import VEHICLE_CLASSES
     from targets import driving_command, map_masks
     ds = SyntheticScenes(SceneConfig(map_hw=(32, 32)), SEED, 6)
     for i in range(6):
@@ -814,7 +816,7 @@ def test_constant_velocity_forecast_is_clearly_beatable():
 
 
 def make_world_(i, seed=11):
-    from data import make_world
+    from world import make_world
     return make_world(CFG, np.random.default_rng([seed, i]))
 
 

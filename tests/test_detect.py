@@ -13,12 +13,13 @@ import torch.nn.functional as F
 import checkpoint
 import train as train_mod
 from crisp import CRISP
-from data import ATTRIBUTE_NAMES, CLASSES, SceneConfig, SyntheticScenes
+from data import SceneConfig, SyntheticScenes
 from e2e import CRISPDetector
 from heads.detect import decode, detection_loss, detection_targets, gaussian_radius, CenterHead, REG_DIMS
 from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
 from nuscenes_data import quat_to_matrix
-from targets import NUSCENES_CLASSES
+from road_users import CLASSES
+from targets import ATTRIBUTE_NAMES, NUSCENES_CLASSES
 from finetune import label_efficiency, train_detector
 from test_crisp import small_batch, small_cfg
 

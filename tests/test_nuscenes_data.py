@@ -14,7 +14,8 @@ import nuscenes_data as nus
 import nuscenes_fixture as fx
 import targets
 import train as train_mod
-from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
+from data import SceneConfig, SyntheticScenes, collate
+from world import pose_matrix, wrap_angle
 
 
 # seed 5: both egos move from their first keyframe; scene 0's ego turns left at its junction within a
@@ -374,9 +375,9 @@ def test_two_training_steps_on_the_nuscenes_fixture(nus_root, tmp_path):
 
 
 def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_synth):
-    """Per box: the annotation's attribute (the fixture's, from the agent's state as data.agent_attributes),
+    """Per box: the annotation's attribute (the fixture's, from the agent's state as road_users.agent_attributes),
     num_lidar_pts + num_radar_pts, velocity_valid; per sample: its token and global_from_ego."""
-    from data import agent_attributes
+    from road_users import agent_attributes
     ds = nus_reader(nus_root)
     anns = {a["sample_token"]: [] for a in ds.db.t["sample_annotation"].values()}
     for a in ds.db.t["sample_annotation"].values():

@@ -6,11 +6,12 @@ import math
 import numpy as np
 import pytest
 
-import world
 from data import SceneConfig
-from targets import MAP_LAYERS
-from world import (CLASSES, EGO_HALF, VEHICLE_CLASSES, _inside, _pairwise_overlap, agent_attributes, build_map,
-                   integrate_profile, lane_change_knots, make_world, turn_knots, turn_offset)
+from profiles import Profile, integrate_profile, lane_change_knots, turn_knots, turn_offset
+from road_users import CLASSES, VEHICLE_CLASSES, agent_attributes
+from roads import build_map, inside
+from targets import ATTRIBUTE_NAMES, MAP_LAYERS
+from world import EGO_HALF, make_world, pairwise_overlap, wrap_angle
 
 CFG = SceneConfig()
 
@@ -27,7 +28,7 @@ def grid_times(wd):
 def inside_any(polys, x, y):
     m = np.zeros(len(x), bool)
     for p in polys:
-        m |= _inside(p, x, y)
+        m |= inside(p, x, y)
     return m
 
 
@@ -126,7 +127,7 @@ def test_turn_turns_a_quarter_circle(radius, side):
     # the 2 m ramps at each end move the arc's end on by about a ramp (1 m) along and across
     assert abs(du - radius - 1) < 0.1 and abs(dn - side * (radius + 1)) < 0.1
     assert L == pytest.approx(math.pi * radius / 2 + 2)
-    p = world.Profile(t=(-2.0, 30.0), v=(3.0, 3.0), s=tuple(ks), k=tuple(kk))
+    p = Profile(t=(-2.0, 30.0), v=(3.0, 3.0), s=tuple(ks), k=tuple(kk))
     t, pose, _ = integrate_profile(p, 12.0)
     end = pose[-1]
     along = 3.0 + du                                                      # straight 3 m, then the turn
@@ -141,7 +142,7 @@ def test_turn_turns_a_quarter_circle(radius, side):
 def test_lane_change_ends_on_the_next_lane_heading_along_the_road(length, delta):
     v = length / 3                                                        # the world's lengths: 3 s of driving
     ks, kk = lane_change_knots(5.0, length, delta)
-    p = world.Profile(t=(-2.0, 30.0), v=(v, v), s=tuple(ks), k=tuple(kk))
+    p = Profile(t=(-2.0, 30.0), v=(v, v), s=tuple(ks), k=tuple(kk))
     _, pose, st = integrate_profile(p, 10.0)
     assert pose[-1, 1] == pytest.approx(delta, abs=5e-3) and pose[-1, 2] == pytest.approx(0, abs=1e-9)
     assert np.abs(st[:, 0] * st[:, 2]).max() < 2.5                       # lateral acceleration
@@ -176,7 +177,7 @@ def test_speed_acceleration_and_lateral_limits_on_many_scenes():
             assert np.percentile(np.linalg.norm(d - wd.velocity_at(tt), axis=1), 95) < 0.05
         mv = v > 0.5
         head = np.arctan2(wd.vel_grid[..., 1], wd.vel_grid[..., 0])
-        assert np.abs(world.wrap_angle(head - wd.traj[..., 2]))[mv].max() < 1e-6
+        assert np.abs(wrap_angle(head - wd.traj[..., 2]))[mv].max() < 1e-6
         assert np.isfinite(t).all()
     assert seen == set(LIMITS)
 
@@ -192,7 +193,7 @@ def test_nothing_overlaps_at_the_sensor_times():
         cen = np.stack([wd.boxes_at(t)[0][:, :2] for t in times], 1)
         yaw = np.stack([wd.boxes_at(t)[1] for t in times], 1)
         ego = wd.ego_pose(times)
-        clash = _pairwise_overlap(np.concatenate([ego[None, :, :2], cen]), np.concatenate([ego[None, :, 2], yaw]),
+        clash = pairwise_overlap(np.concatenate([ego[None, :, :2], cen]), np.concatenate([ego[None, :, 2], yaw]),
                                   np.concatenate([EGO_HALF[None], wd.half[:, :2]]))
         assert not clash.any()
         n_pairs += len(wd.label) * (len(wd.label) + 1) // 2
@@ -249,7 +250,7 @@ def test_ego_stays_on_the_road_turns_into_a_lane_and_changes_lanes():
 def test_attributes_follow_the_agent_state():
     """Parked cars are vehicle.parked, vehicles standing in traffic vehicle.stopped, moving ones moving; a
     pedestrian waiting at the kerb is standing."""
-    names = world.ATTRIBUTE_NAMES
+    names = ATTRIBUTE_NAMES
     counts = dict.fromkeys(names, 0)
     for wd in worlds():
         for t in (0.0, 2.5, 5.0, 9.5):
