@@ -7,7 +7,7 @@ follow speed profiles (cruise, accelerate, brake, stop and hold) along paths wit
 turns at the junction, cyclists ride at the kerb side, pedestrians cross at the crossings (waiting, stopping
 and starting) or walk the sidewalks, parked cars stand in the parking strips; static structures (buildings,
 poles; never in `boxes`); nothing overlaps anything (or the ego) over the sensor span. Everything is an
-oriented box; one vectorised ray caster (`cast_rays`) renders cameras, LiDAR and radar visibility; the ground
+oriented box; one vectorised ray caster (raycast.py) renders cameras, LiDAR and radar visibility; the ground
 colour comes from the same Map as the map targets. Images carry no motion cue (no blur, colour independent of
 speed): only radar Doppler and the frame history reveal motion, so forecasting is earned.
 
@@ -42,7 +42,7 @@ Sensors (ego frame at sensing time):
   returns on the visible side of each object, 1-4 static clutter returns per sensor; noise:
   range 0.2 m, azimuth 1 deg, Doppler 0.1 m/s, rcs 2 dB; z = mount height +- 0.2 m (poor
   elevation). Raw Doppler is relative to the moving, turning mount, the compensated one adds
-  the mount's velocity back (see `_radar_sweep`); the sample carries the compensated one only,
+  the mount's velocity back (see `radar_sweep`); the sample carries the compensated one only,
   the point features the real-data reader gives the encoder (its fixture's files carry both).
 
 Sample fields (`dataset[i]`; `collate` puts a batch dim B in front of every fixed-size tensor and makes lists
@@ -101,6 +101,7 @@ import numpy as np
 import torch
 
 import targets
+from raycast import azimuth_sort, box_azimuths, cast_rays
 from road_users import CLASSES, VEHICLE_CLASSES
 from world import box_corners_xy, make_world, pose_matrix, wrap_angle
 
@@ -175,92 +176,6 @@ class SceneConfig:
             raise ValueError("junction_p * ego_turn_p must be < 1 (some scenes need no ego turn)")
 
 
-# ----------------------------------------------------------------------------- ray casting
-def box_azimuths(origin, center, half, yaw, margin=1e-3, corners=None):
-    """Azimuth interval [lo, hi] (K,), lo in [-pi, pi), 0 < hi - lo <= 2 pi, that each box
-    footprint covers as seen from origin (3,); the full circle when origin is inside. corners: the
-    footprints' box_corners_xy, if already computed."""
-    rel = (box_corners_xy(center, half, yaw) if corners is None else corners) - origin[:2]   # (K, 4, 2)
-    az_c = np.arctan2(center[:, 1] - origin[1], center[:, 0] - origin[0])
-    dev = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - az_c[:, None])  # (K, 4)
-    lo, width = az_c + dev.min(1) - margin, dev.max(1) - dev.min(1) + 2 * margin
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = origin[:2] - center[:, :2]
-    inside = (np.abs(c * d[:, 0] + s * d[:, 1]) <= half[:, 0]) & (np.abs(-s * d[:, 0] + c * d[:, 1]) <= half[:, 1])
-    return np.where(inside, -np.pi, wrap_angle(lo)), np.where(inside, np.pi, wrap_angle(lo) + width)
-
-
-def azimuth_sort(dirs):
-    """Precomputable ray ordering for `cast_rays`: (ray index, azimuth) sorted, twice around."""
-    az = np.arctan2(dirs[:, 1], dirs[:, 0])
-    order = np.argsort(az, kind="stable")
-    return np.concatenate([order, order]), np.concatenate([az[order], az[order] + 2 * np.pi])
-
-
-def cast_rays(origin, dirs, center, half, yaw, max_dist=np.inf, sort=None, az=None):
-    """First hit of rays from one origin against oriented boxes and the ground plane z = 0.
-
-    origin (3,) above the ground, dirs (R, 3) unit directions; boxes: center (K, 3),
-    half extents (K, 3), yaw (K,) about z; all in one frame. Slab test in each box's frame,
-    only for (ray, box) pairs whose azimuths overlap (boxes sorted-interval culling).
-    Returns t (R,) hit distance (inf for none), idx (R,) int64 box index / -1 ground /
-    -2 sky (nothing within max_dist), normal (R, 3) unit outward normal of the hit face.
-    A box that contains the origin is not seen. az: the boxes' box_azimuths from origin, if known.
-    """
-    R, K = len(dirs), len(center)
-    if dirs.shape != (R, 3) or center.shape != (K, 3) or half.shape != (K, 3) or yaw.shape != (K,):
-        raise ValueError(f"need dirs (R, 3), center/half (K, 3), yaw (K,); got {dirs.shape}, {center.shape}, "
-                         f"{half.shape}, {yaw.shape}")
-    o = np.asarray(origin, F32)
-    t_best = np.full(R, np.inf, F32)
-    idx = np.full(R, -2, np.int64)
-    normal = np.zeros((R, 3), F32)
-    if K:
-        order_ext, az_ext = azimuth_sort(dirs) if sort is None else sort
-        near = np.hypot(center[:, 0] - o[0], center[:, 1] - o[1]) - np.hypot(half[:, 0], half[:, 1]) <= max_dist
-        if az is not None:
-            lo, hi = az
-        elif near.all():
-            lo, hi = box_azimuths(o, center, half, yaw)
-        else:                                                       # boxes out of reach get no pairs
-            lo, hi = np.zeros(K), np.zeros(K)
-            lo[near], hi[near] = box_azimuths(o, center[near], half[near], yaw[near])
-        start, end = np.searchsorted(az_ext, lo), np.searchsorted(az_ext, hi, side="right")
-        count = np.where(near, np.minimum(end - start, R), 0)
-        b = np.repeat(np.arange(K), count)                          # (P,) box of each pair
-        first = np.cumsum(count) - count
-        r = order_ext[start[b] + np.arange(len(b)) - first[b]]      # (P,) ray of each pair
-        c, s = np.cos(yaw).astype(F32), np.sin(yaw).astype(F32)
-        rel = (o - center).astype(F32)                              # (K, 3) origin in box frames
-        o_loc = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)
-        slab_lo, slab_hi = (-half - o_loc).astype(F32), (half - o_loc).astype(F32)
-        d = dirs[r]
-        cb, sb = c[b], s[b]
-        d_loc = np.stack([cb * d[:, 0] + sb * d[:, 1], -sb * d[:, 0] + cb * d[:, 1], d[:, 2]], 1)  # (P, 3)
-        d_loc[np.abs(d_loc) < 1e-9] = 1e-9                          # no 0 * inf = nan
-        t1, t2 = slab_lo[b] / d_loc, slab_hi[b] / d_loc
-        t_near = np.minimum(t1, t2)                                 # (P, 3) entry per slab
-        axis = t_near.argmax(1)
-        tn = np.take_along_axis(t_near, axis[:, None], 1)[:, 0]
-        hit = (tn <= np.maximum(t1, t2).min(1)) & (tn > 1e-4) & (tn <= max_dist)
-        r, b, tn, axis, d_loc = r[hit], b[hit], tn[hit], axis[hit], d_loc[hit]
-        np.minimum.at(t_best, r, tn)
-        win = tn == t_best[r]
-        r, b, axis = r[win], b[win], axis[win]
-        sign = -np.sign(d_loc[win][np.arange(len(r)), axis])        # face looks back at the ray
-        n_loc = np.zeros((len(r), 3), F32)
-        n_loc[np.arange(len(r)), axis] = sign
-        idx[r] = b
-        normal[r] = np.stack([c[b] * n_loc[:, 0] - s[b] * n_loc[:, 1],
-                              s[b] * n_loc[:, 0] + c[b] * n_loc[:, 1], n_loc[:, 2]], 1)
-    down = dirs[:, 2] < -1e-6
-    t_g = np.where(down, -o[2] / np.where(down, dirs[:, 2], -1), np.inf).astype(F32)
-    ground = (t_g < t_best) & (t_g <= max_dist)
-    t_best[ground], idx[ground], normal[ground] = t_g[ground], -1, (0, 0, 1)
-    return t_best, idx, normal
-
-
-
 # ----------------------------------------------------------------------------- dataset
 class SyntheticScenes(torch.utils.data.Dataset):
     """Samples of `n_scenes` procedural scenes; scene i of seed s is built from np.random.default_rng([s, i]).
@@ -332,7 +247,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         """The sensor-noise generator of one frame (stream 1: radar, 2: LiDAR): the same in every window."""
         return np.random.default_rng([self.seed, scene, stream, frame])
 
-    def _camera(self, wd, t):
+    def render_cameras(self, wd, t):
         """Ray-cast all cameras at time t -> (N_cam, 3, H, W) normalised images."""
         cfg = self.cfg
         cen, yaw, _ = wd.boxes_in_ego(t)
@@ -356,7 +271,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         img = rgb.reshape(cfg.n_cam, H, W, 3).transpose(0, 3, 1, 2)    # (N_cam, 3, H, W)
         return ((img - 0.5) / 0.25).astype(F32)
 
-    def _lidar(self, wd, t, rng):
+    def render_lidar(self, wd, t, rng):
         """LiDAR scan at time t -> (M, 3) hits in the ego frame."""
         cfg = self.cfg
         cen, yaw, _ = wd.boxes_in_ego(t)
@@ -366,7 +281,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         r = dist[hit] + rng.normal(0, 0.02, hit.sum()).astype(F32)
         return origin + self.lidar_dirs[hit] * r[:, None]
 
-    def _radar_sweep(self, wd, tau, rng, sensors=None):
+    def radar_sweep(self, wd, tau, rng, sensors=None):
         """One sweep of the radars (indices `sensors` of RADAR_MOUNTS, default all) at time tau ->
         (N, 9) x, y, z, rcs, vx_comp, vy_comp, vx, vy, sensor in ego(tau).
 
@@ -410,24 +325,32 @@ class SyntheticScenes(torch.utils.data.Dataset):
                 dist[ray], idx, _ = cast_rays(o, dirs[ray], cen[box], half[box], yaw[box], cfg.radar_range,
                                               az=(lo[box], hi[box]))
                 seen[ray] = (idx >= 0) & (box[np.maximum(idx, 0)] == owner[ray])   # visible side, in the FOV
-            n_c = rng.integers(1, 5)                                   # + static ground clutter
-            r = np.concatenate([dist[seen], rng.uniform(3, cfg.radar_range, n_c)])
-            az_t = np.concatenate([az[seen], myaw + rng.uniform(-half_fov, half_fov, n_c)])
-            v_abs = np.concatenate([vel[owner[seen]], np.zeros((n_c, 2))])
-            rcs = np.concatenate([rcs_k[owner[seen]], np.full(n_c, -5.0)])
-            m = len(r)
-            los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
-            v_s = np.array([v - w * my, w * mx])                      # mount velocity in ego(tau)
-            v_raw = ((v_abs - v_s) * los).sum(1) + rng.normal(0, 0.1, m)   # Doppler of the true line of sight
-            r_m, az_m = r + rng.normal(0, 0.2, m), az_t + rng.normal(0, math.radians(1), m)
-            los_m = np.stack([np.cos(az_m), np.sin(az_m)], 1)          # reported line of sight
-            v_comp = v_raw + los_m @ v_s                               # the sensor's ego-motion compensation
-            xy = o[:2] + r_m[:, None] * los_m
-            z = mz + rng.normal(0, 0.2, m)                             # poor elevation
-            pts = np.concatenate([xy, z[:, None], (rcs + rng.normal(0, 2, m))[:, None], v_comp[:, None] * los_m,
-                                  v_raw[:, None] * los_m, np.full((m, 1), s)], 1)
+            pts = self._radar_returns(rng, s, dist[seen], az[seen], vel[owner[seen]], rcs_k[owner[seen]], v, w)
             out.append(pts[:0] if lost else pts)
         return np.concatenate(out) if out else np.zeros((0, 9))
+
+    def _radar_returns(self, rng, s, r, az, v_abs, rcs, v, w):
+        """radar_sweep's returns of sensor s: the seen object points at range r, azimuth az (N,) with their
+        objects' velocities v_abs (N, 2) and rcs (N,), plus 1-4 static clutter returns, measured with noise
+        by the mount moving at ego speed v, yaw rate w -> (N', 9) as radar_sweep."""
+        mx, my, mz, myaw = RADAR_MOUNTS[s]
+        half_fov = math.radians(self.cfg.radar_fov_deg) / 2
+        n_c = rng.integers(1, 5)                                       # + static ground clutter
+        r = np.concatenate([r, rng.uniform(3, self.cfg.radar_range, n_c)])
+        az_t = np.concatenate([az, myaw + rng.uniform(-half_fov, half_fov, n_c)])
+        v_abs = np.concatenate([v_abs, np.zeros((n_c, 2))])
+        rcs = np.concatenate([rcs, np.full(n_c, -5.0)])
+        m = len(r)
+        los = np.stack([np.cos(az_t), np.sin(az_t)], 1)
+        v_s = np.array([v - w * my, w * mx])                          # mount velocity in ego(tau)
+        v_raw = ((v_abs - v_s) * los).sum(1) + rng.normal(0, 0.1, m)   # Doppler of the true line of sight
+        r_m, az_m = r + rng.normal(0, 0.2, m), az_t + rng.normal(0, math.radians(1), m)
+        los_m = np.stack([np.cos(az_m), np.sin(az_m)], 1)              # reported line of sight
+        v_comp = v_raw + los_m @ v_s                                   # the sensor's ego-motion compensation
+        xy = np.array([mx, my], F32) + r_m[:, None] * los_m
+        z = mz + rng.normal(0, 0.2, m)                                 # poor elevation
+        return np.concatenate([xy, z[:, None], (rcs + rng.normal(0, 2, m))[:, None], v_comp[:, None] * los_m,
+                               v_raw[:, None] * los_m, np.full((m, 1), s)], 1)
 
 
     def __getitem__(self, i):
@@ -438,15 +361,15 @@ class SyntheticScenes(torch.utils.data.Dataset):
         times = cfg.frame_dt * frames
         m = pose_matrix(wd.ego_pose(times))                            # (F, 4, 4) ego_to_world
         cur_to_prev = np.linalg.inv(m[:-1]) @ m[1:]                    # (F-1, 4, 4) frame j+1 -> j
-        images = np.stack([self._camera(wd, times[j]) for j in range(T_in)])
-        lidar = [self._lidar(wd, times[j], self.noise(scene, frames[j], 2)) for j in range(T_in - 1, T_in + T_f)]
+        images = np.stack([self.render_cameras(wd, times[j]) for j in range(T_in)])
+        lidar = [self.render_lidar(wd, times[j], self.noise(scene, frames[j], 2)) for j in range(T_in - 1, T_in + T_f)]
         radar = []
         for j in range(T_in):
             rng = self.noise(scene, frames[j], 1)
             sweeps = []
             for s in range(cfg.n_sweeps):
                 tau = times[j] - s * cfg.sweep_dt
-                sweep = self._radar_sweep(wd, tau, rng)
+                sweep = self.radar_sweep(wd, tau, rng)
                 pts = sweep[:, :6]                                     # the fields the encoder reads
                 if cfg.radar_doppler == "raw":
                     pts[:, 4:6] = sweep[:, 6:8]                        # Doppler relative to the mount

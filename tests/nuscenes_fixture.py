@@ -16,10 +16,11 @@ from collections import defaultdict
 
 import numpy as np
 
-from data import F32, SceneConfig, SyntheticScenes, cast_rays
+from data import F32, SceneConfig, SyntheticScenes
 from heads.nuscenes_eval import matrix_to_quat
 from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
                            TABLES, yaw_matrix)
+from raycast import cast_rays
 from targets import ATTRIBUTE_NAMES
 from world import pose_matrix
 
@@ -183,7 +184,7 @@ def fixture_lidar(ds, wd, t):
 
 def _radar_file(ds, wd, tau, ch, rng):
     """The returns of one radar channel at time tau (RADAR_DTYPE, sensor frame) and the ego-frame xy."""
-    pts = ds._radar_sweep(wd, tau, rng, [RADARS.index(ch)])           # (N, 9) x, y, z, rcs, v_comp, v, sensor
+    pts = ds.radar_sweep(wd, tau, rng, [RADARS.index(ch)])           # (N, 9) x, y, z, rcs, v_comp, v, sensor
     x, y, z, yaw = RADAR_MOUNT[ch]
     m = yaw_matrix(x, y, z, yaw)
     xyz = (pts[:, :3] - m[:3, 3]) @ m[:3, :3]                          # ego -> sensor: R^T (p - t)
@@ -306,7 +307,7 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
             path = os.path.join(root, fname)
             if ch.startswith("CAM"):
                 if u not in images:                                    # the six cameras in one cast
-                    images[u] = ds._camera(wd, t).transpose(0, 2, 3, 1) * 0.25 + 0.5  # (6, H, W, 3) rgb
+                    images[u] = ds.render_cameras(wd, t).transpose(0, 2, 3, 1) * 0.25 + 0.5  # (6, H, W, 3) rgb
                 img = images[u][CAM_SYNTH[ch]]
                 Image.fromarray(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)).save(path, quality=95)
             elif ch == "LIDAR_TOP":

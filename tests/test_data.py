@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from data import RADAR_MOUNTS, SceneConfig, SyntheticScenes, cast_rays, collate
+from data import RADAR_MOUNTS, SceneConfig, SyntheticScenes, collate
+from raycast import cast_rays
 from road_users import CLASSES
 from targets import ATTRIBUTE_NAMES
 
@@ -383,7 +384,7 @@ def test_radar_doppler_of_a_turning_ego_hand_computed():
     wd, ds = hand_world(), dataset()
     ego = wd.ego_state(0.0)
     assert np.allclose(ego, [10, 0, 0, 5.0, 0.5], atol=1e-9)
-    pts = np.concatenate([ds._radar_sweep(wd, 0.0, np.random.default_rng(k), sensors=[1]) for k in range(5)])
+    pts = np.concatenate([ds.radar_sweep(wd, 0.0, np.random.default_rng(k), sensors=[1]) for k in range(5)])
     assert (pts[:, 8] == 1).all()
     mx, my = RADAR_MOUNTS[1][:2]
     v_s = np.array([10 - 0.5 * my, 0.5 * mx])                          # (9.6, 1.21)
@@ -442,7 +443,7 @@ def test_radar_fields_of_view_and_dropout():
     cen, _, _ = wd.boxes_in_ego(0.0)
     counts = np.zeros((5, 3), int)
     for k in range(20):
-        pts = ds._radar_sweep(wd, 0.0, np.random.default_rng(k))
+        pts = ds.radar_sweep(wd, 0.0, np.random.default_rng(k))
         for s, (mx, my, _, myaw) in enumerate(RADAR_MOUNTS):
             p = pts[pts[:, 8] == s]
             az = np.arctan2(p[:, 1] - my, p[:, 0] - mx)
@@ -455,7 +456,7 @@ def test_radar_fields_of_view_and_dropout():
     assert counts[0, 1] > 20 and counts[3:, 1].sum() == 0
     assert counts[1, 2] > 10 and counts[[0, 2, 4], 2].sum() == 0
     lost = SyntheticScenes(SceneConfig(radar_dropout=1.0), SEED, 1)
-    assert len(lost._radar_sweep(wd, 0.0, np.random.default_rng(0))) == 0
+    assert len(lost.radar_sweep(wd, 0.0, np.random.default_rng(0))) == 0
 
 
 def test_radar_mounts_are_the_nuscenes_fixture_mounts():

@@ -272,7 +272,7 @@ def test_images_and_lidar2img_match_the_synthetic_cameras(nus_root, nus_synth):
         wd = nus_synth.world(s)
         for n, ch in enumerate(nus.CAMERAS):                           # each camera at its own time
             t_cam = t + fx.CAM_OFFSET_US[ch] * 1e-6
-            truth = torch.from_numpy(nus_synth._camera(wd, t_cam)[fx.CAM_SYNTH[ch]])
+            truth = torch.from_numpy(nus_synth.render_cameras(wd, t_cam)[fx.CAM_SYNTH[ch]])
             assert (sample["images"][j, n] - truth).abs().mean() < 0.05    # JPEG error only (~3 / 255)
             # ego(t) -> world -> ego(t_cam) -> pixels, from the world's poses
             ref = nus_synth.lidar2img[fx.CAM_SYNTH[ch]] @ np.linalg.inv(nus_world_pose(wd, t_cam)) @ nus_world_pose(wd, t)
