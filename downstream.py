@@ -84,7 +84,7 @@ def downstream_pools(cfg, tc, dc, log):
     keyframe (SyntheticScenes stride 1, one LiDAR frame, no future) of val_scenes scenes of --val_seed,
     groups[s] = scene s's sample indices in time order."""
     if tc.data == "nuscenes":                            # every val keyframe, each scene in time order
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         pool = make_pool(cfg, tc.seed, tc.train_scenes, log, tc, "train", interval=tc.detect_interval, maps=True)
         val = nuscenes_pool(cfg, tc, "val", 10 ** 9, log, every_keyframe=True, maps=True)
         pos = {d: p for p, d in enumerate(val.indices)}  # reader index -> pool position

@@ -140,7 +140,7 @@ def label_efficiency(cfg, tc, pool, val_pool, ckpt, log=print, fractions=(0.25, 
 
 def class_names_for(tc):
     if tc.data == "nuscenes":
-        from nuscenes_data import NUSCENES_CLASSES
+        from targets import NUSCENES_CLASSES
         return NUSCENES_CLASSES
     return CLASSES
 
@@ -199,7 +199,7 @@ def eval_detector_only(tc, names, log, t_start):
     model = load_detector(tc.init, names).to(torch.device(tc.device))
     cfg, names = model.cfg, model.class_names
     if tc.data == "nuscenes":
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         val_pool = nuscenes_pool(cfg, tc, "val", tc.val_scenes, log, every_keyframe=True)
     else:
         val_pool = make_pool(cfg, tc.val_seed, tc.val_scenes, log, tc, "val")

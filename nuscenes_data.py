@@ -68,7 +68,7 @@ Downstream targets (targets.py, UniAD's definitions; the synthetic world's field
               ids; occ_valid False (and no boxes) for a keyframe past the scene's end.
 - ego_future, ego_future_valid, command   (6, 2), (6,): the LIDAR_TOP ego_pose of the next 6 keyframes
               (sample.next), zero and masked past the scene's end; command = targets.driving_command.
-- map_masks   (5, H, W) bool, map_hw = (H, W) cells over pc_range (MAP_LAYERS; see MapExpansion), from
+- map_masks   (5, H, W) bool, map_hw = (H, W) cells over pc_range (MAP_LAYERS; see nuscenes_map.MapExpansion), from
               maps/expansion/<location>.json (the scene's log location) placed at the keyframe's ego pose
               (x, y, yaw of its ego_pose); map_hw=None: no map_masks and no map file needed.
 - scene_index, frame_index   the scene's index (scenes in name order, scene_samples) and the keyframe's
@@ -80,28 +80,23 @@ Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyE
 naming the file or token. The tests read a small dataset in this layout written by nuscenes_fixture.py
 (`python nuscenes_fixture.py --write_fixture DIR`); the official devkit opens it too.
 
-Splits. `split_scenes(version, split)` gives the official scene names of nuscenes_splits.json (the
-devkit's nuscenes/utils/splits.py lists: v1.0-trainval train 700 / val 150, v1.0-mini mini_train 8 /
-mini_val 2); any other version needs a file of val scene names (one per line or whitespace-separated).
+Splits and the training pools: nuscenes_splits.py. The files and tables: nuscenes_files.py; the map
+expansion: nuscenes_map.py.
 """
-import json
 import math
 import os
-import time
 from collections import defaultdict
 
 import numpy as np
 import torch
 
-from targets import (ATTRIBUTE_NAMES, LINE_WIDTH, MAP_LAYERS, MOTION_STEPS, NUSCENES_CLASSES, OCC_GT_FRAMES,
-                     PLAN_STEPS, VEHICLE_NAMES, driving_command,
-                     map_vectors, overlap_filter, rasterize_lines, rasterize_polygons, subtract_holes, to_ego)
+from nuscenes_files import (RADAR_USED, MissingRecord, Tables, quat_to_matrix, read_lidar_bin, read_radar_pcd,
+                            record_matrix)
+from nuscenes_map import MAP_LOCATIONS, MapExpansion
+from targets import (ATTRIBUTE_NAMES, MOTION_STEPS, NUSCENES_CLASSES, OCC_GT_FRAMES, PLAN_STEPS, VEHICLE_NAMES,
+                     driving_command)
 
 F32 = np.float32
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
-READ_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
-               "instance", "category", "attribute", "log")
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
 CATEGORY_TO_CLASS = {  # the devkit's detection mapping (eval/detection); every other category is dropped
@@ -112,297 +107,18 @@ CATEGORY_TO_CLASS = {  # the devkit's detection mapping (eval/detection); every 
     "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
     "movable_object.trafficcone": "traffic_cone"}
 PREDICT_HZ, PREDICT_BUFFER = 2, 0.15          # the devkit's PredictHelper: 2 samples / s, 0.15 s time tolerance
-MAP_VERSION = (1, 3)                           # the devkit's NuScenesMap refuses older map expansions
-MAP_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 EGO_BOX = (-1.0, -1.1, -1.0, 3.6, 1.1, 2.0)   # x, y, z min then max in the ego frame, m
 EGO_DT = 0.25                                  # s, spacing of the poses differentiated for ego_state
-RADAR_FIELDS = ("x", "y", "z", "dyn_prop", "id", "rcs", "vx", "vy", "vx_comp", "vy_comp", "is_quality_valid",
-                "ambig_state", "x_rms", "y_rms", "invalid_state", "pdh0", "vx_rms", "vy_rms")
-RADAR_SIZE = (4, 4, 4, 1, 2, 4, 4, 4, 4, 4, 1, 1, 1, 1, 1, 1, 1, 1)
-RADAR_TYPE = "FFFIIFFFFFIIIIIIII"
-PCD_KIND = {"F": "f", "I": "i", "U": "u"}     # PCD TYPE -> numpy kind (little-endian)
-RADAR_DTYPE = np.dtype([(n, f"<{PCD_KIND[t]}{s}") for n, s, t in zip(RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE)])  # 43 B
-RADAR_USED = ("x", "y", "z", "rcs", "vx_comp", "vy_comp")
 FILTER_FIELDS = ("invalid_state", "dyn_prop", "ambig_state")
-
-
-class MissingRecord(KeyError):
-    """A token that a table does not hold; the message names the table, the token and its referrer."""
-
-    def __str__(self):
-        return str(self.args[0])
-
-
-# ----------------------------------------------------------------------------- geometry
-def quat_to_matrix(q):
-    """Quaternion (w, x, y, z) -> (3, 3) rotation matrix (normalised first)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def record_matrix(rec):
-    """calibrated_sensor (sensor -> ego) or ego_pose (ego -> global) record -> (4, 4) float64."""
-    m = np.eye(4)
-    m[:3, :3], m[:3, 3] = quat_to_matrix(rec["rotation"]), rec["translation"]
-    return m
-
-
-def yaw_matrix(x, y, z, yaw):
-    m = np.eye(4)
-    m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-    m[:3, 3] = x, y, z
-    return m
-
-
-# ----------------------------------------------------------------------------- files
-def read_radar_pcd(path, required=RADAR_USED):
-    """Binary radar PCD -> structured array (N,) with the header's fields (RADAR_DTYPE for official
-    files); rows with a non-finite x, y or z dropped. ValueError naming the file on a bad header,
-    a missing `required` field or a payload shorter than POINTS x point size."""
-    with open(path, "rb") as f:
-        data = f.read()
-    header, pos = {}, 0
-    for _ in range(16):                                                # official headers have 11 lines
-        end = data.find(b"\n", pos)
-        if end < 0:
-            raise ValueError(f"{path}: PCD header ends before its DATA line")
-        line, pos = data[pos:end].decode("ascii", "replace").strip(), end + 1
-        if line and not line.startswith("#"):
-            key, *vals = line.split()
-            header[key] = vals
-            if key == "DATA":
-                break
-    else:
-        raise ValueError(f"{path}: no DATA line in the PCD header")
-    try:
-        names, types, sizes = header["FIELDS"], header["TYPE"], [int(s) for s in header["SIZE"]]
-        counts = [int(c) for c in header.get("COUNT", ["1"] * len(names))]
-        width, height = int(header["WIDTH"][0]), int(header["HEIGHT"][0])
-        n = int(header.get("POINTS", [width])[0])
-        dtype = np.dtype([(nm, f"<{PCD_KIND[t]}{s}") for nm, s, t in zip(names, sizes, types)])
-    except (KeyError, IndexError, ValueError, TypeError) as e:
-        raise ValueError(f"{path}: bad PCD header {header} ({e!r})") from None
-    if header["DATA"] != ["binary"] or height != 1 or n != width or set(counts) != {1} or \
-            not len(names) == len(types) == len(sizes) == len(counts):
-        raise ValueError(f"{path}: need DATA binary, HEIGHT 1, POINTS = WIDTH, COUNT 1 and one SIZE / TYPE "
-                         f"per field; got {header}")
-    missing = [f for f in required if f not in names]
-    if missing:
-        raise ValueError(f"{path}: PCD lacks the fields {missing} (has {names})")
-    if len(data) - pos < n * dtype.itemsize:
-        raise ValueError(f"{path}: truncated PCD: {n} points x {dtype.itemsize} bytes need {n * dtype.itemsize} "
-                         f"bytes after the header, the file has {len(data) - pos}")
-    pts = np.frombuffer(data, dtype, count=n, offset=pos)
-    return pts[np.isfinite(pts["x"]) & np.isfinite(pts["y"]) & np.isfinite(pts["z"])]
-
-
-def read_lidar_bin(path):
-    """LiDAR .pcd.bin -> float32 (N, 5) x, y, z, intensity, ring; rows with a non-finite x, y or z dropped,
-    as read_radar_pcd does (a NaN point has no position to voxelise or ray to cast). ValueError naming
-    the file unless its size is a multiple of 20 bytes."""
-    size = os.path.getsize(path)
-    if size % 20:
-        raise ValueError(f"{path}: {size} bytes is not a multiple of 20 (float32 x, y, z, intensity, ring)")
-    pts = np.fromfile(path, "<f4").reshape(-1, 5)
-    return pts[np.isfinite(pts[:, :3]).all(1)]
-
-
-class Tables:
-    """The JSON tables of <dataroot>/<version>/ as token -> record dicts."""
-
-    def __init__(self, dataroot, version, names=READ_TABLES):
-        self.dir = os.path.join(dataroot, version)
-        if not os.path.isdir(self.dir):
-            raise FileNotFoundError(f"no table folder {self.dir} (dataroot / version)")
-        self.t = {}
-        for name in names:
-            path = os.path.join(self.dir, name + ".json")
-            if not os.path.isfile(path):
-                raise FileNotFoundError(f"missing nuScenes table {path}")
-            with open(path) as f:
-                try:
-                    self.t[name] = {r["token"]: r for r in json.load(f)}
-                except (json.JSONDecodeError, KeyError, TypeError) as e:
-                    raise ValueError(f"{path}: not a list of records with a token ({e!r})") from None
-
-    def get(self, table, token, ref):
-        rec = self.t[table].get(token)
-        if rec is None:
-            raise MissingRecord(f"{table}.json in {self.dir} has no record with token {token!r} (from {ref})")
-        return rec
-
-
-# ----------------------------------------------------------------------------- map expansion
-def _dilate(mask, r):
-    """mask (H, W) bool dilated by the disc of radius r cells (the cells within r of a set cell)."""
-    k = int(np.floor(r + 1e-9))
-    H, W = mask.shape
-    p, out = np.pad(mask, k), np.zeros_like(mask)
-    for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            if dx * dx + dy * dy <= r * r + 1e-9:
-                out |= p[k + dy:k + dy + H, k + dx:k + dx + W]
-    return out
-
-
-class MapExpansion:
-    """One location's map expansion (maps/expansion/<location>.json, v1.3 or later) as the geometry UniAD's
-    map layers read, in global coordinates (metres), each record with its bounding box, and its masks:
-    - drivable  the polygons of every drivable_area record (exterior, holes), in file order;
-    - segments  the polygons of road_segment and lane (what UniAD's contour is the boundary of);
-    - crossing  the two longest edges of each ped_crossing polygon's closed exterior ring (UniAD's
-                get_ped_crossing_line: squared lengths, np.argsort's last two);
-    - divider   the lines of road_divider and lane_divider.
-    Polygons with fewer than 3 nodes, lines with fewer than 2 and empty holes are skipped (the devkit's
-    NuScenesMapExplorer skips empty lines and holes). FileNotFoundError / ValueError name the file on a
-    missing file, bad JSON, a missing layer or a version before MAP_VERSION (the devkit: a file without
-    `version` is 1.0); MissingRecord names a node, line or polygon token that the file lacks.
-
-    masks(): drivable as the devkit's get_map_mask fills drivable_area (each polygon in file order: its
-    exterior set, then its holes cleared, targets.subtract_holes); divider and crossing as UniAD's map
-    vectors (targets.map_vectors, rasterize_lines); contour, without shapely, from the union of the
-    road_segment and lane polygons filled on the grid: each polygon's outline (exterior and holes) where it
-    is not interior to the union, thickened to the line width (UniAD: the union's rings as vectors, so ring
-    points every 1 m and a ring's last partial metre are not reproduced); then targets.overlap_filter.
-    Known differences: the devkit's get_map_mask places its polygon raster half a cell off ours (its pixel
-    centres are at half-integers of ours); the devkit skips road_segment / lane polygons that shapely finds
-    invalid (a self-touching ring), this reader draws them; UniAD places its drivable mask at the LiDAR pose
-    (its things at the ego pose), this reader all layers at the ego pose."""
-
-    LAYERS = ("node", "line", "polygon", "drivable_area", "road_segment", "lane", "ped_crossing", "road_divider",
-              "lane_divider")
-
-    def __init__(self, path):
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"no map expansion file {path}: map_masks need the nuScenes map expansion "
-                                    f"v{MAP_VERSION[0]}.{MAP_VERSION[1]} (maps/expansion/<location>.json under the "
-                                    f"dataroot), or a reader with map_hw=None")
-        self.path = path
-        with open(path) as f:
-            try:
-                m = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}: not a JSON map expansion ({e})") from None
-        if not isinstance(m, dict):
-            raise ValueError(f"{path}: expected a JSON object of map layers, got {type(m).__name__}")
-        version = str(m.get("version", "1.0"))
-        try:
-            v = tuple(int(p) for p in version.split("."))
-        except ValueError:
-            raise ValueError(f"{path}: map expansion version {version!r} is not a dotted number") from None
-        if v < MAP_VERSION:
-            raise ValueError(f"{path}: map expansion version {version}; expected v{MAP_VERSION[0]}.{MAP_VERSION[1]} or "
-                             f"later (the devkit's NuScenesMap refuses older maps: download the map expansion "
-                             f"v{MAP_VERSION[0]}.{MAP_VERSION[1]} from nuscenes.org)")
-        self.version = version
-        missing = [k for k in self.LAYERS if k not in m]
-        if missing:
-            raise ValueError(f"{path}: map expansion v{version} lacks the layers {missing}")
-        node = {r["token"]: (r["x"], r["y"]) for r in m["node"]}
-        line = {r["token"]: r["node_tokens"] for r in m["line"]}
-        poly = {r["token"]: r for r in m["polygon"]}
-
-        def get(table, tok, ref):
-            if tok not in table:
-                raise MissingRecord(f"{path} has no {ref.split()[0]} record with token {tok!r} (from {ref})")
-            return table[tok]
-
-        def pts(tokens, ref):
-            return np.array([get(node, t, f"node of {ref}") for t in tokens], np.float64).reshape(-1, 2)
-
-        def polygon(tok, ref):
-            rec = get(poly, tok, f"polygon of {ref}")
-            holes = [pts(h["node_tokens"], f"polygon {tok!r}") for h in rec["holes"]]
-            return pts(rec["exterior_node_tokens"], f"polygon {tok!r}"), [h for h in holes if len(h) >= 3]
-
-        def lines(layer):
-            out = [pts(get(line, r["line_token"], f"line of {layer} {r['token']!r}"), f"line {r['line_token']!r}")
-                   for r in m[layer]]
-            return [p for p in out if len(p) >= 2]
-
-        self.drivable = [polygon(t, f"drivable_area {r['token']!r}") for r in m["drivable_area"]
-                         for t in r["polygon_tokens"]]
-        self.segments = [polygon(r["polygon_token"], f"{layer} {r['token']!r}") for layer in ("road_segment", "lane")
-                         for r in m[layer]]
-        self.drivable = [p for p in self.drivable if len(p[0]) >= 3]
-        self.segments = [p for p in self.segments if len(p[0]) >= 3]
-        self.crossing = []
-        for r in m["ped_crossing"]:
-            ext = polygon(r["polygon_token"], f"ped_crossing {r['token']!r}")[0]
-            if len(ext) < 3:
-                continue
-            ring = ext if (ext[0] == ext[-1]).all() else np.concatenate([ext, ext[:1]])   # shapely closes it
-            for k in np.argsort(np.square(ring[1:] - ring[:-1]).sum(1))[-2:]:
-                self.crossing.append(ring[k:k + 2])
-        self.divider = lines("road_divider") + lines("lane_divider")
-        self.boxes = {name: np.array([(*g.min(0), *g.max(0)) for g in
-                                      ([p[0] for p in geo] if name in ("drivable", "segments") else geo)]).reshape(-1, 4)
-                      for name, geo in (("drivable", self.drivable), ("segments", self.segments),
-                                        ("crossing", self.crossing), ("divider", self.divider))}
-
-    def masks(self, pose, pc_range, hw, width=LINE_WIDTH):
-        """-> (5, H, W) bool, MAP_LAYERS order, on the BEV grid of pc_range (targets.py's cell convention) in
-        the ego frame of pose (x, y, yaw) in the map (global) frame; see NuScenesScenes' docstring."""
-        x0, y0, z0, x1, y1, z1 = pc_range
-        H, W = hw
-        dx, dy = (x1 - x0) / W, (y1 - y0) / H
-        t = max(1, int(round(width / dx)))                                # line width, cells
-        pad = (t + 4) // 2 + 2                  # cells around the grid: contour rings that reach it when widened
-        mx, my = (pad + 1) * dx + width, (pad + 1) * dy + width
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        corners = np.array([[x0 - mx, y0 - my], [x1 + mx, y0 - my], [x1 + mx, y1 + my], [x0 - mx, y1 + my]])
-        g = corners @ np.array([[c, s], [-s, c]]) + pose[:2]             # ego -> global
-        lo, hi = g.min(0), g.max(0)
-
-        def near(name):
-            b = self.boxes[name]
-            return np.flatnonzero((b[:, 0] <= hi[0]) & (b[:, 2] >= lo[0]) & (b[:, 1] <= hi[1]) & (b[:, 3] >= lo[1]))
-
-        def ego(p):
-            return to_ego(p, pose)
-
-        out, run = np.zeros((len(MAP_LAYERS), H, W), bool), []
-        for k in near("drivable"):              # in order, each polygon its exterior set then its holes cleared
-            ext, holes = self.drivable[k]       # (the devkit: a later polygon may fill an earlier one's hole)
-            run.append(ego(ext))
-            if holes:
-                out[0] = subtract_holes(out[0] | rasterize_polygons(run, pc_range, hw), [ego(h) for h in holes],
-                                        pc_range, hw)
-                run = []
-        out[0] |= rasterize_polygons(run, pc_range, hw)
-        vectors = [map_vectors([ego(self.divider[k]) for k in near("divider")], pc_range),
-                   map_vectors([ego(self.crossing[k]) for k in near("crossing")], pc_range)]
-        out[1] = rasterize_lines(vectors[0], pc_range, hw, width)
-        out[2] = rasterize_lines(vectors[1], pc_range, hw, width)
-        # contour: the rings of union(road_segment, lane), on the grid grown by `pad` cells (the grid's edge is
-        # no ring): each polygon's outline (exterior and holes, 1-cell lines) where it is not interior to the
-        # union (a cell whose 8 neighbours are all in it), thickened by a disc of radius t / 2 cells
-        big = (x0 - pad * dx, y0 - pad * dy, z0, x1 + pad * dx, y1 + pad * dy, z1)
-        seg = [self.segments[k] for k in near("segments")]
-        shape = (H + 2 * pad, W + 2 * pad)
-        u = rasterize_polygons([ego(e) for e, h in seg if not h], big, shape)   # a union: each polygon less its holes
-        for e, h in seg:
-            if h:
-                u |= rasterize_polygons([ego(e)], big, shape) & ~rasterize_polygons([ego(q) for q in h], big, shape)
-        rings = [np.concatenate([q, q[:1]]) for e, h in seg for q in [ego(e)] + [ego(x) for x in h]]
-        ring = rasterize_lines(rings, big, shape, width=dx) & _dilate(~u, 1.5)    # 1.5: the 8 neighbours
-        out[3] = _dilate(ring, t / 2)[pad:pad + H, pad:pad + W]
-        wide = [rasterize_lines(v, pc_range, hw, width + 4 * dx) for v in vectors[:2]] + \
-               [_dilate(ring, (t + 4) / 2)[pad:pad + H, pad:pad + W]]
-        out[1:4] = overlap_filter(out[1:4], np.stack(wide))
-        out[4] = out[1] | out[2] | out[3]
-        return out
 
 
 # ----------------------------------------------------------------------------- reader
 class NuScenesScenes(torch.utils.data.Dataset):
     """Keyframes with `history` previous (padded at a scene start with pad_history) and `n_future` next
-    keyframes in their scene, as samples of the SyntheticScenes format (module docstring). `scenes`: optional scene names to keep (scenes in
-    name order). index[i]: the sample tokens of sample i's frames, oldest first; index_scene[i]: its
-    scene's name (for splits: torch.utils.data.Subset).
+    keyframes in their scene, as samples of the SyntheticScenes format (module docstring). `scenes`: optional
+    scene names to keep (scenes in name order). index[i]: the sample tokens of sample i's frames, oldest
+    first; index_scene[i]: its scene's name (for splits: torch.utils.data.Subset).
 
     Index. Keyframe k of a scene of L keyframes (chain c_0 .. c_{L-1}) is a sample when
     k0 <= k <= L - 1 - n_future, with frames
@@ -420,7 +136,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
     Scenes: n_scenes, scene_samples(s) (dataset indices in time order), chains[s] (the scene's sample
     tokens, sample.next from first_sample_token; ValueError if the chain leaves its scene, does not go
     forward in time or misses last_sample_token), index_frame[i] = (scene index, keyframe index).
-    map_hw: the map_masks grid over pc_range ((200, 200): UniAD's canvas; nuscenes_pool passes the model's
+    map_hw: the map_masks grid over pc_range ((200, 200): UniAD's canvas; nuscenes_splits.nuscenes_pool passes the model's
     bev_h, bev_w); every location's map file must exist (FileNotFoundError at construction), None for no
     map_masks."""
 
@@ -459,6 +175,15 @@ class NuScenesScenes(torch.utils.data.Dataset):
         self.anns = defaultdict(list)
         for ann in db.t["sample_annotation"].values():
             self.anns[ann["sample_token"]].append(ann["token"])
+        self._index_scenes(scenes, pad_history)
+        self.instance_index = {tok: n for n, tok in enumerate(db.t["instance"])}   # track ids: instance.json order
+        self.maps, self._occ_class = {}, {}
+        if self.map_hw is not None:                                    # fail early on a missing map file
+            self._check_maps()
+
+    def _index_scenes(self, scenes, pad_history):
+        """The index (class docstring) of the scenes named in `scenes` (None: every scene), in name order."""
+        db, history, n_future = self.db, self.history, self.n_future
         self.index, self.index_scene = [], []                          # sample tokens, scene name (class docstring)
         self.scene_tokens, self.chains, self.index_frame, self._scene_index = [], [], [], []
         self.frame_of, self.location = {}, []                          # sample -> (scene index, keyframe index)
@@ -479,16 +204,17 @@ class NuScenesScenes(torch.utils.data.Dataset):
                                   + chain[k + 1:k + 1 + n_future])
                 self.index_scene.append(scene["name"])
                 self.index_frame.append((si, k))
-        self.instance_index = {tok: n for n, tok in enumerate(db.t["instance"])}   # track ids: instance.json order
-        self.maps, self._occ_class = {}, {}
-        if self.map_hw is not None:                                    # fail early on a missing map file
-            for si, loc in enumerate(self.location):
-                if loc not in MAP_LOCATIONS:
-                    raise ValueError(f"log {db.t['scene'][self.scene_tokens[si]]['log_token']!r} of scene "
-                                     f"{db.t['scene'][self.scene_tokens[si]]['name']!r}: location {loc!r} is not a "
-                                     f"nuScenes map location {MAP_LOCATIONS}")
-                if not os.path.isfile(self._map_path(loc)):
-                    MapExpansion(self._map_path(loc))                  # raises FileNotFoundError naming the file
+
+    def _check_maps(self):
+        """Every scene's log location is a nuScenes map location with its map expansion file."""
+        db = self.db
+        for si, loc in enumerate(self.location):
+            if loc not in MAP_LOCATIONS:
+                raise ValueError(f"log {db.t['scene'][self.scene_tokens[si]]['log_token']!r} of scene "
+                                 f"{db.t['scene'][self.scene_tokens[si]]['name']!r}: location {loc!r} is not a "
+                                 f"nuScenes map location {MAP_LOCATIONS}")
+            if not os.path.isfile(self._map_path(loc)):
+                MapExpansion(self._map_path(loc))                      # raises FileNotFoundError naming the file
 
     def _scene_chain(self, scene):
         """A scene's sample tokens in time order (sample.next from first_sample_token); ValueError if a sample
@@ -835,127 +561,3 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "scene_seed": i,
             **self._downstream(frames[T_in - 1], P[T_in - 1], ann_toks),
         }
-
-
-# ----------------------------------------------------------------------------- splits
-
-SPLITS_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "nuscenes_splits.json")
-
-
-def split_scenes(version, split, val_scene_list=""):
-    """The scene names of `split` ("train" | "val") -> (set of names, or None meaning "every scene not in
-    the val set", the val set). v1.0-trainval / v1.0-mini: the official lists of SPLITS_FILE, unless
-    val_scene_list (a file of val scene names) is given; any other version needs val_scene_list."""
-    if split not in ("train", "val"):
-        raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
-    if val_scene_list:
-        with open(val_scene_list) as fh:
-            val = set(fh.read().split())
-        if not val:
-            raise ValueError(f"{val_scene_list}: expected val scene names, the file is empty")
-        return (val if split == "val" else None), val
-    with open(SPLITS_FILE) as fh:
-        table = json.load(fh)
-    if version not in table or version.startswith("_"):
-        raise ValueError(f"nuScenes {version!r} has no official train/val scene list here (known: "
-                         f"{[v for v in table if not v.startswith('_')]}); give a file of val scene names "
-                         f"(--val_scene_list)")
-    return set(table[version][split]), set(table[version]["val"])
-
-
-# ----------------------------------------------------------------------------- the pools of train.py
-
-_NUSCENES = {}
-
-
-class SplitSamples(torch.utils.data.Subset):
-    """Samples `indices` of a NuScenesScenes reader with `lidar_sweeps` LiDAR sweeps in the targets;
-    split_sample_tokens: every sample token of the split's scenes in the data (the set a nuScenes
-    submission must equal for the devkit's DetectionEval), whichever of them `indices` holds."""
-
-    def __init__(self, dataset, indices, lidar_sweeps=0, split_sample_tokens=frozenset()):
-        super().__init__(dataset, indices)
-        self.lidar_sweeps, self.split_sample_tokens = lidar_sweeps, frozenset(split_sample_tokens)
-
-    def __getitem__(self, i):
-        return self.dataset.sample(self.indices[i], self.lidar_sweeps)
-
-    def __getitems__(self, indices):
-        return [self[i] for i in indices]
-
-
-def _first_names(names, k=5):
-    return ", ".join(names[:k]) + (", ..." if len(names) > k else "")
-
-
-def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=False, maps=False):
-    """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: a TrainConfig): the keyframes of one split,
-    read lazily. Scenes: the official train / val lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json),
-    or --val_scene_list (val; train is every other scene), required for other versions. train: every
-    `interval`-th sample (default --pretrain_interval; finetune.py passes --detect_interval), targets with
-    --lidar_sweeps sweeps (ViDAR's training pipeline); val: at most n samples, evenly spaced, keyframe LiDAR
-    alone (ViDAR's test pipeline).
-
-    every_keyframe=False: samples with cfg.history real previous and max(n_future, n_future_eval) future
-    keyframes (pretraining, forecasting). True: every keyframe of the split, history padded at a scene start
-    and no future frames (NuScenesScenes' pad_history, n_future=0): the detection evaluation's index, which a
-    nuScenes submission needs. maps=True: samples carry map_masks on the model's BEV grid (needs the map
-    expansion files); pretraining and detection read no map.
-
-    A scene of the data in neither official list (e.g. a custom scene in a v1.0-mini folder) is in neither
-    pool; the log line names such scenes rather than refusing them: the official lists are authoritative for
-    train / val membership (the devkit's evaluation, too, knows only the listed scenes), and --val_scene_list
-    makes any scene a val scene."""
-    if not tc.dataroot or cfg.n_cam != len(CAMERAS):
-        raise ValueError(f"--data nuscenes needs --dataroot and n_cam {len(CAMERAS)} (got {tc.dataroot!r}, {cfg.n_cam})")
-    t0 = time.time()
-    if split not in ("train", "val"):
-        raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
-    train_names, val = split_scenes(tc.version, "train", tc.val_scene_list)   # refuses unknown versions before reading
-    names = val if split == "val" else train_names
-    if min(tc.pretrain_interval, tc.detect_interval) < 1 or tc.lidar_sweeps < 0:
-        raise ValueError(f"need pretrain_interval, detect_interval >= 1 and lidar_sweeps >= 0, got "
-                         f"{tc.pretrain_interval}, {tc.detect_interval}, {tc.lidar_sweeps}")
-    n_future = 0 if every_keyframe else max(cfg.n_future, cfg.n_future_eval)
-    key = (tc.dataroot, tc.version, cfg.history, n_future, every_keyframe, cfg.img_h, cfg.img_w, cfg.n_sweeps,
-           cfg.img_backbone != "tiny" and cfg.img_style == "caffe", cfg.radar_doppler, cfg.bev_h, cfg.bev_w, maps)
-    if key not in _NUSCENES:                             # train and val share one reader
-        # caffe-style weights (FCOS3D) take BGR in 0..255 minus the mean, std 1 (mmdet's caffe img_norm_cfg)
-        norm = dict(img_mean=(123.675 / 255, 116.28 / 255, 103.53 / 255), img_std=(1 / 255,) * 3, img_bgr=True) \
-            if cfg.img_backbone != "tiny" and cfg.img_style == "caffe" else {}
-        _NUSCENES[key] = NuScenesScenes(tc.dataroot, tc.version, history=cfg.history, n_future=n_future,
-                                        img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, pc_range=cfg.pc_range,
-                                        radar_doppler=cfg.radar_doppler, pad_history=every_keyframe,
-                                        map_hw=(cfg.bev_h, cfg.bev_w) if maps else None, **norm)
-    ds = _NUSCENES[key]
-    scene_name = {r["token"]: r["name"] for r in ds.db.t["scene"].values()}
-    unknown = sorted(val - set(scene_name.values())) if tc.val_scene_list else []
-    if unknown:                                          # a typo would silently shrink the val split
-        raise ValueError(f"--val_scene_list {tc.val_scene_list}: {len(unknown)} scene(s) not in {tc.dataroot} "
-                         f"{tc.version}: {_first_names(unknown)}")
-
-    def in_split(name):
-        return name in names if names is not None else name not in val
-
-    unlisted = sorted(nm for nm in scene_name.values() if nm not in val and train_names is not None
-                      and nm not in train_names)                # in neither official list: in no pool
-    split_tokens = {t for t, r in ds.db.t["sample"].items() if in_split(scene_name.get(r["scene_token"]))}
-    idx = [i for i, s in enumerate(ds.index_scene) if in_split(s)]
-    n_split = len(idx)
-    if split == "val" and n < len(idx):
-        idx = [idx[k] for k in np.linspace(0, len(idx) - 1, n).round().astype(int)]
-    interval = tc.pretrain_interval if interval is None else interval
-    if split == "train" and interval > 1:
-        idx = idx[::interval]                           # fixed subset: every k-th sample in scene order
-    dropped = (f"; {len(unlisted)} scene(s) of the data in neither official list, so in no pool: "
-               f"{_first_names(unlisted)}") if unlisted else ""
-    if not idx:
-        need = "keyframes" if every_keyframe else f"keyframes with {cfg.history} history and {n_future} future frames"
-        raise ValueError(f"nuScenes {tc.version}: the {split} split has no {need}{dropped}")
-    kind = "every keyframe, history padded at a scene start, no future" if every_keyframe else \
-        f"{cfg.history} history and {n_future} future keyframes each"
-    of = "" if len(idx) == n_split else f"; {len(idx)} of {n_split}, evenly spaced" if split == "val" else \
-        f"; {len(idx)} of {n_split}, one in {interval}"
-    log(f"nuScenes {tc.version} {split}: {len(idx)} samples of {len({ds.index_scene[i] for i in idx})} scenes "
-        f"({kind}{of}; {time.time() - t0:.1f} s to index){dropped}")
-    return SplitSamples(ds, idx, tc.lidar_sweeps if split == "train" else 0, split_tokens)

@@ -304,7 +304,7 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=None, ma
     train: every `interval`-th, default --pretrain_interval). maps=True: the samples carry map_masks on the
     model's BEV grid (pretraining and detection need none)."""
     if tc is not None and tc.data == "nuscenes":
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         return nuscenes_pool(cfg, tc, split, n, log, interval, maps=maps)
     if tc is not None and tc.data != "synthetic":
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data!r}")

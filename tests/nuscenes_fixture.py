@@ -18,11 +18,20 @@ import numpy as np
 
 from data import F32, SceneConfig, SyntheticScenes
 from heads.nuscenes_eval import matrix_to_quat
-from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
-                           TABLES, yaw_matrix)
+from nuscenes_data import CAMERAS, RADARS
+from nuscenes_files import RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, TABLES
+from nuscenes_splits import SPLITS_FILE
 from raycast import cast_rays
 from targets import ATTRIBUTE_NAMES
 from world import pose_matrix
+
+
+def yaw_matrix(x, y, z, yaw):
+    """(4, 4) float64: the rotation by yaw about z, then the translation (x, y, z)."""
+    m = np.eye(4)
+    m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    m[:3, 3] = x, y, z
+    return m
 
 
 def write_radar_pcd(path, pts):

@@ -17,7 +17,7 @@ from data import SceneConfig, SyntheticScenes
 from e2e import CRISPDetector
 from heads.detect import decode, detection_loss, detection_targets, gaussian_radius, CenterHead, REG_DIMS
 from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
-from nuscenes_data import quat_to_matrix
+from nuscenes_files import quat_to_matrix
 from road_users import CLASSES
 from targets import ATTRIBUTE_NAMES, NUSCENES_CLASSES
 from finetune import label_efficiency, train_detector

@@ -15,6 +15,9 @@ import nuscenes_fixture as fx
 import targets
 import train as train_mod
 from data import SceneConfig, SyntheticScenes, collate
+from nuscenes_files import RADAR_DTYPE, RADAR_FIELDS, TABLES, read_lidar_bin, read_radar_pcd
+from nuscenes_map import MapExpansion
+from nuscenes_splits import SPLITS_FILE, nuscenes_pool, split_scenes
 from world import pose_matrix, wrap_angle
 
 
@@ -24,7 +27,7 @@ NUS_N_KF, NUS_SEED, NUS_HW, NUS_VERSION = (14, 9), 5, (90, 160), "v1.0-mini"   #
 NUS_VAL_KF = NUS_N_KF[1]                                              # scene 1: the fixture's mini_val scene
 NUS_PC = (-25.6, -25.6, -2.0, 25.6, 25.6, 4.0)
 NUS_MAP_HW = (100, 100)                                               # 0.512 m cells, UniAD's
-SYNTH_TO_NUS = [nus.NUSCENES_CLASSES.index(c) for c in ("car", "truck", "pedestrian", "bicycle")]
+SYNTH_TO_NUS = [targets.NUSCENES_CLASSES.index(c) for c in ("car", "truck", "pedestrian", "bicycle")]
 # the downstream targets (targets.py), the same fields as the synthetic world's
 DOWNSTREAM = {"track_ids", "future_centres", "future_valid", "occ_boxes", "occ_ids", "occ_valid", "ego_future",
               "ego_future_valid", "command", "map_masks", "scene_index", "frame_index"}
@@ -68,7 +71,7 @@ def nus_derived(nus_root, tmp_path, edit):
     for d in ("samples", "sweeps", "maps"):
         os.symlink(os.path.join(nus_root, d), new / d)
     tables = {}
-    for name in nus.TABLES:
+    for name in TABLES:
         with open(os.path.join(nus_root, NUS_VERSION, name + ".json")) as f:
             tables[name] = json.load(f)
     edit(tables, new)
@@ -116,7 +119,7 @@ def test_lidar_points_are_the_synthetic_scan_in_the_ego_frame_without_ego_points
         truth, _, _ = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, tok)[1])
         assert torch.allclose(sample["lidar_points"][j], torch.from_numpy(truth), atol=1e-4)
         assert torch.allclose(sample["lidar_origin"][j], torch.tensor([0.94, 0.0, 1.84]))
-    raw = nus.read_lidar_bin(ds._path(ds._key_sd(ds.index[0][1], "LIDAR_TOP")))
+    raw = read_lidar_bin(ds._path(ds._key_sd(ds.index[0][1], "LIDAR_TOP")))
     truth = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, ds.index[0][1])[1])[0]
     # sensor frame by hand: x to the right (-y_ego), y forward (x_ego - 0.94), z up (z_ego - 1.84)
     assert np.allclose(raw[:len(truth), :3], np.stack([-truth[:, 1], truth[:, 0] - 0.94, truth[:, 2] - 1.84], 1),
@@ -136,7 +139,7 @@ def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_ro
     def edit(tables, new):
         sd = {r["token"]: r for r in tables["sample_data"]}
         sweep = sd[sd[ds0._key_sd(ds0.index[0][1], ch)["prev"]]["prev"]]   # two sweeps before the keyframe
-        pts = np.zeros(2, nus.RADAR_DTYPE)
+        pts = np.zeros(2, RADAR_DTYPE)
         pts["ambig_state"], pts["invalid_state"][1] = 3, 1              # point 1 fails the default filters
         pts["x"], pts["y"], pts["z"], pts["rcs"] = (12.0, 5.0), (-3.0, 1.0), (0.25, 0.0), (41.5, -41.5)
         pts["vx_comp"], pts["vy_comp"] = (2.5, 0.0), (-1.0, 0.0)
@@ -310,18 +313,18 @@ def test_box_velocity_one_sided_and_missing(nus_root, nus_synth, tmp_path):
 
 
 def test_radar_pcd_round_trip_and_empty_file(tmp_path):
-    pts = np.zeros(5, nus.RADAR_DTYPE)
-    for k, name in enumerate(nus.RADAR_FIELDS):
+    pts = np.zeros(5, RADAR_DTYPE)
+    for k, name in enumerate(RADAR_FIELDS):
         pts[name] = np.arange(5) + k
     path = tmp_path / "r.pcd"
     fx.write_radar_pcd(path, pts)
-    back = nus.read_radar_pcd(path)
-    assert back.dtype == nus.RADAR_DTYPE and (back == pts).all() and nus.RADAR_DTYPE.itemsize == 43
+    back = read_radar_pcd(path)
+    assert back.dtype == RADAR_DTYPE and (back == pts).all() and RADAR_DTYPE.itemsize == 43
     with open(path, "rb") as f:
         body = f.read().split(b"DATA binary\n", 1)[1]
     assert len(body) == 5 * 43 + 1                                     # one trailing byte, as official files
     fx.write_radar_pcd(path, pts[:0])                                 # empty: one NaN point
-    assert b"POINTS 1\n" in path.read_bytes() and len(nus.read_radar_pcd(path)) == 0
+    assert b"POINTS 1\n" in path.read_bytes() and len(read_radar_pcd(path)) == 0
 
 
 def test_corrupt_and_missing_inputs_name_the_file_or_token(nus_root, tmp_path):
@@ -465,8 +468,8 @@ def _write_detector(tmp_path):
                              w_tau=[1.0, 1.0])
     torch.manual_seed(0)
     path = tmp_path / "ckpt_detect.pt"
-    torch.save({"model": CRISPDetector(cfg, class_names=nus.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
-                "task": "detect", "class_names": list(nus.NUSCENES_CLASSES), "format": 2}, path)
+    torch.save({"model": CRISPDetector(cfg, class_names=targets.NUSCENES_CLASSES).state_dict(), "config": cfg.to_dict(),
+                "task": "detect", "class_names": list(targets.NUSCENES_CLASSES), "format": 2}, path)
     return str(path)
 
 
@@ -487,7 +490,7 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
                                                                          **strict), (out / "log.txt").read_text())
 
     res, sub, log = run(tmp_path / "all", 1000)
-    assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(nus.NUSCENES_CLASSES)
+    assert res["task"] == "detect_eval" and set(res["metrics"]["label_aps"]) == set(targets.NUSCENES_CLASSES)
     assert set(sub["meta"]) == {"use_camera", "use_lidar", "use_radar", "use_map", "use_external"}
     assert set(sub["results"]) == set(val_tokens) and len(val_tokens) == NUS_VAL_KF
     assert res["submission_covers_split"] is True and res["val_scenes"] == NUS_VAL_KF
@@ -508,7 +511,7 @@ def test_detect_eval_only_writes_a_nuscenes_submission(nus_root, tmp_path):
 # ----------------------------------------------------------------------------- official split, LiDAR sweeps
 
 def test_official_split_lists_sizes_and_disjoint():
-    with open(nus.SPLITS_FILE) as fh:
+    with open(SPLITS_FILE) as fh:
         table = json.load(fh)
     tv, mini = table["v1.0-trainval"], table["v1.0-mini"]
     assert (len(tv["train"]), len(tv["val"]), len(mini["train"]), len(mini["val"])) == (700, 150, 8, 2)
@@ -517,10 +520,10 @@ def test_official_split_lists_sizes_and_disjoint():
     assert set(mini["train"] + mini["val"]) <= set(tv["train"] + tv["val"])   # mini scenes are trainval scenes
     assert mini["val"] == ["scene-0103", "scene-0916"] and "scene-0061" in mini["train"]
     assert all(re.fullmatch(r"scene-\d{4}", n) for sp in (tv, mini) for n in sp["train"] + sp["val"])
-    names, val = nus.split_scenes("v1.0-trainval", "val")
+    names, val = split_scenes("v1.0-trainval", "val")
     assert names == val == set(tv["val"])
     with pytest.raises(ValueError, match="no official train/val scene list"):
-        nus.split_scenes("v1.0-test", "train")
+        split_scenes("v1.0-test", "train")
 
 
 def _tc(nus_root, **kw):
@@ -537,31 +540,31 @@ def test_split_file_selects_the_official_val_scenes(nus_root, tmp_path):
     """The fixture's scenes carry official mini names: scene-0061 (mini_train), scene-0103 (mini_val)."""
     ds = nus_reader(nus_root)
     assert sorted(set(ds.index_scene)) == ["scene-0061", "scene-0103"]
-    val = nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
-    train = nus.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    val = nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    train = nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
     reader = val.dataset
     assert {reader.index_scene[i] for i in val.indices} == {"scene-0103"}
     assert {reader.index_scene[i] for i in train.indices} == {"scene-0061"}
     assert len(val) + len(train) == len(reader)
     # another version is refused without a list; a list overrides (val = the listed scenes)
     with pytest.raises(ValueError, match="val_scene_list"):
-        nus.nuscenes_pool(_cfg(), _tc(nus_root, version="v1.0-custom"), "val", 10, log=lambda *a: None)
+        nuscenes_pool(_cfg(), _tc(nus_root, version="v1.0-custom"), "val", 10, log=lambda *a: None)
     lst = tmp_path / "val.txt"
     lst.write_text("scene-0061\n")
-    val2 = nus.nuscenes_pool(_cfg(), _tc(nus_root, val_scene_list=str(lst)), "val", 1000, log=lambda *a: None)
+    val2 = nuscenes_pool(_cfg(), _tc(nus_root, val_scene_list=str(lst)), "val", 1000, log=lambda *a: None)
     assert {val2.dataset.index_scene[i] for i in val2.indices} == {"scene-0061"}
 
 
 def test_train_subset_is_every_kth_sample_and_targets_carry_sweeps_only_in_train(nus_root):
-    full = nus.nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
-    sub = nus.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None)
+    full = nuscenes_pool(_cfg(), _tc(nus_root), "train", 0, log=lambda *a: None)
+    sub = nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None)
     assert sub.indices == full.indices[::3]                          # pretraining: --pretrain_interval
-    sub = nus.nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None,
+    sub = nuscenes_pool(_cfg(), _tc(nus_root, pretrain_interval=3), "train", 0, log=lambda *a: None,
                                   interval=2)                        # finetune.py passes --detect_interval
     assert sub.indices == full.indices[::2]
     assert train_mod.ABLATION_RECIPE["pretrain_interval"] == 8
     assert train_mod.ABLATION_RECIPE["detect_interval"] == 4
-    val = nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
+    val = nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
     assert full.lidar_sweeps == train_mod.TrainConfig().lidar_sweeps == 2 and val.lidar_sweeps == 0
     i = full.indices[0]
     assert len(full[0]["lidar_points"][0]) > len(full.dataset.sample(i, 0)["lidar_points"][0])
@@ -602,16 +605,16 @@ def test_a_scene_in_neither_official_list_is_named_in_the_pool_log(nus_root, tmp
 
     root = nus_derived(nus_root, tmp_path, edit)
     lines = []
-    val = nus.nuscenes_pool(_cfg(), _tc(root), "val", 1000, log=lines.append)
+    val = nuscenes_pool(_cfg(), _tc(root), "val", 1000, log=lines.append)
     assert {val.dataset.index_scene[i] for i in val.indices} == {"scene-0103"}
     assert lines[-1].endswith("; 1 scene(s) of the data in neither official list, so in no pool: scene-custom")
     with pytest.raises(ValueError, match="train split has no keyframes.*neither official list.*scene-custom"):
-        nus.nuscenes_pool(_cfg(), _tc(root), "train", 0, log=lines.append)
-    nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lines.append)   # the fixture as written
+        nuscenes_pool(_cfg(), _tc(root), "train", 0, log=lines.append)
+    nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lines.append)   # the fixture as written
     assert "neither official list" not in lines[-1] and lines[-1].startswith(f"nuScenes {NUS_VERSION} val: ")
     lst = tmp_path / "val.txt"
     lst.write_text("scene-0103\n")
-    train = nus.nuscenes_pool(_cfg(), _tc(root, val_scene_list=str(lst)), "train", 0, log=lines.append)
+    train = nuscenes_pool(_cfg(), _tc(root, val_scene_list=str(lst)), "train", 0, log=lines.append)
     assert {train.dataset.index_scene[i] for i in train.indices} == {"scene-custom"}
     assert "neither official list" not in lines[-1]
 
@@ -625,12 +628,12 @@ def test_a_custom_val_list_gives_disjoint_splits_that_cover_the_data(nus_root, t
     tc = _tc(nus_root, val_scene_list=str(lst))
     if not listed:
         with pytest.raises(ValueError, match="the file is empty"):
-            nus.nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
+            nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
         return
     pools = {}
     for split in ("train", "val"):
         try:
-            pools[split] = set(nus.nuscenes_pool(_cfg(), tc, split, 1000, log=lambda *a: None).indices)
+            pools[split] = set(nuscenes_pool(_cfg(), tc, split, 1000, log=lambda *a: None).indices)
         except ValueError as e:                              # every scene listed: the train split is empty
             assert split == "train" and len(listed) == 2 and "no keyframes" in str(e)
             pools[split] = set()
@@ -639,7 +642,7 @@ def test_a_custom_val_list_gives_disjoint_splits_that_cover_the_data(nus_root, t
     assert {reader.index_scene[i] for i in pools["val"]} == set(listed)
     lst.write_text("\n".join(listed + ["scene-9999"]))
     with pytest.raises(ValueError, match=r"--val_scene_list .*: 1 scene\(s\) not in .*: scene-9999"):
-        nus.nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
+        nuscenes_pool(_cfg(), tc, "val", 1000, log=lambda *a: None)
 
 
 # ----------------------------------------------------------------------------- downstream targets
@@ -889,7 +892,7 @@ def test_map_errors_name_the_file_and_no_map_without_map_hw(nus_root, tmp_path):
     ds[0]                                                             # scene-0061: singapore-onenorth, v1.3
     with pytest.raises(ValueError, match=r"boston-seaport.json: map expansion version 1.2; expected v1.3"):
         ds[ds.scene_samples(1)[0]]
-    assert nus.MapExpansion(os.path.join(nus_root, "maps", "expansion", "boston-seaport.json")).version == "1.3"
+    assert MapExpansion(os.path.join(nus_root, "maps", "expansion", "boston-seaport.json")).version == "1.3"
 
     def bad_location(tables, new):
         tables["log"][0]["location"] = "atlantis"
@@ -960,9 +963,9 @@ def test_future_follows_the_devkit_on_a_gap_and_refuses_broken_chains(nus_root, 
 def test_the_pool_reads_map_masks_on_the_models_bev_grid(nus_root):
     cfg = _cfg()
     cfg.bev_h, cfg.bev_w = 20, 24
-    pool = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None, maps=True)
+    pool = nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None, maps=True)
     assert pool.dataset.map_hw == (20, 24) and pool[0]["map_masks"].shape == (5, 20, 24)
-    plain = nus.nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)     # pretraining: no map read
+    plain = nuscenes_pool(cfg, _tc(nus_root), "val", 1, log=lambda *a: None)     # pretraining: no map read
     assert plain.dataset.map_hw is None and "map_masks" not in plain[0]
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-import nuscenes_data as nus
+import nuscenes_files as nus
 import nuscenes_fixture as fx
 import checkpoint
 import finetune
