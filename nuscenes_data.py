@@ -77,8 +77,8 @@ The transforms are the full ego poses (as for boxes); UniAD and the devkit use t
 (convert_global_coords_to_local, patch_angle): equal on level poses, centimetres apart on a slope.
 
 Missing tables, records or files raise FileNotFoundError / MissingRecord (a KeyError) / ValueError
-naming the file or token. The tests read a small dataset in this layout written by nuscenes_fixture.py
-(`python nuscenes_fixture.py --write_fixture DIR`); the official devkit opens it too.
+naming the file or token. The tests read a small dataset in this layout written by tests/nuscenes_fixture.py
+(`python -m tests.nuscenes_fixture --write_fixture DIR`); the official devkit opens it too.
 
 Splits and the training pools: nuscenes_splits.py. The files and tables: nuscenes_files.py; the map
 expansion: nuscenes_map.py.
@@ -247,21 +247,25 @@ class NuScenesScenes(torch.utils.data.Dataset):
         return len(self.index)
 
     # ---- records and files
-    def _key_sd(self, sample, ch):
+    def keyframe_data(self, sample, ch):
+        """The keyframe sample_data record of channel ch (e.g. "LIDAR_TOP") of sample token `sample`."""
         tok = self.key.get(sample, {}).get(ch)
         if tok is None:
             raise MissingRecord(f"sample {sample!r} has no {ch} keyframe sample_data in {self.db.dir}")
         return self.db.t["sample_data"][tok]
 
-    def _pose(self, sd):
+    def ego_pose(self, sd):
+        """(4, 4) float64 global_from_ego of sample_data record sd (its ego_pose)."""
         return record_matrix(self.db.get("ego_pose", sd["ego_pose_token"], f"ego_pose_token of sample_data "
                                                                             f"{sd['token']!r}"))
 
-    def _calib(self, sd):
+    def calibration(self, sd):
+        """The calibrated_sensor record (sensor -> ego) of sample_data record sd."""
         return self.db.get("calibrated_sensor", sd["calibrated_sensor_token"],
                            f"calibrated_sensor_token of sample_data {sd['token']!r}")
 
-    def _path(self, sd):
+    def file_path(self, sd):
+        """The path of sample_data record sd's file under the dataroot; FileNotFoundError if it is missing."""
         path = os.path.join(self.root, sd["filename"])
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path} (file of sample_data {sd['token']!r}) does not exist")
@@ -275,7 +279,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         """Decode the image into out (3, H', W') float32 (normalised); -> lidar2img (4, 4) float64 for the
         frame's ego frame."""
         from PIL import Image
-        path, (H2, W2) = self._path(sd), self.img_hw
+        path, (H2, W2) = self.file_path(sd), self.img_hw
         try:
             with Image.open(path) as im:
                 W, H = im.size
@@ -285,13 +289,13 @@ class NuScenesScenes(torch.utils.data.Dataset):
                 out[:] = np.asarray(im.convert("RGB").resize((W2, H2), Image.BILINEAR)).transpose(2, 0, 1)
         except OSError as e:
             raise ValueError(f"{path}: cannot decode the image ({e})") from None
-        cs = self._calib(sd)
+        cs = self.calibration(sd)
         k = np.asarray(cs["camera_intrinsic"], np.float64)
         if k.shape != (3, 3):
             raise ValueError(f"calibrated_sensor {cs['token']!r}: camera_intrinsic must be 3 x 3, got {k.shape}")
         k4 = np.eye(4)
         k4[:3, :3] = np.diag([W2 / W, H2 / H, 1.0]) @ k
-        cam_from_global = np.linalg.inv(self._pose(sd) @ record_matrix(cs))
+        cam_from_global = np.linalg.inv(self.ego_pose(sd) @ record_matrix(cs))
         out -= 255 * self.mean[:, None, None]                          # in place: (rgb / 255 - mean) / std
         out *= 1 / (255 * self.std[:, None, None])
         if self.img_bgr:                                               # caffe-style weights read BGR
@@ -303,13 +307,13 @@ class NuScenesScenes(torch.utils.data.Dataset):
         to_frame, out = np.linalg.inv(frame_pose), []
         need = RADAR_USED[:4] + self.radar_vel + (FILTER_FIELDS if self.radar_filters else ())
         for ch in self.radars:
-            sd = self._key_sd(sample, ch)
+            sd = self.keyframe_data(sample, ch)
             for _ in range(self.n_sweeps):
-                p = read_radar_pcd(self._path(sd), need)
+                p = read_radar_pcd(self.file_path(sd), need)
                 if self.radar_filters:
                     p = p[(p["invalid_state"] == 0) & (p["dyn_prop"] >= 0) & (p["dyn_prop"] <= 6)
                           & (p["ambig_state"] == 3)]
-                a = to_frame @ self._pose(sd) @ record_matrix(self._calib(sd))   # sensor -> ego(t_frame)
+                a = to_frame @ self.ego_pose(sd) @ record_matrix(self.calibration(sd))   # sensor -> ego(t_frame)
                 xyz = np.stack([p["x"], p["y"], p["z"]], 1).astype(np.float64) @ a[:3, :3].T + a[:3, 3]
                 vel = np.stack([p[f] for f in self.radar_vel], 1).astype(np.float64) @ a[:2, :2].T  # (vx, vy, 0) rotated
                 dt = max(0.0, (t_frame - sd["timestamp"]) * 1e-6)
@@ -336,32 +340,32 @@ class NuScenesScenes(torch.utils.data.Dataset):
             nodes = [n for n in nodes if n is not None]
         if len(nodes) < 2:
             return np.zeros(5)
-        poses = np.stack([self._pose(n) for n in nodes])              # (n, 4, 4)
+        poses = np.stack([self.ego_pose(n) for n in nodes])              # (n, 4, 4)
         ts = np.array([(n["timestamp"] - sd["timestamp"]) * 1e-6 for n in nodes])
         yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
         c = np.polyfit(ts, np.column_stack([poses[:, :2, 3], yaw]), len(nodes) - 1)  # (deg + 1, 3), high first
         d1, d2 = c[-2], (2 * c[-3] if len(nodes) == 3 else np.zeros(3))
-        rot = self._pose(sd)[:2, :2]                                   # ego -> global, in the plane
+        rot = self.ego_pose(sd)[:2, :2]                                   # ego -> global, in the plane
         return np.concatenate([rot.T @ d1[:2], rot.T @ d2[:2], d1[2:]])
 
     def _lidar_scan(self, sd):
         """One LIDAR_TOP sample_data -> (M, 3) points in its own ego frame without ego-box points."""
-        a = record_matrix(self._calib(sd))
-        p = read_lidar_bin(self._path(sd))[:, :3].astype(np.float64) @ a[:3, :3].T + a[:3, 3]
+        a = record_matrix(self.calibration(sd))
+        p = read_lidar_bin(self.file_path(sd))[:, :3].astype(np.float64) @ a[:3, :3].T + a[:3, 3]
         inside = ((p >= self.ego_box[:3]) & (p <= self.ego_box[3:])).all(1)
         return p[~inside]
 
     def _lidar(self, sd, n_sweeps=0):
         """-> (M, 3) points of the keyframe sd plus its n_sweeps previous LIDAR_TOP sweeps in sd's ego
         frame (module docstring), (3,) keyframe sensor origin."""
-        pts, frame_pose, cur = [self._lidar_scan(sd)], self._pose(sd), sd
+        pts, frame_pose, cur = [self._lidar_scan(sd)], self.ego_pose(sd), sd
         for _ in range(n_sweeps):
             cur = self._step(cur, "prev")
             if cur is None:
                 break
-            a = np.linalg.inv(frame_pose) @ self._pose(cur)               # ego(t_sweep) -> ego(t_frame)
+            a = np.linalg.inv(frame_pose) @ self.ego_pose(cur)               # ego(t_sweep) -> ego(t_frame)
             pts.append(self._lidar_scan(cur) @ a[:3, :3].T + a[:3, 3])
-        return np.concatenate(pts).astype(F32), record_matrix(self._calib(sd))[:3, 3]
+        return np.concatenate(pts).astype(F32), record_matrix(self.calibration(sd))[:3, 3]
 
     def _velocity(self, ann):
         """Global velocity (3,) of an annotation, the devkit's box_velocity; NaN when it has none."""
@@ -376,7 +380,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             return np.full(3, np.nan)
         return (np.asarray(last["translation"]) - np.asarray(first["translation"])) / (t1 - t0)
 
-    def _boxes(self, sample, frame_pose):
+    def boxes(self, sample, frame_pose):
         """-> boxes (K, 9), labels (K,) of the sample's annotations in the frame's ego frame, and the
         devkit's evaluation fields: attributes (K,) ATTRIBUTE_NAMES index (-1: none), num_pts (K,)
         num_lidar_pts + num_radar_pts, velocity_valid (K,) (box_velocity was not NaN); and bike_racks
@@ -495,7 +499,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
         ego = np.zeros((PLAN_STEPS, 2))
         ego_ok = np.arange(1, PLAN_STEPS + 1) + k < len(chain)
         for j in np.flatnonzero(ego_ok):
-            ego[j] = (inv @ self._pose(self._key_sd(chain[k + 1 + j], "LIDAR_TOP"))[:, 3])[:2]
+            ego[j] = (inv @ self.ego_pose(self.keyframe_data(chain[k + 1 + j], "LIDAR_TOP"))[:, 3])[:2]
         out = {
             "track_ids": torch.tensor(ids, dtype=torch.int64),
             "future_centres": torch.from_numpy(fut.astype(F32)),
@@ -524,8 +528,8 @@ class NuScenesScenes(torch.utils.data.Dataset):
         if not 0 <= i < len(self.index):
             raise IndexError(f"sample index {i} out of range [0, {len(self.index)})")
         frames, T_in = self.index[i], self.history + 1
-        lidar_sd = [self._key_sd(s, "LIDAR_TOP") for s in frames]
-        P = np.stack([self._pose(sd) for sd in lidar_sd])             # (F, 4, 4) global_from_ego per frame
+        lidar_sd = [self.keyframe_data(s, "LIDAR_TOP") for s in frames]
+        P = np.stack([self.ego_pose(sd) for sd in lidar_sd])             # (F, 4, 4) global_from_ego per frame
         cur_to_prev = np.linalg.inv(P[:-1]) @ P[1:]                    # (F-1, 4, 4) frame j+1 -> j
         repeated = [j for j in range(1, len(frames)) if frames[j] == frames[j - 1]]   # padded history steps
         cur_to_prev[[j - 1 for j in repeated]] = np.eye(4)             # exactly: the same pose twice
@@ -538,11 +542,11 @@ class NuScenesScenes(torch.utils.data.Dataset):
                 ego.append(ego[-1])
                 continue
             for n, ch in enumerate(self.cameras):
-                l2i[j, n] = self._camera(self._key_sd(frames[j], ch), P[j], images[j, n])
+                l2i[j, n] = self._camera(self.keyframe_data(frames[j], ch), P[j], images[j, n])
             radar.append(self._radar(frames[j], P[j], lidar_sd[j]["timestamp"]))
             ego.append(self._ego_state(lidar_sd[j]))
         lidar = [self._lidar(sd, lidar_sweeps) for sd in lidar_sd[T_in - 1:]]
-        boxes, labels, box_eval, ann_toks = self._boxes(frames[T_in - 1], P[T_in - 1])
+        boxes, labels, box_eval, ann_toks = self.boxes(frames[T_in - 1], P[T_in - 1])
         return {
             "images": torch.from_numpy(images),                                         # (T_in, N_cam, 3, H, W)
             "lidar2img": torch.from_numpy(l2i.astype(F32)),                             # (T_in, N_cam, 4, 4)

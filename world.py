@@ -92,8 +92,6 @@ def pairwise_overlap(cen, yaw, half, chunk=10):
     return clash | clash.T
 
 
-
-
 # ----------------------------------------------------------------------------- world
 @dataclass
 class World:
@@ -192,8 +190,6 @@ class World:
         return self.velocity_at(0.0)
 
 
-
-
 def static_world(ego, label, pos, half, yaw, color=None, rcs=None, vel=None, parked=None, map=None, t_hi=12.0):
     """A World from an ego Profile and objects moving at constant world velocity `vel` (K, 2) (default still)
     from pos (K, 2) at t = 0 with heading yaw (K,): for tests and figures."""
@@ -212,7 +208,6 @@ def static_world(ego, label, pos, half, yaw, color=None, rcs=None, vel=None, par
                  half=np.asarray(half, float), color=np.full((n, 3), 0.5) if color is None else color,
                  rcs=np.full(n, 8.0) if rcs is None else rcs, traj=traj, vel_grid=np.repeat(vel[:, None], len(t), 1),
                  parked=parked, map=map)
-
 
 
 # ----------------------------------------------------------------------------- scene sampling

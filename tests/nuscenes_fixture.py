@@ -1,6 +1,6 @@
 """A tiny nuScenes dataset in the official layout, rendered from the synthetic world, for the tests.
 
-    python nuscenes_fixture.py --write_fixture DIR [--version v1.0-mini --n_scenes 2 --n_keyframes 9]
+    python -m tests.nuscenes_fixture --write_fixture DIR [--version v1.0-mini --n_scenes 2 --n_keyframes 9]
 
 `write_fixture` writes the 13 JSON tables, camera JPEGs, LIDAR_TOP .pcd.bin keyframes and sweeps,
 RADAR_* .pcd keyframes and sweeps of a few SyntheticScenes worlds, and a map expansion v1.3 file per
@@ -47,7 +47,6 @@ def write_radar_pcd(path, pts):
             f"WIDTH {len(pts)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {len(pts)}", "DATA binary"]
     with open(path, "wb") as f:
         f.write(("\n".join(head) + "\n").encode("ascii") + pts.tobytes() + b"\n")
-
 
 
 # The fixture's rig: nuScenes channel names and approximate mounting; the synthetic cameras sit at
@@ -320,14 +319,7 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
                 img = images[u][CAM_SYNTH[ch]]
                 Image.fromarray(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)).save(path, quality=95)
             elif ch == "LIDAR_TOP":
-                p, idx, ring = fixture_lidar(ds, wd, t)
-                body = rng.uniform((0.0, -0.8, 1.3), (2.5, 0.8, 1.6), (40, 3))   # roof returns, in EGO_BOX
-                p_all = np.concatenate([p, body])
-                m = mounts[ch]
-                xyz = (p_all - m[:3, 3]) @ m[:3, :3]                   # ego -> sensor
-                inten = np.concatenate([np.where(idx >= 0, 30.0, 5.0), np.full(40, 80.0)])
-                beam = np.concatenate([ring, np.zeros(40)])
-                np.column_stack([xyz, inten, beam]).astype("<f4").tofile(path)
+                idx = _write_lidar(path, ds, wd, t, mounts[ch], rng)
                 if key:
                     key_lidar[k] = idx
             else:
@@ -345,6 +337,18 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
                 "width": cfg.img_hw[1] if ch.startswith("CAM") else 0, "filename": fname,
                 "prev": toks[n - 1] if n else "", "next": toks[n + 1] if n + 1 < len(toks) else ""})
     _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g)
+
+
+def _write_lidar(path, ds, wd, t, mount, rng):
+    """The LIDAR_TOP .pcd.bin of world time t: the scan (fixture_lidar) plus 40 ego-body points, in the sensor
+    frame of `mount` (sensor -> ego) -> the scan's hit index per point (as fixture_lidar's)."""
+    p, idx, ring = fixture_lidar(ds, wd, t)
+    body = rng.uniform((0.0, -0.8, 1.3), (2.5, 0.8, 1.6), (40, 3))   # roof returns, in EGO_BOX
+    xyz = (np.concatenate([p, body]) - mount[:3, 3]) @ mount[:3, :3]   # ego -> sensor
+    inten = np.concatenate([np.where(idx >= 0, 30.0, 5.0), np.full(40, 80.0)])
+    beam = np.concatenate([ring, np.zeros(40)])
+    np.column_stack([xyz, inten, beam]).astype("<f4").tofile(path)
+    return idx
 
 
 def _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g):

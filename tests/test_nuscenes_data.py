@@ -112,14 +112,14 @@ def test_lidar_points_are_the_synthetic_scan_in_the_ego_frame_without_ego_points
     ds = nus_reader(nus_root)
     s, _ = nus_world_time(ds, ds.index[0][0])
     wd = nus_synth.world(s)
-    cs = ds._calib(ds._key_sd(ds.index[0][0], "LIDAR_TOP"))
+    cs = ds.calibration(ds.keyframe_data(ds.index[0][0], "LIDAR_TOP"))
     assert np.allclose(cs["rotation"], [math.cos(-math.pi / 4), 0, 0, math.sin(-math.pi / 4)])  # (w, x, y, z)
     sample = ds[0]
     for j, tok in enumerate(ds.index[0][1:]):                          # frames t .. t + T_f
         truth, _, _ = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, tok)[1])
         assert torch.allclose(sample["lidar_points"][j], torch.from_numpy(truth), atol=1e-4)
         assert torch.allclose(sample["lidar_origin"][j], torch.tensor([0.94, 0.0, 1.84]))
-    raw = read_lidar_bin(ds._path(ds._key_sd(ds.index[0][1], "LIDAR_TOP")))
+    raw = read_lidar_bin(ds.file_path(ds.keyframe_data(ds.index[0][1], "LIDAR_TOP")))
     truth = fx.fixture_lidar(nus_synth, wd, nus_world_time(ds, ds.index[0][1])[1])[0]
     # sensor frame by hand: x to the right (-y_ego), y forward (x_ego - 0.94), z up (z_ego - 1.84)
     assert np.allclose(raw[:len(truth), :3], np.stack([-truth[:, 1], truth[:, 0] - 0.94, truth[:, 2] - 1.84], 1),
@@ -134,11 +134,11 @@ def test_lidar_points_are_the_synthetic_scan_in_the_ego_frame_without_ego_points
 
 def test_radar_point_at_a_known_sensor_position_lands_where_hand_computed(nus_root, nus_synth, tmp_path):
     ch, probe, ds0 = "RADAR_FRONT_LEFT", {}, nus_reader(nus_root)
-    key_us = ds0._key_sd(ds0.index[0][1], "LIDAR_TOP")["timestamp"]
+    key_us = ds0.keyframe_data(ds0.index[0][1], "LIDAR_TOP")["timestamp"]
 
     def edit(tables, new):
         sd = {r["token"]: r for r in tables["sample_data"]}
-        sweep = sd[sd[ds0._key_sd(ds0.index[0][1], ch)["prev"]]["prev"]]   # two sweeps before the keyframe
+        sweep = sd[sd[ds0.keyframe_data(ds0.index[0][1], ch)["prev"]]["prev"]]   # two sweeps before the keyframe
         pts = np.zeros(2, RADAR_DTYPE)
         pts["ambig_state"], pts["invalid_state"][1] = 3, 1              # point 1 fails the default filters
         pts["x"], pts["y"], pts["z"], pts["rcs"] = (12.0, 5.0), (-3.0, 1.0), (0.25, 0.0), (41.5, -41.5)
@@ -329,9 +329,9 @@ def test_radar_pcd_round_trip_and_empty_file(tmp_path):
 
 def test_corrupt_and_missing_inputs_name_the_file_or_token(nus_root, tmp_path):
     ds0 = nus_reader(nus_root)
-    cut_radar = ds0._key_sd(ds0.index[0][1], "RADAR_BACK_LEFT")
-    cut_lidar = ds0._key_sd(ds0.index[0][2], "LIDAR_TOP")            # the first future frame
-    no_pose = ds0.db.t["sample_data"][ds0._key_sd(ds0.index[0][1], "RADAR_FRONT")["prev"]]
+    cut_radar = ds0.keyframe_data(ds0.index[0][1], "RADAR_BACK_LEFT")
+    cut_lidar = ds0.keyframe_data(ds0.index[0][2], "LIDAR_TOP")            # the first future frame
+    no_pose = ds0.db.t["sample_data"][ds0.keyframe_data(ds0.index[0][1], "RADAR_FRONT")["prev"]]
 
     def edit(tables, new):
         data = open(os.path.join(nus_root, cut_radar["filename"]), "rb").read()
@@ -398,7 +398,7 @@ def test_box_attributes_points_and_pose_for_the_devkit_evaluation(nus_root, nus_
                      if np.abs(np.linalg.inv(sample["ego_to_global"].numpy()) @ [*a["translation"], 1])[:2].max() <= 25.6)
         assert sorted(sample["num_pts"].tolist()) == pts and sample["velocity_valid"].all()
         assert sample["sample_token"] == tok and sample["ego_to_global"].dtype == torch.float64
-        assert torch.allclose(sample["ego_to_global"], torch.from_numpy(ds._pose(ds._key_sd(tok, "LIDAR_TOP"))))
+        assert torch.allclose(sample["ego_to_global"], torch.from_numpy(ds.ego_pose(ds.keyframe_data(tok, "LIDAR_TOP"))))
 
 
 def nus_scene_chains(nus_root):
@@ -591,7 +591,7 @@ def test_lidar_sweeps_are_the_previous_scans_in_the_keyframe_ego_frame(nus_root,
         assert np.allclose(got[j].numpy(), truth, atol=2e-3), j
     # a scene's first keyframe has no previous sweep (chain start): the keyframe alone
     ds0 = nus_reader(nus_root, history=0)
-    assert ds0._key_sd(ds0.index[0][0], "LIDAR_TOP")["prev"] == ""
+    assert ds0.keyframe_data(ds0.index[0][0], "LIDAR_TOP")["prev"] == ""
     assert torch.equal(ds0.sample(0, 2)["lidar_points"][0], ds0.sample(0, 0)["lidar_points"][0])
 
 
@@ -904,7 +904,7 @@ def test_map_errors_name_the_file_and_no_map_without_map_hw(nus_root, tmp_path):
 def nus_first_box_annotation(ds, i):
     """The sample_annotation record of sample i's first box."""
     sample = ds.index[i][-1 - ds.n_future]
-    toks = ds._boxes(sample, ds._pose(ds._key_sd(sample, "LIDAR_TOP")))[3]
+    toks = ds.boxes(sample, ds.ego_pose(ds.keyframe_data(sample, "LIDAR_TOP")))[3]
     return ds.db.t["sample_annotation"][toks[0]]
 
 

@@ -79,14 +79,16 @@ def test_to_ego_inverts_the_pose():
     assert np.allclose(to_ego([[3.0 + c, -2.0 + s]], pose), [[1.0, 0.0]])
 
 
-def test_line_cells_are_opencvs_8_connected_line():
+def test_thin_lines_are_opencvs_8_connected_line():
     # cv2.line's LineIterator from the left end, err = dx - 2 dy (the emulation matched OpenCV 4.11's
-    # cv2.line / cv2.fillPoly cell for cell on 500 random lines and polygons inside the grid)
-    from targets import _line_cells
-    c = _line_cells(np.array([[4, 2]]), np.array([[0, 0]]), (8, 16))
-    assert sorted(map(tuple, c.tolist())) == [(0, 0), (1, 0), (2, 1), (3, 1), (4, 2)]
-    c = _line_cells(np.array([[1, 1]]), np.array([[2, 6]]), (8, 16))           # steep: one cell per row
-    assert sorted(map(tuple, c.tolist())) == [(1, 1), (1, 2), (1, 3), (2, 4), (2, 5), (2, 6)]
+    # cv2.line / cv2.fillPoly cell for cell on 500 random lines and polygons inside the grid): a line one
+    # cell wide between two cell centres sets exactly those cells
+    def cells(a, b):                                                  # (column, row) -> the cells set
+        ends = np.array([a, b], float) + 0.5 + np.array(PC[:2])      # the cell centres in metres (1 m cells)
+        m = rasterize_lines([ends], PC, HW, width=1.0)
+        return sorted((int(c), int(r)) for c, r in zip(*np.nonzero(m.T)))
+    assert cells((4, 2), (0, 0)) == [(0, 0), (1, 0), (2, 1), (3, 1), (4, 2)]
+    assert cells((1, 1), (2, 6)) == [(1, 1), (1, 2), (1, 3), (2, 4), (2, 5), (2, 6)]   # steep: one cell per row
 
 
 def test_thick_lines_cover_three_cells_across_and_are_clipped_to_the_grid():
