@@ -1,5 +1,6 @@
-"""Tests of world.py: the map's geometry and rasters against closed forms, turns and lane changes, and the
-drawn scenes' motion (limits, no overlaps, on the map, attributes, multimodal futures) on many scenes."""
+"""Tests of the synthetic world (world.py and its rooms roads.py, profiles.py, road_users.py): the map's geometry
+and rasters against closed forms, turns and lane changes, and the drawn scenes' motion (limits, no overlaps, on
+the map, attributes, multimodal futures) on many scenes."""
 import functools
 import math
 
