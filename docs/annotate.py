@@ -856,6 +856,7 @@ class Page:
         self.hl = {}
         self.used_tests = {}
         self.shown_diffs = set()
+        self.shown_files = set()
 
     def link(self, rel):
         return os.path.relpath(self.root / rel, self.out.parent).replace(os.sep, "/")
@@ -891,6 +892,7 @@ class Page:
 
     def code(self, func, bid, fold=None, eqs=()):
         hl = self.highlighted(func.file)
+        self.shown_files.add(func.file)
         ranges = self.ranges(func, eqs)
         marks = self.marks(func, ranges)
         rows = []
@@ -1038,10 +1040,11 @@ class Page:
                 f'{"".join(items)}</section>')
 
     def commit(self):
+        """HEAD, and whether the files the page shows differ from it (then the page is not HEAD's)."""
         try:
             head = subprocess.run(["git", "-C", str(self.root), "rev-parse", "--short", "HEAD"], capture_output=True,
                                   text=True, check=True).stdout.strip()
-            files = self.cb.rels + ["tests", "docs/differences.md"]
+            files = sorted(self.shown_files | {t.file for t in self.used_tests.values()}) + ["docs/differences.md"]
             dirty = subprocess.run(["git", "-C", str(self.root), "status", "--porcelain", "--"] + files,
                                    capture_output=True, text=True, check=True).stdout.strip()
             return head + (" with local changes" if dirty else "")
