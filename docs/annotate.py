@@ -448,6 +448,14 @@ class Codebase:
                         key=lambda f: (rank.get(f.file, len(rank)), f.file, f.start))
         return primary, others
 
+    def elsewhere(self, n):
+        """The other functions whose comments or docstrings cite Eq. (n) as computing it, not shown in full
+        (a program, the synthetic world, a fast path beside the plain one): "file:qualname" each."""
+        primary, others = self.locate(n)
+        shown = {(f.file, f.qualname) for f in [primary, *others]}
+        return sorted({f"{c.func.file}:{c.func.qualname}" for c in self.cites(n) if c.role == "compute"
+                       and (c.func.file, c.func.qualname) not in shown})
+
     def find(self, rel, qualname):
         if rel not in self.rels:
             raise LookupError(f"{rel}: no such model file")
@@ -966,6 +974,9 @@ class Page:
         where = (f'<div class="meta"><b>Code</b> <code>{func.file}:{func.qualname}</code>'
                  + (f", lines {lines}" if lines else f', <a class="code-ref" href="#{bid}-L{func.start}">'
                                                      f'line {func.start}</a> (its docstring states it)') + "</div>")
+        also = self.cb.elsewhere(n)
+        if also:
+            where += f'<div class="meta"><b>Also cited in</b> {", ".join(f"<code>{a}</code>" for a in also)}</div>'
         return (f'<div class="eq" id="eq-{n}" data-eq="{n}"><h3><a href="#eq-{n}">Eq. ({n})</a></h3>'
                 f'<img class="math" src="{typeset(tex)}" alt="Eq. ({n}): {html.escape(" ; ".join(tex))}">'
                 f'<p>{html.escape(note)}</p>{where}{self.test_links(tests)}'
@@ -1029,11 +1040,12 @@ class Page:
             rows = "".join(f'<div class="l"><span class="no">{t.start + i}</span><span class="tag"></span>'
                            f'<span class="t">{h}</span></div>' for i, h in enumerate(self.highlighted(t.file)
                                                                                      [t.start - 1:t.end]))
-            items.append(f'<details class="test" id="{t.anchor}" data-file="{t.file}" data-line="{t.line}" '
-                         f'data-name="{t.name}"><summary><code>{t.name}</code> \u00b7 '
-                         f'<a class="test-file" href="{html.escape(self.link(t.file))}">{t.file}</a>, line {t.line}'
-                         f'</summary><div class="run">python -m pytest -q {t.file}::{t.name}</div>'
-                         f'<div class="src">{rows}</div></details>')
+            # the anchor inside the fold: following a link to it opens the fold (fragment navigation)
+            items.append(f'<details class="test"><summary><code>{t.name}</code> \u00b7 {t.file}, line {t.line}'
+                         f'</summary><div class="test-body" id="{t.anchor}" data-file="{t.file}" data-line="{t.line}" '
+                         f'data-name="{t.name}"><div class="run"><a class="test-file" href="'
+                         f'{html.escape(self.link(t.file))}">{t.file}</a> \u00b7 python -m pytest -q {t.file}::{t.name}'
+                         f'</div><div class="src">{rows}</div></div></details>')
         return (f'<section class="part" id="sec-tests"><h2>The tests that pin them</h2><p class="intro">Each '
                 f'equation is checked against a naive transcription of its formula (float64, random weights, '
                 f'non-square grids, batch &gt; 1) or against hand-computed values. Open one to read it.</p>'
@@ -1113,12 +1125,21 @@ var eqs = Array.from(document.querySelectorAll('.eq[data-eq] img.math')).map(fun
 });
 return {equations: eqs, fetched: performance.getEntriesByType('resource').map(function (e) { return e.name; })};
 """
+# follow every link of the equation notes, as a click does: is its target then on screen (a fold opened)?
+LINKS_JS = """
+return Array.from(document.querySelectorAll('.eq[data-eq] a.code-ref, .eq[data-eq] a.test-ref')).map(function (a) {
+  location.hash = a.getAttribute('href');
+  var t = document.getElementById(location.hash.slice(1)), r = t ? t.getBoundingClientRect() : null;
+  return {eq: +a.closest('.eq').dataset.eq, href: a.getAttribute('href'),
+          shown: !!r && r.height > 0 && r.bottom > 0 && r.top < window.innerHeight};
+});
+"""
 
 
 def screenshot(page, png, anchor="sec-tsa", size=(1440, 1000)):
     """Open `page` in headless Chromium, scroll to `anchor`, save a screenshot to `png`. Returns MEASURE_JS's
     {"equations": [{eq, complete, natural, box, ink}] per equation image (ink: the fraction of its pixels
-    drawn), "fetched": what the page loaded}. Needs selenium and Chromium with its driver (find_browser)."""
+    drawn), "fetched": what the page loaded, "links": [{eq, href, shown}] per link of the notes (LINKS_JS)}. Needs selenium and Chromium with its driver (find_browser)."""
     found = find_browser()
     if isinstance(found, str):
         raise RuntimeError(found)
@@ -1142,6 +1163,7 @@ def screenshot(page, png, anchor="sec-tsa", size=(1440, 1000)):
         if anchor:
             drv.execute_script("document.getElementById(arguments[0]).scrollIntoView(true);", anchor)
         drv.save_screenshot(str(png))
+        sizes["links"] = drv.execute_script(LINKS_JS)
         return sizes
     finally:
         drv.quit()

@@ -133,7 +133,7 @@ def test_every_equation_has_its_typeset_image_its_marked_code_and_its_tests(buil
 
 def test_code_on_the_page_is_the_source_line_for_line(built):
     _, page = built
-    lines = [e for e in page.elements if e["tag"] == "div" and "data-line" in e["attrs"] and "data-file" in e["attrs"]]
+    lines = [e for e in page.find("div", "l") if "data-file" in e["attrs"]]
     assert len(lines) > 300
     for el in lines:
         text = "".join(page.find("span", "t", el)[0]["text"])
@@ -196,6 +196,9 @@ def test_the_equations_render_in_a_headless_browser(built, tmp_path):
         assert min(e["box"]) > 8, f"Eq. ({e['eq']}) is drawn {e['box']} px"
         assert 0.01 < e["ink"] < 0.6, f"Eq. ({e['eq']}): {e['ink']:.1%} of its pixels drawn"
     assert not [u for u in seen["fetched"] if not u.startswith(("file:", "data:"))], seen["fetched"]
+    # following a note's link brings its code line or its test (a closed fold, opened) on screen
+    assert {x["eq"] for x in seen["links"]} == set(range(1, 19))
+    assert not [x for x in seen["links"] if not x["shown"]]
     from PIL import Image
     with Image.open(png) as im:
         assert im.size == (1440, 1000)
