@@ -54,6 +54,25 @@ def _pair(v):
     return (v, v) if isinstance(v, int) else tuple(v)
 
 
+def _deform_conv_shapes(input, offset, weight, mask, stride, padding, dilation):
+    """(G offset groups, H_out, W_out) of deform_conv2d's arguments; ValueError naming what was expected."""
+    (sh, sw), (ph, pw), (dh, dw) = stride, padding, dilation
+    B, C, H, W = input.shape
+    C_g, kh, kw = weight.shape[1:]
+    K = kh * kw
+    if offset.dim() != 4 or offset.shape[0] != B or offset.shape[1] % (2 * K) or C % (offset.shape[1] // (2 * K)):
+        raise ValueError(f"offset: expected (B={B}, 2 * G * {K}, H_out, W_out) with G dividing C_in={C}, "
+                         f"got {tuple(offset.shape)}")
+    G, (Ho, Wo) = offset.shape[1] // (2 * K), offset.shape[-2:]
+    if (Ho, Wo) != ((H + 2 * ph - dh * (kh - 1) - 1) // sh + 1, (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1):
+        raise ValueError(f"offset: spatial size {(Ho, Wo)} does not match the convolution's output")
+    if C % C_g:
+        raise ValueError(f"weight: expected (C_out, C_in / groups, kh, kw) with C_in={C}, got {tuple(weight.shape)}")
+    if mask is not None and tuple(mask.shape) != (B, G * K, Ho, Wo):
+        raise ValueError(f"mask: expected shape {(B, G * K, Ho, Wo)}, got {tuple(mask.shape)}")
+    return G, Ho, Wo
+
+
 def deform_conv2d(input, offset, weight, bias=None, stride=(1, 1), padding=(0, 0), dilation=(1, 1), mask=None):
     """Modulated deformable convolution (DCNv2) in plain torch, with the signature, the tensor layouts
     and the numerics of `torchvision.ops.deform_conv2d` (and of mmcv's modulated_deform_conv2d), so
@@ -73,16 +92,7 @@ def deform_conv2d(input, offset, weight, bias=None, stride=(1, 1), padding=(0, 0
     B, C, H, W = input.shape
     C_out, C_g, kh, kw = weight.shape
     K = kh * kw
-    if offset.dim() != 4 or offset.shape[0] != B or offset.shape[1] % (2 * K) or C % (offset.shape[1] // (2 * K)):
-        raise ValueError(f"offset: expected (B={B}, 2 * G * {K}, H_out, W_out) with G dividing C_in={C}, "
-                         f"got {tuple(offset.shape)}")
-    G, (Ho, Wo) = offset.shape[1] // (2 * K), offset.shape[-2:]
-    if (Ho, Wo) != ((H + 2 * ph - dh * (kh - 1) - 1) // sh + 1, (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1):
-        raise ValueError(f"offset: spatial size {(Ho, Wo)} does not match the convolution's output")
-    if C % C_g:
-        raise ValueError(f"weight: expected (C_out, C_in / groups, kh, kw) with C_in={C}, got {tuple(weight.shape)}")
-    if mask is not None and tuple(mask.shape) != (B, G * K, Ho, Wo):
-        raise ValueError(f"mask: expected shape {(B, G * K, Ho, Wo)}, got {tuple(mask.shape)}")
+    G, Ho, Wo = _deform_conv_shapes(input, offset, weight, mask, (sh, sw), (ph, pw), (dh, dw))
     # sampling positions p = regular grid + learned offset, in pixels (pixel i at i): (B, G, K, Ho, Wo) each;
     # in float32 at least (torchvision's autocast runs the op in float32): bfloat16 spaces values by 0.5 near 100
     dev, dt = input.device, torch.promote_types(input.dtype, torch.float32)

@@ -39,8 +39,9 @@ import torch
 import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
-import bev
-from bev import DeformAttn, SpatialCrossAttention, bev_ref_points, flatten_levels, pillar_points, project_to_cameras
+import bev_fast as bev    # the timed path is bev_fast's: bev.ms_deform_attn here is its kernel
+from bev import bev_ref_points, flatten_levels, pillar_points, project_to_cameras
+from bev_fast import FastDeformAttn as DeformAttn, FastSpatialCrossAttention as SpatialCrossAttention
 from checkpoint import atomic_write_json
 from crisp import CRISP, CRISPConfig, param_count
 from data import collate

@@ -13,6 +13,11 @@ One encoder layer (Sec. 3.3): radar-enhanced TSA (Eq. 5-10) -> multimodal featur
 (SCA Eq. 1/11, RCA Eq. 12, MIG Eq. 13-14) -> FFN + LN (Eq. 15). With `modality="camera"` and
 `rendering="latent"` the layer is BEVFormer's (TSA -> SCA -> FFN) with ViDAR's latent rendering in
 layer `render_layer`: the ViDAR baseline.
+
+The attention here is the plain reading, as Deformable-DETR's `ms_deform_attn_core_pytorch`.
+bev_fast.py holds a CPU-tuned forward of `DeformAttn`, `TemporalSelfAttention` and
+`SpatialCrossAttention` with the same parameters and values (to float rounding): `bev_fast.use_fast(model)`
+switches a model to it, and crisp.CRISP does so by default.
 """
 import math
 import re
@@ -51,32 +56,21 @@ def check_shape(name, t, shape):
         raise ValueError(f"{name}: expected shape {want}, got {got}")
 
 
-def softmax_last(x):
-    """softmax over the last dim, for the short rows of attention weights (4-16 points). Same value as
-    x.softmax(-1) (to float rounding); on CPU torch's softmax takes a slow scalar path for rows shorter
-    than a vector register, about 2x the time of these three vectorised ops, forward and backward."""
-    e = (x - x.detach().amax(-1, keepdim=True)).exp()
-    return e / e.sum(-1, keepdim=True)
-
-
-def offset_locations(ref, offsets, scale):
-    """Sampling locations ref + offsets / scale of deformable attention, with the broadcasting done over
-    contiguous trailing blocks (one 7-D broadcast with a last dim of 2 runs ~8x slower on CPU).
-
-    ref (B, Nq, A, 2); offsets (B, Nq, G, L, A, P_a, 2) for G groups (heads, queue entries) broadcasting
-    ref; scale (L, 2) as (x, y), e.g. each level's (W_l, H_l). Returns (B, Nq, G, L, A, P_a, 2)."""
-    B, Nq, G, L, A, Pa, _ = offsets.shape
-    scale = scale[:, None, None, :].expand(L, A, Pa, 2).reshape(-1)          # (L*A*Pa*2,)
-    # (B, Nq, A, 2) -> (B*Nq, 1, L*A*Pa*2), broadcast over G
-    ref = ref[:, :, None, :, None, :].expand(B, Nq, L, A, Pa, 2).reshape(B * Nq, 1, -1)
-    return (offsets.reshape(B * Nq, G, -1) / scale + ref).view(offsets.shape)
-
-
 # --------------------------------------------------------------------------- deformable attention core
 
+def level_sizes(value, spatial_shapes, levels):
+    """[H_l * W_l] of each level; ValueError unless spatial_shapes is (levels, 2) and sums to value's S."""
+    if spatial_shapes.shape != (levels, 2):
+        raise ValueError(f"spatial_shapes: expected shape ({levels}, 2), got {tuple(spatial_shapes.shape)}")
+    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
+    if sum(sizes) != value.shape[1]:
+        raise ValueError(f"value: expected S = sum(H_l * W_l) = {sum(sizes)}, got {value.shape[1]}")
+    return sizes
+
+
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
-    """Multi-scale deformable attention, same signature and numerics as mmcv's
-    `multi_scale_deformable_attn_pytorch`, so the CUDA kernel can be swapped in.
+    """Multi-scale deformable attention (Deformable-DETR's `ms_deform_attn_core_pytorch`, mmcv's
+    `multi_scale_deformable_attn_pytorch`), same signature, so a fused kernel can be swapped in:
 
         out_q = sum_l sum_p  A_{q,l,p} * bilinear(V_l, loc_{q,l,p})
 
@@ -86,36 +80,25 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     attention_weights:   (B, Nq, heads, L, P)
     returns              (B, Nq, heads * d)
 
-    Bilinear sampling uses grid = 2 * loc - 1, zeros padding, align_corners=False (pixel centres at
-    (i + 0.5) / size), exactly as the reference. Unlike the reference, levels are accumulated one by
-    one instead of stacking (B*heads, d, Nq, L*P) samples for every level, which halves peak memory.
-    Queries stay the outer sampling dimension, as in mmcv: a points-outer layout sums faster over
-    small maps, but scatters the backward's value gradient with poor locality over large ones (24%
-    slower than mmcv's algorithm at the paper's RCA, forward + backward).
+    bilinear: grid_sample at grid = 2 * loc - 1, zeros padding, align_corners=False (pixel centres at
+    (i + 0.5) / size).
     """
     B, S, heads, d = value.shape
     _, Nq, _, L, P, _ = sampling_locations.shape
-    if spatial_shapes.shape != (L, 2):
-        raise ValueError(f"spatial_shapes: expected shape ({L}, 2), got {tuple(spatial_shapes.shape)}")
-    sizes = [int(h) * int(w) for h, w in spatial_shapes.tolist()]
-    if sum(sizes) != S:
-        raise ValueError(f"value: expected S = sum(H_l * W_l) = {sum(sizes)}, got {S}")
+    sizes = level_sizes(value, spatial_shapes, L)
     grids = 2 * sampling_locations - 1                                      # (B, Nq, heads, L, P, 2)
-    # (B, Nq, heads, L, P) -> (B * heads, 1, Nq, L, P): one weight row per sampled point
-    weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L, P)
-    # (B, S, heads, d) -> (B*heads, S, d): one copy, so that each level below is a channels-last view
-    # and grid_sample reads a pixel's d channels from one cache line (about 2x faster on CPU)
-    value = value.transpose(1, 2).reshape(B * heads, S, d)
-    out = value.new_zeros(B * heads, d, Nq)
+    samples = []
     for lvl, (value_l, (H_l, W_l)) in enumerate(zip(value.split(sizes, dim=1), spatial_shapes.tolist())):
-        # (B*heads, H_l*W_l, d) -> (B*heads, d, H_l, W_l), a view with channels-last strides
-        value_l = value_l.unflatten(1, (H_l, W_l)).permute(0, 3, 1, 2)
-        # (B, Nq, heads, P, 2) -> (B*heads, Nq, P, 2)
+        # (B, H_l * W_l, heads, d) -> (B * heads, d, H_l, W_l)
+        value_l = value_l.flatten(2).transpose(1, 2).reshape(B * heads, d, H_l, W_l)
+        # (B, Nq, heads, P, 2) -> (B * heads, Nq, P, 2)
         grid_l = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)
-        sampled = F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
-                                align_corners=False)                        # (B*heads, d, Nq, P)
-        out = out + (sampled * weights[:, :, :, lvl]).sum(-1)
-    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()          # (B, Nq, heads*d)
+        samples.append(F.grid_sample(value_l, grid_l, mode="bilinear", padding_mode="zeros",
+                                     align_corners=False))                  # (B * heads, d, Nq, P)
+    # (B, Nq, heads, L, P) -> (B * heads, 1, Nq, L * P)
+    weights = attention_weights.transpose(1, 2).reshape(B * heads, 1, Nq, L * P)
+    out = (torch.stack(samples, dim=-2).flatten(-2) * weights).sum(-1)       # (B * heads, d, Nq)
+    return out.view(B, heads * d, Nq).transpose(1, 2).contiguous()
 
 
 def _direction_grid_bias(heads, levels, points):
@@ -126,15 +109,6 @@ def _direction_grid_bias(heads, levels, points):
     grid = grid.view(heads, 1, 1, 2).repeat(1, levels, points, 1)
     grid = grid * torch.arange(1, points + 1, dtype=torch.float32).view(1, 1, points, 1)
     return grid.flatten()                                                   # (heads*levels*points*2,)
-
-
-def reordered_linear(x, lin, rows, perm):
-    """lin(x) with its output rows, viewed as `rows`, permuted by `perm`, the product itself taken over
-    the permuted rows: a linear stored in one row layout (a checkpoint's) and computed in another,
-    bit for bit as if stored in the computed one (the gradient w.r.t. x sums the rows in that order)."""
-    k = len(rows)
-    w = lin.weight.view(*rows, -1).permute(*perm, k).reshape(lin.weight.shape)
-    return F.linear(x, w, lin.bias.view(rows).permute(perm).flatten())
 
 
 class DeformAttn(nn.Module):
@@ -180,16 +154,14 @@ class DeformAttn(nn.Module):
         if value_mask is not None:
             v = v.masked_fill(value_mask[..., None], 0.0)
         v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
-        # stored anchors inner (BEVFormer's), computed anchors outer: each anchor's points are one
-        # contiguous block for offset_locations. (B, Nq, heads, L, A, P // A, 2)
-        off = reordered_linear(query, self.sampling_offsets, (h, L, P // A, A, 2), (0, 1, 3, 2, 4))
-        off = off.view(B, Nq, h, L, A, P // A, 2)
-        attn = reordered_linear(query, self.attention_weights, (h, L, P // A, A), (0, 1, 3, 2))
-        attn = softmax_last(attn.view(B, Nq, h, L * P)).view(B, Nq, h, L, P)
+        # Delta p, in cells of each level: (B, Nq, heads, L, P // A, A, 2)
+        off = self.sampling_offsets(query).view(B, Nq, h, L, P // A, A, 2)
+        # A_{h,l,p}: softmax over the levels and points of each head
+        attn = self.attention_weights(query).view(B, Nq, h, L * P).softmax(-1).view(B, Nq, h, L, P)
+        # loc = ref_a + Delta p / (W_l, H_l), point p = i * A + a of anchor a
         norm = spatial_shapes.flip(-1).to(query.dtype)                      # (L, 2) as (W_l, H_l)
-        # loc = ref + off / (W_l, H_l), ref broadcast over heads, levels and the points of each anchor
-        loc = offset_locations(ref, off, norm).view(B, Nq, h, L, P, 2)
-        return ms_deform_attn(v, spatial_shapes, loc, attn)
+        loc = ref[:, :, None, None, None] + off / norm[:, None, None]
+        return ms_deform_attn(v, spatial_shapes, loc.reshape(B, Nq, h, L, P, 2), attn)
 
 
 def flatten_levels(feats):
@@ -270,47 +242,45 @@ class TemporalSelfAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
-    def forward(self, query, bev_pos, hist, radar, bev_hw, ref_2d, cur_value=None):
-        """query (B, N, C) = Q^(l-1); bev_pos (1|B, N, C) = P_bev; hist (B, N, C) = B_{t-1}^ego or
-        None (then the current query stands in, as in BEVFormer); radar (B, N, C) = F_rad or None;
-        bev_hw (H, W); ref_2d (N, 2) in [0, 1]; cur_value (B, N, C): the current entry's value
-        (standard TSA only), None = this layer's query. Returns Q_tsa (B, N, C)."""
-        B, N, C = query.shape
-        h, P = self.heads, self.points
+    def check_inputs(self, hist, radar_bev, cur_value):
         if cur_value is not None and (self.radar_prime or hist is None):
             raise ValueError("cur_value: only the standard TSA with history takes the current value "
                              "(radar-enhanced TSA attends over its own primed query Q^)")
-        if self.radar_prime:
-            if radar is None:
-                raise ValueError("radar_prime=True needs the radar BEV feature F_rad (B, N, C)")
-            r = self.radar_proj(radar)                                       # Eq. (5)
-            g_q = torch.sigmoid(self.radar_gate(query))                      # Eq. (5)
-            query = query + g_q * r                                          # Eq. (6): Q^
-        q_pos = query + bev_pos                                              # Eq. (7): Q_p
-        hist = query if hist is None else hist
-        z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
-        # stored heads outer (BEVFormer's), computed queue outer, the order the queue is batched in
-        # below: (B, N, heads*2*P*2) -> (B, N, queue=2, heads, 1 level, P, 2)
-        off = reordered_linear(z, self.sampling_offsets, (h, 2, P * 2), (1, 0, 2)).view(B, N, 2, h, 1, P, 2)
-        attn = reordered_linear(z, self.attention_weights, (h, 2, P), (1, 0, 2)).view(B, N, 2, h, 1, P)
-        attn = softmax_last(attn)                                            # softmax per entry
+        if self.radar_prime and radar_bev is None:
+            raise ValueError("radar_prime=True needs the radar BEV feature F_rad (B, N, C)")
+
+    def forward(self, query, bev_pos, hist, radar_bev, bev_hw, ref_2d, cur_value=None):
+        """query (B, N, C) = Q^(l-1); bev_pos (1|B, N, C) = P_bev; hist (B, N, C) = B_{t-1}^ego or
+        None (then the current query stands in, as in BEVFormer); radar_bev (B, N, C) = F_rad on the
+        BEV grid or None; bev_hw (H, W); ref_2d (N, 2) in [0, 1]; cur_value (B, N, C): the current
+        entry's value (standard TSA only), None = this layer's query. Returns Q_tsa (B, N, C)."""
+        self.check_inputs(hist, radar_bev, cur_value)
+        B, N, C = query.shape
+        h, P = self.heads, self.points
         H, W = bev_hw
-        # loc = ref + off / (W, H): (B, N, queue, heads, 1, P, 2), ref broadcast over queue, heads, points
-        loc = offset_locations(ref_2d.view(1, N, 1, 2).expand(B, -1, -1, -1), off.view(B, N, 2 * h, 1, 1, P, 2),
-                               off.new_tensor([[W, H]])).view(B, N, 2, h, 1, P, 2)
-        shapes = torch.tensor([[H, W]], device=query.device)
-        # the two queue entries run as one batch of 2B: (2, B, N, C) -> (2B, N, heads, d)
+        if self.radar_prime:
+            # Eq. (5)
+            r, g_q = self.radar_proj(radar_bev), torch.sigmoid(self.radar_gate(query))
+            # Eq. (6)
+            query = query + g_q * r                                          # Q^
+        # Eq. (7)
+        q_pos = query + bev_pos                                              # Q_p
+        # Eq. (2): the queue [B_{t-1}^ego, Q^], offsets and weights from concat(B_{t-1}^ego, Q_p)
+        hist = query if hist is None else hist
         cur = query if cur_value is None else cur_value
-        v = self.value_proj(torch.stack([hist, cur])).view(2 * B, N, h, C // h)
-        loc = loc.permute(2, 0, 1, 3, 4, 5, 6).reshape(2 * B, N, h, 1, P, 2)
-        attn = attn.permute(2, 0, 1, 3, 4, 5).reshape(2 * B, N, h, 1, P)
-        o_hist, o_cur = ms_deform_attn(v, shapes, loc, attn).view(2, B, N, C)
-        if self.temporal_gate:
-            g_temp = torch.sigmoid(self.temporal_gate_mlp(q_pos))             # Eq. (8)
-        else:
-            g_temp = 0.5                                                     # Eq. (2) fixed average
-        o_temp = g_temp * o_cur + (1 - g_temp) * o_hist                      # Eq. (9)
-        return self.norm(query + self.dropout(self.output_proj(o_temp)))     # Eq. (10)
+        z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
+        off = self.sampling_offsets(z).view(B, N, h, 2, 1, P, 2)             # (heads, queue, 1 level, P, 2)
+        attn = self.attention_weights(z).view(B, N, h, 2, 1, P).softmax(-1)
+        loc = ref_2d[None, :, None, None, None, None] + off / off.new_tensor([W, H])
+        shapes = torch.tensor([[H, W]], device=query.device)
+        o_hist, o_cur = (ms_deform_attn(self.value_proj(v).view(B, N, h, C // h), shapes, loc[:, :, :, e],
+                                        attn[:, :, :, e]) for e, v in enumerate((hist, cur)))
+        # Eq. (8); without the gate, the fixed average of Eq. (2)
+        g_temp = torch.sigmoid(self.temporal_gate_mlp(q_pos)) if self.temporal_gate else 0.5
+        # Eq. (9)
+        o_temp = g_temp * o_cur + (1 - g_temp) * o_hist
+        # Eq. (10)
+        return self.norm(query + self.dropout(self.output_proj(o_temp)))
 
 
 # --------------------------------------------------------------------------- spatial cross-attention
@@ -350,9 +320,9 @@ class SpatialCrossAttention(nn.Module):
     Eq. (1)   SCA(Q_p, F) = 1/|V_hit| * sum_{i in V_hit} DA(Q_p, P_p^i, F^i)
     Eq. (11)  O_cam = SCA(Q_pre, F_cam),  dQ_cam = W_cam O_cam
 
-    Rebatching as in BEVFormer: for every (sample, camera) only the queries that hit that camera are
-    gathered (padded to the largest hit count), attended, and scattered back; the sum is divided by
-    the hit count clamped to >= 1, so a query that no camera sees gets exactly zero, never NaN.
+    Every query attends to every camera, and the views it does not hit are masked out; the sum is
+    divided by the hit count clamped to >= 1, so a query that no camera sees gets exactly zero, never
+    NaN. BEVFormer attends only each camera's hit queries (rebatching): bev_fast.py does, same values.
     `dropout` is BEVFormer's dropout on the SCA output, used only in the BEVFormer/ViDAR layer
     (rendering="latent"); CRISP's Eq. (11) has none, so the multimodal layer builds it with 0.
     """
@@ -371,20 +341,13 @@ class SpatialCrossAttention(nn.Module):
         B, N, C = query.shape
         n_cam = valid.shape[1]
         hit = valid.any(-1)                                                  # (B, N_cam, N): V_hit
-        max_len = max(int(hit.sum(-1).max()), 1)
-        # indices of hit queries first (stable sort keeps query order), padded to max_len
-        idx = torch.argsort((~hit).to(torch.int8), dim=-1, stable=True)[..., :max_len]  # (B, N_cam, M)
-        keep = torch.gather(hit, 2, idx)                                     # (B, N_cam, M) not padding
-        q = torch.gather(query[:, None].expand(-1, n_cam, -1, -1), 2,
-                         idx[..., None].expand(-1, -1, -1, C))              # (B, N_cam, M, C)
-        ref = torch.gather(uv, 2, idx[..., None, None].expand(-1, -1, -1, *uv.shape[-2:]))
         value, shapes = cam_value                                            # (B*N_cam, S, C), (L, 2)
-        out = self.attn(q.flatten(0, 1), value, shapes, ref.flatten(0, 1))   # (B*N_cam, M, C)
-        out = out.view(B, n_cam, max_len, C) * keep[..., None]
-        # scatter back: (B, N_cam*M) indices into N query slots, summed over cameras
-        acc = query.new_zeros(B, N, C).scatter_add_(
-            1, idx.flatten(1)[..., None].expand(-1, -1, C), out.flatten(1, 2))
+        # DA(Q_p, P_p^i, F^i) for every camera i: (B*N_cam, N, C)
+        out = self.attn(query[:, None].expand(-1, n_cam, -1, -1).flatten(0, 1), value, shapes, uv.flatten(0, 1))
+        # Eq. (1): the mean over the hit views
+        acc = (out.view(B, n_cam, N, C) * hit[..., None]).sum(1)
         count = hit.sum(1).clamp(min=1).to(query.dtype)                     # (B, N): |V_hit|
+        # Eq. (11)
         return self.dropout(self.output_proj(acc / count[..., None]))        # dQ_cam
 
 
@@ -408,14 +371,14 @@ class RadarCrossAttention(nn.Module):
         return self.output_proj(self.attn(query, value, shapes, ref))
 
 
-def radar_on_bev_grid(radar, bev_hw):
+def radar_on_bev_grid(radar_map, bev_hw):
     """F_rad (B, C, H_r, W_r) on its pillar grid -> (B, C, H, W) on the BEV grid (same pc_range), for the
     per-query radar feature of Eq. (5), r = Linear_r(F_rad): bilinear resampling with
     align_corners=False, so BEV cell centre (x, y) reads the radar map at the same metric (x, y)
     (cells outside the radar centres clamp to the border). The identity when the grids agree."""
-    if tuple(radar.shape[-2:]) == tuple(bev_hw):
-        return radar
-    return F.interpolate(radar, size=tuple(bev_hw), mode="bilinear", align_corners=False)
+    if tuple(radar_map.shape[-2:]) == tuple(bev_hw):
+        return radar_map
+    return F.interpolate(radar_map, size=tuple(bev_hw), mode="bilinear", align_corners=False)
 
 
 # --------------------------------------------------------------------------- modality innovation gate
@@ -599,18 +562,20 @@ class EncoderLayer(nn.Module):
             self.latent = LatentRendering(dim, bev_hw, latent_bins) if latent_render else None
         self.ffn = FFN(dim, ffn_dim or 2 * dim, dropout)
         self.norm = nn.LayerNorm(dim)
+        self.bev_hw = tuple(bev_hw)
 
-    def forward(self, query, bev_pos, hist, radar, cam_value, uv, valid, bev_hw, ref_2d, radar_map=None,
+    def forward(self, query, bev_pos, hist, radar_bev, cam_value, uv, valid, ref_2d, radar_map=None,
                 cur_value=None):
-        """radar (B, N, C): F_rad on the BEV grid (for Eq. 5); radar_map (B, C, H_r, W_r): F_rad on its
-        own grid (for RCA, Eq. 12); cur_value (B, N, C): standard TSA's current entry (BEVFormer's Q^(0))."""
-        q_pre = self.tsa(query, bev_pos, hist, radar, bev_hw, ref_2d, cur_value)   # Eq. (5)-(10)
+        """query (B, N, C) = Q^(l-1); radar_bev (B, N, C): F_rad on the BEV grid (Eq. 5); radar_map
+        (B, C, H_r, W_r): F_rad on its own pillar grid (RCA, Eq. 12), None: radar_bev as a map;
+        cur_value (B, N, C): standard TSA's current entry (BEVFormer's Q^(0)). Returns Q^(l) (B, N, C)."""
+        q_pre = self.tsa(query, bev_pos, hist, radar_bev, self.bev_hw, ref_2d, cur_value)   # Eq. (5)-(10)
         dq_cam = self.sca(q_pre, cam_value, uv, valid)                       # Eq. (1), (11)
         if self.rendering == "multimodal":
             innov = {"cam": dq_cam}
             if self.use_radar:
                 if radar_map is None:                                        # F_rad given on the BEV grid only
-                    radar_map = radar.transpose(1, 2).unflatten(2, tuple(bev_hw))   # (B, N, C) -> (B, C, H, W)
+                    radar_map = radar_bev.transpose(1, 2).unflatten(2, self.bev_hw)   # (B, N, C) -> (B, C, H, W)
                 innov["rad"] = self.rca(q_pre, radar_map, ref_2d)            # Eq. (12)
             q = self.mig(q_pre, innov)                                       # Eq. (13)-(14)
         else:
@@ -657,10 +622,10 @@ class BEVEncoder(nn.Module):
                          self.col_embed.weight[None].expand(H, W, -1)], -1)  # (H, W, C)
         return pos.view(1, H * W, -1)
 
-    def forward(self, img_feats, lidar2img, img_hw, ego_state, hist=None, radar=None):
+    def forward(self, img_feats, lidar2img, img_hw, ego_state, hist=None, radar_map=None):
         """img_feats: list of (B, N_cam, C, H_l, W_l); lidar2img (B, N_cam, 4, 4); ego_state (B, 5);
-        hist (B, C, H, W) already ego-aligned or None; radar (B, C, H_r, W_r) = F_rad or None, on its
-        pillar grid over the same pc_range (RCA reads it there; Eq. 5 reads radar_on_bev_grid).
+        hist (B, C, H, W) already ego-aligned or None; radar_map (B, C, H_r, W_r) = F_rad or None, on its
+        pillar grid over the same pc_range (RCA reads it there, Eq. 5 on the BEV grid).
         Returns B_t^fused (B, C, H, W)."""
         B = lidar2img.shape[0]
         H, W = self.bev_hw
@@ -669,14 +634,14 @@ class BEVEncoder(nn.Module):
         bev_pos = self.bev_pos()
         # (B, C, H, W) -> (B, N, C)
         hist = None if hist is None else hist.flatten(2).transpose(1, 2)
-        radar_map = radar
-        radar = None if radar is None else radar_on_bev_grid(radar, (H, W)).flatten(2).transpose(1, 2)
+        # F_rad read at the BEV cells, the per-query radar feature of Eq. (5): (B, N, C)
+        radar_bev = None if radar_map is None else radar_on_bev_grid(radar_map, self.bev_hw).flatten(2).transpose(1, 2)
         uv, valid = project_to_cameras(self.ref_3d, lidar2img, img_hw)       # shared by all layers
         cam_value = flatten_levels([f.flatten(0, 1) for f in img_feats])    # once per frame, not per layer
         # standard TSA: the current entry's value is Q^(0) in every layer (BEVFormer, ViDAR)
         cur_value = query if hist is not None and not self.layers[0].tsa.radar_prime else None
         for i, layer in enumerate(self.layers):
-            args = (query, bev_pos, hist, radar, cam_value, uv, valid, (H, W), self.ref_2d, radar_map, cur_value)
+            args = (query, bev_pos, hist, radar_bev, cam_value, uv, valid, self.ref_2d, radar_map, cur_value)
             if self.grad_checkpoint and torch.is_grad_enabled():             # with_cp: recompute in backward
                 query = torch.utils.checkpoint.checkpoint(layer, *args, use_reentrant=False)
             else:

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from backbone import ResNetFPN, TinyImageEncoder
 from bev import BEVEncoder, ego_align
+from bev_fast import use_fast
 from decoder import FutureDecoder
 from losses import DENSE_LOSSES, occupancy_to_points, pretrain_loss, pretrain_targets, thin_points
 from radar import RadarEncoder
@@ -111,11 +112,16 @@ class CRISPConfig:
         self.radar_hw                                                        # validates radar_pillar
 
     @property
+    def bev_hw(self):
+        """(H, W) of the BEV grid over pc_range, from the flags bev_h, bev_w: the one name the model uses."""
+        return (self.bev_h, self.bev_w)
+
+    @property
     def radar_hw(self):
         """(H_r, W_r) of the radar pillar grid over pc_range: the BEV grid when radar_pillar = 0, else
         span / radar_pillar, which must be a whole number of pillars in x and y."""
         if not self.radar_pillar:
-            return (self.bev_h, self.bev_w)
+            return self.bev_hw
         x_min, y_min, _, x_max, y_max, _ = self.pc_range
         n = [(y_max - y_min) / self.radar_pillar, (x_max - x_min) / self.radar_pillar]
         if self.radar_pillar < 0 or any(abs(v - round(v)) > 1e-6 or round(v) < 1 for v in n):
@@ -179,28 +185,30 @@ class CRISP(nn.Module):
     - `backbone(batch)` -> B_t^fused (B, C, H, W), never reads LiDAR;
     - `forecast(batch, n_future)` -> forecast point sets along the batch's query rays;
     - `backbone_state_dict()` -> the weights kept for downstream finetuning (no decoder).
-    The batch format is documented in data.py.
+    The batch format is documented in data.py. `fast=True` runs the attention on bev_fast.py's CPU-tuned
+    path, `fast=False` on bev.py's plain one: same parameters, same values to float rounding.
     """
 
-    def __init__(self, cfg: CRISPConfig, with_decoder=True):
+    def __init__(self, cfg: CRISPConfig, with_decoder=True, fast=True):
         super().__init__()
         self.cfg = cfg
-        hw = (cfg.bev_h, cfg.bev_w)
         self.img_encoder = image_encoder(cfg)
         self.radar_encoder = RadarEncoder(cfg.dim, cfg.pc_range, cfg.radar_hw, cfg.radar_pfn_dim, cfg.radar_max_points,
                                           cfg.ego_aware, cfg.calibrate) if cfg.use_radar else None
         self.encoder = BEVEncoder(
-            cfg.dim, cfg.heads, cfg.layers, cfg.pc_range, hw, cfg.n_levels, cfg.n_heights,
+            cfg.dim, cfg.heads, cfg.layers, cfg.pc_range, cfg.bev_hw, cfg.n_levels, cfg.n_heights,
             rendering=cfg.rendering, tsa_points=cfg.tsa_points, sca_points=cfg.sca_points,
             rca_points=cfg.rca_points, ffn_dim=cfg.ffn_dim, dropout=cfg.dropout, use_radar=cfg.use_radar,
             radar_prime=cfg.radar_prime, temporal_gate=cfg.temporal_gate, fusion=cfg.fusion,
             mig_groups=cfg.mig_groups, latent_bins=cfg.latent_bins, render_layer=cfg.render_layer)
         # the decoder exists only for pretraining; downstream models build CRISP(cfg, with_decoder=False)
-        self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, hw, cfg.occ_bins, cfg.dec_layers,
+        self.decoder = FutureDecoder(cfg.dim, cfg.heads, cfg.pc_range, cfg.bev_hw, cfg.occ_bins, cfg.dec_layers,
                                      cfg.dec_points, cfg.ffn_dim, cfg.dropout) if with_decoder else None
         self.img_encoder.grad_checkpoint = self.encoder.grad_checkpoint = cfg.grad_checkpoint
         if self.decoder is not None:
             self.decoder.grad_checkpoint = cfg.grad_checkpoint
+        if fast:
+            use_fast(self)
 
     # ---- inputs
     def _check_batch(self, batch):
@@ -255,16 +263,16 @@ class CRISP(nn.Module):
 
     def _frame(self, batch, i, hist):
         """Run the backbone on input frame i with ego-aligned memory `hist` (B, C, H, W) or None."""
-        images = batch["images"][:, i]
-        radar = None
-        if self.cfg.use_radar:
-            pos = self.encoder.bev_pos().view(1, self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
-            if self.cfg.radar_hw != (self.cfg.bev_h, self.cfg.bev_w):
+        cfg, images = self.cfg, batch["images"][:, i]
+        radar_map = None
+        if cfg.use_radar:
+            pos = self.encoder.bev_pos().view(1, *cfg.bev_hw, -1).permute(0, 3, 1, 2)   # (1, C, H, W)
+            if cfg.radar_hw != cfg.bev_hw:
                 # P_bev of Eq. (4) on the radar grid: bilinear, cell centres on cell centres (same pc_range)
-                pos = F.interpolate(pos, size=self.cfg.radar_hw, mode="bilinear", align_corners=False)
-            radar = self.radar_encoder([r[i] for r in batch["radar"]], batch["ego_state"][:, i], pos)
+                pos = F.interpolate(pos, size=cfg.radar_hw, mode="bilinear", align_corners=False)
+            radar_map = self.radar_encoder([r[i] for r in batch["radar"]], batch["ego_state"][:, i], pos)   # F_rad
         return self.encoder(self.image_features(images), batch["lidar2img"][:, i], tuple(images.shape[-2:]),
-                            batch["ego_state"][:, i], hist=hist, radar=radar)
+                            batch["ego_state"][:, i], hist=hist, radar_map=radar_map)
 
     def backbone(self, batch):
         """B_t^fused (B, C, H, W) of the last input frame. History frames run in order, oldest first,
@@ -287,7 +295,7 @@ class CRISP(nn.Module):
     def target_key(self):
         """What the sample-only training targets depend on (see sample_targets)."""
         cfg = self.cfg
-        return (tuple(cfg.pc_range), cfg.occ_bins, cfg.bev_h, cfg.bev_w, cfg.target_thin, cfg.n_future,
+        return (tuple(cfg.pc_range), cfg.occ_bins, *cfg.bev_hw, cfg.target_thin, cfg.n_future,
                 cfg.dense_loss)
 
     def sample_targets(self, sample):
@@ -296,7 +304,7 @@ class CRISP(nn.Module):
         (train.py does)."""
         cfg, n = self.cfg, self.cfg.n_future + 1
         return pretrain_targets(sample["lidar_points"][:n], sample["lidar_origin"][:n], cfg.pc_range,
-                                (cfg.occ_bins, cfg.bev_h, cfg.bev_w), cfg.target_thin, cfg.dense_loss == "bce")
+                                (cfg.occ_bins, *cfg.bev_hw), cfg.target_thin, cfg.dense_loss == "bce")
 
     def forward(self, batch):
         """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "target_lidar" / "target_occ"

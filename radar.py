@@ -10,7 +10,7 @@ Ego-state vector c_t (what the data must provide, shape (B, 5)):
 Doppler is measured relative to the ego vehicle, so the same vx_comp/vy_comp pattern means
 different things at different ego speeds and yaw rates; Eq. (3) lets the encoder condition on c_t.
 
-Output F_rad: (B, C, H_r, W_r) on the radar pillar grid `bev_hw` = (H_r, W_r) over pc_range, with
+Output F_rad: (B, C, H_r, W_r) on the radar pillar grid `radar_hw` = (H_r, W_r) over pc_range, with
 bev.py's grid convention. The paper's pillars are 0.512 x 0.512 x 8 m over [-51.2, 51.2]^2 x [-5, 3]:
 200 x 200, one per cell of the paper's BEV, but not of the ablation setting's 160 x 160 BEV
 (CRISPConfig.radar_hw; bev.py reads F_rad on either grid).
@@ -23,7 +23,7 @@ POINT_DIM = 7          # x, y, z, rcs, vx_comp, vy_comp, dt
 EGO_DIM = 5            # c_t = (v_x, v_y, a_x, a_y, yaw_rate)
 
 
-def pillarize(points, pc_range, bev_hw, max_points=10):
+def pillarize(points, pc_range, radar_hw, max_points=10):
     """Vectorised PointPillars grouping (no Python loop over pillars).
 
     points: list (B) of (N_i, 7). Returns a dict with
@@ -35,7 +35,7 @@ def pillarize(points, pc_range, bev_hw, max_points=10):
     When a pillar has more than `max_points` points the newest (smallest dt) are kept, ties broken
     by position, so the result does not depend on the order of the input points.
     """
-    H, W = bev_hw
+    H, W = radar_hw
     x_min, y_min, z_min, x_max, y_max, z_max = pc_range
     dev = points[0].device if len(points) else torch.device("cpu")
     for i, p in enumerate(points):
@@ -113,10 +113,10 @@ class RadarEncoder(nn.Module):
     MLP has PyTorch's default init (the paper gives none).
     """
 
-    def __init__(self, dim, pc_range, bev_hw, pfn_dim=64, max_points=10, ego_aware=True,
+    def __init__(self, dim, pc_range, radar_hw, pfn_dim=64, max_points=10, ego_aware=True,
                  calibrate=True, calib_dim=None, pos_dim=None):
         super().__init__()
-        self.pc_range, self.bev_hw, self.max_points = list(pc_range), tuple(bev_hw), max_points
+        self.pc_range, self.radar_hw, self.max_points = list(pc_range), tuple(radar_hw), max_points
         self.ego_aware, self.calibrate = ego_aware, calibrate
         self.pfn = PillarFeatureNet(POINT_DIM + 6, pfn_dim)
         # a small 2-D BEV backbone after the scatter (PointPillars has one), to spread sparse returns
@@ -135,11 +135,11 @@ class RadarEncoder(nn.Module):
             nn.init.zeros_(self.psi[-1].bias)
 
     def forward(self, points, ego_state=None, bev_pos=None):
-        """points: list (B) of (N_i, 7); ego_state (B, 5) = c_t; bev_pos (1|B, C_pos, H, W) = P_bev.
-        Returns F_rad (B, C, H, W)."""
+        """points: list (B) of (N_i, 7); ego_state (B, 5) = c_t; bev_pos (1|B, C_pos, H_r, W_r) = P_bev on
+        the radar grid. Returns F_rad (B, C, H_r, W_r)."""
         B = len(points)
-        H, W = self.bev_hw
-        g = pillarize(points, self.pc_range, self.bev_hw, self.max_points)
+        H, W = self.radar_hw
+        g = pillarize(points, self.pc_range, self.radar_hw, self.max_points)
         pillars = self.pfn(g["feats"], g["pillar"], len(g["cells"]))         # (n_pillars, pfn_dim)
         canvas = pillars.new_zeros(B * H * W, pillars.shape[1]).index_copy(0, g["cells"], pillars)
         f_pill = self.bev_net(canvas.view(B, H, W, -1).permute(0, 3, 1, 2))  # (B, C, H, W)

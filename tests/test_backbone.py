@@ -395,7 +395,7 @@ def test_encoder_and_crisp_run_with_a_radar_grid_other_than_the_bev_grid():
     assert cfg.radar_hw == RAD_HW
     torch.manual_seed(0)
     model = CRISP(cfg)
-    assert model.radar_encoder.bev_hw == RAD_HW
+    assert model.radar_encoder.radar_hw == RAD_HW
     B, T = 2, 2
     batch = {"images": torch.randn(B, T, 2, 3, 32, 48), "img_shape": (32, 48), "lidar2img": torch.eye(4).expand(B, T, 2, 4, 4).clone(),
              "ego_state": torch.randn(B, T, 5), "hist_cur_to_prev": torch.eye(4).expand(B, T, 4, 4).clone(),

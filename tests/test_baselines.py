@@ -231,7 +231,7 @@ def test_the_latent_rendering_layer_follows_vidars_layer_order_and_feeds_the_nex
         layer.register_forward_hook(lambda mod, args, out: calls.append((args, out)))
     with torch.no_grad():
         enc(feats, l2i, (48, 96), ego, hist=hist)
-        (x, pos, hq, _, _, uv, valid, _, ref, _, cur), out = calls[1]
+        (x, pos, hq, _, _, uv, valid, ref, _, cur), out = calls[1]
         expect = naive_vidar_layer(enc.layers[1], x, pos, hq, cur, feats, uv, valid, H, W, ref)
         torch.testing.assert_close(out, expect, rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(calls[2][0][-1], expect, rtol=1e-10, atol=1e-10)   # layer 2's current value
@@ -245,7 +245,7 @@ def test_radar_primed_tsa_attends_over_its_own_primed_query():
     radar = torch.randn(2, 16, 4, 6, generator=g, dtype=DT)
     seen = record_tsa(enc)
     with torch.no_grad():
-        enc(feats, l2i, (48, 96), ego, hist=hist, radar=radar)
+        enc(feats, l2i, (48, 96), ego, hist=hist, radar_map=radar)
     assert all(s[0][0][6] is None for s in seen)                            # cur_value: the layer's own Q^
 
 

@@ -16,9 +16,10 @@ MODEL_FILES = {
     "backbone.py": (),
     "radar.py": (),
     "bev.py": (),
+    "bev_fast.py": ("bev.py",),
     "losses.py": (),
     "decoder.py": ("bev.py",),
-    "crisp.py": ("backbone.py", "bev.py", "decoder.py", "losses.py", "radar.py"),
+    "crisp.py": ("backbone.py", "bev.py", "bev_fast.py", "decoder.py", "losses.py", "radar.py"),
     "targets.py": (),
     "heads/detect.py": ("targets.py",),
     "heads/nuscenes_eval.py": ("targets.py",),
@@ -77,7 +78,7 @@ def test_a_model_file_imports_only_torch_numpy_and_its_declared_model_files(name
 
 
 def test_no_head_imports_the_backbone_and_only_e2e_joins_them():
-    backbone = {"crisp", "bev", "backbone", "radar", "decoder", "losses"}
+    backbone = {"crisp", "bev", "bev_fast", "backbone", "radar", "decoder", "losses"}
     for head in HEADS:
         assert not {module(f) for f in closure(head)} & backbone, head
     # among the library files (the programs, run as `python X.py`, may use both)
@@ -105,9 +106,43 @@ def test_a_model_file_imports_from_a_folder_holding_only_it_and_its_dependencies
     assert os.path.abspath(os.path.join(tmp_path, out.stdout.strip())) == str(tmp_path / name)
 
 
-def test_the_readme_snippet_runs_as_written():
-    """The first ```python block of README.md (the radar-enhanced TSA dropped into another codebase)."""
+def run_alone(code, folder, files):
+    """Run `code` with -P from `folder`, holding only `files` (paths from the root) and the script."""
+    for f in files:
+        shutil.copy(os.path.join(ROOT, f), folder / os.path.basename(f))
+    (folder / "script.py").write_text(code)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.run([sys.executable, "-P", "script.py"], cwd=folder, env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_the_readme_snippet_runs_as_written_beside_bev_py_alone(tmp_path):
+    """The first ```python block of README.md (the radar-enhanced TSA dropped into another codebase), from a
+    folder holding only bev.py: the plain path."""
     text = open(os.path.join(ROOT, "README.md")).read()
     blocks = re.findall(r"```python\n(.*?)```", text, re.S)
     assert blocks, "README.md has no ```python block"
-    exec(compile(blocks[0], "README.md snippet", "exec"), {"__name__": "readme_snippet"})
+    out = run_alone("import sys; sys.path.insert(0, '.')\n" + blocks[0], tmp_path, ["bev.py"])
+    assert out.returncode == 0, out.stderr
+
+
+BEV_ALONE = """
+import sys; sys.path.insert(0, '.')
+import torch
+import bev
+torch.manual_seed(0)
+B, H, W, C, pc = 2, 3, 5, 16, [-6.0, -4.0, -5.0, 6.0, 4.0, 3.0]
+enc = bev.BEVEncoder(C, 2, 2, pc, (H, W), 2, 4, tsa_points=2, sca_points=4, rca_points=2, ffn_dim=24)
+feats = [torch.randn(B, 2, C, 6, 12), torch.randn(B, 2, C, 3, 6)]
+l2i = torch.eye(4).expand(B, 2, 4, 4)
+out = enc(feats, l2i, (48, 96), torch.randn(B, 5), hist=torch.randn(B, C, H, W), radar_map=torch.randn(B, C, 4, 6))
+out.square().mean().backward()
+assert out.shape == (B, C, H, W) and torch.isfinite(out).all()
+assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.layers[1].parameters())
+"""
+
+
+def test_bev_py_alone_runs_the_whole_encoder_forward_and_backward(tmp_path):
+    """bev.py's plain core, from a folder holding only it: every layer part (TSA, SCA, RCA, MIG, FFN) trains."""
+    out = run_alone(BEV_ALONE, tmp_path, ["bev.py"])
+    assert out.returncode == 0, out.stderr

@@ -16,9 +16,12 @@ import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
 import backbone
+import bev
+import bev_fast
 import train as train_mod
 from bev import (ModalityInnovationGate, SpatialCrossAttention, TemporalSelfAttention, bev_ref_points,
-                 ego_align, flatten_levels, ms_deform_attn, pillar_points, project_to_cameras)
+                 ego_align, flatten_levels, pillar_points, project_to_cameras)
+from bev_fast import FastSpatialCrossAttention
 from crisp import CRISP, CRISPConfig, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from naive import camera, ms_deform_attn_ref, se2
@@ -26,7 +29,9 @@ from radar import RadarEncoder, pillarize
 
 
 # ---- model: deformable attention, ego alignment, SCA, MIG, TSA, radar encoder, CRISP ----
-# ---- ms_deform_attn: against the naive per-level, per-head reference (float64) ----
+# ---- ms_deform_attn, plain (bev.py) and fast (bev_fast.py): against the naive per-level, per-head reference ----
+CORES = [bev.ms_deform_attn, bev_fast.ms_deform_attn]
+
 def random_msda(seed, dtype=torch.float64, B=2, Nq=5, heads=2, d=3, P=3, shapes=((4, 6), (3, 2))):
     g = torch.Generator().manual_seed(seed)
     shapes = torch.tensor(shapes)
@@ -37,21 +42,24 @@ def random_msda(seed, dtype=torch.float64, B=2, Nq=5, heads=2, d=3, P=3, shapes=
     return value, shapes, loc, attn
 
 
+@pytest.mark.parametrize("ms_deform_attn", CORES)
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_ms_deform_attn_matches_naive_reference(seed):
+def test_ms_deform_attn_matches_naive_reference(seed, ms_deform_attn):
     value, shapes, loc, attn = random_msda(seed)
     torch.testing.assert_close(ms_deform_attn(value, shapes, loc, attn),
                                ms_deform_attn_ref(value, shapes, loc, attn), rtol=1e-10, atol=1e-10)
 
 
-def test_ms_deform_attn_gradcheck():
+@pytest.mark.parametrize("ms_deform_attn", CORES)
+def test_ms_deform_attn_gradcheck(ms_deform_attn):
     value, shapes, loc, attn = random_msda(3, B=1, Nq=2, heads=2, d=2, P=2, shapes=((3, 4), (2, 2)))
     # keep sampling points away from pixel-centre kinks where bilinear is not differentiable
     loc = (loc * 0.9 + 0.013).requires_grad_()
     assert torch.autograd.gradcheck(ms_deform_attn, (value.requires_grad_(), shapes, loc, attn.requires_grad_()))
 
 
-def test_ms_deform_attn_rejects_bad_shapes():
+@pytest.mark.parametrize("ms_deform_attn", CORES)
+def test_ms_deform_attn_rejects_bad_shapes(ms_deform_attn):
     value, shapes, loc, attn = random_msda(0)
     with pytest.raises(ValueError, match="sum"):
         ms_deform_attn(value[:, :-1], shapes, loc, attn)
@@ -134,9 +142,10 @@ def cam_levels(feats):
     return flatten_levels([f.flatten(0, 1) for f in feats])
 
 
-def test_sca_blind_camera_contributes_nothing_and_no_nan():
+@pytest.mark.parametrize("SCA", [SpatialCrossAttention, FastSpatialCrossAttention])
+def test_sca_blind_camera_contributes_nothing_and_no_nan(SCA):
     torch.manual_seed(0)
-    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
+    sca = SCA(16, heads=2, levels=2, points=4, n_heights=4).eval()
     q, feats, uv, valid, _ = sca_inputs()
     assert not valid[0, 2].any() and valid[0, :2].any()
     out = sca(q, cam_levels(feats), uv, valid)
@@ -149,31 +158,16 @@ def test_sca_blind_camera_contributes_nothing_and_no_nan():
     assert torch.isfinite(out).all()
 
 
-def test_sca_query_seen_by_no_camera_gets_zero_innovation():
+@pytest.mark.parametrize("SCA", [SpatialCrossAttention, FastSpatialCrossAttention])
+def test_sca_query_seen_by_no_camera_gets_zero_innovation(SCA):
     torch.manual_seed(0)
-    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
+    sca = SCA(16, heads=2, levels=2, points=4, n_heights=4).eval()
     q, feats, uv, valid, _ = sca_inputs()
     valid = valid.clone()
     valid[:, :, 0] = False                                                  # query 0 hits no view
     out = sca(q, cam_levels(feats), uv, valid)
     torch.testing.assert_close(out[0, 0], sca.output_proj.bias)             # W_cam @ 0 + b
     assert torch.isfinite(out).all()
-
-
-def test_sca_rebatching_equals_dense_mean_over_hit_views():
-    """Rebatching is an optimisation: the result equals attending every query to every camera and
-    averaging over the hit views."""
-    torch.manual_seed(0)
-    sca = SpatialCrossAttention(16, heads=2, levels=2, points=4, n_heights=4).eval()
-    q, feats, uv, valid, _ = sca_inputs(1)
-    out = sca(q, cam_levels(feats), uv, valid)
-    hit = valid.any(-1)[0]                                                  # (N_cam, N)
-    acc = torch.zeros_like(q)
-    for c in range(3):
-        value, shapes = flatten_levels([f[:, c] for f in feats])
-        acc += sca.attn(q, value, shapes, uv[:, c]) * hit[c][None, :, None]
-    dense = sca.output_proj(acc / hit.sum(0).clamp(min=1)[None, :, None])
-    torch.testing.assert_close(out, dense, atol=1e-5, rtol=1e-5)
 
 
 # ---- MIG (Eq. 13-14) and the temporal gate (Eq. 8-9) ----

@@ -75,7 +75,7 @@ def project_ref(pts, l2i, img_hw, eps=1e-5):
 
 def radar_encoder_ref(enc, points, c_t, pos):
     """Eq. (3)-(4) with PointPillars before them, point by point."""
-    H, W = enc.bev_hw
+    H, W = enc.radar_hw
     x0, y0, z0, x1, y1, z1 = enc.pc_range
     dx, dy = (x1 - x0) / W, (y1 - y0) / H
     pfn = enc.pfn
@@ -298,7 +298,7 @@ def make_layer(seed, C=16, **kw):
 
 def run_layer(layer, x):
     return layer(x["q"], x["pos"], x["hist"], x["radar"], cam_value(x["cam_maps"]), x["uv"], x["valid"],
-                 (BH, BW), ref_2d(BH, BW))
+                 ref_2d(BH, BW))
 
 
 def test_projection_matches_naive_pinhole():
