@@ -14,10 +14,9 @@ One encoder layer (Sec. 3.3): radar-enhanced TSA (Eq. 5-10) -> multimodal featur
 `rendering="latent"` the layer is BEVFormer's (TSA -> SCA -> FFN) with ViDAR's latent rendering in
 layer `render_layer`: the ViDAR baseline.
 
-The attention here is the plain reading, as Deformable-DETR's `ms_deform_attn_core_pytorch`.
-bev_fast.py holds a CPU-tuned forward of `DeformAttn`, `TemporalSelfAttention` and
-`SpatialCrossAttention` with the same parameters and values (to float rounding): `bev_fast.use_fast(model)`
-switches a model to it, and crisp.CRISP does so by default.
+The attention here is the plain reading (Deformable-DETR's `ms_deform_attn_core_pytorch`). bev_fast.py
+holds a CPU-tuned forward of DeformAttn, TSA and SCA, same parameters and values (to float rounding):
+`bev_fast.use_fast(model)` switches a model to it, as crisp.CRISP does by default.
 """
 import math
 import re
@@ -74,14 +73,10 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
 
         out_q = sum_l sum_p  A_{q,l,p} * bilinear(V_l, loc_{q,l,p})
 
-    value:               (B, S, heads, d), S = sum_l H_l * W_l, levels concatenated in order
-    spatial_shapes:      (L, 2) long, rows (H_l, W_l)
-    sampling_locations:  (B, Nq, heads, L, P, 2), (x, y) normalised to [0, 1]
-    attention_weights:   (B, Nq, heads, L, P)
-    returns              (B, Nq, heads * d)
-
-    bilinear: grid_sample at grid = 2 * loc - 1, zeros padding, align_corners=False (pixel centres at
-    (i + 0.5) / size).
+    value (B, S, heads, d), S = sum_l H_l * W_l, levels concatenated in order; spatial_shapes (L, 2) long,
+    rows (H_l, W_l); sampling_locations (B, Nq, heads, L, P, 2), (x, y) normalised to [0, 1];
+    attention_weights (B, Nq, heads, L, P). Returns (B, Nq, heads * d). bilinear: grid_sample at
+    2 * loc - 1, zeros padding, align_corners=False (pixel centres at (i + 0.5) / size).
     """
     B, S, heads, d = value.shape
     _, Nq, _, L, P, _ = sampling_locations.shape
@@ -127,15 +122,14 @@ class DeformAttn(nn.Module):
     a*(P/A) + i + 1 cells; MSDeformableAttention3D's own init puts it at i*A + a + 1 (same for A = 1).
     """
 
-    def __init__(self, dim, heads, levels=1, points=4, n_anchors=1, query_dim=None):
+    def __init__(self, dim, heads, levels=1, points=4, n_anchors=1):
         super().__init__()
         if dim % heads or points % n_anchors:
             raise ValueError(f"need dim % heads == 0 and points % n_anchors == 0, got {dim}, {heads}, "
                              f"{points}, {n_anchors}")
         self.heads, self.levels, self.points, self.n_anchors = heads, levels, points, n_anchors
-        query_dim = query_dim or dim
-        self.sampling_offsets = nn.Linear(query_dim, heads * levels * points * 2)
-        self.attention_weights = nn.Linear(query_dim, heads * levels * points)
+        self.sampling_offsets = nn.Linear(dim, heads * levels * points * 2)
+        self.attention_weights = nn.Linear(dim, heads * levels * points)
         self.value_proj = nn.Linear(dim, dim)
         nn.init.zeros_(self.sampling_offsets.weight)
         # the grid in (heads, levels, A, P // A) order, stored anchors inner
@@ -145,15 +139,12 @@ class DeformAttn(nn.Module):
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
 
-    def forward(self, query, value, spatial_shapes, ref, value_mask=None):
-        """query (B, Nq, Cq); value (B, S, C); spatial_shapes (L, 2); ref (B, Nq, n_anchors, 2) in
-        [0, 1] as (x, y); value_mask (B, S) True where the value is padding. Returns (B, Nq, C)."""
+    def forward(self, query, value, spatial_shapes, ref):
+        """query (B, Nq, C); value (B, S, C); spatial_shapes (L, 2); ref (B, Nq, n_anchors, 2) in [0, 1]
+        as (x, y). Returns (B, Nq, C)."""
         B, Nq, _ = query.shape
         h, L, P, A = self.heads, self.levels, self.points, self.n_anchors
-        v = self.value_proj(value)
-        if value_mask is not None:
-            v = v.masked_fill(value_mask[..., None], 0.0)
-        v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
+        v = self.value_proj(value).view(B, value.shape[1], h, -1)            # (B, S, heads, d)
         # Delta p, in cells of each level: (B, Nq, heads, L, P // A, A, 2)
         off = self.sampling_offsets(query).view(B, Nq, h, L, P // A, A, 2)
         # A_{h,l,p}: softmax over the levels and points of each head
@@ -198,16 +189,7 @@ def ego_align(prev_bev, cur_to_prev, pc_range):
 # --------------------------------------------------------------------------- temporal self-attention
 
 class TemporalSelfAttention(nn.Module):
-    """Standard TSA (Eq. 2) and radar-enhanced TSA (Eq. 5-10).
-
-    Eq. (5)  r = Linear_r(F_rad),  g_q = sigmoid(Linear_q(Q^(l-1)))
-    Eq. (6)  Q^ = Q^(l-1) + g_q * r                       (radar_prime; off: Q^ = Q^(l-1))
-    Eq. (7)  Q_p = Q^ + P_bev
-    Eq. (2)  Z = [B_{t-1}^ego, Q^]; offsets, weights = f_tsa(concat(B_{t-1}^ego, Q_p)); one
-             deformable attention per queue entry -> O_hist, O_cur
-    Eq. (8)  g_temp = sigmoid(phi_temp(Q_p)), phi_temp a two-layer MLP   (temporal_gate)
-    Eq. (9)  O_temp = g_temp * O_cur + (1 - g_temp) * O_hist   (off: the fixed average of Eq. 2)
-    Eq. (10) Q_tsa = LN(Q^ + Dropout(Linear_o(O_temp)))
+    """Standard TSA (Eq. 2: radar_prime=False, temporal_gate=False) and radar-enhanced TSA (Eq. 5-10).
 
     The current queue entry's value: with radar priming it is this layer's primed query Q^ (the
     paper). Without it (standard TSA) the encoder passes `cur_value` = Q^(0), the initial query,
@@ -243,6 +225,7 @@ class TemporalSelfAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.bias)
 
     def check_inputs(self, hist, radar_bev, cur_value):
+        """ValueError for an input the switches do not take, or lack."""
         if cur_value is not None and (self.radar_prime or hist is None):
             raise ValueError("cur_value: only the standard TSA with history takes the current value "
                              "(radar-enhanced TSA attends over its own primed query Q^)")
@@ -259,27 +242,29 @@ class TemporalSelfAttention(nn.Module):
         h, P = self.heads, self.points
         H, W = bev_hw
         if self.radar_prime:
-            # Eq. (5)
+            # Eq. (5): r = Linear_r(F_rad), g_q = sigmoid(Linear_q(Q^(l-1)))
             r, g_q = self.radar_proj(radar_bev), torch.sigmoid(self.radar_gate(query))
-            # Eq. (6)
-            query = query + g_q * r                                          # Q^
-        # Eq. (7)
-        q_pos = query + bev_pos                                              # Q_p
-        # Eq. (2): the queue [B_{t-1}^ego, Q^], offsets and weights from concat(B_{t-1}^ego, Q_p)
+            # Eq. (6): Q^ = Q^(l-1) + g_q * r      (without radar priming Q^ = Q^(l-1))
+            query = query + g_q * r
+        # Eq. (7): Q_p = Q^ + P_bev
+        q_pos = query + bev_pos
+        # Eq. (2): the queue V = [B_{t-1}^ego, Q^]; Delta p, A = f_tsa(concat(B_{t-1}^ego, Q_p)), rows
+        # (heads, queue, 1 level, P, 2), softmax over the P points of each entry
         hist = query if hist is None else hist
         cur = query if cur_value is None else cur_value
         z = torch.cat([hist, q_pos], -1)                                     # (B, N, 2C)
-        off = self.sampling_offsets(z).view(B, N, h, 2, 1, P, 2)             # (heads, queue, 1 level, P, 2)
+        off = self.sampling_offsets(z).view(B, N, h, 2, 1, P, 2)
         attn = self.attention_weights(z).view(B, N, h, 2, 1, P).softmax(-1)
         loc = ref_2d[None, :, None, None, None, None] + off / off.new_tensor([W, H])
         shapes = torch.tensor([[H, W]], device=query.device)
+        # O_e = DA(Q_p, V_e) for e = hist, cur: entry e of loc and attn as the one level
         o_hist, o_cur = (ms_deform_attn(self.value_proj(v).view(B, N, h, C // h), shapes, loc[:, :, :, e],
                                         attn[:, :, :, e]) for e, v in enumerate((hist, cur)))
-        # Eq. (8); without the gate, the fixed average of Eq. (2)
+        # Eq. (8): g_temp = sigmoid(phi_temp(Q_p))      (without the gate: 1/2, the fixed average of Eq. 2)
         g_temp = torch.sigmoid(self.temporal_gate_mlp(q_pos)) if self.temporal_gate else 0.5
-        # Eq. (9)
+        # Eq. (9): O_temp = g_temp * O_cur + (1 - g_temp) * O_hist
         o_temp = g_temp * o_cur + (1 - g_temp) * o_hist
-        # Eq. (10)
+        # Eq. (10): Q_tsa = LN(Q^ + Dropout(Linear_o(O_temp)))
         return self.norm(query + self.dropout(self.output_proj(o_temp)))
 
 
@@ -315,16 +300,11 @@ def project_to_cameras(points, lidar2img, img_hw, eps=1e-5):
 
 
 class SpatialCrossAttention(nn.Module):
-    """SCA, Eq. (1) and the camera branch of Eq. (11).
-
-    Eq. (1)   SCA(Q_p, F) = 1/|V_hit| * sum_{i in V_hit} DA(Q_p, P_p^i, F^i)
-    Eq. (11)  O_cam = SCA(Q_pre, F_cam),  dQ_cam = W_cam O_cam
-
-    Every query attends to every camera, and the views it does not hit are masked out; the sum is
-    divided by the hit count clamped to >= 1, so a query that no camera sees gets exactly zero, never
-    NaN. BEVFormer attends only each camera's hit queries (rebatching): bev_fast.py does, same values.
-    `dropout` is BEVFormer's dropout on the SCA output, used only in the BEVFormer/ViDAR layer
-    (rendering="latent"); CRISP's Eq. (11) has none, so the multimodal layer builds it with 0.
+    """SCA, Eq. (1) and the camera branch of Eq. (11). Every query attends to every camera, the views it
+    does not hit masked out; |V_hit| is clamped to >= 1, so a query no camera sees gets exactly zero, never
+    NaN. BEVFormer attends only each camera's hit queries (rebatching), as bev_fast.py does: same values.
+    `dropout` is BEVFormer's on the SCA output, used only in the BEVFormer/ViDAR layer (rendering="latent");
+    CRISP's Eq. (11) has none, so the multimodal layer builds it with 0.
     """
 
     def __init__(self, dim, heads=8, levels=4, points=8, n_heights=4, dropout=0.0):
@@ -342,13 +322,13 @@ class SpatialCrossAttention(nn.Module):
         n_cam = valid.shape[1]
         hit = valid.any(-1)                                                  # (B, N_cam, N): V_hit
         value, shapes = cam_value                                            # (B*N_cam, S, C), (L, 2)
-        # DA(Q_p, P_p^i, F^i) for every camera i: (B*N_cam, N, C)
+        # DA(Q_p, P_p^i, F^i) of every camera i, at its projected pillar points: (B*N_cam, N, C)
         out = self.attn(query[:, None].expand(-1, n_cam, -1, -1).flatten(0, 1), value, shapes, uv.flatten(0, 1))
-        # Eq. (1): the mean over the hit views
+        # Eq. (1): SCA(Q_p, F) = 1/|V_hit| * sum_{i in V_hit} DA(Q_p, P_p^i, F^i)
         acc = (out.view(B, n_cam, N, C) * hit[..., None]).sum(1)
-        count = hit.sum(1).clamp(min=1).to(query.dtype)                     # (B, N): |V_hit|
-        # Eq. (11)
-        return self.dropout(self.output_proj(acc / count[..., None]))        # dQ_cam
+        o_cam = acc / hit.sum(1).clamp(min=1).to(query.dtype)[..., None]
+        # Eq. (11): O_cam = SCA(Q_pre, F_cam), dQ_cam = W_cam O_cam
+        return self.dropout(self.output_proj(o_cam))
 
 
 class RadarCrossAttention(nn.Module):

@@ -85,13 +85,10 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
 class FastDeformAttn(DeformAttn):
     """bev.DeformAttn's forward, the linears' rows computed anchors outer (stored anchors inner)."""
 
-    def forward(self, query, value, spatial_shapes, ref, value_mask=None):
+    def forward(self, query, value, spatial_shapes, ref):
         B, Nq, _ = query.shape
         h, L, P, A = self.heads, self.levels, self.points, self.n_anchors
-        v = self.value_proj(value)
-        if value_mask is not None:
-            v = v.masked_fill(value_mask[..., None], 0.0)
-        v = v.view(B, v.shape[1], h, -1)                                     # (B, S, heads, d)
+        v = self.value_proj(value).view(B, value.shape[1], h, -1)            # (B, S, heads, d)
         # stored anchors inner (BEVFormer's), computed anchors outer: each anchor's points are one
         # contiguous block for offset_locations. (B, Nq, heads, L, A, P // A, 2)
         off = reordered_linear(query, self.sampling_offsets, (h, L, P // A, A, 2), (0, 1, 3, 2, 4))

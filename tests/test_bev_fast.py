@@ -91,8 +91,7 @@ def test_deform_attn_fast_equals_plain(dtype, anchors):
     plain, fast = plain_and_fast(DeformAttn(12, 3, levels=2, points=8, n_anchors=anchors), 2, dtype)
     value, shapes = flatten_levels([rand(g, 2, 12, 4, 6, dtype=dtype), rand(g, 2, 12, 2, 3, dtype=dtype)])
     ref = torch.rand(2, 9, anchors, 2, generator=g, dtype=DT).to(dtype)
-    mask = torch.rand(2, value.shape[1], generator=g) < 0.2
-    assert_same_forward_and_gradients(plain, fast, [rand(g, 2, 9, 12, dtype=dtype), value, shapes, ref, mask], dtype)
+    assert_same_forward_and_gradients(plain, fast, [rand(g, 2, 9, 12, dtype=dtype), value, shapes, ref], dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
