@@ -10,35 +10,41 @@
     python ablate.py --ablation --data nuscenes --dataroot /data/nuscenes --table component   # at scale
 
 Each row and seed is pretrained (train.train) on the same pool with the same budget, scored per held-out
-scene (CD, AEE), and its backbone finetuned for detection on a fixed 1/4 of the labels (finetune.train_detector)
-and scored (mAP, NDS, mAVE, and mAVE_zero, the mAVE of the same boxes with zero velocity). The table prints
-mean +- std over seeds and each row's paired difference from the row above with two 95% intervals: the
-seed-and-scene t interval (stats.seed_scene_interval), which marks a primary column (PRIMARY) resolved after
-Holm-Bonferroni over the table's primary tests, and the percentile bootstrap over seeds and scenes jointly,
-shown for comparison (with 3 seeds it covers ~80% where seeds matter: test_stats measures both).
-Rows are cached under out_dir/rows/<key>, so tables that share a row train it once.
+scene (CD, AEE), and its backbone finetuned for detection on a fixed --label_fraction of the labels (tiny:
+1/4; finetune.train_detector) and scored (mAP, NDS, mAVE, and mAVE_zero, the mAVE of the same boxes with zero
+velocity). The table prints mean +- std over seeds and each row's paired difference from the row above with
+two 95% intervals: the seed-and-scene t interval (stats.seed_scene_interval), which marks a primary column
+(PRIMARY) resolved after Holm-Bonferroni over the table's primary tests, and the percentile bootstrap over
+seeds and scenes jointly, shown for comparison (with 3 seeds it covers ~80% where seeds matter: test_stats
+measures both).
+Rows are cached under out_dir/rows/<key> (rows.py), so tables that share a row, and downstream.py's table,
+train it once. The flags are TableConfig's (below) and CRISPConfig's.
 
 Time, 2-core CPU, at the defaults (3 seeds, 2000 detection resamples, the bootstrap recomputing mAP on
 each): 25-35 minutes a table, 34 for the component table (docs/ablations.md).
 --seeds 2 --det_boot 500 is the faster setting; with 2 seeds the seed-to-seed t has 1 degree of freedom
 (quantile 12.7), so only large effects resolve.
 """
-import hashlib
 import json
 import math
 import os
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
 
+from checkpoint import git_commit, run_main, write_json
+from cli import ABLATION_RECIPE, PAPER_RECIPE, DataConfig, RunConfig, positive, setup_run
+from cli import parse_args as parse_flags
+from finetune import DetectSetup, class_names_for, predict_detections, train_detector
+from forecast_eval import evaluate
 from heads.nuscenes_eval import DetectionMatches
-from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
-from checkpoint import CheckpointError, atomic_save, atomic_write_json, git_commit, run_main, write_json
-from finetune import class_names_for, predict_detections, train_detector
 from parallel import cpu_procs, fork_list_map, fork_map
-from train import ABLATION_RECIPE, CAMERA_ONLY, DATA_FIELDS, PAPER_RECIPE, evaluate, make_pool, scene_config, setup_run, train
+from pools import DATA_FIELDS, make_pool
+from rows import read_row, row_key, train_row, write_row
+from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
+from train import CAMERA_ONLY, PretrainSetup
 
 # The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
 # in order; the paired differences compare each row with the one above it.
@@ -70,12 +76,52 @@ TABLES = {
         "3 s": dict(history=6),
     },
 }
+
+
+@dataclass
+class TableConfig:
+    """ablate.py's flags besides CRISPConfig's: every row is pretrained (pre) and finetuned for detection (det)
+    with the same budget (run) and data."""
+    run: RunConfig = field(default_factory=RunConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    pre: PretrainSetup = field(default_factory=PretrainSetup)
+    det: DetectSetup = field(default_factory=DetectSetup)
+    table: str = ""                  # a table of TABLES: component, radar_encoder, tsa, rendering, history
+    seeds: int = 3                   # every row is trained at training seeds --seed, --seed + 1, ...
+    det_steps: int = 0               # detection finetuning steps per row (0 = as many as pretraining)
+    det_boot: int = 2000             # bootstrap resamples of the detection differences (mAP recomputed on each)
+
+    def check(self, cfg, over=()):
+        """Refuse flags that cannot work, before anything is trained or written -> (cfg, notes)."""
+        self.run.check()
+        cfg, notes = self.data.check(cfg, over)
+        self.pre.check(cfg)
+        self.det.check()
+        if self.table not in TABLES:
+            raise SystemExit(f"--table: expected one of {sorted(TABLES)}, got {self.table!r}")
+        positive("seeds", self.seeds)
+        if self.det_steps < 0:
+            raise SystemExit(f"--det_steps: expected >= 0, got {self.det_steps}")
+        if self.det_boot < 2:
+            raise SystemExit(f"--det_boot: expected >= 2 resamples, got {self.det_boot}")
+        return cfg, notes
+
+
 # Budget per preset (flags override). tiny: 100 pretraining steps x batch 4 at lr 6e-3 (the quick start's lr,
 # tuned at its own budget on validation seed 555, carried over unswept) and 40 detection steps at the same lr
-# per row on 120 scenes. 3 training seeds per row: with 2, the seed-to-seed t interval has 1 degree of freedom
-TABLE_BUDGET = {k: dict(v, seeds=3) for k, v in {
-    "tiny": dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, out_dir="out/ablation"),
-    "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}.items()}
+# per row on the first 1/4 of 120 scenes. The nuScenes presets finetune on all of every 4th train sample
+# (ablation: --detect_interval 4). 3 training seeds per row: with 2, the seed-to-seed t interval has 1 degree of
+# freedom.
+TABLE_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=6e-3, train_scenes=120, det_steps=40, label_fraction=0.25,
+                             out_dir="out/ablation"),
+                "paper": PAPER_RECIPE, "ablation": ABLATION_RECIPE}
+
+
+def parse_args(argv=None):
+    """-> (preset, model flags given, TableConfig): ablate.py's command line (cli.parse_args)."""
+    return parse_flags(argv, TableConfig, TABLE_BUDGET, "ablate.py", __doc__)
+
+
 HORIZONS = (1.0, 2.0, 3.0)                           # the paper's CD / AEE columns, s
 INTERVAL_NOTE = ("lo, hi, p: 95% seed-and-scene t interval (stats.seed_scene_interval: seed-to-seed and scene "
                  "standard errors, each times its t quantile, n_seeds - 1 and n_scenes - 1 df, in quadrature); "
@@ -167,148 +213,59 @@ def _det_metrics(metrics):
     return {k: float(metrics[k]) for k in ("mAP", "NDS", "mAVE", "mAVE_zero", "mATE", "mASE", "mAOE")}
 
 
-SOURCE_DIR = os.path.dirname(os.path.abspath(__file__))
-
-
-def local_imports(start="ablate.py", root=SOURCE_DIR):
-    """The repository files that `start` imports, directly or through each other (itself included), as paths
-    relative to root (a head is "heads/track.py"), sorted: every file whose code a row's numbers can depend on,
-    so that a new or moved module cannot be left out by hand."""
-    import ast
-
-    def files_of(node):                                # the candidate files of one import statement
-        if isinstance(node, ast.Import):
-            return [a.name.replace(".", "/") + ".py" for a in node.names]
-        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            base = node.module.replace(".", "/")
-            return [base + ".py"] + [f"{base}/{a.name}.py" for a in node.names]   # `from heads import track`
-        return []
-    seen, todo = set(), [start]
-    while todo:
-        name = todo.pop()
-        if name in seen:
-            continue
-        seen.add(name)
-        with open(os.path.join(root, name)) as f:
-            tree = ast.parse(f.read())
-        todo += [p for n in ast.walk(tree) for p in files_of(n) if os.path.isfile(os.path.join(root, p))]
-    return tuple(sorted(seen))
-
-
-# the files whose code a row's numbers depend on: model, data, world, training, finetuning, the row itself
-ROW_SOURCES = local_imports()
-
-
-def source_hash(files=ROW_SOURCES):
-    """sha1 over the source of `files` (in SOURCE_DIR): a row trained by other code gets another key."""
-    h = hashlib.sha1()
-    for name in files:
-        with open(os.path.join(SOURCE_DIR, name), "rb") as f:
-            h.update(name.encode() + b"\0" + f.read())
-    return h.hexdigest()
-
-
-def _row_key(cfg, tc, seed, render_history, det_fraction):
-    """Everything a row's numbers depend on: rows with the same key (in any table) are trained once. The
-    code (source_hash), the model config, the whole synthetic-world config, the budget and data flags, the
-    seeds, the detection label fraction, the device, the default dtype and the torch version."""
-    keys = ("steps", "batch_size", "lr", "weight_decay", "warmup", "grad_clip", "grad_accum", "train_scenes",
-            "val_scenes", "val_seed", "epochs", "img_ckpt", "img_ckpt_style", "data", "dataroot", "version",
-            "val_scene_list", "det_steps", "backbone_lr_mult", "pretrain_interval", "detect_interval",
-            "lidar_sweeps", "device", "bf16")
-    world = asdict(scene_config(replace(cfg, history=render_history)))
-    blob = json.dumps({"code": source_hash(), "cfg": cfg.to_dict(), "world": world,
-                       "tc": {k: getattr(tc, k) for k in keys}, "seed": seed, "base_seed": tc.seed,
-                       "render_history": render_history, "det_fraction": det_fraction,
-                       "dtype": str(torch.get_default_dtype()), "torch": torch.__version__}, sort_keys=True, default=str)
-    return hashlib.sha1(blob.encode()).hexdigest()[:12]
-
-
-def run_row(cfg, tc, seed, pool, val_pool, det_pool, det_fraction, name, row_dir, log, class_names):
+def run_row(cfg, tab, seed, pool, val_pool, det_pool, name, row_dir, log, class_names):
     """Pretrain one row with training seed `seed`, evaluate its forecasts per scene, finetune its backbone
-    for detection on the first det_fraction of det_pool and evaluate. Cached in row_dir (row.json is
-    written last, so a row without it is trained again)."""
-    cached = read_cached_row(row_dir, f"{name} seed {seed}", log)
+    for detection on the first --label_fraction of det_pool and evaluate. Cached in row_dir (rows.write_row:
+    row.json last, so a row without it is trained again)."""
+    cached = read_row(row_dir, f"{name} seed {seed}", log)
     if cached is not None:
         return cached
     os.makedirs(row_dir, exist_ok=True)
     t0, c0 = time.time(), time.process_time()
     ckpt = os.path.join(row_dir, "ckpt.pt")
-    model, train_s, _ = train_row(cfg, tc, seed, pool, f"{name} s{seed}", ckpt, log)
+    model, train_s, _ = train_row(cfg, tab, seed, pool, f"{name} s{seed}", ckpt, log)
     t1 = time.time()
     fc, _ = evaluate({name: model}, val_pool, cfg, log=log)
     del model
     t2 = time.time()
-    det_steps = tc.det_steps or (math.ceil(tc.epochs * len(pool) / tc.batch_size) if tc.epochs > 0 else tc.steps)
-    tc_det = replace(tc, seed=seed, steps=det_steps, warmup=max(1, min(tc.warmup, det_steps // 5)), epochs=0.0)
-    det, r = train_detector(cfg, tc_det, det_pool, val_pool, ckpt, det_fraction, log, tc.backbone_lr_mult,
-                            name=f"{name} s{seed} detect", class_names=class_names)
-    preds, gts, _ = predict_detections(det, val_pool, tc.batch_size)
+    run = tab.run
+    det_steps = tab.det_steps or (math.ceil(run.epochs * len(pool) / run.batch_size) if run.epochs > 0 else run.steps)
+    run_det = replace(run, seed=seed, steps=det_steps, warmup=max(1, min(run.warmup, det_steps // 5)), epochs=0.0)
+    det, r = train_detector(cfg, run_det, det_pool, val_pool, ckpt, tab.det.label_fraction, log,
+                            tab.det.backbone_lr_mult, name=f"{name} s{seed} detect", class_names=class_names)
+    preds, gts, _ = predict_detections(det, val_pool, run.batch_size)
     res = {"seed": seed, "cd": fc[name]["cd"], "aee": fc[name]["aee"], "cd_per_scene": fc[name]["cd_per_scene"],
            "aee_per_scene": fc[name]["aee_per_scene"], "static": fc["static"]["cd"],
            **_det_metrics(r["metrics"]), "labelled_scenes": r["labelled_scenes"], "detect_steps": det_steps,
            "pretrain_seconds": train_s, "eval_seconds": t2 - t1, "detect_seconds": time.time() - t2,
            "row_seconds": time.time() - t0, "row_cpu_seconds": time.process_time() - c0, "commit": git_commit()}
-    atomic_save({"preds": preds, "gts": gts}, os.path.join(row_dir, "det_preds.pt"))
-    atomic_write_json(res, os.path.join(row_dir, "row.json"), indent=None)   # last: marks the row finished
+    write_row(row_dir, res, {"preds": preds, "gts": gts})
     return res, {"preds": preds, "gts": gts}
 
 
-def read_cached_row(row_dir, tag, log):
-    """(row.json, det_preds.pt) of a finished row, or None. A damaged entry (truncated, unreadable) is named in
-    the log, set aside as *.damaged and recomputed."""
-    files = [os.path.join(row_dir, f) for f in ("row.json", "det_preds.pt")]
-    if not os.path.exists(files[0]):
-        return None
-    try:
-        with open(files[0]) as f:
-            res = json.load(f)
-        return res, torch.load(files[1], map_location="cpu", weights_only=True)
-    except Exception as e:                                # JSONDecodeError, EOFError, RuntimeError, OSError, ...
-        log(f"[{tag}] damaged cache entry {row_dir} ({type(e).__name__}: {(str(e).splitlines() or [''])[0]}): "
-            f"set aside as *.damaged, the row is recomputed")
-        for f in files:
-            if os.path.exists(f):
-                os.replace(f, f + ".damaged")
-        return None
-
-
-def train_row(cfg, tc, seed, pool, name, ckpt, log):
-    """train.train for one row; an interrupted row (its ckpt.pt from --ckpt_every or a signal) resumes where it
-    stopped, a damaged ckpt.pt is set aside and the row starts over."""
-    resume = os.path.exists(ckpt)
-    try:
-        return train(cfg, replace(tc, seed=seed, resume=resume), pool, name, ckpt, log)
-    except CheckpointError as e:
-        if not resume:
-            raise
-        log(f"[{name}] {e}: set aside as {ckpt}.damaged, the row starts over")
-        os.replace(ckpt, ckpt + ".damaged")
-        return train(cfg, replace(tc, seed=seed, resume=False), pool, name, ckpt, log)
-
-
-def table_pools(cfg, tc, rows, log):
+def table_pools(cfg, tab, rows, log):
     """One rendering for every row, with the rows' data settings (they must agree), at the largest history
-    of the table (the history rows slice it: HistoryView). -> (render_history, pool, val_pool, det_pool,
-    det_fraction). Detection finetunes on a fixed 1/4 of the labels: synthetic, the first 1/4 of the pool's
-    scenes; nuScenes, every --detect_interval-th train sample (the ablation preset: 4), all labelled."""
+    of the table (the history rows slice it: HistoryView). -> (render_history, pool, val_pool, det_pool).
+    Detection finetunes on the first --label_fraction of det_pool: synthetic, the pretraining pool (tiny: 1/4
+    of its scenes); nuScenes, every --detect_interval-th train sample (the ablation preset: 4, all labelled)."""
     row_cfgs = [replace(cfg, **sw) for sw in rows.values()]
     mixed = [f for f in DATA_FIELDS if f != "history" and len({json.dumps(getattr(c, f)) for c in row_cfgs}) > 1]
     if mixed:
-        raise SystemExit(f"--table {tc.table}: its rows must share the data settings {mixed} (only history may "
+        raise SystemExit(f"--table {tab.table}: its rows must share the data settings {mixed} (only history may "
                          f"differ: the rows are trained and scored on one rendering)")
     render_h = max(c.history for c in row_cfgs)
     base = replace(cfg, **{**{f: getattr(row_cfgs[0], f) for f in DATA_FIELDS}, "history": render_h})
-    pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train")
-    val_pool = make_pool(base, tc.val_seed, tc.val_scenes, log, tc, "val")
-    det_pool, det_fraction = pool, 0.25
-    if tc.data == "nuscenes":
-        det_pool = make_pool(base, tc.seed, tc.train_scenes, log, tc, "train", interval=tc.detect_interval)
-        det_fraction = 1.0
-    return render_h, pool, val_pool, det_pool, det_fraction
+    pool = make_pool(base, tab.run.seed, tab.data.train_scenes, log, tab, "train", interval=tab.pre.pretrain_interval,
+                     lidar_sweeps=tab.pre.lidar_sweeps)
+    val_pool = make_pool(base, tab.data.val_seed, tab.data.val_scenes, log, tab, "val")
+    det_pool = pool
+    if tab.data.data == "nuscenes":
+        det_pool = make_pool(base, tab.run.seed, tab.data.train_scenes, log, tab, "train",
+                             interval=tab.det.detect_interval)
+    return render_h, pool, val_pool, det_pool
 
 
-def summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names):
+def summarise(rows, out_rows, preds, gts, cols, horizons, tab, class_names):
     """Per row: mean +- std over seeds of the paper's columns (and mAVE_zero beside mAVE), and the paired
     difference from the row above, both intervals per column (stats.paired_summary, detection_step); then
     resolve() marks the primary columns."""
@@ -324,11 +281,9 @@ def summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names):
         out_rows[name]["mean_std"] = summ
     if len(names) < 2:
         return
-    if tc.det_boot < 2:
-        raise SystemExit(f"--det_boot: expected >= 2 resamples, got {tc.det_boot}")
     # one set of resamples for every step: each row's metrics are computed once per resample
-    draws = bootstrap_draws(len(preds[names[0]]), len(gts), tc.det_boot, seed=0)
-    full, res = detection_resamples([preds[n] for n in names], gts, class_names, draws, cpu_procs(tc, 2))
+    draws = bootstrap_draws(len(preds[names[0]]), len(gts), tab.det_boot, seed=0)
+    full, res = detection_resamples([preds[n] for n in names], gts, class_names, draws, cpu_procs(tab.run, 2))
     for j in range(1, len(names)):
         prev, per = out_rows[names[j - 1]]["seeds"], out_rows[names[j]]["seeds"]
         diff = {}
@@ -368,21 +323,17 @@ def check_row_flags(rows, over, log):
         log(f"row '{name}': " + (f"{json.dumps(sw)} on top of the config" if sw else "the config as logged"))
 
 
-def run_table(cfg, tc, log, t_start, over=()):
+def run_table(cfg, tab, log, t_start, over=()):
     """--table NAME: every row of TABLES[NAME] x --seeds training seeds, same data and budget; prints the
     paper's columns and the paired differences; writes ablation_<NAME>.json. `over`: the model flags given
     explicitly (check_row_flags). Rows already finished in out_dir are reused, interrupted ones resumed."""
-    if tc.table not in TABLES:
-        raise SystemExit(f"--table: expected one of {sorted(TABLES)}, got {tc.table!r}")
-    if tc.seeds < 1:
-        raise SystemExit(f"--seeds: expected >= 1, got {tc.seeds}")
-    class_names = class_names_for(tc)
-    rows = TABLES[tc.table]
+    class_names = class_names_for(tab.data)
+    rows = TABLES[tab.table]
     check_row_flags(rows, over, log)
     horizons = [0.5 * (k + 1) for k in range(cfg.n_future_eval)]
     cols = [horizons.index(h) for h in HORIZONS if h in horizons]
-    render_h, pool, val_pool, det_pool, det_fraction = table_pools(cfg, tc, rows, log)
-    seeds = [tc.seed + k for k in range(tc.seeds)]
+    render_h, pool, val_pool, det_pool = table_pools(cfg, tab, rows, log)
+    seeds = [tab.run.seed + k for k in range(tab.seeds)]
     jobs = {}                                            # (name, seed) -> the arguments of run_row
     for name, sw in rows.items():
         row_cfg = replace(cfg, **sw)
@@ -390,11 +341,11 @@ def run_table(cfg, tc, log, t_start, over=()):
         if row_cfg.history != render_h:
             tr, va, de = (HistoryView(p, row_cfg.history) for p in (pool, val_pool, det_pool))
         for s in seeds:
-            d = os.path.join(tc.out_dir, "rows", _row_key(row_cfg, tc, s, render_h, det_fraction))
-            jobs[name, s] = (row_cfg, tc, s, tr, va, de, det_fraction, name, d)
-    todo = [k for k, a in jobs.items() if read_cached_row(a[-1], f"{k[0]} seed {k[1]}", log) is None]
-    procs = cpu_procs(tc, len(todo))
-    if procs > 1 and tc.device == "cpu":                 # rows side by side, 1 thread each; results cached
+            d = os.path.join(tab.run.out_dir, "rows", row_key(row_cfg, tab, s, render_h))
+            jobs[name, s] = (row_cfg, tab, s, tr, va, de, name, d)
+    todo = [k for k, a in jobs.items() if read_row(a[-1], f"{k[0]} seed {k[1]}", log) is None]
+    procs = cpu_procs(tab.run, len(todo))
+    if procs > 1 and tab.run.device == "cpu":            # rows side by side, 1 thread each; results cached
         def task(a):
             return lambda lg: run_row(*a, lg, class_names) and None
         fork_map([(f"{k[0]} s{k[1]}", task(jobs[k])) for k in todo], procs, log)
@@ -407,14 +358,14 @@ def run_table(cfg, tc, log, t_start, over=()):
             preds[name].append(p["preds"])
             gts = p["gts"]                               # the same held-out scenes for every row
         out_rows[name] = {"switches": sw, "seeds": per_seed}
-    summarise(rows, out_rows, preds, gts, cols, horizons, tc, class_names)
-    print_ablation_table(tc.table, out_rows, cols, horizons, log)
-    out = {"table": tc.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
+    summarise(rows, out_rows, preds, gts, cols, horizons, tab, class_names)
+    print_ablation_table(tab.table, out_rows, cols, horizons, log)
+    out = {"table": tab.table, "horizons_s": [horizons[k] for k in cols], "rows": out_rows, "seeds": seeds,
            "static_cd": out_rows[list(rows)[0]]["seeds"][0]["static"], "config": cfg.to_dict(),
-           "train_config": asdict(tc), "val_seed": tc.val_seed, "val_scenes": len(val_pool),
+           "train_config": asdict(tab), "val_seed": tab.data.val_seed, "val_scenes": len(val_pool),
            "train_scenes": len(pool), "primary": [k for k in PRIMARY if k in out_rows[list(rows)[-1]].get(
                "diff_vs_previous", {})], "interval": INTERVAL_NOTE}
-    write_json(out, os.path.join(tc.out_dir, f"ablation_{tc.table}.json"), log, t_start)
+    write_json(out, os.path.join(tab.run.out_dir, f"ablation_{tab.table}.json"), log, t_start)
     return out
 
 
@@ -465,8 +416,9 @@ def _diff_cell(e, interval, scale, mark):
 
 def main(argv=None):
     t_start = time.time()
-    cfg, tc, over, _, log = setup_run(argv, TABLE_BUDGET, "ablate.py", __doc__)
-    return run_table(cfg, tc, log, t_start, over)
+    preset, over, tab = parse_args(argv)
+    cfg, log = setup_run(preset, over, tab, "ablate.py")
+    return run_table(cfg, tab, log, t_start, over)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ from bev import DeformAttn, SpatialCrossAttention, bev_ref_points, flatten_level
 from checkpoint import atomic_write_json
 from crisp import CRISP, CRISPConfig, param_count
 from data import collate
-from train import make_pool, to_device
+from pools import make_pool, to_device
 
 NUSC_IMG_HW, NUSC_YAWS = (928, 1600), (0.0, 55.0, -55.0, 110.0, -110.0, 180.0)  # padded images, camera yaws
 QUICK = dict(bev_queries=8000,         # TSA / RCA: evenly strided queries; the value map stays 200 x 200

@@ -9,7 +9,7 @@ and the run folder: one run per --out_dir, JSON without NaN.
                                     write_json adds the commit (git_commit) and the run's time
     run_main                        a script's entry point: its one-line errors exit 1, nothing written
 
-Used by train.py, finetune.py and ablate.py.
+Used by every program (train.py, finetune.py, ablate.py, downstream.py).
 """
 import atexit
 import contextlib
@@ -44,7 +44,7 @@ class Interrupted(RuntimeError):
     """SIGTERM / SIGINT: the run saved a checkpoint after its current step and stopped (one-line message)."""
 
 
-def _os_reason(e):
+def os_reason(e):
     """'no space left on device (ENOSPC)' for an OSError anywhere in e's chain, else e's first line."""
     for x in (e, e.__cause__, e.__context__):
         if isinstance(x, OSError) and x.errno:
@@ -72,10 +72,10 @@ def atomic_save(obj, path):
     except (OSError, RuntimeError) as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
-        raise CheckpointError(f"could not save the checkpoint {path}: {_os_reason(e)}") from None
+        raise CheckpointError(f"could not save the checkpoint {path}: {os_reason(e)}") from None
 
 
-def _describe_file(path):
+def describe_file(path):
     """What a file that torch.load(weights_only=True) refused looks like, for the error message."""
     size = os.path.getsize(path)
     with open(path, "rb") as f:
@@ -100,7 +100,7 @@ def _describe_file(path):
         return f"not a torch.save file ({size} bytes)"
 
 
-def _describe_loaded(ckpt):
+def describe_loaded(ckpt):
     """None for a pretraining checkpoint (a dict with 'model' and 'config'), else what it is."""
     if not isinstance(ckpt, dict):
         return f"a {type(ckpt).__name__}, not a dict"
@@ -126,8 +126,8 @@ def load_checkpoint(path, device="cpu", flag="--init"):
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception:                                    # torch raises EOFError, KeyError, RuntimeError, ...
-        raise CheckpointError(f"{flag} {path}: {_describe_file(path)}; {expected}") from None
-    what = _describe_loaded(ckpt) or check_format(ckpt)
+        raise CheckpointError(f"{flag} {path}: {describe_file(path)}; {expected}") from None
+    what = describe_loaded(ckpt) or check_format(ckpt)
     if what:
         raise CheckpointError(f"{flag} {path}: {what}; {expected}")
     return ckpt
@@ -143,7 +143,8 @@ def check_format(ckpt):
 
 def save_checkpoint(path, model, opt, step, cfg, tc, history=()):
     """Atomic and durable (atomic_save): a crash, a power loss or a full disk while saving leaves the
-    previous checkpoint intact. Everything in it loads with torch.load(weights_only=True)."""
+    previous checkpoint intact. Everything in it loads with torch.load(weights_only=True). tc: the program's
+    config (a dataclass), kept as train_config; no loader reads it back, so any layout of it loads."""
     state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "format": CHECKPOINT_FORMAT,
              "config": cfg.to_dict(), "train_config": asdict(tc), "history": list(history),
              "rng": {"torch": torch.get_rng_state(), "numpy": torch.from_numpy(np.random.get_state()[1].copy()),
@@ -200,7 +201,7 @@ def atomic_write_json(obj, path, indent=1):
     except OSError as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
-        raise CheckpointError(f"could not write {path}: {_os_reason(e)}") from None
+        raise CheckpointError(f"could not write {path}: {os_reason(e)}") from None
 
 
 def _alive(pid):

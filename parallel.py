@@ -188,7 +188,8 @@ def fork_list_map(fn, items, procs, name="job"):
     return out
 
 
-def cpu_procs(tc, n_jobs):
-    """How many jobs run side by side: tc.procs, else 2 on a CPU with >= 2 threads in one process."""
-    procs = tc.procs or (2 if tc.device == "cpu" and dist_info()[1] == 1 and torch.get_num_threads() >= 2 else 1)
+def cpu_procs(run, n_jobs):
+    """How many jobs run side by side (run: a cli.RunConfig): --procs, else 2 on a CPU with >= 2 threads in
+    one process."""
+    procs = run.procs or (2 if run.device == "cpu" and dist_info()[1] == 1 and torch.get_num_threads() >= 2 else 1)
     return max(1, min(procs, n_jobs))

@@ -10,7 +10,7 @@
     paired_summary           added in quadrature; its p-value; both intervals of a paired difference
     holm                     Holm-Bonferroni over a family of p-values
 
-train.py and ablate.py both import this file (ablate imports train, so the functions live here).
+forecast_eval.py, ablate.py and downstream.py import this file.
 """
 import functools
 import math

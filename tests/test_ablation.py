@@ -13,10 +13,12 @@ import torch
 
 import ablate
 import finetune
-from ablate import TABLE_BUDGET, TABLES, with_history
+import rows
+import train
+from ablate import TABLES, with_history
 from crisp import CRISP, CRISPConfig
 from data import SyntheticScenes, collate
-from train import parse_args, scene_config
+from pools import scene_config
 
 SMALL = dict(bev_h=8, bev_w=10, dim=16, heads=2, layers=2, ffn_dim=32, mig_groups=4, radar_pfn_dim=8,
              img_h=16, img_w=32, occ_bins=4, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
@@ -107,33 +109,37 @@ def test_history_rows_and_slicing():
 
 
 def table_args(argv):
-    return parse_args(argv, TABLE_BUDGET, "ablate.py")
+    return ablate.parse_args(argv)
 
 
 def test_each_script_has_its_budget_and_its_flags():
     _, _, tc = table_args(["--tiny", "--table", "tsa"])
-    assert (tc.table, tc.seeds, tc.steps, tc.det_steps, tc.train_scenes, tc.lr) == ("tsa", 3, 100, 40, 120, 6e-3)
+    assert (tc.table, tc.seeds, tc.run.steps, tc.det_steps, tc.data.train_scenes, tc.run.lr) == \
+        ("tsa", 3, 100, 40, 120, 6e-3)
     assert tc.det_boot == 2000 and table_args(["--paper", "--table", "tsa"])[2].seeds == 3
     _, _, tc = table_args(["--tiny", "--table", "component", "--steps", "7"])
-    assert (tc.table, tc.steps) == ("component", 7)
+    assert (tc.table, tc.run.steps) == ("component", 7)
     _, _, tc = table_args(["--ablation", "--table", "history"])
-    assert (tc.pretrain_interval, tc.detect_interval, tc.data) == (8, 4, "nuscenes")
-    _, _, tc = parse_args(["--tiny"])                     # the quick start's own budget, one training seed
-    assert tc.table == "" and (tc.steps, tc.batch_size, tc.lr, tc.seeds) == (120, 2, 6e-3, 1)
-    assert parse_args(["--tiny", "--seeds", "3"])[2].seeds == 3           # train.py and ablate.py read --seeds
-    _, _, tc = parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
-    assert (tc.steps, tc.batch_size, tc.lr) == (9, 2, 1e-3)
+    assert (tc.pre.pretrain_interval, tc.det.detect_interval, tc.data.data) == (8, 4, "nuscenes")
+    # the rows' detection label fraction: 1/4 of the pool's scenes at tiny; all of every 4th sample at scale
+    assert tc.det.label_fraction == 1.0 and table_args(["--tiny", "--table", "tsa"])[2].det.label_fraction == 0.25
+    assert table_args(["--tiny", "--table", "tsa", "--label_fraction", "0.5"])[2].det.label_fraction == 0.5
+    _, _, tc = train.parse_args(["--tiny"])               # the quick start's own budget, one training seed
+    assert (tc.run.steps, tc.run.batch_size, tc.run.lr, tc.seeds) == (120, 2, 6e-3, 1)
+    assert train.parse_args(["--tiny", "--seeds", "3"])[2].seeds == 3     # train.py and ablate.py read --seeds
+    _, _, tc = train.parse_args(["--tiny", "--steps", "9", "--lr", "1e-3"])
+    assert (tc.run.steps, tc.run.batch_size, tc.run.lr) == (9, 2, 1e-3)
     tc = table_args(["--tiny", "--table", "tsa"])[2]
-    assert tc.batch_size == 4 and (tc.steps, tc.lr) == (100, 6e-3)
-    tc = parse_args(["--tiny"], finetune.FINETUNE_BUDGET, "finetune.py")[2]     # TrainConfig's budget
-    assert (tc.batch_size, tc.steps, tc.lr) == (4, 200, 1e-3)
-    # a flag of another script is refused with the script that reads it
-    with pytest.raises(SystemExit, match="--table belong to ablate.py"):
-        parse_args(["--tiny", "--table", "tsa"])
-    with pytest.raises(SystemExit, match="--label_fraction belong to finetune.py"):
-        table_args(["--tiny", "--label_fraction", "0.5"])
-    with pytest.raises(SystemExit, match="--seeds belong to train.py"):
-        parse_args(["--tiny", "--seeds", "2"], finetune.FINETUNE_BUDGET, "finetune.py")
+    assert tc.run.batch_size == 4 and (tc.run.steps, tc.run.lr) == (100, 6e-3)
+    tc = finetune.parse_args(["--tiny"])[2]               # RunConfig's own budget
+    assert (tc.run.batch_size, tc.run.steps, tc.run.lr) == (4, 200, 1e-3)
+    # a flag the program does not read is refused, by name
+    with pytest.raises(SystemExit, match=r"^train.py does not use --table \("):
+        train.parse_args(["--tiny", "--table", "tsa"])
+    with pytest.raises(SystemExit, match=r"^ablate.py does not use --label_efficiency \("):
+        table_args(["--tiny", "--label_efficiency", "true"])
+    with pytest.raises(SystemExit, match=r"^finetune.py does not use --seeds \("):
+        finetune.parse_args(["--tiny", "--seeds", "2"])
 
 
 def test_one_small_table_end_to_end(tmp_path, monkeypatch):
@@ -236,13 +242,16 @@ def test_a_flag_that_a_row_sets_is_refused(tmp_path):
 
 def test_an_interrupted_or_damaged_table_resumes_with_the_same_numbers(tmp_path, monkeypatch):
     """A row whose row.json is missing (the run stopped after its training) resumes from its ckpt.pt; a
-    truncated row.json is named, set aside and recomputed; the table's numbers are the same."""
+    truncated row.json is named, set aside and recomputed; the table's numbers are the same. --label_fraction
+    sets every row's labelled scenes."""
     monkeypatch.setitem(TABLES, "tiny_c", {"PointPillars": dict(ego_aware=False, calibrate=False),
                                            "+ ego": dict(calibrate=False)})
     flags = ["--tiny", "--steps", "1", "--det_steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes",
-             "2", "--seeds", "1", "--out_dir", str(tmp_path), "--log_every", "100", "--table", "tiny_c"]
+             "2", "--seeds", "1", "--out_dir", str(tmp_path), "--log_every", "100", "--table", "tiny_c",
+             "--label_fraction", "0.5"]
     flags += [x for k, v in SMALL.items() if k != "w_tau" for x in (f"--{k}", str(v))] + ["--w_tau", "1,1"]
     first = ablate.main(flags)
+    assert all(p["labelled_scenes"] == 2 for r in first["rows"].values() for p in r["seeds"])   # 0.5 x 4 scenes
     rows = sorted((tmp_path / "rows").iterdir())
     os.remove(rows[0] / "row.json")                                    # stopped after pretraining
     with open(rows[1] / "row.json", "r+") as f:                        # a write cut short
@@ -347,45 +356,47 @@ def test_holm_resolves_the_primary_columns_of_a_table_and_only_them():
 
 def test_the_row_sources_are_every_local_import():
     assert {"world.py", "targets.py", "data.py", "bev.py", "stats.py", "ablate.py", "heads/detect.py",
-            "heads/nuscenes_eval.py"} <= set(ablate.ROW_SOURCES)
-    assert not any(f.startswith("test_") or f in ("bench.py", "naive.py") for f in ablate.ROW_SOURCES)
+            "heads/nuscenes_eval.py", "rows.py", "train.py", "finetune.py", "pools.py", "cli.py",
+            "forecast_eval.py"} <= set(rows.ROW_SOURCES)
+    assert not any(f.startswith("test_") or f in ("bench.py", "naive.py", "downstream.py") for f in rows.ROW_SOURCES)
 
 
 def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, monkeypatch):
     """A row is reused only when nothing it depends on changed: editing a model file (in a copy of the
     sources), the world config or the detection label fraction gives a new key, and so a retrained row."""
     import shutil
-    for f in ablate.ROW_SOURCES:
+    for f in rows.ROW_SOURCES:
         (tmp_path / f).parent.mkdir(exist_ok=True)
-        shutil.copy(os.path.join(ablate.SOURCE_DIR, f), tmp_path / f)
-    monkeypatch.setattr(ablate, "SOURCE_DIR", str(tmp_path))
+        shutil.copy(os.path.join(rows.SOURCE_DIR, f), tmp_path / f)
+    monkeypatch.setattr(rows, "SOURCE_DIR", str(tmp_path))
     cfg = CRISPConfig.preset("tiny", **SMALL)
     tc = table_args(["--tiny", "--table", "tsa"])[2]
-    key = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) == key
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.5) != key                       # label fraction
-    assert ablate._row_key(cfg, tc, 0, cfg.history + 1, 0.25) != key                  # the rendered world
+    half = replace(tc, det=replace(tc.det, label_fraction=0.5))
+    key = rows.row_key(cfg, tc, 0, cfg.history)
+    assert rows.row_key(cfg, tc, 0, cfg.history) == key
+    assert rows.row_key(cfg, half, 0, cfg.history) != key                             # label fraction
+    assert rows.row_key(cfg, tc, 0, cfg.history + 1) != key                           # the rendered world
+    assert rows.row_key(cfg, replace(tc, table="history", det_boot=5), 0, cfg.history) == key   # not the row's
     with open(tmp_path / "radar.py", "a") as f:
         f.write("\n# an edit\n")
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != key                       # the code
-    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    assert rows.row_key(cfg, tc, 0, cfg.history) != key                               # the code
+    edited = rows.row_key(cfg, tc, 0, cfg.history)
     with open(tmp_path / "world.py", "a") as f:                                      # reached through data.py
         f.write("\n# an edit\n")
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited
-    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
+    assert rows.row_key(cfg, tc, 0, cfg.history) != edited
+    edited = rows.row_key(cfg, tc, 0, cfg.history)
     with open(tmp_path / "heads" / "detect.py", "a") as f:                           # a head, in its folder
         f.write("\n# an edit\n")
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited
-    edited = ablate._row_key(cfg, tc, 0, cfg.history, 0.25)
-    monkeypatch.setattr(ablate, "scene_config", lambda c: replace(scene_config(c), lidar_n_beams=5))
-    assert ablate._row_key(cfg, tc, 0, cfg.history, 0.25) != edited                    # a world setting
+    assert rows.row_key(cfg, tc, 0, cfg.history) != edited
+    edited = rows.row_key(cfg, tc, 0, cfg.history)
+    monkeypatch.setattr(rows, "scene_config", lambda c: replace(scene_config(c), lidar_n_beams=5))
+    assert rows.row_key(cfg, tc, 0, cfg.history) != edited                            # a world setting
 
 
 def test_the_multi_seed_headline(tmp_path):
     """train.py --seeds 2: seed s is exactly what `train.py --seed s` trains and scores; results.json holds
     every seed, mean +- std over seeds per method and horizon, and the paired differences CRISP - static and
     CRISP - camera-only over seeds x scenes with Holm over all of them."""
-    import train
     flags = ["--tiny", "--steps", "1", "--warmup", "1", "--train_scenes", "4", "--val_scenes", "2", "--log_every",
              "100", "--procs", "1", "--w_tau", "1,1"] + [x for k, v in SMALL.items() if k != "w_tau"
                                                          for x in (f"--{k}", str(v))]

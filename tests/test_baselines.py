@@ -354,7 +354,7 @@ def test_one_cell_ego_translation_shifts_cross_attention_refs_by_one_cell():
 
 # ---- the static world: a ray that hits nothing gets the median depth of the frame's hits ----
 def test_static_world_gives_a_ray_that_hits_nothing_the_median_depth_of_the_hits():
-    from train import static_forecast
+    from forecast_eval import static_forecast
     cfg = CRISPConfig.preset("tiny", pc_range=[-8.0, -8.0, -2.0, 8.0, 8.0, 4.0], bev_h=16, bev_w=16, occ_bins=6)
     wall = torch.tensor([[5.2, y, z] for y in torch.linspace(-3, 3, 25).tolist() for z in (0.2, 0.7, 1.2)])
     origin = torch.tensor([0.0, 0.0, 1.0])

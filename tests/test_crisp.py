@@ -19,6 +19,7 @@ import backbone
 import train as train_mod
 from bev import (ModalityInnovationGate, SpatialCrossAttention, TemporalSelfAttention, bev_ref_points,
                  ego_align, flatten_levels, ms_deform_attn, pillar_points, project_to_cameras)
+from cli import RunConfig
 from crisp import CRISP, CRISPConfig, param_count
 from data import SceneConfig, SyntheticScenes, collate
 from naive import camera, ms_deform_attn_ref, se2
@@ -468,7 +469,7 @@ def test_cli_overrides_presets_and_rejects_unknown_flags():
     preset, over, tc = train_mod.parse_args(["--ablation", "--bev_h", "40", "--temporal_gate", "false",
                                              "--n_future", "2", "--steps", "7"])
     cfg = CRISPConfig.preset(preset, **over)
-    assert (preset, cfg.bev_h, cfg.temporal_gate, cfg.w_tau, tc.steps) == ("ablation", 40, False, [1.0] * 3, 7)
+    assert (preset, cfg.bev_h, cfg.temporal_gate, cfg.w_tau, tc.run.steps) == ("ablation", 40, False, [1.0] * 3, 7)
     assert cfg.layers == 3 and cfg.n_levels == 1                             # the ablation preset
     with pytest.raises(SystemExit):
         train_mod.parse_args(["--tiny", "--no_such_flag", "1"])
@@ -646,7 +647,7 @@ def test_rendering_and_evaluation_in_processes_equal_one_process():
     per-scene scores in scene order, same figure example, as in one process."""
     from dataclasses import replace as dc_replace
     cfg = small_cfg(n_future_eval=2)
-    tc = train_mod.TrainConfig(procs=2)
+    tc = train_mod.PretrainConfig(run=RunConfig(procs=2))
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:

@@ -819,13 +819,13 @@ def make_world_(i, seed=11):
 
 
 def test_pools_carry_map_masks_on_the_bev_grid_only_when_asked():
-    """train.scene_config sets map_hw to the model's BEV grid; make_pool renders no map_masks unless maps=True
+    """pools.scene_config sets map_hw to the model's BEV grid; make_pool renders no map_masks unless maps=True
     (pretraining needs none), and then (5, bev_h, bev_w) ones; the other downstream targets are always there."""
-    import train
+    import pools
     from crisp import CRISPConfig
     cfg = CRISPConfig(bev_h=12, bev_w=20, img_h=16, img_w=32, n_cam=2, n_future=1, n_future_eval=2, w_tau=[1.0, 1.0])
-    assert train.scene_config(cfg).map_hw == (12, 20)
-    plain, mapped = (train.make_pool(cfg, 5, 2, log=lambda *a: None, maps=m) for m in (False, True))
+    assert pools.scene_config(cfg).map_hw == (12, 20)
+    plain, mapped = (pools.make_pool(cfg, 5, 2, log=lambda *a: None, maps=m) for m in (False, True))
     assert "map_masks" not in plain[0] and mapped[0]["map_masks"].shape == (5, 12, 20)
     assert torch.equal(plain[1]["images"], mapped[1]["images"]) and torch.equal(plain[1]["command"], mapped[1]["command"])
     assert {"track_ids", "future_centres", "occ_boxes", "ego_future", "command"} <= set(plain[0])

@@ -12,6 +12,7 @@ import torch.nn.functional as F
 
 import checkpoint
 import train as train_mod
+from cli import RunConfig
 from crisp import CRISP
 from data import ATTRIBUTE_NAMES, CLASSES, SceneConfig, SyntheticScenes
 from e2e import CRISPDetector
@@ -448,7 +449,7 @@ def _save_pretraining_ckpt(path, cfg):
     torch.manual_seed(3)
     model = CRISP(cfg)
     opt = torch.optim.AdamW(model.parameters())
-    checkpoint.save_checkpoint(str(path), model, opt, 1, cfg, train_mod.TrainConfig())
+    checkpoint.save_checkpoint(str(path), model, opt, 1, cfg, train_mod.PretrainConfig())
     return model
 
 
@@ -500,7 +501,7 @@ def test_train_detector_smoke_deterministic():
     batch = small_batch(cfg)                                            # B = 2, cached by test_crisp
     samples = [{k: (v[i] if isinstance(v, list) or (torch.is_tensor(v) and k != "img_shape") else v)
                 for k, v in batch.items()} for i in range(2)]          # back to per-scene samples
-    tc = train_mod.TrainConfig(steps=2, batch_size=2, warmup=1, log_every=100)
+    tc = RunConfig(steps=2, batch_size=2, warmup=1, log_every=100)
     runs = [train_detector(cfg, tc, samples, samples[:1], "", 0.5, log=lambda m: None)[1] for _ in range(2)]
     assert runs[0]["labelled_scenes"] == 1 and runs[0]["task"] == "detect"
     assert runs[0]["metrics"] == runs[1]["metrics"]
@@ -514,7 +515,7 @@ def test_label_efficiency_table(tmp_path):
     samples = [{k: (v[i] if isinstance(v, list) or (torch.is_tensor(v) and k != "img_shape") else v)
                 for k, v in batch.items()} for i in range(2)]
     lines = []
-    tc = train_mod.TrainConfig(steps=1, batch_size=2, warmup=1, log_every=100)
+    tc = RunConfig(steps=1, batch_size=2, warmup=1, log_every=100)
     res = label_efficiency(cfg, tc, samples, samples, str(path), lines.append, fractions=(0.5, 1.0))
     assert list(res["rows"]) == ["0.5", "1.0"] and res["rows"]["0.5"]["scratch"]["labelled_scenes"] == 1
     assert any("loaded" in l for l in lines) and sum(l.lstrip().startswith(("0.5", "1 ")) for l in lines) == 2

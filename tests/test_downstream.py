@@ -1,6 +1,7 @@
-"""The driving stack (e2e.py) and its script (downstream.py): the joint loss reaches every head, a scene runs
-in time order through detection, tracking and the heads, the metric wiring gives the identities an oracle
-implies, paired differences of identical rows are exactly zero, and the command writes its results."""
+"""The driving stack (e2e.py), its evaluation (stack_eval.py) and its script (downstream.py): the joint loss
+reaches every head, a scene runs in time order through detection, tracking and the heads, the metric wiring
+gives the identities an oracle implies, paired differences of identical rows are exactly zero, and the command
+writes its results."""
 import json
 import os
 from dataclasses import replace
@@ -10,12 +11,13 @@ import pytest
 import torch
 
 import downstream
+import stack_eval
 from crisp import CRISPConfig
 from data import CLASSES, SyntheticScenes
 from e2e import CRISPStack, DownstreamConfig, pad_agents
 from finetune import detector_collate
 from heads.occupancy import instance_map
-from train import scene_config
+from pools import scene_config
 
 HW = (40, 48)                                       # non-square dense grid, 1.28 x 1.07 m cells
 
@@ -41,7 +43,7 @@ def test_pad_agents_pads_and_masks():
 def test_stack_loss_is_finite_and_reaches_every_head(scene, one_thread):
     cfg, scenes = scene
     torch.manual_seed(0)
-    model = CRISPStack(cfg, CLASSES, DownstreamConfig(down_hw=HW))
+    model = CRISPStack(cfg, CLASSES, DownstreamConfig(map_hw=HW))
     batch = detector_collate([scenes[0][0], scenes[1][2]])
     out = model.loss(batch)
     assert set(out) == {"det", "map", "motion", "occ", "plan", "loss"}
@@ -57,14 +59,14 @@ def test_a_scene_runs_in_time_order_with_stable_ids(scene, one_thread):
     the metric inputs, and a frame out of order is refused."""
     cfg, scenes = scene
     torch.manual_seed(0)
-    model = CRISPStack(cfg, CLASSES, DownstreamConfig(down_hw=HW, score_thresh=0.0, new_score=0.0,
+    model = CRISPStack(cfg, CLASSES, DownstreamConfig(map_hw=HW, score_thresh=0.0, new_score=0.0,
                                                                 miss_score=0.0))
     recs = downstream.run_scenes(model, scenes[0], [list(range(len(scenes[0])))], 0.5)
     assert len(recs) == 1 and len(recs[0]) == len(scenes[0])
     ids = [set(r["track"][0]["track_ids"].tolist()) for r in recs[0]]
     assert all(len(i) for i in ids) and ids[0] & ids[1]          # tracks go on from frame to frame
-    m = downstream.metrics_on(recs)
-    assert set(m) == {c[1] for c in downstream.COLUMNS}
+    m = stack_eval.metrics_on(recs)
+    assert set(m) == {c[1] for c in stack_eval.COLUMNS}
     assert all(v is None or np.isfinite(v) for v in m.values())
     with pytest.raises(ValueError, match="order"):
         downstream.run_scenes(model, scenes[0], [[1, 0]], 0.5)
@@ -89,8 +91,8 @@ def test_oracle_records_give_the_identities_of_every_metric(scene):
     difference of two identical rows is exactly 0 with a zero-width interval, not resolved."""
     cfg, scenes = scene
     pr = cfg.pc_range
-    recs = [[downstream.frame_record(oracle_output(s, HW, pr), s, pr, HW, 0.5, CLASSES) for s in sc] for sc in scenes]
-    m = downstream.metrics_on(recs)
+    recs = [[stack_eval.frame_record(oracle_output(s, HW, pr), s, pr, HW, 0.5, CLASSES) for s in sc] for sc in scenes]
+    m = stack_eval.metrics_on(recs)
     assert m["AMOTA"] == pytest.approx(100, abs=1e-6) and m["AMOTP"] == pytest.approx(0, abs=1e-6)
     assert m["Recall"] == pytest.approx(1)
     for k in ("lanes", "drivable"):
@@ -98,11 +100,11 @@ def test_oracle_records_give_the_identities_of_every_metric(scene):
     assert m["minADE"] == pytest.approx(0, abs=1e-6) and m["MR"] == 0
     assert m["IoU-f"] == pytest.approx(100) and m["VPQ-f"] == pytest.approx(100)
     assert all(m[k] == 0 for k in ("L2@1s", "L2@3s", "Col@1s", "Col avg"))
-    b = downstream.baselines_on(recs, "uniad")
+    b = stack_eval.baselines_on(recs, "uniad")
     assert b["ego-MLP L2 avg"] == 0
     rows = ["a", "b"]
     records = {(r, s): recs for r in rows for s in (0, 1)}
-    summ = downstream.summarise(records, rows, [0, 1], 8, "uniad", log=lambda *_: None)
+    summ = stack_eval.summarise(records, rows, [0, 1], 8, "uniad", log=lambda *_: None)
     e = summ["b"]["diff"]["a"]["AMOTA"]
     assert e["mean"] == 0 and e["lo"] == 0 and e["hi"] == 0 and not e["resolved"]
 

@@ -14,7 +14,9 @@ import nuscenes_data as nus
 import nuscenes_fixture as fx
 import targets
 import train as train_mod
+from cli import DataConfig
 from data import SceneConfig, SyntheticScenes, collate, pose_matrix, wrap_angle
+from pools import nuscenes_source
 
 
 # seed 5: both egos move from their first keyframe; scene 0's ego turns left at its junction within a
@@ -522,8 +524,10 @@ def test_official_split_lists_sizes_and_disjoint():
         nus.split_scenes("v1.0-test", "train")
 
 
-def _tc(nus_root, **kw):
-    return train_mod.TrainConfig(**{"data": "nuscenes", "dataroot": nus_root, "version": NUS_VERSION, **kw})
+def _tc(nus_root, pretrain_interval=1, **kw):
+    """What nuscenes_pool reads of a pretraining run on the fixture (pools.nuscenes_source)."""
+    data = DataConfig(**{"data": "nuscenes", "dataroot": nus_root, "version": NUS_VERSION, **kw})
+    return nuscenes_source(data, pretrain_interval, train_mod.PretrainSetup().lidar_sweeps)
 
 
 def _cfg():
@@ -561,7 +565,7 @@ def test_train_subset_is_every_kth_sample_and_targets_carry_sweeps_only_in_train
     assert train_mod.ABLATION_RECIPE["pretrain_interval"] == 8
     assert train_mod.ABLATION_RECIPE["detect_interval"] == 4
     val = nus.nuscenes_pool(_cfg(), _tc(nus_root), "val", 1000, log=lambda *a: None)
-    assert full.lidar_sweeps == train_mod.TrainConfig().lidar_sweeps == 2 and val.lidar_sweeps == 0
+    assert full.lidar_sweeps == train_mod.PretrainSetup().lidar_sweeps == 2 and val.lidar_sweeps == 0
     i = full.indices[0]
     assert len(full[0]["lidar_points"][0]) > len(full.dataset.sample(i, 0)["lidar_points"][0])
 

@@ -19,6 +19,7 @@ import nuscenes_fixture as fx
 import checkpoint
 import finetune
 import train as train_mod
+from cli import DataConfig, RunConfig
 from crisp import CRISP, CRISPConfig
 from data import SceneConfig, SyntheticScenes, collate
 
@@ -30,6 +31,8 @@ FLAGS = ["--tiny", "--bev_h", "8", "--bev_w", "8", "--dim", "16", "--heads", "2"
          "--img_w", "32", "--n_cam", "2", "--n_future", "1", "--n_future_eval", "2", "--train_scenes", "2",
          "--val_scenes", "1", "--steps", "2", "--batch_size", "2", "--camera_baseline", "false", "--log_every", "1",
          "--warmup", "1"]
+# finetune.py trains no camera-only model: it refuses --camera_baseline
+DET_FLAGS = FLAGS[:FLAGS.index("--camera_baseline")] + FLAGS[FLAGS.index("--camera_baseline") + 2:]
 
 
 def cfg_(**kw):
@@ -167,24 +170,25 @@ def test_non_positive_counts_are_refused_before_anything_runs(tmp_path, flag, va
 def test_resume_without_a_checkpoint_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match=rf"--resume: no checkpoint \(ckpt\*\.pt\) in {tmp_path}"):
         train_mod.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
-    with pytest.raises(SystemExit, match="--resume continues a pretraining run; finetune.py always trains"):
-        finetune.main([*FLAGS, "--resume", "--out_dir", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"^finetune.py does not use --resume \(python finetune.py --help"):
+        finetune.main([*DET_FLAGS, "--resume", "--out_dir", str(tmp_path)])
 
 
 def test_init_during_pretraining_is_refused_and_a_missing_file_named(tmp_path):
     ckpt = _checkpoint(tmp_path / "a")
     with pytest.raises(SystemExit, match="--init: pretraining starts from scratch and does not read --init"):
         train_mod.main([*FLAGS, "--init", ckpt, "--out_dir", str(tmp_path / "b")])
-    for main, extra in ((train_mod.main, []), (train_mod.main, ["--eval_only"]), (finetune.main, [])):
+    for main, extra in ((train_mod.main, FLAGS), (train_mod.main, [*FLAGS, "--eval_only"]),
+                        (finetune.main, DET_FLAGS)):
         with pytest.raises(SystemExit, match=rf"--init {tmp_path}/nope.pt: no such file"):
-            main([*FLAGS, *extra, "--init", str(tmp_path / "nope.pt"), "--out_dir", str(tmp_path / "b")])
+            main([*extra, "--init", str(tmp_path / "nope.pt"), "--out_dir", str(tmp_path / "b")])
 
 
 def _checkpoint(out_dir, **kw):
     """A pretraining checkpoint as train.py writes it, without training."""
     cfg = cfg_(**kw)
     model = CRISP(cfg)
-    tc = train_mod.TrainConfig(out_dir=str(out_dir))
+    tc = train_mod.PretrainConfig(run=RunConfig(out_dir=str(out_dir)))
     path = os.path.join(out_dir, "ckpt.pt")
     checkpoint.save_checkpoint(path, model, torch.optim.AdamW(model.parameters()), 0, cfg, tc)
     return path
@@ -214,10 +218,10 @@ def _foreign_files(d):
 
 @pytest.mark.parametrize("mode", ["eval_only", "detect"])
 def test_init_with_a_file_that_is_not_a_checkpoint_says_what_it_is(tmp_path, mode):
-    main, extra = (train_mod.main, ["--eval_only"]) if mode == "eval_only" else (finetune.main, [])
+    main, extra = (train_mod.main, [*FLAGS, "--eval_only"]) if mode == "eval_only" else (finetune.main, DET_FLAGS)
     for name, (path, what) in _foreign_files(tmp_path).items():
         with pytest.raises(checkpoint.CheckpointError) as e:
-            main([*FLAGS, *extra, "--init", path, "--out_dir", str(tmp_path / "run")])
+            main([*extra, "--init", path, "--out_dir", str(tmp_path / "run")])
         msg = one_line(e)
         assert msg.startswith(f"--init {path}: {what}") and "expected a pretraining checkpoint" in msg, (name, msg)
 
@@ -242,14 +246,14 @@ def test_eval_only_says_the_checkpoint_config_wins_and_names_ignored_flags(tmp_p
 
 
 def test_nuscenes_takes_n_cam_from_the_rig_and_refuses_only_an_explicit_conflict():
-    tc = train_mod.TrainConfig(data="nuscenes", dataroot="D", version="v1.0-mini")
-    cfg, notes = train_mod.validate_args(tc, cfg_(), {})        # n_cam 2 from the preset, not the flag
+    tc = train_mod.PretrainConfig(data=DataConfig(data="nuscenes", dataroot="D", version="v1.0-mini"))
+    cfg, notes = tc.check(cfg_(), {})                           # n_cam 2 from the preset, not the flag
     assert cfg.n_cam == 6 and any(n.startswith("n_cam 6: the cameras of the nuScenes rig") for n in notes)
-    assert train_mod.validate_args(tc, cfg_(n_cam=6), {"n_cam": 6})[0].n_cam == 6
+    assert tc.check(cfg_(n_cam=6), {"n_cam": 6})[0].n_cam == 6
     with pytest.raises(SystemExit, match=r"--n_cam 4: --data nuscenes reads the 6 cameras"):
-        train_mod.validate_args(tc, cfg_(n_cam=4), {"n_cam": 4})
+        tc.check(cfg_(n_cam=4), {"n_cam": 4})
     with pytest.raises(SystemExit, match="--data nuscenes needs --dataroot"):
-        train_mod.validate_args(train_mod.TrainConfig(data="nuscenes"), cfg_(), {})
+        train_mod.PretrainConfig(data=DataConfig(data="nuscenes")).check(cfg_(), {})
 
 
 def test_nuscenes_end_to_end_without_n_cam_and_no_synthetic_seed_in_the_log(tmp_path):
@@ -383,9 +387,9 @@ def test_a_checkpoint_of_the_earlier_weight_layout_is_refused(tmp_path):
     assert ckpt["format"] == checkpoint.CHECKPOINT_FORMAT == 2
     del ckpt["format"]
     torch.save(ckpt, tmp_path / "old.pt")
-    for main, extra in ((train_mod.main, ["--eval_only"]), (finetune.main, [])):
+    for main, extra in ((train_mod.main, [*FLAGS, "--eval_only"]), (finetune.main, DET_FLAGS)):
         with pytest.raises(checkpoint.CheckpointError, match=rf"^--init {tmp_path}/old.pt: weight layout format 1"):
-            main([*FLAGS, *extra, "--init", str(tmp_path / "old.pt"), "--out_dir", str(tmp_path / "run")])
+            main([*extra, "--init", str(tmp_path / "old.pt"), "--out_dir", str(tmp_path / "run")])
 
 
 # --------------------------------------------------------------------------- finetuning, tables, signals, folders
@@ -402,7 +406,7 @@ def test_diverging_finetuning_stops_and_keeps_the_previous_detector(tmp_path):
     """finetune.py goes through train.fit's guard: a huge lr stops it at a named step, exit 1, and neither
     ckpt_detect.pt (an earlier run's stays byte for byte) nor results.json is written."""
     (tmp_path / "ckpt_detect.pt").write_bytes(b"an earlier detector")
-    cmd = [sys.executable, "finetune.py", *FLAGS, "--steps", "6", "--lr", "1e6", "--grad_clip", "1e9",
+    cmd = [sys.executable, "finetune.py", *DET_FLAGS, "--steps", "6", "--lr", "1e6", "--grad_clip", "1e9",
            "--out_dir", str(tmp_path)]
     proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
@@ -439,7 +443,7 @@ def test_warmup_longer_than_the_run_is_shortened_and_logged(tmp_path):
     lines = []
     model = torch.nn.Linear(2, 1)
     opt = torch.optim.AdamW(model.parameters(), lr=1.0)
-    tc = train_mod.TrainConfig(steps=3, warmup=20, lr=0.5, batch_size=2, log_every=1)
+    tc = RunConfig(steps=3, warmup=20, lr=0.5, batch_size=2, log_every=1)
     pool = [{"x": torch.ones(2)} for _ in range(4)]
     lrs = []
 
@@ -488,7 +492,7 @@ def test_a_second_run_on_the_same_out_dir_is_refused_and_a_stale_lock_replaced(t
     assert open(tmp_path / "run.lock").read().split()[0] == str(os.getpid())
     (tmp_path / "run.lock").write_text("1 some-other-host 2026-01-01T00:00:00\n")
     with pytest.raises(SystemExit, match="another host"):
-        finetune.main([*FLAGS, "--out_dir", str(tmp_path)])
+        finetune.main([*DET_FLAGS, "--out_dir", str(tmp_path)])
 
 
 def test_every_json_the_runs_write_is_strict_json(tmp_path):
@@ -496,7 +500,7 @@ def test_every_json_the_runs_write_is_strict_json(tmp_path):
     that refuses NaN; json_safe turns undefined numbers into null."""
     assert checkpoint.json_safe({"a": [1.0, float("nan")], "b": float("inf")}) == {"a": [1.0, None], "b": None}
     train_mod.main([*FLAGS, "--out_dir", str(tmp_path / "p")])
-    finetune.main([*FLAGS, "--out_dir", str(tmp_path / "d")])
+    finetune.main([*DET_FLAGS, "--out_dir", str(tmp_path / "d")])
     for path in (tmp_path / "p" / "results.json", tmp_path / "d" / "results.json"):
         out = strict_json(path)
         assert out["commit"] is None or len(out["commit"].split("+")[0]) == 40

@@ -1,0 +1,97 @@
+"""The samples a run trains and evaluates on: the synthetic world of a model config, pools of synthetic or
+nuScenes samples, the targets each sample keeps once built, the batch of a step.
+
+    scene_config    a model config's synthetic world; its map grid is named here, once
+    make_pool       n synthetic samples rendered once, or a split of nuScenes read lazily
+    TrainCollate    collate + the model's sample-only training targets, built once per sample
+    batch_indices   the global batch of a step, a pure function of (seed, step)
+"""
+import time
+from dataclasses import asdict, replace
+from types import SimpleNamespace
+
+import torch
+
+from crisp import CRISPConfig
+from data import SceneConfig, SyntheticScenes, collate
+from parallel import cpu_procs, fork_list_map
+
+# the CRISPConfig fields that shape the data (scene_config, the nuScenes reader), not only the model
+DATA_FIELDS = ("pc_range", "history", "n_future", "n_future_eval", "n_cam", "img_h", "img_w", "n_sweeps",
+               "radar_doppler")
+
+
+def scene_config(cfg: CRISPConfig, map_hw=None):
+    """The synthetic world of a model config. Its map targets (map_masks) lie on map_hw, the map and occupancy
+    grid of the downstream heads; by default the model's BEV grid (bev_h, bev_w)."""
+    return SceneConfig(pc_range=tuple(cfg.pc_range), history=cfg.history,
+                       n_future=max(cfg.n_future, cfg.n_future_eval), n_cam=cfg.n_cam,
+                       img_hw=(cfg.img_h, cfg.img_w), n_sweeps=cfg.n_sweeps, radar_doppler=cfg.radar_doppler,
+                       map_hw=tuple(map_hw) if map_hw is not None else (cfg.bev_h, cfg.bev_w))
+
+
+def nuscenes_source(data, interval=1, lidar_sweeps=0):
+    """What nuscenes_pool reads of a run: the data source (a DataConfig) and this pool's sampling, every
+    interval-th train sample with lidar_sweeps LiDAR sweeps in its targets."""
+    return SimpleNamespace(**asdict(data), pretrain_interval=interval, detect_interval=interval,
+                           lidar_sweeps=lidar_sweeps)
+
+
+def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=1, lidar_sweeps=0, maps=False):
+    """Render `n` synthetic samples once (shared by every model trained in this run): one keyframe window
+    from each of n independent scenes (SyntheticScenes stride 0: scene i at its (i mod 13)-th sample keyframe
+    with the tiny config, so the pool cycles through the scenes' phases and stays as diverse as n worlds).
+    tc: the program's config (tc.run: how many processes render; tc.data: with --data nuscenes the keyframes
+    of the split instead, read lazily; val: at most n, evenly spaced; train: every `interval`-th, with
+    lidar_sweeps LiDAR sweeps in the targets). maps=True: the samples carry map_masks on the model's BEV grid
+    (pretraining and detection need none)."""
+    if tc is not None and tc.data.data == "nuscenes":
+        from nuscenes_data import nuscenes_pool
+        return nuscenes_pool(cfg, nuscenes_source(tc.data, interval, lidar_sweeps), split, n, log, interval,
+                             maps=maps)
+    if tc is not None and tc.data.data != "synthetic":
+        raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data.data!r}")
+    t0 = time.time()
+    sc = scene_config(cfg)
+    ds = SyntheticScenes(sc if maps else replace(sc, map_hw=None), seed=seed, n_scenes=n)
+    # numpy rendering is single-threaded: share the scenes out to forked processes on a CPU
+    pool = fork_list_map(ds.__getitem__, list(range(n)), cpu_procs(tc.run, n // 8) if tc is not None else 1, "render")
+    log(f"rendered {n} synthetic samples (one keyframe of each of {n} scenes, seed {seed}) in {time.time() - t0:.1f} s")
+    return pool
+
+
+def to_device(batch, device):
+    def move(x):
+        if torch.is_tensor(x):
+            return x.to(device, non_blocking=True)
+        if isinstance(x, list):
+            return [move(v) for v in x]
+        return x
+    return {k: move(v) for k, v in batch.items()}
+
+
+class TrainCollate:
+    """collate + the model's sample-only training targets (thinned LiDAR, occupancy targets of Eq. (18)),
+    built the first time a sample is drawn and kept in the sample (a pool of dicts keeps them for the
+    run; worker processes and lazily read datasets rebuild them): ray traversal once per sample, not
+    every step. Same values as building them in the step."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, samples):
+        key = self.model.target_key()
+        for s in samples:
+            if s.get("_target_key") != key:
+                s["_targets"], s["_target_key"] = self.model.sample_targets(s), key
+        batch = collate(samples)
+        batch["target_key"] = key
+        batch["target_lidar"] = [s["_targets"][0] for s in samples]
+        batch["target_occ"] = [s["_targets"][1] for s in samples]
+        return batch
+
+
+def batch_indices(n_pool, batch_size, seed, step):
+    """The global batch of a step is a pure function of (seed, step): runs resume exactly."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    return torch.randint(n_pool, (batch_size,), generator=g).tolist()
