@@ -63,7 +63,7 @@ class RunConfig:
     log_every: int = 25
 
     def check(self):
-        if not (self.epochs > 0):                    # --epochs sets the step count instead
+        if self.epochs <= 0:                         # else --epochs sets the step count
             positive("steps", self.steps)
         for k in ("batch_size", "grad_accum", "log_every"):
             positive(k, getattr(self, k))

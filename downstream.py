@@ -68,6 +68,9 @@ class StackRunConfig:
             raise SystemExit(f"--det_boot: expected >= 2 resamples, got {self.det_boot}")
         if self.table not in ("", "downstream"):
             raise SystemExit(f"--table: downstream.py has one table, 'downstream'; got {self.table!r}")
+        if self.table and (self.init or self.eval_only):
+            raise SystemExit("--table downstream finetunes its rows from ablate.py's pretrained rows: it takes no "
+                             "--init or --eval_only (run one row for those)")
         if self.plan_metric not in ("uniad", "stp3"):
             raise SystemExit(f"--plan_metric: expected uniad (value at t) or stp3 (mean up to t), got "
                              f"{self.plan_metric!r}")

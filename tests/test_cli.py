@@ -53,6 +53,13 @@ def test_the_flags_that_parsed_and_did_nothing_are_refused():
         train.parse_args(["--tiny", "--step", "3"])                 # no abbreviations: --step is not --steps
 
 
+def test_downstream_table_refuses_the_init_it_would_ignore(tmp_path):
+    """--table downstream finetunes from ablate.py's pretrained rows, so an --init would be read by nothing."""
+    with pytest.raises(SystemExit, match=r"^--table downstream finetunes its rows from ablate.py's pretrained rows"):
+        downstream.main(["--tiny", "--table", "downstream", "--init", "ckpt.pt", "--out_dir", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
+
+
 def changed(default):
     """A value of the default's type that differs from it, and its text on the command line."""
     if isinstance(default, bool):
