@@ -128,7 +128,7 @@ def downstream_pools(cfg, tc, dc, log):
     groups[s] = scene s's sample indices in time order."""
     data = tc.data
     if data.data == "nuscenes":                          # every val keyframe, each scene in time order
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         if tuple(dc.map_hw) != (cfg.bev_h, cfg.bev_w):
             raise ValueError(f"map_hw {tuple(dc.map_hw)}: the nuScenes reader rasterises the map on the BEV grid "
                              f"{(cfg.bev_h, cfg.bev_w)} (stack_config)")

@@ -20,10 +20,11 @@ from checkpoint import (CHECKPOINT_FORMAT, CheckpointError, atomic_save, atomic_
 from cli import ABLATION_RECIPE, PAPER_RECIPE, DataConfig, RunConfig, positive, setup_run, without
 from cli import parse_args as parse_flags
 from crisp import CRISPConfig, param_count
-from data import CLASSES, collate
+from data import collate
 from e2e import CRISPDetector
 from heads.nuscenes_eval import evaluate_detections, nuscenes_submission
 from pools import make_pool, nuscenes_source, to_device
+from road_users import CLASSES
 from train import fit, with_epochs
 
 
@@ -191,9 +192,9 @@ def label_efficiency(cfg, run, pool, val_pool, ckpt, log=print, fractions=(0.25,
 
 
 def class_names_for(data):
-    """The label set of a run's data (a cli.DataConfig): data.CLASSES, or the nuScenes classes."""
+    """The label set of a run's data (a cli.DataConfig): the synthetic world's CLASSES, or the nuScenes classes."""
     if data.data == "nuscenes":
-        from nuscenes_data import NUSCENES_CLASSES
+        from targets import NUSCENES_CLASSES
         return NUSCENES_CLASSES
     return CLASSES
 
@@ -251,7 +252,7 @@ def eval_detector_only(tc, names, log, t_start):
     model = load_detector(tc.init, names).to(torch.device(tc.run.device))
     cfg, names = model.cfg, model.class_names
     if tc.data.data == "nuscenes":
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         val_pool = nuscenes_pool(cfg, nuscenes_source(tc.data), "val", tc.data.val_scenes, log, every_keyframe=True)
     else:
         val_pool = make_pool(cfg, tc.data.val_seed, tc.data.val_scenes, log, tc, "val")

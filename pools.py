@@ -46,7 +46,7 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=1, lidar
     lidar_sweeps LiDAR sweeps in the targets). maps=True: the samples carry map_masks on the model's BEV grid
     (pretraining and detection need none)."""
     if tc is not None and tc.data.data == "nuscenes":
-        from nuscenes_data import nuscenes_pool
+        from nuscenes_splits import nuscenes_pool
         return nuscenes_pool(cfg, nuscenes_source(tc.data, interval, lidar_sweeps), split, n, log, interval,
                              maps=maps)
     if tc is not None and tc.data.data != "synthetic":

@@ -11,7 +11,6 @@ import time
 import numpy as np
 import torch
 
-from data import CLASSES
 from e2e import motion_groups
 from heads.mapseg import iou_from_counts, map_iou_per_sample
 from heads.motion import cv_forecast, evaluate_motion
@@ -20,6 +19,7 @@ from heads.occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region,
 from heads.plan import plan_counts, plan_from_counts
 from heads.track import TRACKING_RANGE, evaluate_tracking
 from parallel import fork_list_map
+from road_users import CLASSES
 from stats import bootstrap_draws, mean_std, percentile_interval
 from targets import nuscenes_name, vehicle_labels
 

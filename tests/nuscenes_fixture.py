@@ -1,6 +1,6 @@
 """A tiny nuScenes dataset in the official layout, rendered from the synthetic world, for the tests.
 
-    python nuscenes_fixture.py --write_fixture DIR [--version v1.0-mini --n_scenes 2 --n_keyframes 9]
+    python -m tests.nuscenes_fixture --write_fixture DIR [--version v1.0-mini --n_scenes 2 --n_keyframes 9]
 
 `write_fixture` writes the 13 JSON tables, camera JPEGs, LIDAR_TOP .pcd.bin keyframes and sweeps,
 RADAR_* .pcd keyframes and sweeps of a few SyntheticScenes worlds, and a map expansion v1.3 file per
@@ -16,10 +16,22 @@ from collections import defaultdict
 
 import numpy as np
 
-from data import ATTRIBUTE_NAMES, F32, SceneConfig, SyntheticScenes, cast_rays, pose_matrix
+from data import F32, SceneConfig, SyntheticScenes
 from heads.nuscenes_eval import matrix_to_quat
-from nuscenes_data import (CAMERAS, RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, RADARS, SPLITS_FILE,
-                           TABLES, yaw_matrix)
+from nuscenes_data import CAMERAS, RADARS
+from nuscenes_files import RADAR_DTYPE, RADAR_FIELDS, RADAR_SIZE, RADAR_TYPE, TABLES
+from nuscenes_splits import SPLITS_FILE
+from raycast import cast_rays
+from targets import ATTRIBUTE_NAMES
+from world import pose_matrix
+
+
+def yaw_matrix(x, y, z, yaw):
+    """(4, 4) float64: the rotation by yaw about z, then the translation (x, y, z)."""
+    m = np.eye(4)
+    m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    m[:3, 3] = x, y, z
+    return m
 
 
 def write_radar_pcd(path, pts):
@@ -35,7 +47,6 @@ def write_radar_pcd(path, pts):
             f"WIDTH {len(pts)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {len(pts)}", "DATA binary"]
     with open(path, "wb") as f:
         f.write(("\n".join(head) + "\n").encode("ascii") + pts.tobytes() + b"\n")
-
 
 
 # The fixture's rig: nuScenes channel names and approximate mounting; the synthetic cameras sit at
@@ -55,7 +66,7 @@ CATEGORIES = ("animal", "human.pedestrian.adult", "human.pedestrian.child", "hum
               "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
               "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
               "vehicle.truck")   # the 23 annotated categories, in their lidarseg index order 1..23
-SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "vehicle.bicycle")  # data.CLASSES
+SYNTH_CATEGORY = ("vehicle.car", "vehicle.truck", "human.pedestrian.adult", "vehicle.bicycle")  # road_users.CLASSES
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
               "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
 FIXTURE_T0_US = 1_533_000_000_000_000
@@ -181,7 +192,7 @@ def fixture_lidar(ds, wd, t):
 
 def _radar_file(ds, wd, tau, ch, rng):
     """The returns of one radar channel at time tau (RADAR_DTYPE, sensor frame) and the ego-frame xy."""
-    pts = ds._radar_sweep(wd, tau, rng, [RADARS.index(ch)])           # (N, 9) x, y, z, rcs, v_comp, v, sensor
+    pts = ds.radar_sweep(wd, tau, rng, [RADARS.index(ch)])           # (N, 9) x, y, z, rcs, v_comp, v, sensor
     x, y, z, yaw = RADAR_MOUNT[ch]
     m = yaw_matrix(x, y, z, yaw)
     xyz = (pts[:, :3] - m[:3, 3]) @ m[:3, :3]                          # ego -> sensor: R^T (p - t)
@@ -304,18 +315,11 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
             path = os.path.join(root, fname)
             if ch.startswith("CAM"):
                 if u not in images:                                    # the six cameras in one cast
-                    images[u] = ds._camera(wd, t).transpose(0, 2, 3, 1) * 0.25 + 0.5  # (6, H, W, 3) rgb
+                    images[u] = ds.render_cameras(wd, t).transpose(0, 2, 3, 1) * 0.25 + 0.5  # (6, H, W, 3) rgb
                 img = images[u][CAM_SYNTH[ch]]
                 Image.fromarray(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)).save(path, quality=95)
             elif ch == "LIDAR_TOP":
-                p, idx, ring = fixture_lidar(ds, wd, t)
-                body = rng.uniform((0.0, -0.8, 1.3), (2.5, 0.8, 1.6), (40, 3))   # roof returns, in EGO_BOX
-                p_all = np.concatenate([p, body])
-                m = mounts[ch]
-                xyz = (p_all - m[:3, 3]) @ m[:3, :3]                   # ego -> sensor
-                inten = np.concatenate([np.where(idx >= 0, 30.0, 5.0), np.full(40, 80.0)])
-                beam = np.concatenate([ring, np.zeros(40)])
-                np.column_stack([xyz, inten, beam]).astype("<f4").tofile(path)
+                idx = _write_lidar(path, ds, wd, t, mounts[ch], rng)
                 if key:
                     key_lidar[k] = idx
             else:
@@ -333,6 +337,18 @@ def _write_scene(root, tab, ds, s, n_kf, mounts, intrinsic, Image, name):
                 "width": cfg.img_hw[1] if ch.startswith("CAM") else 0, "filename": fname,
                 "prev": toks[n - 1] if n else "", "next": toks[n + 1] if n + 1 < len(toks) else ""})
     _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g)
+
+
+def _write_lidar(path, ds, wd, t, mount, rng):
+    """The LIDAR_TOP .pcd.bin of world time t: the scan (fixture_lidar) plus 40 ego-body points, in the sensor
+    frame of `mount` (sensor -> ego) -> the scan's hit index per point (as fixture_lidar's)."""
+    p, idx, ring = fixture_lidar(ds, wd, t)
+    body = rng.uniform((0.0, -0.8, 1.3), (2.5, 0.8, 1.6), (40, 3))   # roof returns, in EGO_BOX
+    xyz = (np.concatenate([p, body]) - mount[:3, 3]) @ mount[:3, :3]   # ego -> sensor
+    inten = np.concatenate([np.where(idx >= 0, 30.0, 5.0), np.full(40, 80.0)])
+    beam = np.concatenate([ring, np.zeros(40)])
+    np.column_stack([xyz, inten, beam]).astype("<f4").tofile(path)
+    return idx
 
 
 def _write_annotations(tab, wd, s, samples, key_lidar, key_radar, g):

@@ -13,11 +13,12 @@ import torch
 import downstream
 import stack_eval
 from crisp import CRISPConfig
-from data import CLASSES, SyntheticScenes
+from data import SyntheticScenes
 from e2e import CRISPStack, DownstreamConfig, pad_agents
 from finetune import detector_collate
 from heads.occupancy import instance_map
 from pools import scene_config
+from road_users import CLASSES
 
 HW = (40, 48)                                       # non-square dense grid, 1.28 x 1.07 m cells
 
