@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import torch
 
-import downstream
+import stack_eval
 from crisp import CRISPConfig
 from data import CLASSES
 from e2e import CRISPStack, DownstreamConfig
@@ -281,7 +281,7 @@ GRID = (32, 32)                                   # 1.6 m cells
 
 
 def one_agent_record(names, label):
-    """downstream.frame_record of one frame with one agent of class `label`, id 7, at rest at (5, 3) (4 x 2 m):
+    """stack_eval.frame_record of one frame with one agent of class `label`, id 7, at rest at (5, 3) (4 x 2 m):
     its footprint is in the GT occupancy of all 7 frames whatever its class (so the score says whether the
     prediction kept the agent); GT future (5, 4) at all 12 steps; the model's forecast (5, 3.5), 0.5 m off; the
     constant-velocity forecast stays at (5, 3), 1 m off; the model's occupancy is the GT's."""
@@ -298,15 +298,15 @@ def one_agent_record(names, label):
          "traj": torch.tensor([[[[5.0, 3.5]] * 12]]), "mode_scores": torch.ones(1, 1),
          "map": torch.zeros((4,) + GRID, dtype=torch.bool),
          "occ": torch.as_tensor(instance_map(occ_boxes[:5], occ_ids[:5], PR, GRID)), "plan": torch.zeros(6, 2)}
-    return downstream.frame_record(o, s, PR, GRID, 0.5, names)
+    return stack_eval.frame_record(o, s, PR, GRID, 0.5, names)
 
 
 @pytest.mark.parametrize("names", [NUSCENES_CLASSES, CLASSES], ids=["nuscenes", "synthetic"])
 def test_vehicle_group_each_class_alone_decides_motion_and_cv_occupancy(names):
     for label, name in enumerate(names):
         scenes = [[one_agent_record(names, label)]]
-        model = downstream.metrics_on_part(scenes, "uniad", names, "motion", "occ")
-        cv = downstream.metrics_on_part(scenes, "uniad", names, "cv_motion", "cv_occ")
+        model = stack_eval.metrics_on_part(scenes, "uniad", names, "motion", "occ")
+        cv = stack_eval.metrics_on_part(scenes, "uniad", names, "cv_motion", "cv_occ")
         if name in VEHICLES:
             # the agent is the car group's only GT, matched at 0 m: minADE = its ADE; the CV occupancy is its
             # footprint, the GT's: IoU and VPQ 100
