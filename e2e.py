@@ -5,8 +5,10 @@
       -> per tracked agent: its BEV feature at its centre (heads.detect.bev_at), carried with its track
       -> map segmentation (heads.mapseg.MapHead) on B_t^fused
       -> motion forecasting (heads.motion.MotionHead: agent feature + BEV + the map head's probabilities)
-      -> future occupancy (heads.occupancy.OccHead: one mask per tracked vehicle, 5 frames)
-      -> planning (heads.plan.PlanHead: ego query + command over the BEV and the agents)
+      -> future occupancy (heads.occupancy.OccHead: agent feature + its position, one mask per tracked vehicle,
+         5 frames)
+      -> planning (heads.plan.PlanHead: the ego's own query, from the current ego state and the command, over
+         the BEV and the agents)
 
 UniAD trains the chain end to end with track queries; in miniature the heads are trained jointly with the
 backbone on ground-truth agents (teacher forcing: the agent feature is read at each GT box centre, the agent
@@ -25,7 +27,7 @@ from heads.detect import CenterHead, attribute_mask, bev_at, decode, detection_l
 from heads.track import CENTERPOINT_DIST, Tracker
 from heads.mapseg import MapHead, decode_map, map_loss
 from heads.motion import MotionHead, agent_state, motion_loss
-from heads.occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, occ_loss
+from heads.occupancy import OCC_FRAMES, OccHead, agent_masks, decode_occupancy, grid_pos, occ_loss
 from heads.plan import PlanHead, plan_loss
 from targets import MAP_CLASSES, NUSCENES_CLASSES, vehicle_labels
 
@@ -167,15 +169,19 @@ class CRISPStack(nn.Module):
         return Tracker(self.class_names, new_score=self.dc.new_score, miss_score=self.dc.miss_score,
                        match_dist={n: dist[n] for n in self.class_names})
 
-    def _heads(self, bev, xy, state, mask, command):
-        """The heads after detection, on agents at xy (B, A, 2) with box states `state` (B, A, 8)."""
+    def run_heads(self, bev, xy, state, mask, command, ego_state, feat=None):
+        """The heads after detection, on agents at xy (B, A, 2) metres with box states `state` (B, A, 8)
+        (motion.agent_state), mask (B, A) bool (False: padding), command (B,) int64, ego_state (B, 5) the
+        current (vx, vy, ax, ay, yaw_rate). feat (B, A, C): the agents' features; None reads them from the BEV
+        at xy. -> dict(feat (B, A, C), map (B, 4, Hm, Wm) logits, motion (MotionHead's dict), occ (B, A, F, Hm,
+        Wm) logits, plan (B, 6, 2))."""
         pr = self.cfg.pc_range
-        feat = bev_at(bev, xy, pr)                                              # (B, A, C)
+        feat = bev_at(bev, xy, pr) if feat is None else feat                   # (B, A, C)
         map_logits = self.map(bev)                                              # (B, 4, Hm, Wm)
         mot = self.motion(feat, state, bev, pr, mask, map_probs=torch.sigmoid(map_logits))
-        occ_logits = self.occ(feat, bev)                                        # (B, A, F, Hm, Wm)
-        way = self.plan(bev, command, feat, mask)                               # (B, 6, 2)
-        return feat, map_logits, mot, occ_logits, way
+        occ_logits = self.occ(feat, bev, grid_pos(xy, pr))                      # (B, A, F, Hm, Wm)
+        way = self.plan(bev, command, ego_state, feat, mask)                    # (B, 6, 2)
+        return {"feat": feat, "map": map_logits, "motion": mot, "occ": occ_logits, "plan": way}
 
     def loss(self, batch):
         """Joint loss on ground-truth agents (teacher forcing); returns the terms with "loss" the total."""
@@ -183,8 +189,8 @@ class CRISPStack(nn.Module):
         bev = self.detector.crisp.backbone(batch)
         out = {"det": self.detector.loss(batch, self.detector.head(bev))["loss"]}
         boxes, mask = pad_agents(batch["boxes"], (9,))                          # (B, A, 9)
-        _, map_logits, mot, occ_logits, way = self._heads(bev, boxes[..., :2], agent_state(boxes), mask,
-                                                           batch["command"])
+        h = self.run_heads(bev, boxes[..., :2], agent_state(boxes), mask, batch["command"], batch["ego_state"][:, -1])
+        map_logits, mot, occ_logits, way = h["map"], h["motion"], h["occ"], h["plan"]
         out["map"] = map_loss(map_logits, batch["map_masks"][:, :len(MAP_CLASSES)])["loss"]
         fut, _ = pad_agents(batch["future_centres"], (mot["traj"].shape[-2], 2))
         fut_ok, _ = pad_agents(batch["future_valid"], (mot["traj"].shape[-2],))
@@ -226,10 +232,9 @@ class CRISPStack(nn.Module):
             boxes, mask = torch.zeros(1, 1, 9, device=bev.device), torch.zeros(1, 1, dtype=torch.bool, device=bev.device)
         # the tracked agents' features, carried with their tracks (= the BEV feature at the current box)
         feat = tr["feats"][None] if tr["feats"] is not None and len(tr["feats"]) else bev_at(bev, boxes[..., :2], pr)
-        map_logits = self.map(bev)
-        mot = self.motion(feat, agent_state(boxes), bev, pr, mask, map_probs=torch.sigmoid(map_logits))
-        occ_logits = self.occ(feat, bev)[0]                                     # (M, F, Hm, Wm)
-        way = self.plan(bev, batch["command"], feat, mask)[0]
+        h = self.run_heads(bev, boxes[..., :2], agent_state(boxes), mask, batch["command"], batch["ego_state"][:, -1],
+                           feat=feat)
+        map_logits, mot, occ_logits, way = h["map"], h["motion"], h["occ"][0], h["plan"][0]   # occ (M, F, Hm, Wm)
         M = len(tr["boxes"])
         veh = torch.isin(tr["labels"], torch.tensor(self.vehicles, device=tr["labels"].device))
         occ = decode_occupancy(occ_logits[:M][veh], tr["scores"][veh], tr["track_ids"][veh])

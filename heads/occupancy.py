@@ -136,8 +136,9 @@ class OccHead(nn.Module):
             (query_to_occ_feat, :264) -> embeddings (B, A, F, hidden);
     mask logit[b, a, f] = <agent embed[b, a, f], pixel embed[b, f]> + bias  (:267, einsum bqc,bchw).
 
-    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2) or None) -> (B, A, F, Ho, Wo).
-    agent_pos: the agents' centres in grid coordinates (grid_pos); None reads as the grid centre for all.
+    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2)) -> (B, A, F, Ho, Wo).
+    agent_pos: the agents' centres in grid coordinates (grid_pos). Required: the BEV feature at an agent does
+    not say where the agent is, so without it every agent's mask would be placed alike.
     """
 
     def __init__(self, dim, out_hw, n_frames=OCC_FRAMES, hidden=32, n_freq=5):
@@ -158,15 +159,14 @@ class OccHead(nn.Module):
         self.register_buffer("pix_code", fourier(torch.stack([xs, ys], -1), n_freq).permute(2, 0, 1),
                              persistent=False)                                     # (4 n_freq, Ho, Wo)
 
-    def forward(self, agent_feat, bev, agent_pos=None):
+    def forward(self, agent_feat, bev, agent_pos):
         B, A = agent_feat.shape[:2]
         if bev.dim() != 4 or bev.shape[1] != self.dim or agent_feat.shape != (bev.shape[0], A, self.dim):
             raise ValueError(f"OccHead: expected agent_feat (B, A, {self.dim}) and bev (B, {self.dim}, H, W), got "
                              f"{tuple(agent_feat.shape)} and {tuple(bev.shape)}")
-        if agent_pos is None:
-            agent_pos = agent_feat.new_zeros(B, A, 2)
-        if agent_pos.shape != (B, A, 2):
-            raise ValueError(f"OccHead: expected agent_pos (B, A, 2) = ({B}, {A}, 2), got {tuple(agent_pos.shape)}")
+        if not torch.is_tensor(agent_pos) or agent_pos.shape != (B, A, 2):
+            raise ValueError(f"OccHead: expected agent_pos (B, A, 2) = ({B}, {A}, 2), got "
+                             f"{tuple(agent_pos.shape) if torch.is_tensor(agent_pos) else type(agent_pos).__name__}")
         state, states = self.base(bev), []
         for block in self.blocks:
             state = state + block(state)                                           # (B, hidden, H, W)

@@ -42,20 +42,30 @@ def _mlp(cin, hidden, cout):
 
 
 class PlanHead(nn.Module):
-    """An ego query plus the command's embedding (UniAD's navi_embed, planning_head.py:51,166-168) attends
-    over the BEV cells (UniAD: a 3-layer transformer decoder over the BEV plus its positional encoding,
-    :63-64,173-188) and, when given, over the agents (UniAD reaches them through its motion queries); an
-    MLP gives steps x 2 offsets that are cumulated (:190-191). A learned null agent is always attendable,
-    so a sample without agents is well defined."""
+    """UniAD's planner in miniature. The query is the ego's own: UniAD's planner reads the ego's track query
+    (the SDC query, supervised with the ego's box and velocity; the CAN bus enters its BEV) and fuses it with
+    the command's embedding by concatenation and Linear-LayerNorm-ReLU (planning_head.py:66-70,160-170). Here
+    the ego's query is built from the ego state itself: an MLP of the current (vx, vy, ax, ay, yaw_rate)
+    (data.py's ego_state at the current frame), concatenated with the command's embedding (navi_embed,
+    :51,166) and fused the same way. It attends over the BEV cells (UniAD: a 3-layer transformer decoder over
+    the BEV plus its positional encoding, :63-64,173-188) and, when given, over the agents (UniAD reaches them
+    through its motion queries); an MLP gives steps x 2 offsets that are cumulated (:190-191). A learned null
+    agent is always attendable, so a sample without agents is well defined. EgoStatusMLP below reads the same
+    ego state and command without the sensors: the shortcut baseline.
 
-    def __init__(self, dim, steps=6, n_commands=3, hidden=64, layers=2, heads=4):
+    forward(bev (B, dim, H, W), command (B,) int64, ego_state (B, state_dim), agent_feat (B, A, dim) or None,
+    agent_mask (B, A) bool or None (all real)) -> waypoints (B, steps, 2)."""
+
+    def __init__(self, dim, steps=6, n_commands=3, state_dim=5, hidden=64, layers=2, heads=4):
         super().__init__()
-        if steps < 1 or n_commands < 1 or dim < 1 or hidden % heads:
-            raise ValueError(f"PlanHead: expected steps, n_commands, dim >= 1 and hidden divisible by heads, "
-                             f"got steps={steps}, n_commands={n_commands}, dim={dim}, hidden={hidden}, heads={heads}")
-        self.dim, self.steps, self.n_commands = dim, steps, n_commands
-        self.ego_query = nn.Parameter(torch.randn(hidden) * 0.02)
+        if steps < 1 or n_commands < 1 or dim < 1 or state_dim < 1 or hidden % heads:
+            raise ValueError(f"PlanHead: expected steps, n_commands, dim, state_dim >= 1 and hidden divisible by "
+                             f"heads, got steps={steps}, n_commands={n_commands}, dim={dim}, state_dim={state_dim}, "
+                             f"hidden={hidden}, heads={heads}")
+        self.dim, self.steps, self.n_commands, self.state_dim = dim, steps, n_commands, state_dim
+        self.ego_embed = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
         self.navi_embed = nn.Embedding(n_commands, hidden)
+        self.fuser = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.LayerNorm(hidden), nn.ReLU())
         self.bev_proj = nn.Linear(dim, hidden)
         self.bev_pos = nn.Sequential(nn.Linear(2, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
         self.agent_proj = nn.Linear(dim, hidden)
@@ -67,12 +77,16 @@ class PlanHead(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(hidden) for _ in range(3 * layers))
         self.reg = _mlp(hidden, hidden, steps * 2)
 
-    def forward(self, bev, command, agent_feat=None, agent_mask=None):
+    def forward(self, bev, command, ego_state, agent_feat=None, agent_mask=None):
         if bev.dim() != 4 or bev.shape[1] != self.dim:
             raise ValueError(f"bev: expected (B, {self.dim}, H, W), got {tuple(bev.shape)}")
         B, _, H, W = bev.shape
         _check_finite("bev", bev)
         _check_command(command, B, self.n_commands)
+        if not torch.is_tensor(ego_state) or ego_state.shape != (B, self.state_dim):
+            raise ValueError(f"ego_state: expected ({B}, {self.state_dim}) (vx, vy, ax, ay, yaw_rate), got "
+                             f"{tuple(ego_state.shape) if torch.is_tensor(ego_state) else type(ego_state).__name__}")
+        _check_finite("ego_state", ego_state)
         if agent_feat is None and agent_mask is not None:
             raise ValueError("agent_mask given without agent_feat")
         if agent_feat is not None:
@@ -94,7 +108,9 @@ class PlanHead(nn.Module):
         if agent_feat is not None:
             agents = torch.cat([self.null_agent.expand(B, 1, -1), self.agent_proj(agent_feat)], 1)  # (B, 1+A, hidden)
             pad = torch.cat([torch.zeros(B, 1, dtype=torch.bool, device=bev.device), ~agent_mask], 1)
-        q = (self.ego_query + self.navi_embed(command))[:, None]                       # (B, 1, hidden)
+        # the ego query: [ego state embedding, command embedding] -> Linear-LayerNorm-ReLU (UniAD's mlp_fuser)
+        ego = self.ego_embed(ego_state.to(bev.dtype))                                    # (B, hidden)
+        q = self.fuser(torch.cat([ego, self.navi_embed(command)], -1))[:, None]          # (B, 1, hidden)
         for i, attn in enumerate(self.bev_attn):
             q = self.norms[3 * i](q + attn(q, tokens, tokens, need_weights=False)[0])
             if agent_feat is not None:

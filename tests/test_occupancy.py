@@ -96,12 +96,18 @@ def test_head_shapes_gradients_and_agent_independence():
         b = head(feat2, bev, pos)
     assert torch.equal(a[:, [0, 2]], b[:, [0, 2]]) and not torch.allclose(a[:, 1], b[:, 1])
     with pytest.raises(ValueError, match="agent_feat"):
-        head(torch.randn(2, 3, 5), bev)
+        head(torch.randn(2, 3, 5), bev, pos)
+    with pytest.raises(ValueError, match="agent_pos"):
+        head(feat, bev, pos[:, :2])
+    with pytest.raises(ValueError, match="agent_pos"):
+        head(feat, bev, None)
+    with pytest.raises(TypeError):
+        head(feat, bev)                                            # the position is not optional
 
 
 def test_head_and_loss_with_no_agents():
     head = OccHead(dim=8, out_hw=(12, 20), hidden=8)
-    out = head(torch.randn(2, 0, 8), torch.randn(2, 8, 6, 10))
+    out = head(torch.randn(2, 0, 8), torch.randn(2, 8, 6, 10), torch.zeros(2, 0, 2))
     assert out.shape == (2, 0, OCC_FRAMES, 12, 20)
     loss = occ_loss(out, torch.zeros(out.shape, dtype=torch.bool), torch.zeros(2, 0, dtype=torch.bool),
                     torch.ones(2, OCC_FRAMES, dtype=torch.bool))

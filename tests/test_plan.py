@@ -202,38 +202,61 @@ def head_inputs(B=2, C=16, A=5):
     return bev, agents, mask
 
 
+EGO = torch.tensor([[8.0, 0.1, 0.5, 0.0, 0.02], [3.0, -0.2, -1.0, 0.3, -0.1]])   # (vx, vy, ax, ay, yaw_rate)
+
+
 def test_plan_head_shapes_padding_command_and_gradients():
     torch.manual_seed(0)
     head = plan.PlanHead(16, steps=6, hidden=32).eval()
     bev, agents, mask = head_inputs()
     cmd = torch.tensor([0, 2])
-    out = head(bev, cmd, agents, mask)
+    out = head(bev, cmd, EGO, agents, mask)
     assert out.shape == (2, 6, 2)
-    assert head(bev, cmd).shape == (2, 6, 2)
+    assert head(bev, cmd, EGO).shape == (2, 6, 2)
     # padded agents do not matter, a valid one does
     moved = agents.detach().clone()
     moved[:, 2:] += 5.0
     moved[1, 1] += 5.0
-    assert torch.allclose(head(bev, cmd, moved, mask), out, atol=1e-6)
+    assert torch.allclose(head(bev, cmd, EGO, moved, mask), out, atol=1e-6)
     moved[0, 0] += 5.0
-    assert not torch.allclose(head(bev, cmd, moved, mask)[0], out[0], atol=1e-4)
+    assert not torch.allclose(head(bev, cmd, EGO, moved, mask)[0], out[0], atol=1e-4)
     # the command changes the plan
-    assert not torch.allclose(head(bev, torch.tensor([1, 1]), agents, mask), out, atol=1e-4)
+    assert not torch.allclose(head(bev, torch.tensor([1, 1]), EGO, agents, mask), out, atol=1e-4)
     out.sum().backward()
     assert bev.grad.abs().sum() > 0
     assert agents.grad[0, :2].abs().sum() > 0 and agents.grad[1, 0].abs().sum() > 0
     assert agents.grad[0, 2:].abs().sum() == 0 and agents.grad[1, 1:].abs().sum() == 0
     # a sample whose agents are all padding is well defined (the null agent)
-    assert torch.isfinite(head(bev, cmd, agents, torch.zeros(2, 5, dtype=torch.bool))).all()
+    assert torch.isfinite(head(bev, cmd, EGO, agents, torch.zeros(2, 5, dtype=torch.bool))).all()
+
+
+def test_plan_head_reads_the_ego_state():
+    """The ego's own query: changing only one sample's ego state changes that sample's plan, and not the
+    other's; every ego-state field reaches the plan (a gradient through the query)."""
+    torch.manual_seed(0)
+    head = plan.PlanHead(16, steps=6, hidden=32).eval()
+    bev, agents, mask = head_inputs()
+    cmd = torch.tensor([2, 2])
+    out = head(bev, cmd, EGO, agents, mask)
+    for k in range(5):
+        ego = EGO.clone()
+        ego[0, k] += 2.0
+        got = head(bev, cmd, ego, agents, mask)
+        assert (got[0] - out[0]).abs().max() > 1e-3, k
+        assert torch.equal(got[1], out[1]), k
+    ego = EGO.clone().requires_grad_(True)
+    head(bev, cmd, ego, agents, mask).sum().backward()
+    assert (ego.grad.abs() > 0).all()
 
 
 def test_heads_cumulate_offsets():
     # with the last layer's weights zeroed, its bias is the per-step offset: the waypoints are its cumsum
-    for model, args in ((plan.PlanHead(16, hidden=32), head_inputs()[:1]), (plan.EgoStatusMLP(), (torch.randn(2, 5),))):
+    for model, args in ((plan.PlanHead(16, hidden=32), (head_inputs()[0], torch.tensor([0, 1]), EGO)),
+                        (plan.EgoStatusMLP(), (torch.randn(2, 5), torch.tensor([0, 1])))):
         with torch.no_grad():
             model.reg[-1].weight.zero_()
             model.reg[-1].bias.copy_(torch.tensor([1.0, -0.5] * 6))
-        out = model(*args, torch.tensor([0, 1]))
+        out = model(*args)
         expect = torch.stack([torch.arange(1, 7) * 1.0, torch.arange(1, 7) * -0.5], -1)
         assert torch.allclose(out, expect.expand(2, 6, 2))
 
@@ -258,18 +281,26 @@ def test_plan_head_bad_inputs():
     head = plan.PlanHead(16, hidden=32)
     bev, agents, mask = head_inputs()
     with pytest.raises(ValueError):
-        head(bev, torch.tensor([0, 3]))                               # command out of range
+        head(bev, torch.tensor([0, 3]), EGO)                          # command out of range
     with pytest.raises(ValueError):
-        head(bev, torch.tensor([0.0, 1.0]))                           # not an index
+        head(bev, torch.tensor([0.0, 1.0]), EGO)                      # not an index
     with pytest.raises(ValueError):
-        head(bev, torch.tensor([0]))                                  # batch mismatch
+        head(bev, torch.tensor([0]), EGO)                             # batch mismatch
     with pytest.raises(ValueError):
-        head(bev.detach() * float("nan"), torch.tensor([0, 1]))
+        head(bev.detach() * float("nan"), torch.tensor([0, 1]), EGO)
     with pytest.raises(ValueError):
-        head(bev[:, :8], torch.tensor([0, 1]))                        # channels
+        head(bev[:, :8], torch.tensor([0, 1]), EGO)                   # channels
     with pytest.raises(ValueError):
-        head(bev, torch.tensor([0, 1]), agents, mask[:, :4])
+        head(bev, torch.tensor([0, 1]), EGO, agents, mask[:, :4])
     with pytest.raises(ValueError):
-        head(bev, torch.tensor([0, 1]), None, mask)
+        head(bev, torch.tensor([0, 1]), EGO, None, mask)
+    with pytest.raises(ValueError, match="ego_state"):
+        head(bev, torch.tensor([0, 1]), EGO[:, :4])                   # (vx, vy, ax, ay) only
+    with pytest.raises(ValueError, match="ego_state"):
+        head(bev, torch.tensor([0, 1]), EGO[:1])
+    with pytest.raises(ValueError, match="ego_state"):
+        head(bev, torch.tensor([0, 1]), EGO * float("nan"))
+    with pytest.raises(ValueError, match="ego_state"):
+        head(bev, torch.tensor([0, 1]), None)
     with pytest.raises(ValueError):
         plan.PlanHead(16, steps=0)
