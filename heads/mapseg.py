@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from targets import MAP_CLASSES, MAP_LAYERS
 
 MAP_BIAS = -2.19          # sigmoid(-2.19) ~ 0.1 initial foreground probability (CenterPoint / focal-loss prior)
-BCE_WEIGHT = 1.0          # ours: the per-pixel term that stands in for the queries' classification loss
+FOCAL_WEIGHT = 2.0        # UniAD's map head: FocalLoss, loss_weight 2.0, gamma 2.0 (cfg2:305-310)
+FOCAL_GAMMA = 2.0
 DICE_WEIGHT = 2.0         # UniAD's mask loss: DiceLoss, loss_weight 2.0 (cfg2:313)
 DICE_EPS = 1e-6           # UniAD's DiceLoss default eps (losses/dice_loss.py:27)
 MAP_THRESH = 0.5          # UniAD's drivable rule, mask prob > 0.5 (panseg_head.py:1220)
@@ -61,11 +62,18 @@ def _check_masks(x, name, n_classes=len(MAP_CLASSES)):
 
 
 def map_loss(logits, masks):
-    """logits (B, 4, H, W), masks (B, 4, H, W) bool -> dict(loss, bce, dice).
+    """logits (B, 4, H, W), masks (B, 4, H, W) bool -> dict(loss, focal, dice). Panoptic SegFormer's terms
+    (UniAD cfg2:305-313): focal 2.0 and Dice 2.0, on dense per-class masks instead of matched queries.
 
-    bce  = mean over b, c, pixels of BCE(logit, mask)
-    dice = mean over (b, c) of 1 - 2 sum(p t) / (sum(p^2) + eps + sum(t^2) + eps), p = sigmoid(logit)
-    loss = BCE_WEIGHT bce + DICE_WEIGHT dice = 1.0 bce + 2.0 dice
+    focal = sum over classes c of the mean over b and pixels of (1 - p_t)^2 BCE(logit, t),
+            p_t = p where t else 1 - p, p = sigmoid(logit)
+            (BEVFusion's dense map loss, heads/segm/vanilla.py: gamma 2, no alpha, per-class mean, summed.
+            UniAD's focal scores its queries' classes, with alpha 0.25 and over the matched positives; per
+            pixel, an alpha of 0.25 would weight the rare line pixels 1/3 as much as the background)
+    dice  = mean over the (b, c) with a non-empty mask of 1 - 2 sum(p t) / (sum(p^2) + eps + sum(t^2) + eps)
+            (UniAD's DiceLoss, losses/dice_loss.py:9-22, averaged over the GT masks, avg_factor = their count,
+            panseg_head.py:900-917; 0 when no mask is non-empty)
+    loss  = FOCAL_WEIGHT focal + DICE_WEIGHT dice = 2 focal + 2 dice
     """
     _check_masks(logits, "map_loss logits")
     if masks.shape != logits.shape:
@@ -74,13 +82,16 @@ def map_loss(logits, masks):
     if not torch.isfinite(logits).all():
         raise ValueError("map_loss: logits contain NaN or inf")
     t = masks.to(logits.dtype)
-    bce = F.binary_cross_entropy_with_logits(logits, t)
-    p = logits.sigmoid().flatten(2)                                                # (B, 4, H W)
-    t = t.flatten(2)
+    p = logits.sigmoid()
+    p_t = p * t + (1 - p) * (1 - t)
+    bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")
+    focal = ((1 - p_t) ** FOCAL_GAMMA * bce).mean((0, 2, 3)).sum()
+    p, t = p.flatten(2), t.flatten(2)                                              # (B, 4, H W)
     # UniAD's DiceLoss (losses/dice_loss.py:9-22): V-Net form, squared sums in the denominator
     d = 2 * (p * t).sum(-1) / ((p * p).sum(-1) + DICE_EPS + (t * t).sum(-1) + DICE_EPS)   # (B, 4)
-    dice = (1 - d).mean()
-    return {"loss": BCE_WEIGHT * bce + DICE_WEIGHT * dice, "bce": bce, "dice": dice}
+    present = masks.flatten(2).any(-1)                                             # (B, 4): the GT masks
+    dice = (1 - d)[present].sum() / present.sum().clamp(min=1)
+    return {"loss": FOCAL_WEIGHT * focal + DICE_WEIGHT * dice, "focal": focal, "dice": dice}
 
 
 @torch.no_grad()

@@ -1,5 +1,7 @@
 """mapseg.py: head shapes and gradients, the loss against a float64 transcription, decoding, and UniAD's map IoU
 on hand-drawn masks (the lanes union, absent classes, sum inter / sum union over the set)."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -26,22 +28,72 @@ def test_head_shapes_and_gradients_on_a_non_square_grid():
         head(torch.randn(2, 5, 24, 40))
 
 
+def naive_map_loss(x, t):
+    """Focal (gamma 2, no alpha; per class the mean over samples and pixels, summed over classes) and Dice
+    (V-Net form, eps 1e-6 twice, averaged over the non-empty masks), weights 2 and 2, float64 loops."""
+    B, C, H, W = x.shape
+    focal, dice, n = 0.0, 0.0, 0
+    for c in range(C):
+        s = 0.0
+        for b in range(B):
+            for i in range(H):
+                for j in range(W):
+                    p, y = 1 / (1 + np.exp(-x[b, c, i, j])), float(t[b, c, i, j])
+                    pt = p if y else 1 - p
+                    s += (1 - pt) ** 2 * -np.log(pt)
+        focal += s / (B * H * W)
+        for b in range(B):
+            if t[b, c].any():
+                p = 1 / (1 + np.exp(-x[b, c]))
+                dice += 1 - 2 * (p * t[b, c]).sum() / ((p ** 2).sum() + 1e-6 + t[b, c].sum() + 1e-6)
+                n += 1
+    dice = dice / n if n else 0.0
+    return 2 * focal + 2 * dice, focal, dice
+
+
 def test_map_loss_matches_transcription():
     rng = np.random.default_rng(0)
     x = rng.normal(0, 2, (2, 4, 3, 5))
     t = rng.random(x.shape) < 0.3
-    t[1, 2] = False                                                # an empty class: Dice 1 - 0
+    t[1, 2] = False                                                # an empty mask: no Dice term
+    t[0, 3] = False
     got = map_loss(torch.tensor(x), torch.tensor(t))
-    p = 1 / (1 + np.exp(-x))
-    bce = np.mean(-(t * np.log(p) + (1 - t) * np.log(1 - p)))
-    dice = np.mean([1 - 2 * (p[b, c] * t[b, c]).sum() / ((p[b, c] ** 2).sum() + 1e-6 + t[b, c].sum() + 1e-6)
-                    for b in range(2) for c in range(4)])
-    assert abs(got["bce"].item() - bce) < 1e-12 and abs(got["dice"].item() - dice) < 1e-12
-    assert abs(got["loss"].item() - (bce + 2 * dice)) < 1e-12
+    want = naive_map_loss(x, t)
+    for key, w in zip(("loss", "focal", "dice"), want):
+        assert abs(got[key].item() - w) < 1e-12, key
+    # no mask anywhere: Dice 0, the focal term alone; a sure, right prediction costs about nothing
+    none = np.zeros_like(t)
+    assert map_loss(torch.tensor(x), torch.tensor(none))["dice"].item() == 0.0
+    assert abs(map_loss(torch.tensor(x), torch.tensor(none))["loss"].item() - naive_map_loss(x, none)[0]) < 1e-12
+    sure = torch.tensor(np.where(t, 30.0, -30.0))
+    assert map_loss(sure, torch.tensor(t))["loss"].item() < 1e-5           # Dice eps: 2e-6 / (2 sum t)
     with pytest.raises(ValueError, match="shape"):
         map_loss(torch.tensor(x), torch.tensor(t[:, :, :2]))
     with pytest.raises(ValueError, match="NaN"):
         map_loss(torch.full((1, 4, 2, 2), float("nan")), torch.zeros(1, 4, 2, 2, dtype=torch.bool))
+
+
+def test_focal_term_favours_the_rare_positives_over_bce():
+    """Why focal: a line class at 1 % of the pixels, predicted at the prior (0.1 everywhere). Relative to its
+    push on the easy background, the focal term pulls the positives up 40 times harder than a plain BCE."""
+    t = torch.zeros(1, 4, 20, 50, dtype=torch.bool)
+    t[0, 2, 10, :10] = True                                        # 10 of 1000 pixels
+
+    def pull_over_push(loss_fn):
+        x = torch.full(t.shape, -2.19, dtype=torch.float64, requires_grad=True)
+        loss_fn(x).backward()
+        g = x.grad[0, 2]
+        return (-g[t[0, 2]].sum() / g[~t[0, 2]].sum()).item()
+
+    focal = pull_over_push(lambda x: map_loss(x, t)["focal"])
+    bce = pull_over_push(lambda x: torch.nn.functional.binary_cross_entropy_with_logits(x, t.double()))
+    # d/dx of BCE: p - t; of the focal term (gamma 2): (1-p)^3 - 2 p (1-p)^2 log p at a positive, and
+    # p^3 - 2 (1-p) p^2 log(1-p) at a negative (times 1 / pixels, which cancels)
+    p = 1 / (1 + math.exp(2.19))
+    assert bce == pytest.approx(10 * (1 - p) / (990 * p), rel=1e-9)
+    pos, neg = (1 - p) ** 3 - 2 * p * (1 - p) ** 2 * math.log(p), p ** 3 - 2 * (1 - p) * p ** 2 * math.log(1 - p)
+    assert focal == pytest.approx(10 * pos / (990 * neg), rel=1e-9)
+    assert focal > 30 * bce
 
 
 def test_decode_map_is_sigmoid_above_half():
