@@ -119,7 +119,7 @@ class CRISPDetector(nn.Module):
 
 @dataclass
 class DownstreamConfig:
-    down_hw: Tuple[int, int] = (64, 64)   # map / occupancy / collision grid over pc_range (tiny: 0.8 m cells)
+    map_hw: Tuple[int, int] = (64, 64)    # map / occupancy / collision grid over pc_range (tiny: 0.8 m cells)
     w_map: float = 1.0
     w_motion: float = 0.1                 # the motion loss is in metres (ADE of 6 s futures): scaled to ~1
     w_occ: float = 1.0
@@ -155,9 +155,9 @@ class CRISPStack(nn.Module):
         self.cfg, self.dc, self.class_names = cfg, dc, tuple(class_names)
         self.vehicles = vehicle_labels(class_names)
         self.detector = CRISPDetector(cfg, class_names=class_names)
-        self.map = MapHead(cfg.dim, dc.down_hw, n_classes=len(MAP_CLASSES))
+        self.map = MapHead(cfg.dim, dc.map_hw, n_classes=len(MAP_CLASSES))
         self.motion = MotionHead(cfg.dim, map_dim=len(MAP_CLASSES))
-        self.occ = OccHead(cfg.dim, dc.down_hw, n_frames=OCC_FRAMES)
+        self.occ = OccHead(cfg.dim, dc.map_hw, n_frames=OCC_FRAMES)
         self.plan = PlanHead(cfg.dim)
 
     def load_pretrained(self, path):
@@ -204,7 +204,7 @@ class CRISPStack(nn.Module):
             a = int(mask[b].sum())
             if a:
                 m = agent_masks(batch["occ_boxes"][b][:OCC_FRAMES], batch["occ_ids"][b][:OCC_FRAMES], ids[b, :a],
-                                pr, dc.down_hw)
+                                pr, dc.map_hw)
                 tgt[b, :a] = torch.as_tensor(m, device=bev.device)
         out["occ"] = occ_loss(occ_logits, tgt, veh, batch["occ_valid"][:, :OCC_FRAMES])["loss"]
         out["plan"] = plan_loss(way, batch["ego_future"], batch["ego_future_valid"])["loss"]

@@ -41,7 +41,7 @@ def test_pad_agents_pads_and_masks():
 def test_stack_loss_is_finite_and_reaches_every_head(scene, one_thread):
     cfg, scenes = scene
     torch.manual_seed(0)
-    model = CRISPStack(cfg, CLASSES, DownstreamConfig(down_hw=HW))
+    model = CRISPStack(cfg, CLASSES, DownstreamConfig(map_hw=HW))
     batch = detector_collate([scenes[0][0], scenes[1][2]])
     out = model.loss(batch)
     assert set(out) == {"det", "map", "motion", "occ", "plan", "loss"}
@@ -57,7 +57,7 @@ def test_a_scene_runs_in_time_order_with_stable_ids(scene, one_thread):
     the metric inputs, and a frame out of order is refused."""
     cfg, scenes = scene
     torch.manual_seed(0)
-    model = CRISPStack(cfg, CLASSES, DownstreamConfig(down_hw=HW, score_thresh=0.0, new_score=0.0,
+    model = CRISPStack(cfg, CLASSES, DownstreamConfig(map_hw=HW, score_thresh=0.0, new_score=0.0,
                                                                 miss_score=0.0))
     recs = downstream.run_scenes(model, scenes[0], [list(range(len(scenes[0])))], 0.5)
     assert len(recs) == 1 and len(recs[0]) == len(scenes[0])

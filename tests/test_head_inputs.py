@@ -340,7 +340,7 @@ CFG = CRISPConfig.preset("tiny", dim=C, bev_h=BEV_HW[0], bev_w=BEV_HW[1], pc_ran
 @pytest.fixture(scope="module")
 def stack():
     torch.manual_seed(0)
-    return CRISPStack(CFG, CLASSES, DownstreamConfig(down_hw=MAP_HW)).eval()
+    return CRISPStack(CFG, CLASSES, DownstreamConfig(map_hw=MAP_HW)).eval()
 
 
 def stack_inputs():
