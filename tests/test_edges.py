@@ -101,7 +101,7 @@ def continues_track(tracker, label, back):
 
 @pytest.mark.parametrize("names", [NUSCENES_CLASSES, CLASSES], ids=["nuscenes", "synthetic"])
 def test_stack_tracker_match_distance_per_class(names):
-    stack = CRISPStack(CRISPConfig.preset("tiny"), names, DownstreamConfig(down_hw=(8, 8)))
+    stack = CRISPStack(CRISPConfig.preset("tiny"), names, DownstreamConfig(map_hw=(8, 8)))
     trackers = [stack.tracker()] + ([Tracker(names)] if names == CLASSES else [])   # and the CenterPoint default
     for tracker in trackers:
         for label, name in enumerate(names):
@@ -335,7 +335,7 @@ def test_stack_occupancy_keeps_each_vehicle_class_alone(names, monkeypatch, one_
     is the track's id everywhere if its class is kept, -1 everywhere if not."""
     torch.manual_seed(0)
     cfg = CRISPConfig.preset("tiny")
-    model = CRISPStack(cfg, names, DownstreamConfig(down_hw=(8, 10))).eval()
+    model = CRISPStack(cfg, names, DownstreamConfig(map_hw=(8, 10))).eval()
     bev = torch.randn(1, cfg.dim, cfg.bev_h, cfg.bev_w)
     monkeypatch.setattr(model.detector.crisp, "backbone", lambda batch: bev)
     with torch.no_grad():
