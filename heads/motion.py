@@ -26,6 +26,14 @@ MOTION_GROUPS = {"car": (0, 1, 3), "pedestrian": (2,)}
 MOTION_MAP_DIST_TH = 1.0              # nuscenes_eval_motion.py:583-585: centre < 1 m and FDE < 2 m
 TRAJ_DIST_TH = 2.0                    # the FDE gate of the "motion_map" and "epa" matchings
 EPA_FP_WEIGHT = 0.5                   # nuscenes_eval_motion.py:666
+# evaluation range per group, m: MotionEval filters predictions and GT alike (nuscenes_eval_motion.py:449-454,
+# the devkit's filter_eval_boxes: BEV distance to the ego < range, then GT with num_pts == 0 dropped) with the
+# class_range of UniAD's eval_detection_configs (nuscenes_e2e_dataset.py:1198-1200; mmdet3d's NuScenesDataset
+# default, the devkit's detection_cvpr_2019) looked up by the MOTION name (load_gt / load_prediction with
+# category_convert_type='motion_category', eval_utils.py:387-390, 482-483): every vehicle is "car" there, so a
+# bicycle counts to 50 m, not the detection's 40 m; and no box is named bicycle or motorcycle, so the bike-rack
+# filter never applies
+MOTION_RANGE = {"car": 50.0, "pedestrian": 40.0}
 
 
 def _finite(name, t):
@@ -299,14 +307,50 @@ def _curve(scores, tp, errs, n_gt):
     return {k: calc_tp(md, k) for k in errs}
 
 
-def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0):
+def _point_counts(d, n, i):
+    """gts[i]'s num_pts as int64 (n,) (LiDAR + radar points per GT box), or None where it has none."""
+    if "num_pts" not in d:
+        return None
+    c = _np(d["num_pts"])
+    c = c.reshape(0) if n == 0 and c.size == 0 else c
+    if c.shape != (n,):
+        raise ValueError(f"gts[{i}]['num_pts']: expected shape ({n},) (one count per GT box), got {c.shape}")
+    if c.dtype == bool or not np.issubdtype(c.dtype, np.number) or \
+            not (np.isfinite(c) & (c >= 0) & (c == np.round(c))).all():
+        raise ValueError(f"gts[{i}]['num_pts']: expected integer point counts >= 0, got {c.tolist()}")
+    return c.astype(np.int64)
+
+
+def _keep(e, m):
+    return {k: v[m] for k, v in e.items()}
+
+
+def _group_ranges(groups, group_range=None):
+    """{group: evaluation range (m)}: group_range, else MOTION_RANGE by group name; a group in neither, or a range
+    that is not a positive number, is refused."""
+    table = dict(MOTION_RANGE if group_range is None else group_range)
+    missing = [n for n in groups if n not in table]
+    if missing:
+        raise ValueError(f"no motion evaluation range for groups {missing} (known: {sorted(table)}): pass "
+                         f"group_range {{group: metres}}")
+    bad = {n: table[n] for n in groups if not (np.isscalar(table[n]) and float(table[n]) > 0)}
+    if bad:
+        raise ValueError(f"group_range: expected ranges > 0 m, got {bad}")
+    return {n: float(table[n]) for n in groups}
+
+
+def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_range=None):
     """UniAD's motion metrics (datasets/eval_utils/nuscenes_eval_motion.py MotionEval, eval_utils.py accumulate /
     accumulate_motion, metric_utils.py), per class group.
 
     preds: list over samples of dict(boxes (N, 9) (x, y used), scores (N,), labels (N,), traj (N, K, T, 2)
     absolute ego-frame positions, mode_scores (N, K) optional, unused by the metrics: UniAD takes the min over
-    modes); gts: list of dict(boxes (G, 9), labels (G,), future (G, T, 2), future_valid (G, T)); T equal
-    throughout. groups {name: labels}, default MOTION_GROUPS; every label must belong to one group.
+    modes); gts: list of dict(boxes (G, 9), labels (G,), future (G, T, 2), future_valid (G, T), and optional
+    num_pts (G,) LiDAR + radar points per box, as the nuScenes reader gives); T equal throughout. groups {name:
+    labels}, default MOTION_GROUPS; every label must belong to one group.
+    First, as MotionEval's filter_eval_boxes (MOTION_RANGE): predictions and GT at BEV distance from the ego >=
+    their group's range are dropped (group_range {group: metres}, default MOTION_RANGE by group name), and, where
+    the GT carries num_pts, GT boxes with num_pts == 0. Everything below counts the boxes that remain.
     Per group and for each of UniAD's three matchings (nuscenes_e2e_dataset.py:1213-1226):
       "standard":   centre distance < dist_th (2 m, the detection config's dist_th_tp);
       "motion_map": centre < 1 m and traj_fde < 2 m (evaluate_motion, nuscenes_eval_motion.py:575-638);
@@ -332,6 +376,7 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0):
             if lab in label_group:
                 raise ValueError(f"groups: label {lab} in both {label_group[lab]!r} and {name!r}")
             label_group[int(lab)] = name
+    rng = _group_ranges(groups, group_range)
     G_, T = _check(gts, "gts", ("boxes", "labels", "future", "future_valid"), None)
     P_, _ = _check(preds, "preds", ("boxes", "scores", "labels", "traj"), T)
     for what, items in (("preds", P_), ("gts", G_)):
@@ -339,6 +384,13 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0):
             bad = sorted(set(e["labels"].tolist()) - set(label_group))
             if bad:
                 raise ValueError(f"{what}[{i}]: labels {bad} belong to no group (groups: {groups})")
+    counts = [_point_counts(d, len(e["labels"]), i) for i, (d, e) in enumerate(zip(gts, G_))]
+
+    def near(e):                                        # filter_eval_boxes: ego_dist < range of the group
+        r = np.array([rng[label_group[int(lab)]] for lab in e["labels"]], np.float64)
+        return np.hypot(e["boxes"][:, 0], e["boxes"][:, 1]) < r
+    P_ = [_keep(p, near(p)) for p in P_]
+    G_ = [_keep(g, near(g) & (True if c is None else c != 0)) for g, c in zip(G_, counts)]
     variants = {"standard": (dist_th, None), "motion_map": (MOTION_MAP_DIST_TH, TRAJ_DIST_TH),
                 "epa": (dist_th, TRAJ_DIST_TH)}
     out = {v: {} for v in variants}

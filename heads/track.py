@@ -316,6 +316,18 @@ def _frame(d, what, n_classes, scores):
     return xyz, lab.astype(np.int64), ids, s
 
 
+def _point_counts(c, n, what):
+    """A frame's num_pts (LiDAR + radar points per GT box) -> int64 (n,), checked."""
+    c = to_numpy(c)
+    c = c.reshape(0) if n == 0 and c.size == 0 else c
+    if c.shape != (n,):
+        raise ValueError(f"{what}['num_pts']: expected shape ({n},) (one count per GT box), got {c.shape}")
+    if c.dtype == bool or not np.issubdtype(c.dtype, np.number) or \
+            not (np.isfinite(c) & (c >= 0) & (c == np.round(c))).all():
+        raise ValueError(f"{what}['num_pts']: expected integer point counts >= 0, got {c.tolist()}")
+    return c.astype(np.int64)
+
+
 def _interpolate(frames, times):
     """loaders.interpolate_tracks: in every frame strictly inside a track's span that lacks it, a box at
     (1 - r) left + r right with r = (t_right - t) / (t_right - t_left) (loaders.py:85: the weight that
@@ -352,9 +364,13 @@ def _scene(pred, gt, si, n_classes, rng):
     mean box score of the filtered boxes (loaders.py:142-154), then GT and predictions interpolated."""
     if len(pred) != len(gt) or not gt:
         raise ValueError(f"scene {si}: expected the same number (>= 1) of pred and gt frames, got {len(pred)}, {len(gt)}")
-    times = [g.get("timestamp", f) for f, g in enumerate(gt)]
-    if any(not b > a for a, b in zip(times, times[1:])):
-        raise ValueError(f"scene {si}: gt timestamps must increase strictly, got {times}")
+    stamped = ["timestamp" in g for g in gt]
+    if any(stamped) and not all(stamped):
+        raise ValueError(f"scene {si}: expected a timestamp in every gt frame or in none, got one in frames "
+                         f"{[f for f, s in enumerate(stamped) if s]} of {len(gt)}")
+    times = [float(to_numpy(g["timestamp"])) if all(stamped) else f for f, g in enumerate(gt)]
+    if any(not b > a for a, b in zip(times, times[1:])) or not np.isfinite(times).all():
+        raise ValueError(f"scene {si}: gt timestamps must be finite and increase strictly, got {times}")
     P, G = [], []
     for f, (p, g) in enumerate(zip(pred, gt)):
         T = _check_pose(g["ego_to_global"], f"gts[{si}][{f}]['ego_to_global']") if "ego_to_global" in g else None
@@ -364,7 +380,7 @@ def _scene(pred, gt, si, n_classes, rng):
                 raise ValueError(f"{what}: {len(lab)} boxes, the devkit accepts at most {MAX_BOXES} per sample")
             keep = np.hypot(xyz[:, 0], xyz[:, 1]) < rng[lab]
             if out is G and "num_pts" in d:
-                keep &= to_numpy(d["num_pts"]).reshape(-1) != 0
+                keep &= _point_counts(d["num_pts"], len(lab), what) != 0
             xy = (xyz[keep] @ T[:2, :3].T + T[:2, 3]) if T is not None else xyz[keep, :2]
             out.append((xy, lab[keep], ids[keep], None if s is None else s[keep]))
     by_id = {}
@@ -464,8 +480,9 @@ def evaluate_tracking(preds, gts, class_names, class_range=None):
     """The nuScenes tracking metrics (devkit TrackingEval, tracking_nips_2019 config; nuscenes-devkit 1.2.0,
     motmetrics 1.4.0). preds: list over scenes of lists over frames (time order) of dict(boxes (N, >=2),
     scores (N,), labels (N,) indexing class_names, track_ids (N,) integers, unique in a frame); gts: the same
-    without scores, optionally with per frame ego_to_global (4, 4), timestamp (any unit; default the frame
-    index) and num_pts (N,) (GT with 0 points is dropped, as the devkit). Boxes are in the frame's ego frame
+    without scores, optionally with per frame ego_to_global (4, 4), timestamp (any unit, the devkit's
+    sample timestamp in us; in every frame of a scene or in none, then the frame index) and num_pts (N,)
+    integer LiDAR + radar points per box (GT with 0 points is dropped before interpolation, as the devkit). Boxes are in the frame's ego frame
     (x, y used; z too when ego_to_global is given); with ego_to_global both the frame's predictions and GT
     move to the global frame before interpolation and matching, else the boxes' frame is taken as common.
     Pipeline: range filter (ego-frame BEV distance < class_range; default TRACKING_RANGE, cyclist as

@@ -367,6 +367,61 @@ def test_epa_zero_without_any_match_else_possibly_negative():
     assert r["n_match"] == 0 and r["EPA"] == pytest.approx(-0.5 / (1 + 1e-5))
 
 
+def test_range_filter_drops_far_predictions_and_gt_by_group():
+    """UniAD's MotionEval filters predictions and GT at BEV distance >= the group's range (car group 50 m, a
+    cyclist included; pedestrian 40 m). By hand, kept: car GT (30, 0), cyclist GT (45, 0) (past the detection's
+    40 m for bicycles, inside the car group's 50 m), pedestrian GT (39, 0); dropped: car GT (0, 50) (exactly 50 m),
+    pedestrian GT (40, 0), the predictions on them and a car prediction at (55, 0) (score 0.95, near no GT).
+      car: predictions in score order (30, 0) 0.9 exact -> TP, error 0; (45, 0) 0.8, 1 m off at every step -> TP,
+    ADE = FDE = 1, no miss; (0, -49.9) 0.6 -> FP (kept: 49.9 < 50). n_gt 2: recall 0.5 then 1 at confidences 0.9,
+    0.8; the running mean error 0, 0.5 interpolated on the confidence is r - 0.5 at recall r in (0.5, 1], 0 below;
+    calc_tp = mean over r = 0.11 .. 1 (90 samples) = sum_{k=51}^{100} (k / 100 - 0.5) / 90 = 12.75 / 90.
+    EPA = (2 hits (FDE 1 < 2 m) - 0.5 * 1 FP) / 2.
+      pedestrian: (39, 0) 0.5 exact -> TP; the dropped (40, 0) prediction (score 0.9, 3 m off) would have matched
+    first: minADE 0, EPA 1 / 1."""
+    f = lambda x, y: fut(x0=x, y0=y)                                       # noqa: E731
+    gt = gt_sample([(30, 0), (0, 50), (45, 0), (39, 0), (40, 0)], [0, 1, 3, 2, 2],
+                   [f(30, 0), f(0, 50), f(45, 0), f(39, 0), f(40, 0)])
+    pred = pred_sample([(30, 0), (0, 50), (45, 0), (55, 0), (0, -49.9), (39, 0), (40, 0)], [0, 1, 3, 0, 1, 2, 2],
+                       [0.9, 0.7, 0.8, 0.95, 0.6, 0.5, 0.9],
+                       [f(30, 0), f(0, 50), f(45, 1), f(55, 0), f(0, -49.9), f(39, 0), f(40, 3)])
+    out = evaluate_motion([pred], [gt])
+    car, ped = out["standard"]["car"], out["standard"]["pedestrian"]
+    assert (car["n_gt"], car["n_match"], car["n_fp"]) == (2, 2, 1)
+    assert car["minADE"] == pytest.approx(12.75 / 90) and car["minFDE"] == pytest.approx(12.75 / 90)
+    assert car["MR"] == 0 and car["EPA"] == pytest.approx(1.5 / (2 + 1e-5))
+    assert (ped["n_gt"], ped["n_match"], ped["n_fp"], ped["minADE"], ped["MR"]) == (1, 1, 0, 0, 0)
+    assert ped["EPA"] == pytest.approx(1 / (1 + 1e-5))
+    # the ranges are the group's: widened, every box counts (3 car GT, the (55, 0) FP first in score order)
+    wide = evaluate_motion([pred], [gt], group_range={"car": 60, "pedestrian": 60})["standard"]
+    assert (wide["car"]["n_gt"], wide["car"]["n_fp"], wide["pedestrian"]["n_gt"]) == (3, 2, 2)
+    assert wide["car"]["EPA"] == pytest.approx((3 - 0.5 * 2) / (3 + 1e-5))
+
+
+def test_zero_point_gt_is_dropped_predictions_are_not():
+    """GT with num_pts == 0 is dropped (the devkit's filter_eval_boxes; predictions carry no counts). By hand: car
+    GT (10, 0) with 5 points stays, car GT (-10, 5) with 0 points goes, and so does the only pedestrian (0 points).
+    car: (10, 0) 0.9 exact -> TP; (-10, 5) 0.8 exact, now near no GT -> FP. n_gt 1, minADE 0, EPA (1 - 0.5) / 1.
+    pedestrian: no GT left -> None. Without the counts: 2 car TPs, EPA 2 / 2."""
+    p, g = two_cars()
+    ped_g = gt_sample([(0, 8)], [2], [fut(y0=8)])
+    ped_p = pred_sample([(0, 8)], [2], [0.7], [fut(y0=8)])
+    g = {k: np.concatenate([g[k], ped_g[k]]) for k in g}
+    p = {k: np.concatenate([p[k], ped_p[k]]) for k in p}
+    out = evaluate_motion([p], [dict(g, num_pts=torch.tensor([5, 0, 0]))])["standard"]
+    car = out["car"]
+    assert (car["n_gt"], car["n_match"], car["n_fp"], car["minADE"], car["MR"]) == (1, 1, 1, 0, 0)
+    assert car["EPA"] == pytest.approx(0.5 / (1 + 1e-5)) and out["pedestrian"] is None
+    every = evaluate_motion([p], [g])["standard"]
+    assert every["car"]["EPA"] == pytest.approx(2 / (2 + 1e-5)) and every["pedestrian"]["n_gt"] == 1
+    # a count of 1 keeps the box: the same as no counts
+    assert evaluate_motion([p], [dict(g, num_pts=np.ones(3, np.int64))]) == evaluate_motion([p], [g])
+    # an empty sample may carry an empty count
+    empty = gt_sample(np.zeros((0, 2)), [], np.zeros((0, 12, 2)), np.zeros((0, 12), bool))
+    two = evaluate_motion([p, pred_sample(np.zeros((0, 2)), [], [], [])], [g, dict(empty, num_pts=[])])
+    assert two["standard"]["car"]["n_gt"] == 2
+
+
 def test_forecast_errors_match_a_naive_transcription():
     rng = np.random.default_rng(1)
     M, K, T = 7, 4, 12
@@ -496,7 +551,17 @@ def test_evaluate_rejects_bad_input():
         evaluate_motion([p], [dict(g, future=g["future"][:, :6])])
     with pytest.raises(ValueError, match="in both"):
         evaluate_motion([p], [g], groups={"car": (0, 1, 3), "vehicle": (1,), "pedestrian": (2,)})
-    assert evaluate_motion([p], [g], groups={"all": (0, 1, 2, 3)})["standard"]["all"]["n_match"] == 2
+    assert evaluate_motion([p], [g], groups={"all": (0, 1, 2, 3)}, group_range={"all": 50})["standard"]["all"][
+        "n_match"] == 2
+    with pytest.raises(ValueError, match="no motion evaluation range for groups \\['all'\\]"):
+        evaluate_motion([p], [g], groups={"all": (0, 1, 2, 3)})
+    with pytest.raises(ValueError, match="ranges > 0"):
+        evaluate_motion([p], [g], group_range={"car": 50, "pedestrian": 0})
+    for bad, what in ((np.array([3]), r"expected shape \(2,\)"), (np.array([3, -1]), r"got \[3, -1\]"),
+                      (np.array([3, 0.5]), r"got \[3.0, 0.5\]"), (np.array([3, np.nan]), "got"),
+                      (np.array([True, False]), "got")):
+        with pytest.raises(ValueError, match=r"gts\[0\]\['num_pts'\]: .*" + what):
+            evaluate_motion([p], [dict(g, num_pts=bad)])
     # an empty sample is fine: no predictions there
     empty = pred_sample(np.zeros((0, 2)), [], [], np.zeros((0, 1, 12, 2)))
     assert evaluate_motion([p, empty], [g, g])["standard"]["car"]["n_match"] == 2

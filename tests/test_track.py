@@ -214,6 +214,50 @@ def test_motmetrics_matching_rules():
     assert (c["TP"], c["FP"], c["FN"]) == (2, 0, 0) and c["MOTP"] == pytest.approx(1.45)
 
 
+def test_devkit_filters_then_interpolates():
+    """The devkit's order: filter_eval_boxes (ego-frame BEV distance < range, GT with num_pts == 0 dropped), then
+    interpolate_tracks. A car GT track at x = 0 in frames 0..2, a prediction 0.3 m off in each frame."""
+    gt = frames([[0]] * 3, [[5]] * 3)
+    pred = frames([[0.3]] * 3, [[1]] * 3, [[0.5]] * 3)
+    c = evaluate_tracking([pred], [gt], CLASSES)["per_class"]["car"]
+    assert (c["GT"], c["TP"], c["FP"], c["FN"]) == (3, 3, 0, 0)
+    # 0 points in the middle frame: dropped, then interpolated back from its neighbours (x = 0): nothing changes
+    mid = [dict(g, num_pts=np.array([n])) for g, n in zip(gt, (3, 0, 4))]
+    c = evaluate_tracking([pred], [mid], CLASSES)["per_class"]["car"]
+    assert (c["GT"], c["TP"], c["FP"], c["FN"], c["MOTP"]) == (3, 3, 0, 0, pytest.approx(0.3))
+    # 0 points in the last frame: dropped and nothing to interpolate from; the prediction there is a FP
+    last = [dict(g, num_pts=torch.tensor([n])) for g, n in zip(gt, (3, 4, 0))]
+    c = evaluate_tracking([pred], [last], CLASSES)["per_class"]["car"]
+    assert (c["GT"], c["TP"], c["FP"], c["FN"], c["MOTA"]) == (2, 2, 1, 0, pytest.approx(0.5))
+    # the range is the ego frame's (car 50 m, strict; pedestrian 40 m), whatever the global pose: per frame a car
+    # at 49.99 m (kept) and one at 50 m (dropped, GT and prediction), a pedestrian at 40 m (dropped)
+    far = [{"boxes": np.array([[49.99, 0.0], [0.0, 50.0], [0.0, -40.0]]), "labels": np.array([CAR, CAR, PED]),
+            "track_ids": np.array([5, 6, 7]), "ego_to_global": pose(100.0 * f, 0.0, 0.0)} for f in range(2)]
+    far_p = [{**{k: far[f][k] for k in ("boxes", "labels")}, "track_ids": np.array([1, 2, 3]),
+              "scores": np.full(3, 0.5)} for f in range(2)]
+    r = evaluate_tracking([far_p], [far], CLASSES)["per_class"]
+    assert (r["car"]["GT"], r["car"]["TP"], r["car"]["FP"]) == (2, 2, 0) and math.isnan(r["pedestrian"]["GT"])
+    r = evaluate_tracking([far_p], [far], CLASSES, class_range={n: 60 for n in CLASSES})["per_class"]
+    assert (r["car"]["GT"], r["car"]["TP"], r["pedestrian"]["GT"]) == (4, 4, 2)
+
+
+def test_interpolation_reads_the_timestamps():
+    """A GT track at x = 0 (t = 0) and x = 3 (t = 3 s, in us); the gap frame at t = 1 s gets, with the devkit's
+    weights, r = (3 - 1) / (3 - 0) = 2/3 -> (1 - r) 0 + r 3 = 2. Without timestamps the frame index makes it
+    r = 1/2 -> 1.5. A prediction at 0, 2, 3: MOTP 0 with the timestamps, (0 + 0.5 + 0) / 3 without."""
+    gt = frames([[0], [], [3]], [[7], [], [7]])
+    pred = frames([[0], [2], [3]], [[1]] * 3, [[0.5]] * 3)
+    stamped = [dict(g, timestamp=t) for g, t in zip(gt, (1_500_000_000_000_000, 1_500_000_001_000_000,
+                                                          1_500_000_003_000_000))]
+    assert evaluate_tracking([pred], [stamped], CLASSES)["MOTP"] == pytest.approx(0.0, abs=1e-12)
+    assert evaluate_tracking([pred], [gt], CLASSES)["MOTP"] == pytest.approx(0.5 / 3)
+    # predicted tracks too: a prediction seen at t = 0 and t = 3 s is filled at 2 in the gap, where a GT waits
+    gt3 = [dict(g, timestamp=t) for g, t in zip(frames([[0], [2], [3]], [[7]] * 3), (0, 1_000_000, 3_000_000))]
+    gap = frames([[0], [], [3]], [[1], [], [1]], [[0.5], [], [0.5]])
+    c = evaluate_tracking([gap], [gt3], CLASSES)["per_class"]["car"]
+    assert (c["TP"], c["FN"], c["MOTP"]) == (3, 0, pytest.approx(0.0, abs=1e-12))
+
+
 def test_evaluate_tracking_bad_input():
     gt = frames([[0]] * 2, [[5]] * 2)
     pred = frames([[0]] * 2, [[1]] * 2, [[0.5]] * 2)
@@ -231,6 +275,16 @@ def test_evaluate_tracking_bad_input():
         evaluate_tracking([pred[:1]], [gt], CLASSES)
     with pytest.raises(ValueError, match="range"):
         evaluate_tracking([pred], [gt], ("car", "barrier"))
+    with pytest.raises(ValueError, match=r"timestamp in every gt frame or in none, got one in frames \[1\] of 2"):
+        evaluate_tracking([pred], [[gt[0], dict(gt[1], timestamp=5)]], CLASSES)
+    with pytest.raises(ValueError, match="increase strictly"):
+        evaluate_tracking([pred], [[dict(gt[0], timestamp=5), dict(gt[1], timestamp=5)]], CLASSES)
+    with pytest.raises(ValueError, match="finite"):
+        evaluate_tracking([pred], [[dict(gt[0], timestamp=5), dict(gt[1], timestamp=np.nan)]], CLASSES)
+    for bad, what in ((np.array([1, 2]), r"expected shape \(1,\)"), (np.array([-1]), r"got \[-1\]"),
+                      (np.array([0.5]), r"got \[0.5\]"), (np.array([True]), "integer")):
+        with pytest.raises(ValueError, match=r"gts\[0\]\[1\]\['num_pts'\]: .*" + what):
+            evaluate_tracking([pred], [[gt[0], dict(gt[1], num_pts=bad)]], CLASSES)
 
 
 def test_tracking_submission_global_boxes():
