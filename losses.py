@@ -13,13 +13,41 @@ The ray utilities (voxel_index, sample_volume, ray_depths, occupancy_to_points, 
 turn an occupancy volume into a point set along rays (ViDAR's protocol) and back. Volumes are
 occupancy logits (Z, H, W) per sample over pc_range; LiDAR points and origins are in the ego frame
 of their own frame, metres. Depends on torch only.
+
+Precision: every loss and metric here runs with autocast off and in float32 at least (float64 stays float64),
+whatever the caller's autocast (train.py trains under bf16 autocast on CUDA): under autocast a matmul runs in
+bf16, whose 8-bit mantissa makes a nearest-neighbour search or a cosine argmax meaningless, and a mean over bf16
+values keeps 3 significant digits. Logits that arrive in bf16 are cast up first; gradients flow back through the cast.
 """
+import contextlib
+import functools
 import math
 
 import torch
 import torch.nn.functional as F
 
 _CHUNK_SAMPLES = 1 << 22  # ray samples traversed at once (~50 MB of float32 xyz)
+_AUTOCAST_DEVICES = ("cpu", "cuda")
+
+
+def _full_precision(fn):
+    """fn run with autocast off on every device where it is on (torch.autocast(device, enabled=False))."""
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with contextlib.ExitStack() as stack:
+            for dev in _AUTOCAST_DEVICES:
+                if torch.is_autocast_enabled(dev):
+                    stack.enter_context(torch.autocast(dev, enabled=False))
+            return fn(*args, **kwargs)
+    return run
+
+
+def _at_least_fp32(*tensors):
+    """The floating dtype the losses compute in: the inputs' promoted dtype, float32 at least."""
+    dt = torch.float32
+    for t in tensors:
+        dt = torch.promote_types(dt, t.dtype if t.is_floating_point() else torch.float32)
+    return dt
 
 
 # --------------------------------------------------------------------------- occupancy volume <-> rays
@@ -77,14 +105,16 @@ def voxel_index(points, pc_range, occ_shape):
     return (ijk[..., 2] * H + ijk[..., 1]) * W + ijk[..., 0], inside
 
 
+@_full_precision
 def sample_volume(logits, points, pc_range):
-    """Trilinear logit at points (..., 3) (ego frame, metres) of a (Z, H, W) volume -> (...,).
+    """Trilinear logit at points (..., 3) (ego frame, metres) of a (Z, H, W) volume -> (...,), float32 at least.
 
     F.grid_sample, align_corners=False, zero padding; points outside the volume (any normalised
     |g| > 1) get -inf. masked_fill keeps values and gradients finite (no inf * 0).
     """
     _check_volume(logits)
     _check_xyz(points)
+    logits = logits.to(_at_least_fp32(logits))
     r = _range(pc_range)
     lo = logits.new_tensor(r[:3])
     hi = logits.new_tensor(r[3:])
@@ -114,6 +144,7 @@ def ray_depths(pc_range, occ_shape, step=None, n_samples=None, device=None, dtyp
 
 
 @torch.no_grad()
+@_full_precision
 def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samples=None, with_peak=False):
     """ViDAR's occupancy -> point set conversion (not differentiable: argmax).
 
@@ -129,6 +160,7 @@ def occupancy_to_points(logits, origins, directions, pc_range, step=None, n_samp
     N = directions.shape[0]
     if origins.shape not in ((3,), (N, 3)):
         raise ValueError(f"origins must be (3,) or (N, 3) = ({N}, 3), got {tuple(origins.shape)}")
+    logits = logits.to(_at_least_fp32(logits))
     t = ray_depths(pc_range, logits.shape, step, n_samples, logits.device, logits.dtype)  # (K,)
     o = origins.to(logits.dtype).expand(N, 3)
     u = F.normalize(directions.to(logits.dtype), dim=-1)
@@ -169,6 +201,7 @@ def _check_origin(origin):
         raise ValueError(f"origin must be (3,), got {tuple(origin.shape)}")
 
 
+@_full_precision
 def sparse_ray_loss(logits, origin, points, pc_range, step=None, n_samples=None):
     """ViDAR's sparse LiDAR occupancy classification loss for one volume -> scalar.
 
@@ -186,6 +219,7 @@ def sparse_ray_loss(logits, origin, points, pc_range, step=None, n_samples=None)
     """
     _check_points(points)
     _check_origin(origin)
+    logits = logits.to(_at_least_fp32(logits))
     pts = points.to(logits.dtype)
     o = origin.to(logits.dtype)
     end = sample_volume(logits, pts, pc_range)                       # (M,)
@@ -240,6 +274,7 @@ def occupancy_targets(origin, points, pc_range, occ_shape):
     return targets.view(Z, H, W)
 
 
+@_full_precision
 def dense_occupancy_loss(logits, targets):
     """Dense voxel occupancy reconstruction loss for one volume -> scalar.
 
@@ -256,6 +291,7 @@ def dense_occupancy_loss(logits, targets):
     """
     if targets.shape != logits.shape:
         raise ValueError(f"targets must match logits (Z, H, W) = {tuple(logits.shape)}, got {tuple(targets.shape)}")
+    logits = logits.to(_at_least_fp32(logits))
     occ, free = targets == 1, targets == 0
     bce = F.binary_cross_entropy_with_logits(logits, occ.to(logits.dtype), reduction="none")
     terms = [bce[m].mean() for m in (occ, free) if bool(m.any())]
@@ -265,6 +301,7 @@ def dense_occupancy_loss(logits, targets):
 DENSE_LOSSES = ("vidar", "bce")
 
 
+@_full_precision
 def vidar_render(logits, origin, pc_range, interval=4, noise=True, generator=None):
     """The rendering of ViDAR's dense voxel loss (vidar_dense_loss) for one volume: a depth per dense ray.
 
@@ -313,6 +350,7 @@ def vidar_render(logits, origin, pc_range, interval=4, noise=True, generator=Non
     return o, u, t[k_star] * (1 - p_next.detach() + p_next)
 
 
+@_full_precision
 def vidar_dense_loss(logits, origin, points, pc_range, interval=4, noise=True, generator=None):
     """ViDAR's dense voxel occupancy loss for one volume (its head's `use_dense_loss` branch) -> scalar.
 
@@ -349,6 +387,7 @@ def sample_generators(sample_ids, device):
             for i in (sample_ids.tolist() if torch.is_tensor(sample_ids) else sample_ids)]
 
 
+@_full_precision
 def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, lambda_dense,
                   step=None, n_samples=None, occ_targets=None, dense_loss="vidar", noise=True, generator=None,
                   sample_ids=None):
@@ -385,6 +424,7 @@ def pretrain_loss(logits_per_step, lidar_points, lidar_origin, pc_range, w_tau, 
     if dense_loss == "bce" and occ_targets is not None and \
             (len(occ_targets) != B or any(tuple(t.shape) != (n, *shape[1:]) for t in occ_targets)):
         raise ValueError(f"occ_targets must be a list of B = {B} tensors (T+1, Z, H, W) = {(n, *shape[1:])}")
+    logits_per_step = [x.to(_at_least_fp32(x)) for x in logits_per_step]     # bf16 logits: one cast per step
     gens = [generator] * B
     if dense_loss == "vidar" and noise and generator is None and sample_ids is not None:
         if len(sample_ids) != B:
@@ -465,6 +505,7 @@ def _nearest_sq_dists(a, b, chunk):
     return torch.cat(best_a).clamp_min(0), best_b.clamp_min(0)
 
 
+@_full_precision
 def chamfer_distance(pred, gt, chunk=256):
     """Chamfer distance 0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2), squared metres.
 
@@ -488,29 +529,48 @@ def chamfer_distance(pred, gt, chunk=256):
 
 
 @torch.no_grad()
-def _nearest(a, b, chunk=1024):
-    """Index (N,) of the nearest row of b (M, 3) to each row of a (N, 3): argmin_j |b_j|^2 - 2 a.b_j, chunks of a."""
-    bb = (b * b).sum(1)
-    return torch.cat([(bb - 2 * a[i:i + chunk] @ b.T).argmin(1) for i in range(0, len(a), chunk)])
+@_full_precision
+def nearest(a, b, chunk=1024):
+    """Index (N,) of the nearest row of b (M, 3) to each row of a (N, 3), the first on a tie, by a direct search in
+    float32 at least:
+        argmin_j sum_k (a_ik - b_jk)^2
+    The differences are taken first: the expansion |a|^2 - 2 a.b + |b|^2 rounds each term at |a|^2 ~ 2500 m^2 for
+    points 50 m out (float32: ~1e-4 m^2, the squared distance of points 1 cm apart) and then cancels them.
+    Chunks of a: two (chunk, M) blocks at once (the squared differences summed in place)."""
+    _check_points(a, "a")
+    _check_points(b, "b")
+    if len(b) == 0:
+        raise ValueError("b must hold at least one point, got none")
+    dt = _at_least_fp32(a, b)
+    a, b = a.to(dt), b.to(dt)
+    out = [torch.zeros(0, dtype=torch.long, device=a.device)]
+    for i in range(0, len(a), chunk):
+        x = a[i:i + chunk]
+        d = (x[:, None, 0] - b[None, :, 0]).square_()                          # (c, M)
+        for k in (1, 2):
+            d += (x[:, None, k] - b[None, :, k]).square_()
+        out.append(d.argmin(1))
+    return torch.cat(out)
 
 
+@_full_precision
 def chamfer_loss(pred, gt):
     """chamfer_distance as a training loss: 0.5 * (mean_p min_g |p - g|^2 + mean_g min_p |g - p|^2).
 
-    The nearest neighbours are found without gradient, then the squared distances of the matched pairs
-    are taken with it: the gradient of a minimum is that of its argmin, as with torch.min (mmdet3d's
-    chamfer_distance), and autograd keeps O(N + M) values instead of the N x M distances (10k rendered
-    points per frame at the paper's grid times its LiDAR points). pred (N, 3), gt (M, 3), both non-empty;
-    both sets are shifted to a common centre first, as in chamfer_distance.
+    The nearest neighbours are found without gradient (nearest: a direct search, as mmcv's chamfer_distance
+    kernel that ViDAR calls), then the squared distances of the matched pairs are taken with it: the gradient
+    of a minimum is that of its argmin, as with torch.min (mmdet3d's chamfer_distance), and autograd keeps
+    O(N + M) values instead of the N x M distances (10k rendered points per frame at the paper's grid times its
+    LiDAR points). pred (N, 3), gt (M, 3), both non-empty; float32 at least.
     """
     _check_points(pred, "pred")
     _check_points(gt, "gt")
     if len(pred) == 0 or len(gt) == 0:
         raise ValueError(f"pred and gt must be non-empty, got {len(pred)} and {len(gt)} points")
-    c = 0.5 * (pred.detach().mean(0) + gt.detach().mean(0))
-    p, g = pred - c, gt - c
-    d_pg = (p - g[_nearest(p, g)]).pow(2).sum(1)                             # (N,) to the nearest gt point
-    d_gp = (g - p[_nearest(g, p)]).pow(2).sum(1)                             # (M,) to the nearest pred point
+    dt = _at_least_fp32(pred, gt)
+    p, g = pred.to(dt), gt.to(dt)
+    d_pg = (p - g[nearest(p, g)]).pow(2).sum(1)                              # (N,) to the nearest gt point
+    d_gp = (g - p[nearest(g, p)]).pow(2).sum(1)                              # (M,) to the nearest pred point
     return 0.5 * (d_pg.mean() + d_gp.mean())
 
 
@@ -529,6 +589,7 @@ def crop_to_range(points, pc_range):
 
 
 @torch.no_grad()
+@_full_precision
 def ray_aee(pred_points, gt_points, origin, chunk=1 << 24):
     """4D-Occ's ray-matched depth error -> dict(aee=metres, abs_rel=unitless).
 

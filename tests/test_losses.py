@@ -5,7 +5,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from losses import (chamfer_distance, chamfer_loss, crop_to_range, dense_occupancy_loss, occupancy_targets,
+from losses import (chamfer_distance, chamfer_loss, crop_to_range, dense_occupancy_loss, nearest, occupancy_targets,
                     occupancy_to_points, points_to_occupancy, pretrain_loss, ray_aee, ray_depths, sample_volume,
                     sparse_ray_loss, vidar_dense_loss, vidar_render)
 
@@ -418,6 +418,84 @@ def test_chamfer_loss_value_and_gradient_are_brute_force():
     torch.testing.assert_close(loss, ref, rtol=1e-10, atol=0)
     torch.testing.assert_close(torch.autograd.grad(loss, a)[0], torch.autograd.grad(ref, a)[0], rtol=1e-8, atol=1e-12)
     torch.testing.assert_close(chamfer_loss(b, a.detach()), chamfer_distance(a.detach(), b), rtol=1e-10, atol=0)
+
+
+def near_ties_at_50m(n=300, seed=0):
+    """Queries a (n, 3) 45-55 m from the origin, each 1 cm from its nearest point b[i] and 1.2 cm from a decoy
+    b[n + i] (the squared distances 1e-4 and 1.44e-4 m^2); other points of b are ~0.5 m away or more. Rounded to
+    float32, as a float32 search sees them; the index of the nearest point is i (2 mm margin >> the rounding)."""
+    g = torch.Generator().manual_seed(seed)
+    ang = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
+    r = 45 + 10 * torch.rand(n, generator=g, dtype=torch.float64)
+    base = torch.stack([r * ang.cos(), r * ang.sin(), 2 * torch.rand(n, generator=g, dtype=torch.float64) - 1], 1)
+    unit = lambda: torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)  # noqa
+    a = base + 0.01 * unit()
+    b = torch.cat([base, a + 0.012 * unit()])
+    return a.float(), b.float()
+
+
+def test_nearest_is_a_direct_search_in_float32_at_50_m():
+    a, b = near_ties_at_50m()
+    d64 = ((a.double()[:, None] - b.double()[None]) ** 2).sum(-1)           # float64 direct search, same points
+    ref = d64.argmin(1)
+    assert torch.equal(ref, torch.arange(len(a)))
+    for chunk in (1024, 7):
+        idx = nearest(a, b, chunk=chunk)
+        assert idx.dtype == torch.long and torch.equal(idx, ref)
+    with torch.autocast("cpu", dtype=torch.bfloat16):                    # autocast does not reach the search
+        assert torch.equal(nearest(a, b), ref)
+    # the expansion argmin |b|^2 - 2 a.b in float32 confuses the two (rounding ~1e-4 m^2 at 2500 m^2)
+    expansion = ((b * b).sum(1) - 2 * a @ b.T).argmin(1)
+    assert (expansion != ref).sum() > len(a) // 10
+    with pytest.raises(ValueError, match="at least one point"):
+        nearest(a, b[:0])
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        nearest(a[:, :2], b)
+
+
+def test_chamfer_loss_gradient_at_50_m_is_the_float64_one():
+    a, b = near_ties_at_50m(seed=1)
+    p, p64 = a.clone().requires_grad_(), a.double().requires_grad_()
+    loss, want = chamfer_loss(p, b), brute_chamfer(p64, b.double())
+    torch.testing.assert_close(loss.double(), want, rtol=1e-6, atol=0)              # float32 rounding: ~2e-8
+    (g,), (g64,) = torch.autograd.grad(loss, p), torch.autograd.grad(want, p64)
+    assert float((g.double() - g64).norm() / g64.norm()) < 1e-6                      # ~5e-8
+
+
+def test_losses_and_metrics_ignore_autocast():
+    """Under CPU bf16 autocast pretrain_loss (both L_dense) equals its float32 value: loss and gradients within
+    rtol 1e-6 (float32 rounding; the computation is the same, autocast off inside). Without that, the Chamfer
+    search's matmul runs in bf16 and the dense term moves by about 1 % on this grid. Logits that arrive in bf16
+    are computed on as float32. chamfer_distance and ray_aee likewise."""
+    B, T1 = 2, 2
+    g = torch.Generator().manual_seed(5)
+    logits = [torch.randn(B, *SHAPE, generator=g, requires_grad=True) for _ in range(T1)]
+    pts = [[rand_points(300, 10 * b + t, dtype=torch.float32) for t in range(T1)] for b in range(B)]
+    origin = torch.tensor([0.5, -0.3, 1.0]).expand(B, T1, 3)
+
+    def run(dense, autocast, x=logits):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            out = pretrain_loss(x, pts, origin, PC, [1.0, 0.5], 0.7, dense_loss=dense,
+                                generator=torch.Generator().manual_seed(3))
+        return out, torch.autograd.grad(out["loss"], x)
+    for dense in ("vidar", "bce"):
+        (ref, g_ref), (got, g_got) = run(dense, False), run(dense, True)
+        for k in ref:
+            assert got[k].dtype == torch.float32
+            torch.testing.assert_close(got[k], ref[k], rtol=1e-6, atol=0)
+        for a, b in zip(g_got, g_ref):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-9)
+    bf = [x.detach().bfloat16().requires_grad_() for x in logits]
+    (got, g_got), (ref, g_ref) = run("vidar", True, bf), run("vidar", False, [x.detach().float().requires_grad_()
+                                                                              for x in bf])
+    torch.testing.assert_close(got["loss"], ref["loss"], rtol=1e-6, atol=0)
+    for a, b in zip(g_got, g_ref):
+        assert a.dtype == torch.bfloat16 and torch.equal(a, b.bfloat16())
+    p, q = rand_points(200, 1, dtype=torch.float32) * 5, rand_points(150, 2, dtype=torch.float32) * 5
+    o = torch.tensor([0.5, -0.3, 1.0])
+    cd, aee = chamfer_distance(p, q), ray_aee(p, q, o)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert chamfer_distance(p, q) == cd and ray_aee(p, q, o)["aee"] == aee["aee"]
 
 
 # ---- pretrain_loss ----
