@@ -482,9 +482,10 @@ def evaluate_tracking(preds, gts, class_names, class_range=None):
     scores (N,), labels (N,) indexing class_names, track_ids (N,) integers, unique in a frame); gts: the same
     without scores, optionally with per frame ego_to_global (4, 4), timestamp (any unit, the devkit's
     sample timestamp in us; in every frame of a scene or in none, then the frame index) and num_pts (N,)
-    integer LiDAR + radar points per box (GT with 0 points is dropped before interpolation, as the devkit). Boxes are in the frame's ego frame
-    (x, y used; z too when ego_to_global is given); with ego_to_global both the frame's predictions and GT
-    move to the global frame before interpolation and matching, else the boxes' frame is taken as common.
+    integer LiDAR + radar points per box (GT with 0 points is dropped before interpolation, as the devkit).
+    Boxes are in the frame's ego frame (x, y used; z too when ego_to_global is given); with ego_to_global both
+    the frame's predictions and GT move to the global frame before interpolation and matching, else the boxes'
+    frame is taken as common.
     Pipeline: range filter (ego-frame BEV distance < class_range; default TRACKING_RANGE, cyclist as
     bicycle), track score = mean box score, interpolation of GT and predicted tracks (_interpolate), then per
     class the devkit's accumulation (_accumulate), 40 recall points, MOTAR / MOTP per point, AMOTA / AMOTP,

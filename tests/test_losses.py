@@ -422,13 +422,15 @@ def test_chamfer_loss_value_and_gradient_are_brute_force():
 
 def near_ties_at_50m(n=300, seed=0):
     """Queries a (n, 3) 45-55 m from the origin, each 1 cm from its nearest point b[i] and 1.2 cm from a decoy
-    b[n + i] (the squared distances 1e-4 and 1.44e-4 m^2); other points of b are ~0.5 m away or more. Rounded to
-    float32, as a float32 search sees them; the index of the nearest point is i (2 mm margin >> the rounding)."""
+    b[n + i] (the squared distances 1e-4 and 1.44e-4 m^2); the other points of b lie 0.2 m away or more. Rounded
+    to float32, as a float32 search sees them; the nearest point stays b[i] (a 2 mm margin, >> the rounding)."""
     g = torch.Generator().manual_seed(seed)
     ang = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
     r = 45 + 10 * torch.rand(n, generator=g, dtype=torch.float64)
     base = torch.stack([r * ang.cos(), r * ang.sin(), 2 * torch.rand(n, generator=g, dtype=torch.float64) - 1], 1)
-    unit = lambda: torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)  # noqa
+
+    def unit():
+        return torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=1)
     a = base + 0.01 * unit()
     b = torch.cat([base, a + 0.012 * unit()])
     return a.float(), b.float()

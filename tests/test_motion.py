@@ -379,7 +379,8 @@ def test_range_filter_drops_far_predictions_and_gt_by_group():
     EPA = (2 hits (FDE 1 < 2 m) - 0.5 * 1 FP) / 2.
       pedestrian: (39, 0) 0.5 exact -> TP; the dropped (40, 0) prediction (score 0.9, 3 m off) would have matched
     first: minADE 0, EPA 1 / 1."""
-    f = lambda x, y: fut(x0=x, y0=y)                                       # noqa: E731
+    def f(x, y):
+        return fut(x0=x, y0=y)
     gt = gt_sample([(30, 0), (0, 50), (45, 0), (39, 0), (40, 0)], [0, 1, 3, 2, 2],
                    [f(30, 0), f(0, 50), f(45, 0), f(39, 0), f(40, 0)])
     pred = pred_sample([(30, 0), (0, 50), (45, 0), (55, 0), (0, -49.9), (39, 0), (40, 0)], [0, 1, 3, 0, 1, 2, 2],
