@@ -561,6 +561,7 @@ class NuScenesScenes(torch.utils.data.Dataset):
             "labels": labels,
             **box_eval,                                 # attributes, num_pts, velocity_valid, bike_racks
             "sample_token": frames[T_in - 1],                            # for a nuScenes submission
+            "timestamp": int(self.db.get("sample", frames[T_in - 1], "sample")["timestamp"]),   # us, the devkit's clock
             "ego_to_global": torch.from_numpy(P[T_in - 1]),             # (4, 4) float64, LIDAR_TOP ego pose
             "scene_seed": i,
             **self._downstream(frames[T_in - 1], P[T_in - 1], ann_toks),

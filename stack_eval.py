@@ -43,10 +43,15 @@ def tracking_classes(class_names):
     return tuple(class_names[i] for i in keep), new
 
 
+# the GT fields of the detection evaluation, as finetune.py passes them (zero-point and bike-rack filters)
+DET_GT_FIELDS = ("boxes", "labels", "attributes", "num_pts", "velocity_valid", "bike_racks")
+
+
 def _tracking_view(d, new):
     """A frame's boxes of the tracking classes only, labels renumbered (tracking_classes)."""
     lab = new[d["labels"]]
-    return {k: (lab[lab >= 0] if k == "labels" else v[lab >= 0] if k in ("boxes", "scores", "track_ids") else v)
+    return {k: (lab[lab >= 0] if k == "labels" else v[lab >= 0] if k in ("boxes", "scores", "track_ids", "num_pts")
+                else v)
             for k, v in d.items()}
 
 
@@ -63,14 +68,18 @@ def frame_record(o, s, pc_range, hw, dt, class_names, figure=False):
     # planning's collision: the GT vehicle occupancy of future frames 1..6
     col_occ = torch.as_tensor(instance_map(s["occ_boxes"][1:7], s["occ_ids"][1:7], pc_range, hw)) >= 0
     agents = {"boxes": tr["boxes"], "scores": tr["scores"], "labels": tr["labels"]}
+    # nuScenes: the LiDAR + radar points of each GT box (the devkit and UniAD drop zero-point GT) and the
+    # sample's timestamp (the tracking metric interpolates by it); the synthetic world has neither
+    gt_pts = {"num_pts": s["num_pts"]} if "num_pts" in s else {}
+    stamp = {"timestamp": s["timestamp"]} if "timestamp" in s else {}
     rec = {
-        "det": (o["dets"], {k: s[k] for k in ("boxes", "labels", "attributes")}),
+        "det": (o["dets"], {k: s[k] for k in DET_GT_FIELDS if k in s}),
         "track": (_tracking_view(dict(agents, track_ids=tr["track_ids"]), tc_new),
                   _tracking_view({"boxes": s["boxes"], "labels": s["labels"], "track_ids": s["track_ids"],
-                                  "ego_to_global": s["ego_to_global"]}, tc_new)),
+                                  "ego_to_global": s["ego_to_global"], **gt_pts, **stamp}, tc_new)),
         "motion": ({k: v[mp] for k, v in dict(agents, traj=o["traj"], mode_scores=o["mode_scores"]).items()},
                    {"boxes": s["boxes"][mg], "labels": s["labels"][mg], "future": s["future_centres"][mg],
-                    "future_valid": s["future_valid"][mg]}),
+                    "future_valid": s["future_valid"][mg], **{k: v[mg] for k, v in gt_pts.items()}}),
         "cv_motion": {k: v[mp] for k, v in dict(agents, traj=cv_forecast(tr["boxes"], steps=s["future_centres"].shape[1],
                                                                           dt=dt),
                                                  mode_scores=torch.ones(len(tr["boxes"]), 1)).items()},

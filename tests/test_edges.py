@@ -280,7 +280,7 @@ PR = CRISPConfig.preset("tiny").pc_range          # 51.2 m square
 GRID = (32, 32)                                   # 1.6 m cells
 
 
-def one_agent_record(names, label):
+def one_agent_record(names, label, **extra):
     """stack_eval.frame_record of one frame with one agent of class `label`, id 7, at rest at (5, 3) (4 x 2 m):
     its footprint is in the GT occupancy of all 7 frames whatever its class (so the score says whether the
     prediction kept the agent); GT future (5, 4) at all 12 steps; the model's forecast (5, 3.5), 0.5 m off; the
@@ -292,7 +292,7 @@ def one_agent_record(names, label):
          "ego_to_global": torch.eye(4, dtype=torch.float64), "future_centres": torch.tensor([[[5.0, 4.0]] * 12]),
          "future_valid": torch.ones(1, 12, dtype=torch.bool), "occ_boxes": occ_boxes, "occ_ids": occ_ids,
          "occ_valid": torch.ones(7, dtype=torch.bool), "map_masks": torch.zeros((5,) + GRID, dtype=torch.bool),
-         "ego_future": torch.zeros(6, 2), "ego_future_valid": torch.ones(6, dtype=torch.bool)}
+         "ego_future": torch.zeros(6, 2), "ego_future_valid": torch.ones(6, dtype=torch.bool), **extra}
     tracks = {"boxes": box, "scores": torch.ones(1), "labels": lab, "track_ids": ids}
     o = {"dets": {**tracks, "attributes": torch.tensor([-1])}, "tracks": tracks,
          "traj": torch.tensor([[[[5.0, 3.5]] * 12]]), "mode_scores": torch.ones(1, 1),
@@ -316,6 +316,20 @@ def test_vehicle_group_each_class_alone_decides_motion_and_cv_occupancy(names):
             # not in the car group (the motion columns are its scores): no GT there; the CV occupancy is empty
             assert model["minADE"] is None and cv["minADE"] is None, name
             assert cv["IoU-f"] == 0.0 and cv["VPQ-f"] == 0.0, name
+
+
+def test_the_readers_point_counts_and_timestamp_reach_the_detection_tracking_and_motion_metrics():
+    """A nuScenes sample carries num_pts per GT box and its timestamp: frame_record hands them to the detection,
+    tracking and motion ground truth, so a zero-point car is dropped as the devkit and UniAD's MotionEval drop
+    it (no car-group GT left: minADE None), and the same car with 3 points scores as before (ADE 0.5)."""
+    names = NUSCENES_CLASSES
+    car = names.index("car")
+    rec = one_agent_record(names, car, num_pts=torch.tensor([0]), timestamp=1_533_151_603_547_590)
+    assert rec["det"][1]["num_pts"].tolist() == [0] and rec["motion"][1]["num_pts"].tolist() == [0]
+    assert rec["track"][1]["num_pts"].tolist() == [0] and rec["track"][1]["timestamp"] == 1_533_151_603_547_590
+    assert stack_eval.metrics_on_part([[rec]], "uniad", names, "motion", "occ")["minADE"] is None
+    seen = one_agent_record(names, car, num_pts=torch.tensor([3]), timestamp=1_533_151_603_547_590)
+    assert stack_eval.metrics_on_part([[seen]], "uniad", names, "motion", "occ")["minADE"] == pytest.approx(0.5)
 
 
 class FixedTracks:
@@ -342,7 +356,7 @@ def test_stack_occupancy_keeps_each_vehicle_class_alone(names, monkeypatch, one_
         model.occ.pixel.weight.zero_()
         model.occ.pixel.bias.zero_()
         model.occ.bias.fill_(50.0)
-    batch = {"boxes": [torch.zeros(0, 9)], "command": torch.tensor([2])}
+    batch = {"boxes": [torch.zeros(0, 9)], "command": torch.tensor([2]), "ego_state": torch.zeros(1, cfg.history + 1, 5)}
     for label, name in enumerate(names):
         tracks = {"boxes": torch.tensor([[5.0, 3.0, 0.0, 4.0, 2.0, 1.5, 0.0, 0.0, 0.0]]), "scores": torch.tensor([0.9]),
                   "labels": torch.tensor([label]), "track_ids": torch.tensor([7]), "feats": None,

@@ -90,7 +90,7 @@ def test_fields_and_shapes_equal_synthetic_scenes_and_collate(nus_root):
     ref = SyntheticScenes(SceneConfig(history=1, n_future=6, n_cam=6, img_hw=NUS_HW, n_sweeps=6), 0, 1)[0]
     got = ds[1]
     # plus the downstream targets and what only a nuScenes evaluation / submission needs
-    assert got.keys() == ref.keys() | DOWNSTREAM | {"num_pts", "velocity_valid", "bike_racks", "sample_token",
+    assert got.keys() == ref.keys() | DOWNSTREAM | {"num_pts", "velocity_valid", "bike_racks", "sample_token", "timestamp",
                                                     "ego_to_global", "scene_token"}
     for k, r in ref.items():
         if k in DOWNSTREAM:                                            # their own tests below
