@@ -124,7 +124,7 @@ class SceneConfig:
     n_future: int = 6            # T_f future frames
     frame_dt: float = 0.5
     n_keyframes: int = 20        # keyframes per scene (frame_dt apart): the scene lasts (n_keyframes - 1) frame_dt
-    map_hw: Optional[Tuple[int, int]] = None   # map_masks grid over pc_range (train.scene_config: the model's
+    map_hw: Optional[Tuple[int, int]] = None   # map_masks grid over pc_range (pools.scene_config: the model's
                                  # BEV grid); None: no map_masks (the pretraining pools, as make_pool asks)
     n_cam: int = 4               # camera yaws 2 pi k / n_cam, 0 = forward
     img_hw: Tuple[int, int] = (48, 96)

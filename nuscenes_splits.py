@@ -63,7 +63,7 @@ def _first_names(names, k=5):
 
 
 def nuscenes_pool(cfg, tc, split, n, log=print, interval=None, every_keyframe=False, maps=False):
-    """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: a TrainConfig): the keyframes of one split,
+    """train.py's data pool on nuScenes (cfg: a CRISPConfig, tc: pools.nuscenes_source(...)): the keyframes of one split,
     read lazily. Scenes: the official train / val lists for v1.0-trainval and v1.0-mini (nuscenes_splits.json),
     or --val_scene_list (val; train is every other scene), required for other versions. train: every
     `interval`-th sample (default --pretrain_interval; finetune.py passes --detect_interval), targets with

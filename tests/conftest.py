@@ -11,3 +11,12 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def pytest_configure(config):
+    """Under pytest-xdist each worker takes its share of the cores for torch's threads: two workers with
+    two threads each on a 2-core machine spin waiting for each other (small ops up to 30x slower)."""
+    import os
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))

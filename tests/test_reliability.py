@@ -459,8 +459,10 @@ def test_sigterm_saves_after_the_step_exits_1_and_resume_is_exact(tmp_path):
     """SIGTERM (what a scheduler sends) mid-run: the log names the signal and the step, ckpt.pt holds that
     step, exit status 1; the same command with --resume then ends with the uninterrupted run's weights."""
     flags = [*FLAGS, "--steps", "40"]
+    # the subprocess computes with this process's thread count, so that its steps round as the resumed ones do
+    env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
     proc = subprocess.Popen([sys.executable, "train.py", *flags, "--out_dir", str(tmp_path / "a")], cwd=HERE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     for line in proc.stdout:
         if "step    3 |" in line:
             proc.send_signal(signal.SIGTERM)
