@@ -339,6 +339,34 @@ def _group_ranges(groups, group_range=None):
     return {n: float(table[n]) for n in groups}
 
 
+def _filtered(preds, gts, groups, group_range):
+    """The inputs checked and filtered as MotionEval's filter_eval_boxes (see evaluate_motion): -> (P, G)."""
+    if len(preds) != len(gts) or not len(gts):
+        raise ValueError(f"preds and gts: expected one entry per sample, at least one, got {len(preds)} and {len(gts)}")
+    label_group = {}
+    for name, labs in groups.items():
+        for lab in labs:
+            if lab in label_group:
+                raise ValueError(f"groups: label {lab} in both {label_group[lab]!r} and {name!r}")
+            label_group[int(lab)] = name
+    rng = _group_ranges(groups, group_range)
+    G_, T = _check(gts, "gts", ("boxes", "labels", "future", "future_valid"), None)
+    P_, _ = _check(preds, "preds", ("boxes", "scores", "labels", "traj"), T)
+    for what, items in (("preds", P_), ("gts", G_)):
+        for i, e in enumerate(items):
+            bad = sorted(set(e["labels"].tolist()) - set(label_group))
+            if bad:
+                raise ValueError(f"{what}[{i}]: labels {bad} belong to no group (groups: {groups})")
+    counts = [_point_counts(d, len(e["labels"]), i) for i, (d, e) in enumerate(zip(gts, G_))]
+
+    def near(e):                                        # filter_eval_boxes: ego_dist < range of the group
+        r = np.array([rng[label_group[int(lab)]] for lab in e["labels"]], np.float64)
+        return np.hypot(e["boxes"][:, 0], e["boxes"][:, 1]) < r
+    P_ = [_keep(p, near(p)) for p in P_]
+    G_ = [_keep(g, near(g) & (True if c is None else c != 0)) for g, c in zip(G_, counts)]
+    return P_, G_
+
+
 def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_range=None):
     """UniAD's motion metrics (datasets/eval_utils/nuscenes_eval_motion.py MotionEval, eval_utils.py accumulate /
     accumulate_motion, metric_utils.py), per class group.
@@ -368,29 +396,7 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_ran
     minFDE / MR average over the good forecasts alone and flatter a poor forecaster. Returns dict(standard={group: dict(minADE, minFDE, MR, EPA, n_gt,
     n_match, n_fp)}, motion_map=..., epa=...); a group without GT is None."""
     groups = dict(MOTION_GROUPS if groups is None else groups)
-    if len(preds) != len(gts) or not len(gts):
-        raise ValueError(f"preds and gts: expected one entry per sample, at least one, got {len(preds)} and {len(gts)}")
-    label_group = {}
-    for name, labs in groups.items():
-        for lab in labs:
-            if lab in label_group:
-                raise ValueError(f"groups: label {lab} in both {label_group[lab]!r} and {name!r}")
-            label_group[int(lab)] = name
-    rng = _group_ranges(groups, group_range)
-    G_, T = _check(gts, "gts", ("boxes", "labels", "future", "future_valid"), None)
-    P_, _ = _check(preds, "preds", ("boxes", "scores", "labels", "traj"), T)
-    for what, items in (("preds", P_), ("gts", G_)):
-        for i, e in enumerate(items):
-            bad = sorted(set(e["labels"].tolist()) - set(label_group))
-            if bad:
-                raise ValueError(f"{what}[{i}]: labels {bad} belong to no group (groups: {groups})")
-    counts = [_point_counts(d, len(e["labels"]), i) for i, (d, e) in enumerate(zip(gts, G_))]
-
-    def near(e):                                        # filter_eval_boxes: ego_dist < range of the group
-        r = np.array([rng[label_group[int(lab)]] for lab in e["labels"]], np.float64)
-        return np.hypot(e["boxes"][:, 0], e["boxes"][:, 1]) < r
-    P_ = [_keep(p, near(p)) for p in P_]
-    G_ = [_keep(g, near(g) & (True if c is None else c != 0)) for g, c in zip(G_, counts)]
+    P_, G_ = _filtered(preds, gts, groups, group_range)
     variants = {"standard": (dist_th, None), "motion_map": (MOTION_MAP_DIST_TH, TRAJ_DIST_TH),
                 "epa": (dist_th, TRAJ_DIST_TH)}
     out = {v: {} for v in variants}
