@@ -41,7 +41,7 @@ from heads.plan import EgoStatusMLP, plan_loss
 from heads.track import tracking_submission
 from parallel import cpu_procs, fork_list_map, fork_map
 from pools import make_pool, nuscenes_source, scene_config
-from rows import local_imports, row_key, source_hash, train_row
+from rows import local_imports, row_key, set_aside, source_hash, train_row
 from stack_eval import COLUMNS, baselines_on, frame_record, metrics_on, per_scene, summarise, tracking_classes
 from train import CAMERA_ONLY, fit, with_epochs
 
@@ -252,8 +252,10 @@ def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=
                      seed, with_ego_mlp)
     path = os.path.join(tc.run.out_dir, "rows", key, "records.pt")
     if os.path.exists(path) and (save_path is None or os.path.exists(save_path)):
-        log(f"[{name}] cached: {path}")
-        return torch.load(path, weights_only=False)
+        recs = read_records(path, name, log)
+        if recs is not None:
+            log(f"[{name}] cached: {path}")
+            return recs
     model, train_s = finetune_stack(cfg, tc, dc, pool, init, seed, name, log)
     if save_path:
         save_stack(model, save_path)
@@ -262,8 +264,47 @@ def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=
     t0 = time.time()
     recs = run_scenes(model, val, groups, 0.5, ego)
     log(f"[{name}] ran {len(groups)} held-out scenes in {time.time() - t0:.1f} s")
-    atomic_save(recs, path)
+    atomic_save(to_stored(recs), path)
     return recs
+
+
+# the records' numpy arrays (map IoU counts) as {NDARRAY: tensor}: torch.load(weights_only=True) reads tensors,
+# not arrays, and reading a cache must run no code
+NDARRAY = "numpy.ndarray"
+
+
+def to_stored(x):
+    """records -> the same with every numpy array a {NDARRAY: tensor} (from_stored inverts it)."""
+    if isinstance(x, np.ndarray):
+        return {NDARRAY: torch.from_numpy(x.copy())}
+    if isinstance(x, dict):
+        return {k: to_stored(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(to_stored(v) for v in x)
+    return x
+
+
+def from_stored(x):
+    if isinstance(x, dict):
+        return x[NDARRAY].numpy() if set(x) == {NDARRAY} else {k: from_stored(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(from_stored(v) for v in x)
+    return x
+
+
+def read_records(path, name, log):
+    """The per-scene records run_one cached at path, or None: a damaged or foreign file (truncated, holding
+    code or objects other than data: refused by weights_only loading, not per-scene lists of frame dicts) is
+    named in the log with its row, set aside as *.damaged and recomputed."""
+    try:
+        recs = torch.load(path, map_location="cpu", weights_only=True)
+        if not (isinstance(recs, list) and all(isinstance(g, list) and all(isinstance(r, dict) for r in g)
+                                               for g in recs)):
+            raise ValueError(f"expected per-scene lists of frame records, got {type(recs).__name__}")
+        return from_stored(recs)
+    except Exception as e:                               # RuntimeError, UnpicklingError, EOFError, ValueError, ...
+        set_aside(path, [path], e, name, log)
+        return None
 
 
 def table_config(tc, preset):

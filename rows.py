@@ -6,6 +6,7 @@ detection; it lives in out_dir/rows/<row_key> and is trained once, by whichever 
     row_key                      everything a row's numbers depend on, its code included
     train_row                    train.train for one row; an interrupted row resumes
     read_row, write_row          a finished row: row.json (written last) and det_preds.pt
+    set_aside                    a damaged cache entry named in the log and renamed *.damaged
 """
 import ast
 import hashlib
@@ -105,12 +106,18 @@ def read_row(row_dir, tag, log):
             res = json.load(f)
         return res, torch.load(files[1], map_location="cpu", weights_only=True)
     except Exception as e:                                # JSONDecodeError, EOFError, RuntimeError, OSError, ...
-        log(f"[{tag}] damaged cache entry {row_dir} ({type(e).__name__}: {(str(e).splitlines() or [''])[0]}): "
-            f"set aside as *.damaged, the row is recomputed")
-        for f in files:
-            if os.path.exists(f):
-                os.replace(f, f + ".damaged")
+        set_aside(row_dir, files, e, tag, log)
         return None
+
+
+def set_aside(entry, files, err, tag, log):
+    """A damaged cache entry (the error `err` reading it): named in the log, its `files` renamed *.damaged so
+    that the row is recomputed and the bad copy kept for a look."""
+    log(f"[{tag}] damaged cache entry {entry} ({type(err).__name__}: {(str(err).splitlines() or [''])[0]}): "
+        f"set aside as *.damaged, the row is recomputed")
+    for f in files:
+        if os.path.exists(f):
+            os.replace(f, f + ".damaged")
 
 
 def write_row(row_dir, res, dets):
