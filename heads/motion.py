@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from heads.detect import bev_at
 
-from heads.nuscenes_eval import calc_tp, cummean, devkit_order, N_RECALL
+from heads.nuscenes_eval import N_RECALL, calc_tp, cummean, devkit_order, point_counts
 from targets import MOTION_STEPS
 
 MOTION_DT = 0.5                       # s between future steps (2 Hz)
@@ -307,20 +307,6 @@ def _curve(scores, tp, errs, n_gt):
     return {k: calc_tp(md, k) for k in errs}
 
 
-def _point_counts(d, n, i):
-    """gts[i]'s num_pts as int64 (n,) (LiDAR + radar points per GT box), or None where it has none."""
-    if "num_pts" not in d:
-        return None
-    c = _np(d["num_pts"])
-    c = c.reshape(0) if n == 0 and c.size == 0 else c
-    if c.shape != (n,):
-        raise ValueError(f"gts[{i}]['num_pts']: expected shape ({n},) (one count per GT box), got {c.shape}")
-    if c.dtype == bool or not np.issubdtype(c.dtype, np.number) or \
-            not (np.isfinite(c) & (c >= 0) & (c == np.round(c))).all():
-        raise ValueError(f"gts[{i}]['num_pts']: expected integer point counts >= 0, got {c.tolist()}")
-    return c.astype(np.int64)
-
-
 def _keep(e, m):
     return {k: v[m] for k, v in e.items()}
 
@@ -357,7 +343,8 @@ def _filtered(preds, gts, groups, group_range):
             bad = sorted(set(e["labels"].tolist()) - set(label_group))
             if bad:
                 raise ValueError(f"{what}[{i}]: labels {bad} belong to no group (groups: {groups})")
-    counts = [_point_counts(d, len(e["labels"]), i) for i, (d, e) in enumerate(zip(gts, G_))]
+    counts = [point_counts(d["num_pts"], len(e["labels"]), f"gts[{i}]") if "num_pts" in d else None
+              for i, (d, e) in enumerate(zip(gts, G_))]
 
     def near(e):                                        # filter_eval_boxes: ego_dist < range of the group
         r = np.array([rng[label_group[int(lab)]] for lab in e["labels"]], np.float64)

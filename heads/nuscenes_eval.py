@@ -34,6 +34,19 @@ def to_numpy(x):
     return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
+def point_counts(c, n, what):
+    """A sample's num_pts (LiDAR + radar points per GT box, the devkit drops boxes with none) -> int64 (n,),
+    checked: one non-negative integer per box, else a ValueError naming `what`['num_pts']."""
+    c = to_numpy(c)
+    c = c.reshape(0) if n == 0 and c.size == 0 else c
+    if c.shape != (n,):
+        raise ValueError(f"{what}['num_pts']: expected shape ({n},) (one count per GT box), got {c.shape}")
+    if c.dtype == bool or not np.issubdtype(c.dtype, np.number) or \
+            not (np.isfinite(c) & (c >= 0) & (c == np.round(c))).all():
+        raise ValueError(f"{what}['num_pts']: expected integer point counts >= 0, got {c.tolist()}")
+    return c.astype(np.int64)
+
+
 def yaw_diff(a, b, period=2 * np.pi):
     """|smallest angle from b to a| with the given period (the devkit's angle_diff):
     d = (a - b + period / 2) mod period - period / 2, shifted by -2 pi where above pi; in [0, pi]."""

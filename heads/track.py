@@ -20,7 +20,7 @@ from bisect import bisect
 import numpy as np
 import torch
 
-from heads.nuscenes_eval import class_ranges, matrix_to_quat, to_numpy
+from heads.nuscenes_eval import class_ranges, matrix_to_quat, point_counts, to_numpy
 
 from targets import nuscenes_name
 
@@ -316,18 +316,6 @@ def _frame(d, what, n_classes, scores):
     return xyz, lab.astype(np.int64), ids, s
 
 
-def _point_counts(c, n, what):
-    """A frame's num_pts (LiDAR + radar points per GT box) -> int64 (n,), checked."""
-    c = to_numpy(c)
-    c = c.reshape(0) if n == 0 and c.size == 0 else c
-    if c.shape != (n,):
-        raise ValueError(f"{what}['num_pts']: expected shape ({n},) (one count per GT box), got {c.shape}")
-    if c.dtype == bool or not np.issubdtype(c.dtype, np.number) or \
-            not (np.isfinite(c) & (c >= 0) & (c == np.round(c))).all():
-        raise ValueError(f"{what}['num_pts']: expected integer point counts >= 0, got {c.tolist()}")
-    return c.astype(np.int64)
-
-
 def _interpolate(frames, times):
     """loaders.interpolate_tracks: in every frame strictly inside a track's span that lacks it, a box at
     (1 - r) left + r right with r = (t_right - t) / (t_right - t_left) (loaders.py:85: the weight that
@@ -380,7 +368,7 @@ def _scene(pred, gt, si, n_classes, rng):
                 raise ValueError(f"{what}: {len(lab)} boxes, the devkit accepts at most {MAX_BOXES} per sample")
             keep = np.hypot(xyz[:, 0], xyz[:, 1]) < rng[lab]
             if out is G and "num_pts" in d:
-                keep &= _point_counts(d["num_pts"], len(lab), what) != 0
+                keep &= point_counts(d["num_pts"], len(lab), what) != 0
             xy = (xyz[keep] @ T[:2, :3].T + T[:2, 3]) if T is not None else xyz[keep, :2]
             out.append((xy, lab[keep], ids[keep], None if s is None else s[keep]))
     by_id = {}
