@@ -52,9 +52,10 @@ class CRISPConfig:
     fusion: str = "innovation"       # "innovation" | "scalar" | "full"
     mig_groups: int = 8
     latent_bins: int = 16            # Z of ViDAR's latent rendering; must divide 16 and dim
-    # encoder layer of ViDAR's latent rendering (rendering="latent"): ViDAR's index 2 (0-based) in
-    # the paper and ablation presets. Tiny rule (2 layers): layer 0, so that, as in ViDAR, a later
-    # layer reads the rendered BEV (in its TSA current branch and through SCA)
+    # encoder layer of ViDAR's latent rendering (rendering="latent"), at ViDAR's depth relative to the
+    # encoder: ViDAR renders after layer 2 of 6 (latent_render_layer_idx = (2,)), half the layers before
+    # it and half after, reading the cameras again. Paper preset (6 layers): 2; ablation (3): 1, one
+    # camera-reading layer after it; tiny (2): 0, one layer before and one after
     render_layer: int = 0
     ego_aware: bool = True           # Eq. (3)
     calibrate: bool = True           # Eq. (4)
@@ -164,7 +165,7 @@ PRESETS = {
     # to 736); the radar pillar stays 0.512 m, so the radar grid (200 x 200) differs from the BEV grid.
     # Its data recipe (1/8 pretraining, 1/4 finetuning subsets, full val) is train.py's PRESET_TRAIN.
     "ablation": {**PAPER, "bev_h": 160, "bev_w": 160, "layers": 3, "n_levels": 1, "img_out_indices": [3],
-                 "img_h": 736, "img_w": 1280},
+                 "img_h": 736, "img_w": 1280, "render_layer": 1},
 }
 
 

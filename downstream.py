@@ -42,7 +42,8 @@ from heads.track import tracking_submission
 from parallel import cpu_procs, fork_list_map, fork_map
 from pools import make_pool, nuscenes_source, scene_config
 from rows import local_imports, row_key, set_aside, source_hash, train_row
-from stack_eval import COLUMNS, baselines_on, frame_record, metrics_on, per_scene, summarise, tracking_classes
+from stack_eval import (ALPHA, COLUMNS, PRIMARY, baselines_on, frame_record, head_checks, map_prior, map_prior_metrics,
+                        metrics_on, per_scene, summarise, tracking_classes)
 from train import CAMERA_ONLY, fit, with_epochs
 
 @dataclass
@@ -100,17 +101,25 @@ def parse_args(argv=None):
     return parse_flags(argv, StackRunConfig, DOWNSTREAM_BUDGET, "downstream.py", __doc__)
 
 
-# rows of --table downstream: the pretraining (None = none) and the model switches (camera-only: no radar)
-ROWS = {"scratch": (None, {}), "camera-only (ViDAR)": ("ViDAR (camera-only)", CAMERA_ONLY),
-        "CRISP": ("+ enhanced radar encoder", {})}
-# + CRISP (C+R); percent where the paper prints percent. Planning: only the averages are printed.
-PAPER = {"mAP": (49.8, 45.8, 53.2), "NDS": (59.1, 54.8, 61.3), "AMOTA": (44.6, 43.46, 48.6),
-         "AMOTP": (1.17, 1.25, 1.12), "Recall": (0.56, 0.54, 0.57), "lanes": (32.4, 35.2, 35.4),
-         "drivable": (69.8, 73.9, 72.7), "divider": (26.7, 29.1, 29.3), "crossing": (15.1, 17.1, 16.6),
-         "minADE": (0.54, 0.65, 0.53), "minFDE": (0.87, 0.97, 0.85), "MR": (0.139, 0.147, 0.134),
-         "EPA": (0.545, 0.513, 0.571), "VPQ-n": (60.8, 58.1, 62.7), "VPQ-f": (45.5, 37.8, 47.5),
-         "IoU-n": (67.7, 65.7, 69.1), "IoU-f": (46.6, 42.6, 48.0), "L2 avg": (0.85, 0.94, 0.80),
-         "Col avg": (0.20, 0.20, 0.15)}
+# rows of --table downstream, the paper's four (Tables III-VIII: modality x pretraining): the pretraining
+# (ablate.py's row name; None = none) and the model switches (CAMERA_ONLY: no radar anywhere)
+ROWS = {"C, scratch": (None, CAMERA_ONLY), "C, ViDAR": ("ViDAR (camera-only)", CAMERA_ONLY),
+        "C+R, scratch": (None, {}), "C+R, CRISP": ("+ enhanced radar encoder", {})}
+# the comparisons of pretraining, each at one modality: (without, with); their primary columns are tested
+# together (Holm-Bonferroni, stack_eval.PRIMARY)
+PRETRAINING_STEPS = (("C, scratch", "C, ViDAR"), ("C+R, scratch", "C+R, CRISP"))
+RADAR_STEPS = (("C, scratch", "C+R, scratch"), ("C, ViDAR", "C+R, CRISP"))   # exploratory: radar, and the headline
+# the paper's values in ROWS' order: UniAD (C), UniAD + ViDAR, UniAD-CRISP (C+R), UniAD-CRISP + CRISP; detection:
+# BEVFormer's rows of Table III (BEVFormer, + ViDAR, BEVFormer-CRISP, + CRISP); percent where the paper prints
+# percent. Planning: only the averages are printed.
+PAPER = {"mAP": (41.5, 45.8, 49.8, 53.2), "NDS": (51.7, 54.8, 59.1, 61.3),
+         "AMOTA": (35.9, 43.46, 44.6, 48.6), "AMOTP": (1.32, 1.25, 1.17, 1.12), "Recall": (0.48, 0.54, 0.56, 0.57),
+         "lanes": (31.3, 35.2, 32.4, 35.4), "drivable": (69.1, 73.9, 69.8, 72.7),
+         "divider": (25.7, 29.1, 26.7, 29.3), "crossing": (13.8, 17.1, 15.1, 16.6),
+         "minADE": (0.71, 0.65, 0.54, 0.53), "minFDE": (1.02, 0.97, 0.87, 0.85), "MR": (0.151, 0.147, 0.139, 0.134),
+         "EPA": (0.456, 0.513, 0.545, 0.571), "VPQ-n": (54.7, 58.1, 60.8, 62.7), "VPQ-f": (33.5, 37.8, 45.5, 47.5),
+         "IoU-n": (63.4, 65.7, 67.7, 69.1), "IoU-f": (40.2, 42.6, 46.6, 48.0), "L2 avg": (1.03, 0.94, 0.85, 0.80),
+         "Col avg": (0.31, 0.20, 0.20, 0.15)}
 
 # --------------------------------------------------------------------------- data
 
@@ -363,13 +372,15 @@ def paper_direction(a, b, k, better):
     return "equal" if d == 0 else "better" if d * better > 0 else "worse"
 
 
-def print_table(summary, rows, baselines, plan_metric, log=print):
+def print_table(summary, rows, baselines, checks, plan_metric, log=print):
+    """The table per task (mean +- std over seeds), each difference under its row, then the baselines and
+    the checks that every camera-radar head beats its trivial baseline."""
     better = {c[1]: c[2] for c in COLUMNS}
     for task in dict.fromkeys(c[0] for c in COLUMNS):
         cols = [c[1] for c in COLUMNS if c[0] == task]
         log(f"\n{task}" + (f" ({'UniAD: value at t' if plan_metric == 'uniad' else 'ST-P3: mean up to t'})"
                            if task == "plan" else ""))
-        log(f"{'':24s}" + "".join(f"{k:>18s}" for k in cols))
+        log(f"{'':24s}" + "".join(f"{k + ('*' if k in PRIMARY else ''):>18s}" for k in cols))
         for r in rows:
             ms = summary[r]["mean_std"]
             log(f"{r:24s}" + "".join(f"{'absent':>18s}" if ms[k] is None else f"{ms[k][0]:>10.3f} +- {ms[k][1]:<5.3f}"
@@ -379,15 +390,25 @@ def print_table(summary, rows, baselines, plan_metric, log=print):
                 for k in cols:
                     e = diff.get(k)
                     p = paper_direction(a, r, k, better[k])
+                    iv = "" if e is None or e["lo"] is None else f"[{e['lo']:+.1f},{e['hi']:+.1f}]"
                     cells.append(f"{'n/a':>18s}" if e is None else
-                                 f"{e['mean']:+7.2f}[{e['lo']:+.1f},{e['hi']:+.1f}]{'*' if e['resolved'] else ' '}"
-                                 f"{(p or ' ')[0]}".rjust(18))
+                                 f"{e['mean']:+7.2f}{iv}{'!' if e['resolved'] else ' '}{(p or ' ')[0]}".rjust(18))
                 log(f"{'  - ' + a[:18]:24s}" + "".join(cells))
-    log("\ndifferences: mean over seeds [95% bootstrap over seeds and scenes]; * the interval excludes 0; "
-        "last letter: the paper's direction of the same step (b better, w worse, e equal)")
-    for r, b in baselines.items():
-        log(f"baselines on {r}'s tracks: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} absent"
-                                                       for k, v in b.items()))
+    log(f"\n* primary column (one per task). Differences: mean over seeds [95% seed-and-scene t interval]; ! = "
+        f"resolved: a primary column of a pretraining step whose Holm-adjusted p <= {ALPHA} (Holm over every "
+        "primary test of the pretraining steps); last letter: the paper's direction of the same step (b better, "
+        "w worse, e equal). The joint bootstrap interval is in the JSON.")
+    for r, per_seed in baselines.items():
+        log(f"baselines on {r}'s tracks (mean over seeds): " + ", ".join(
+            f"{k} {np.mean([b[k] for b in per_seed]):.3f}" if all(b[k] is not None for b in per_seed)
+            else f"{k} absent" for k in per_seed[0]))
+    for r, cs in checks.items():
+        log(f"\n{r}: does each head beat its trivial baseline? (per seed: head vs baseline)")
+        for c in cs:
+            vals = ", ".join("absent" if h is None or b is None else f"{h:.3f} vs {b:.3f}"
+                             for h, b in zip(c["head"], c["baseline"]))
+            log(f"  {'yes' if c['passed'] else 'NO ':3s}  {c['check']:48s} {sum(c['holds'])}/{len(c['holds'])} seeds: "
+                f"{vals}")
 
 
 def save_figure(fig_rec, path, pc_range, title, log=print):
@@ -493,6 +514,21 @@ def run_rows(cfg, tc, dc, preset, pool, val, groups, log):
     return rows, seeds, {(r, s): done[f"{r} s{s}"] for r, s in jobs}
 
 
+def row_has_radar(cfg, tc, row):
+    """Whether a row of this run reads radar (the rows whose heads must beat their trivial baselines)."""
+    return replace(cfg, **ROWS[row][1]).modality != "camera" if tc.table else cfg.modality != "camera"
+
+
+def prior_baseline(pool, val, groups, log):
+    """The map prior (stack_eval.map_prior: the training rasters' per-cell frequency at 0.5) on the held-out
+    frames -> {map prior <class>: IoU}. Synthetic data only: on nuScenes it would read every training sample."""
+    if not isinstance(pool, list):
+        log("map prior: not computed on nuScenes (it would read every training sample); absent")
+        return {f"map prior {k}": None for k in ("lanes", "drivable", "divider", "crossing")}
+    return map_prior_metrics(map_prior(torch.stack([s["map_masks"] for s in pool])),
+                             torch.stack([val[i]["map_masks"] for g in groups for i in g]))
+
+
 def main(argv=None):
     t_start = time.time()
     preset, over, tc = parse_args(argv)
@@ -504,9 +540,13 @@ def main(argv=None):
     if not groups:
         raise SystemExit("no held-out scene to evaluate (--val_scenes)")
     rows, seeds, records = run_rows(cfg, tc, dc, preset, pool, val, groups, log)
-    summary = summarise(records, rows, seeds, tc.det_boot, plan_metric, log, class_names)
-    baselines = {r: baselines_on(records[r, seeds[0]], plan_metric, class_names) for r in rows}
-    print_table(summary, rows, baselines, plan_metric, log)
+    pairs, primary = (list(PRETRAINING_STEPS) + list(RADAR_STEPS), PRETRAINING_STEPS) if tc.table else (None, ())
+    summary = summarise(records, rows, seeds, tc.det_boot, plan_metric, log, class_names, pairs, primary)
+    prior = prior_baseline(pool, val, groups, log)
+    baselines = {r: [dict(baselines_on(records[r, s], plan_metric, class_names), **prior) for s in seeds]
+                 for r in rows}
+    checks = {r: head_checks(summary[r]["per_seed"], baselines[r]) for r in rows if row_has_radar(cfg, tc, r)}
+    print_table(summary, rows, baselines, checks, plan_metric, log)
     last = records[rows[-1], seeds[0]][0]
     fig_rec = next(r["figure"] for r in last if "figure" in r)
     save_figure(fig_rec, os.path.join(tc.run.out_dir, "downstream.png"), cfg.pc_range,
@@ -514,7 +554,8 @@ def main(argv=None):
     for r, s in records:                                  # the figure's arrays stay out of the JSON
         for rec in records[r, s][0]:
             rec.pop("figure", None)
-    out = {"rows": summary, "baselines_seed0": baselines, "seeds": seeds, "plan_metric": plan_metric,
+    out = {"rows": summary, "baselines": baselines, "head_checks": checks, "primary": list(PRIMARY),
+           "seeds": seeds, "plan_metric": plan_metric,
            "per_scene": {f"{r} s{s}": per_scene(records[r, s], plan_metric, class_names) for r, s in records},
            "columns": COLUMNS, "paper": PAPER, "config": cfg.to_dict(), "downstream_config": asdict(dc),
            "train_config": asdict(tc), "val_scenes": len(groups), "val_samples": sum(map(len, groups)),

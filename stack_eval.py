@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from e2e import motion_groups
-from heads.mapseg import iou_from_counts, map_iou_per_sample
+from heads.mapseg import MAP_THRESH, iou_from_counts, map_iou_per_sample
 from heads.motion import cv_forecast, evaluate_motion
 from heads.nuscenes_eval import DetectionMatches
 from heads.occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
@@ -20,7 +20,7 @@ from heads.plan import plan_counts, plan_from_counts
 from heads.track import TRACKING_RANGE, evaluate_tracking
 from parallel import fork_list_map
 from road_users import CLASSES
-from stats import bootstrap_draws, mean_std, percentile_interval
+from stats import bootstrap_draws, holm, mean_std, percentile_interval, seed_scene_interval
 from targets import nuscenes_name, vehicle_labels
 
 # columns: (task, name, +1 higher is better / -1 lower is better)
@@ -31,6 +31,10 @@ COLUMNS = [("det", "mAP", 1), ("det", "NDS", 1), ("track", "AMOTA", 1), ("track"
            ("plan", "L2@1s", -1), ("plan", "L2@2s", -1), ("plan", "L2@3s", -1), ("plan", "L2 avg", -1),
            ("plan", "Col@1s", -1), ("plan", "Col@2s", -1), ("plan", "Col@3s", -1), ("plan", "Col avg", -1)]
 MOTION_GROUP = "car"             # the motion columns: UniAD's "car" group (car, truck, cyclist), "standard" table
+# the columns the table is judged on, one per task, declared before any run; a difference on another column is
+# exploratory: its p is shown uncorrected and never called resolved
+PRIMARY = ("mAP", "AMOTA", "lanes", "minADE", "VPQ-n", "L2 avg")
+ALPHA = 0.05
 
 # --------------------------------------------------------------------------- per-frame records
 
@@ -148,13 +152,57 @@ def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="mot
 
 
 def baselines_on(scenes, plan_metric, class_names=CLASSES):
-    """The constant baselines on the same scenes: CV motion and CV occupancy from the row's own tracks, and
+    """The trivial baselines on the same scenes: CV motion and CV occupancy from the row's own tracks, and
     the ego-status MLP's plan (where trained)."""
     out = {f"CV {k}": v for k, v in metrics_on_part(scenes, plan_metric, class_names, "cv_motion",
                                                                    "cv_occ").items()}
     if "ego_mlp" in scenes[0][0]:
         p = plan_from_counts(_cat_counts([r["ego_mlp"] for sc in scenes for r in sc]), plan_metric)
         out.update({"ego-MLP L2 avg": p["L2_avg"], "ego-MLP Col avg": p["col_avg"]})
+    return out
+
+
+def map_prior(train_masks):
+    """The map prior: per cell, the frequency of each class over the training rasters (N, >= 4, H, W),
+    decoded as a prediction is (frequency > mapseg.MAP_THRESH) -> bool (4, H, W), the same map on every frame."""
+    m = torch.as_tensor(np.asarray(train_masks))
+    if m.ndim != 4 or m.shape[1] < 4 or len(m) == 0:
+        raise ValueError(f"map_prior: expected training rasters (N >= 1, >= 4, H, W), got {tuple(m.shape)}")
+    return m[:, :4].double().mean(0) > MAP_THRESH
+
+
+def map_prior_metrics(prior, val_masks):
+    """The map prior's IoU on held-out rasters (N, >= 4, H, W), pooled as metrics_on pools the map ->
+    {lanes, drivable, divider, crossing} in percent."""
+    g = torch.as_tensor(np.asarray(val_masks))[:, :4]
+    inter, union = map_iou_per_sample(prior[None].expand_as(g), g)
+    iou = iou_from_counts(inter.sum(0), union.sum(0))
+    return {f"map prior {k}": (None if iou[k] is None else 100 * iou[k]) for k in ("lanes", "drivable", "divider",
+                                                                                     "crossing")}
+
+
+# what a learned head must beat on each camera-radar row: (name, head column, baseline key, sense);
+# sense +1: head >= baseline, -1: head < baseline; "crossing": the IoU itself above CROSSING_FLOOR
+HEAD_CHECKS = (("planner below the ego-status MLP", "L2 avg", "ego-MLP L2 avg", -1),
+               ("occupancy IoU-n at or above constant velocity", "IoU-n", "CV IoU-n", 1),
+               ("occupancy VPQ-n at or above constant velocity", "VPQ-n", "CV VPQ-n", 1),
+               ("motion below constant velocity", "minADE", "CV minADE", -1),
+               ("crossing IoU above 0", "crossing", None, 1),
+               ("lanes above the map prior", "lanes", "map prior lanes", 1),
+               ("divider above the map prior", "divider", "map prior divider", 1))
+CROSSING_FLOOR = 1.0             # percent: "clearly above 0" (a single predicted cell gives about 0.1)
+
+
+def head_checks(per_seed, baselines):
+    """Each HEAD_CHECKS entry on one row: per_seed / baselines: per training seed, the row's metrics and its
+    baselines -> [dict(check, head, baseline: per-seed values, holds: per seed, passed: on every seed)]."""
+    out = []
+    for name, col, base, sense in HEAD_CHECKS:
+        h = [m[col] for m in per_seed]
+        b = [CROSSING_FLOOR if base is None else bl[base] for bl in baselines]
+        holds = [x is not None and y is not None and (x >= y if sense > 0 and base else x > y if sense > 0 else x < y)
+                 for x, y in zip(h, b)]
+        out.append({"check": name, "column": col, "head": h, "baseline": b, "holds": holds, "passed": all(holds)})
     return out
 
 
@@ -170,14 +218,19 @@ def per_scene(scenes, plan_metric, class_names=CLASSES):
 
 # --------------------------------------------------------------------------- the table
 
-def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSES):
-    """mean +- std per row and column; the paired difference from the row above (and CRISP - scratch) with a
-    95% percentile bootstrap over seeds and scenes jointly, every metric recomputed per resample."""
+def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSES, pairs=None, primary_pairs=()):
+    """mean +- std per row and column over seeds, and for each pair (a, b) of rows (default: each row and the
+    row above, and the last minus the first) the paired difference b - a of every column with two 95%
+    intervals: the seed-and-scene t interval (stats.seed_scene_interval: the per-seed differences on all
+    scenes; scene_var the variance over resamples of the seed-mean difference on the resample's scenes) and
+    the percentile bootstrap over seeds and scenes jointly, every metric recomputed on each resample. The
+    PRIMARY columns of primary_pairs are one family: Holm-Bonferroni at ALPHA; only they can be resolved."""
     names = [c[1] for c in COLUMNS]
     full = {r: [metrics_on(records[r, s], plan_metric, class_names) for s in seeds] for r in rows}
     out = {r: {"mean_std": {k: mean_std([m[k] for m in full[r] if m[k] is not None]) if any(
         m[k] is not None for m in full[r]) else None for k in names}, "per_seed": full[r]} for r in rows}
-    pairs = [(rows[i - 1], rows[i]) for i in range(1, len(rows))] + ([(rows[0], rows[-1])] if len(rows) > 2 else [])
+    if pairs is None:
+        pairs = [(rows[i - 1], rows[i]) for i in range(1, len(rows))] + ([(rows[0], rows[-1])] if len(rows) > 2 else [])
     if not pairs:                                        # one row: nothing to compare, no resampling
         return out
     n_scenes = len(records[rows[0], seeds[0]])
@@ -187,11 +240,10 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
                                    class_names) for k, v in records.items()}
     first = np.cumsum([0] + [len(sc) for sc in records[rows[0], seeds[0]]])
 
-    def on(draw):
-        si, ci = draw
-        frames = [i for c in ci for i in range(first[c], first[c + 1])]
-        return {r: [metrics_on([records[r, seeds[k]][c] for c in ci], plan_metric, class_names,
-                               det=matches[r, seeds[k]].metrics(frames)) for k in si] for r in rows}
+    def on(draw):                                        # every seed on the resample's scenes
+        frames = [i for c in draw[1] for i in range(first[c], first[c + 1])]
+        return {r: [metrics_on([records[r, s][c] for c in draw[1]], plan_metric, class_names,
+                               det=matches[r, s].metrics(frames)) for s in seeds] for r in rows}
     t0 = time.time()
     res = fork_list_map(on, draws, 2, "bootstrap")
     log(f"bootstrap: {n_boot} resamples of seeds and scenes in {time.time() - t0:.1f} s")
@@ -199,12 +251,36 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
         diff = {}
         for k in names:
             d_full = [(x[k] - y[k]) if x[k] is not None and y[k] is not None else None for x, y in zip(full[b], full[a])]
-            reps = [np.mean([x[k] - y[k] for x, y in zip(rb[b], rb[a])]) for rb in res
-                    if all(x[k] is not None and y[k] is not None for x, y in zip(rb[b], rb[a]))]
-            if None in d_full or len(reps) < 0.9 * n_boot:
+            ok = [j for j, rb in enumerate(res) if all(x[k] is not None and y[k] is not None
+                                                        for x, y in zip(rb[b], rb[a]))]
+            if None in d_full or len(ok) < 0.9 * n_boot:
                 diff[k] = None
                 continue
-            lo, hi = percentile_interval(reps)
-            diff[k] = {"mean": float(np.mean(d_full)), "lo": lo, "hi": hi, "resolved": bool(lo > 0 or hi < 0)}
+            d_res = np.array([[x[k] - y[k] for x, y in zip(res[j][b], res[j][a])] for j in ok])  # (resamples, seeds)
+            e = paired_entry(d_full, d_res, [draws[j][0] for j in ok], n_scenes)
+            diff[k] = e
         out[b].setdefault("diff", {})[a] = diff
+    resolve_primary([out[b]["diff"][a] for a, b in primary_pairs])
     return out
+
+
+def paired_entry(d_full, d_res, drawn_seeds, n_scenes):
+    """One column's difference b - a: d_full (S,) per seed on all scenes; d_res (R, S) per resample (its scenes)
+    and seed; drawn_seeds: each resample's drawn seed indices -> dict(mean, lo, hi, p) of the seed-and-scene t
+    interval (scene_var = var over resamples of the seed-mean difference), bootstrap [lo, hi] (the joint
+    percentile bootstrap: the resample's drawn seeds, a seed drawn twice counted twice), role "exploratory"."""
+    d_res = np.asarray(d_res, np.float64)
+    e = seed_scene_interval(d_full, float(d_res.mean(1).var(ddof=1)), n_scenes)
+    e["bootstrap"] = list(percentile_interval([d_res[n, si].mean() for n, si in enumerate(drawn_seeds)]))
+    e.update(role="exploratory", resolved=False)
+    return e
+
+
+def resolve_primary(diffs, primary=PRIMARY, alpha=ALPHA):
+    """One family: the primary columns of each difference in diffs ({column: paired_entry}); each gets role
+    "primary", its Holm-adjusted p and resolved (p_holm <= alpha). Every other entry stays exploratory."""
+    tests = [d[k] for d in diffs for k in primary if d.get(k)]
+    rejected, adjusted = holm([e["p"] for e in tests], alpha)
+    for e, r, p in zip(tests, rejected, adjusted):
+        e.update(role="primary", p_holm=p, resolved=bool(r))
+    return tests

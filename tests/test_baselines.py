@@ -116,8 +116,11 @@ def test_latent_rendering_init_and_bad_sizes():
         LatentRendering(12, (4, 4), n_bins=8)                                # ... and C
     with pytest.raises(ValueError, match="render_layer"):
         CRISPConfig(rendering="latent", layers=2, render_layer=2)
-    assert CRISPConfig.preset("paper").render_layer == 2 and CRISPConfig.preset("ablation").render_layer == 2
-    assert CRISPConfig.preset("tiny").render_layer == 0
+    # ViDAR's relative depth: a camera-reading layer after the rendering in every preset, half the layers after it
+    for name in ("paper", "ablation", "tiny"):
+        c = CRISPConfig.preset(name)
+        assert c.layers - 1 - c.render_layer == c.layers // 2, name
+    assert CRISPConfig.preset("paper").render_layer == 2
 
 
 # ---- BEVFormer pillar heights ----

@@ -129,3 +129,85 @@ def test_command_writes_results_and_figure(tmp_path, one_thread):
                          str(tmp_path / "eval2")])
     with pytest.raises(SystemExit, match="--plan_metric"):
         downstream.main(["--tiny", "--plan_metric", "l1", "--out_dir", str(tmp_path / "x")])
+
+
+# --------------------------------------------------------------------------- the table's baselines and tests
+
+def test_map_prior_is_the_per_cell_frequency_decoded_at_half():
+    """map_prior against a loop over cells in float64 (non-square grid, 5 rasters, a cell at exactly 1/2
+    stays off: a prediction is sigmoid > 0.5); map_prior_metrics against IoU counted cell by cell."""
+    g = torch.Generator().manual_seed(0)
+    train = torch.rand(5, 5, 6, 7, generator=g) < torch.linspace(0.1, 0.9, 7)
+    train[:4, 0, 0, 0], train[4:, 0, 0, 0] = torch.tensor([True, True, False, False]), True   # 3/5 on
+    train[:, 1, 0, 0] = torch.tensor([True, True, False, False, False])                      # 2/5 on
+    prior = stack_eval.map_prior(train)
+    want = np.zeros((4, 6, 7), bool)
+    for c in range(4):
+        for i in range(6):
+            for j in range(7):
+                want[c, i, j] = sum(float(train[n, c, i, j]) for n in range(5)) / 5.0 > 0.5
+    assert prior.shape == (4, 6, 7) and (prior.numpy() == want).all() and prior[0, 0, 0] and not prior[1, 0, 0]
+    val = torch.rand(3, 5, 6, 7, generator=g) < 0.4
+    m = stack_eval.map_prior_metrics(prior, val)
+    for k, c in (("drivable", 0), ("divider", 1), ("crossing", 2)):
+        inter = sum(int(want[c, i, j] and val[n, c, i, j]) for n in range(3) for i in range(6) for j in range(7))
+        union = sum(int(want[c, i, j] or val[n, c, i, j]) for n in range(3) for i in range(6) for j in range(7))
+        assert m[f"map prior {k}"] == pytest.approx(100 * inter / union)
+    with pytest.raises(ValueError, match="training rasters"):
+        stack_eval.map_prior(torch.zeros(0, 4, 6, 7, dtype=torch.bool))
+
+
+def test_head_checks_per_seed():
+    per_seed = [{"L2 avg": 0.8, "IoU-n": 40.0, "VPQ-n": 30.0, "minADE": 1.0, "crossing": 2.0, "lanes": 50.0,
+                 "divider": 40.0},
+                {"L2 avg": 1.2, "IoU-n": 41.0, "VPQ-n": 33.4, "minADE": 1.0, "crossing": 0.5, "lanes": 50.0,
+                 "divider": None}]
+    base = [{"ego-MLP L2 avg": 1.0, "CV IoU-n": 41.0, "CV VPQ-n": 33.4, "CV minADE": 1.0, "map prior lanes": 45.0,
+             "map prior divider": 41.0}] * 2
+    got = {c["column"]: c for c in stack_eval.head_checks(per_seed, base)}
+    assert got["L2 avg"]["holds"] == [True, False] and not got["L2 avg"]["passed"]
+    assert got["IoU-n"]["holds"] == [False, True] and got["VPQ-n"]["holds"] == [False, True]   # ties hold (>=)
+    assert got["minADE"]["holds"] == [False, False]                                           # ties fail (<)
+    assert got["crossing"]["holds"] == [True, False] and got["crossing"]["baseline"] == [stack_eval.CROSSING_FLOOR] * 2
+    assert got["lanes"]["passed"] and got["divider"]["holds"] == [False, False]              # absent never holds
+
+
+def test_paired_entry_and_holm_over_the_primaries():
+    """paired_entry against the seed-and-scene t interval written out (float64), the bootstrap over drawn
+    seeds; resolve_primary: Holm over the primary columns of every step, the others exploratory."""
+    from stats import t_quantile
+    rng = np.random.default_rng(1)
+    d_full, d_res = np.array([1.0, 1.6, 0.7]), rng.normal(1.0, 0.4, (50, 3))
+    drawn = [rng.integers(0, 3, 3) for _ in range(50)]
+    e = stack_eval.paired_entry(d_full, d_res, drawn, 8)
+    half = np.hypot(t_quantile(0.975, 2) * np.sqrt(d_full.var(ddof=1) / 3),
+                    t_quantile(0.975, 7) * np.sqrt(d_res.mean(1).var(ddof=1)))
+    assert e["mean"] == pytest.approx(d_full.mean()) and e["lo"] == pytest.approx(d_full.mean() - half)
+    assert e["hi"] == pytest.approx(d_full.mean() + half) and e["role"] == "exploratory" and not e["resolved"]
+    boot = sorted(d_res[n, si].mean() for n, si in enumerate(drawn))
+    assert boot[0] <= e["bootstrap"][0] < e["bootstrap"][1] <= boot[-1]
+    steps = [{"mAP": {"p": 0.001}, "NDS": {"p": 0.0001}, "AMOTA": {"p": 0.04}},
+             {"mAP": {"p": 0.02}, "L2 avg": {"p": None}, "lanes": None}]
+    for d in steps:
+        for v in d.values():
+            if v:
+                v.update(role="exploratory", resolved=False)
+    tests = stack_eval.resolve_primary(steps)
+    assert len(tests) == 4 and steps[0]["NDS"]["role"] == "exploratory" and not steps[0]["NDS"]["resolved"]
+    # Holm over the three p-values made (None is not counted): 0.001 x 3, 0.02 x 2, 0.04 x 1
+    assert steps[0]["mAP"]["p_holm"] == pytest.approx(0.003) and steps[0]["mAP"]["resolved"]
+    assert steps[1]["mAP"]["p_holm"] == pytest.approx(0.04) and steps[1]["mAP"]["resolved"]
+    assert steps[0]["AMOTA"]["p_holm"] == pytest.approx(0.04) and steps[0]["AMOTA"]["resolved"]
+    assert steps[1]["L2 avg"]["p_holm"] is None and not steps[1]["L2 avg"]["resolved"]
+
+
+def test_table_rows_are_the_papers_four():
+    """Modality x pretraining, each pretraining step at one modality, the paper's value for every row."""
+    from train import CAMERA_ONLY
+    assert [downstream.ROWS[r][1] == CAMERA_ONLY for r in downstream.ROWS] == [True, True, False, False]
+    assert [downstream.ROWS[r][0] is None for r in downstream.ROWS] == [True, False, True, False]
+    for a, b in downstream.PRETRAINING_STEPS:
+        assert downstream.ROWS[a][1] == downstream.ROWS[b][1] and downstream.ROWS[a][0] is None
+    assert all(len(v) == len(downstream.ROWS) for v in downstream.PAPER.values())
+    assert set(stack_eval.PRIMARY) <= set(downstream.PAPER) and len({c[0] for c in stack_eval.COLUMNS
+                                                                     if c[1] in stack_eval.PRIMARY}) == 6
