@@ -2,7 +2,7 @@
 
     python bench.py --quick            # reduced shapes, < 2 min on 2 CPU cores
     python bench.py [--device cuda]    # the paper's shapes (on a CPU the model-level sections stay reduced)
-    python bench.py --only msda,sca    # any of: msda, sca, train, paper, paper_step
+    python bench.py --only msda,sca    # any of: msda, sca, train, stages, paper, paper_step
     python bench.py --only paper_step [--grad_checkpoint]    # alone: one paper step (CPU: ~15 min, 13+ GiB)
 
 msda   bev.ms_deform_attn vs mmcv's pure-PyTorch algorithm (ms_deform_attn_baseline) on the inputs the real
@@ -12,10 +12,11 @@ sca    SCA with rebatching vs all queries x all cameras (sca_dense), same weight
        backward, peak memory, max |diff| of the output and of the gradients.
 train  one step (forward, backward, clip, AdamW) of `tiny` (batch 4) and `ablation` (batch 1) on SyntheticScenes
        samples, targets built in the step: ms/step, FLOPs, fraction of the matmul rate measured in the run.
+stages where one training step of `tiny` (batch 4) goes, pretraining and the joint downstream step: per stage
+       (encoders, each attention, rendering, decoder, heads, each loss term, targets, data, optimizer) ms
+       forward and backward, FLOPs, fraction of the matmul rate; the rows sum to the step (bench_stages).
 paper  parameters by component, image-encoder FLOPs at 928 x 1600 (meta device), forward FLOPs at batch 1;
        paper_step: seconds and peak memory of one training step at batch 1.
-A per-stage breakdown of a training step (hooks and a replay of each stage) is left out to keep this file
-short; torch.profiler gives an op-level one.
 
 Time: wall clock of one call (CUDA synchronised); `ms` = min over the timed calls (robust on a shared machine),
 `ms_median` their median. The implementations of one case run round-robin, so load changes hit them alike: the
@@ -27,10 +28,13 @@ allocations are invisible to tracemalloc): VmHWM after - VmRSS before, after mal
 2 per multiply-add; grid_sample and elementwise ops uncounted). --out records torch, the device, the git commit.
 """
 import argparse
+import bisect
+import contextlib
 import ctypes
 import json
 import math
 import os
+import re
 import statistics
 import subprocess
 import time
@@ -40,22 +44,28 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 import bev_fast as bev    # the timed path is bev_fast's: bev.ms_deform_attn here is its kernel
+import crisp
+import e2e
+import losses
 from bev import bev_ref_points, flatten_levels, pillar_points, project_to_cameras
 from bev_fast import FastDeformAttn as DeformAttn, FastSpatialCrossAttention as SpatialCrossAttention
 from checkpoint import atomic_write_json
 from crisp import CRISP, CRISPConfig, param_count
-from data import collate
-from pools import make_pool, to_device
+from data import SyntheticScenes, collate
+from e2e import CRISPStack, DownstreamConfig
+from finetune import detector_collate
+from pools import make_pool, scene_config, to_device
+from road_users import CLASSES
 
 NUSC_IMG_HW, NUSC_YAWS = (928, 1600), (0.0, 55.0, -55.0, 110.0, -110.0, 180.0)  # padded images, camera yaws
 QUICK = dict(bev_queries=8000,         # TSA / RCA: evenly strided queries; the value map stays 200 x 200
              sca_msda_bev=(72, 72),    # SCA kernel: ~1000 hit queries per camera (the paper's grid: ~7.7k)
              sca_bev=(32, 32), ablation=dict(img_h=128, img_w=224, bev_h=50, bev_w=50),
              paper=dict(img_h=184, img_w=320, bev_h=50, bev_w=50),
-             repeats=1, first_timed=True, min_s=1.0, tiny_steps=3, ablation_steps=1)
+             repeats=1, first_timed=True, min_s=1.0, tiny_steps=3, ablation_steps=1, stage_steps=1)
 QUICK["paper_step"] = QUICK["paper"]
 FULL = dict(bev_queries=None, sca_msda_bev=None, sca_bev=None, ablation={}, paper={}, paper_step={},
-            repeats=3, first_timed=False, min_s=5.0, tiny_steps=5, ablation_steps=2)
+            repeats=3, first_timed=False, min_s=5.0, tiny_steps=5, ablation_steps=2, stage_steps=3)
 # on a CPU a full-size ablation / paper step is minutes and 13+ GiB, and a 200 x 200 dense SCA 240k queries
 # per call: the model-level sections keep quick's shapes there (paper_step runs the full step alone)
 FULL_CPU = dict(FULL, sca_bev=(100, 100), ablation=QUICK["ablation"], paper=QUICK["paper"])
@@ -89,15 +99,25 @@ class Device:
         if self.cuda and not torch.cuda.is_available():
             raise SystemExit("--device cuda: no CUDA device visible to torch")
         self.cpu_peak = not self.cuda and _reset_hwm()
+        self.matmul = None
+
+    def clock(self):
+        if self.cuda:
+            torch.cuda.synchronize(self.dev)
+        return time.perf_counter()
 
     def timed(self, fn):
-        if self.cuda:
-            torch.cuda.synchronize(self.dev)
-        t0 = time.perf_counter()
+        t0 = self.clock()
         out = fn()
-        if self.cuda:
-            torch.cuda.synchronize(self.dev)
-        return out, time.perf_counter() - t0
+        return out, self.clock() - t0
+
+    def matmul_rate(self):
+        """FLOP/s of a float32 n x n matmul (TF32 only if allowed), the best of 6; measured once per run."""
+        if self.matmul is None:
+            n = 8192 if self.cuda else 2048
+            a, b = torch.randn(n, n, device=self.dev), torch.randn(n, n, device=self.dev)
+            self.matmul = 2 * n ** 3 / min(self.timed(lambda: a @ b)[1] for _ in range(6))
+        return self.matmul
 
     def measured(self, fn):
         """(result, seconds, MiB above the memory in use before the call, peak MiB in all; None: unknown)."""
@@ -295,9 +315,9 @@ def bench_sca(device, P, gen):
 
 # --------------------------------------------------------------------------- train
 
-def training_step(model, opt, batch, grad_clip=10.0):
-    """One step as train.py runs it (grad_accum 1)."""
-    out = model(batch)
+def training_step(model, opt, batch, grad_clip=10.0, forward=None):
+    """One step as train.py runs it (grad_accum 1) on the loss terms forward(batch) (default: model(batch))."""
+    out = (forward or model)(batch)
     out["loss"].backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
@@ -306,9 +326,7 @@ def training_step(model, opt, batch, grad_clip=10.0):
 
 
 def bench_train(device, P, gen):
-    n = 8192 if device.cuda else 2048                         # the float32 matmul rate (TF32 only if allowed)
-    a, b = torch.randn(n, n, device=device.dev), torch.randn(n, n, device=device.dev)
-    res = {"matmul_flops_per_s": 2 * n ** 3 / min(device.timed(lambda: a @ b)[1] for _ in range(6))}
+    res = {"matmul_flops_per_s": device.matmul_rate()}
     print(f"\ntraining step (float32 matmul {res['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s)")
     for preset, overrides, bs, steps in (("tiny", {}, 4, P["tiny_steps"]),
                                          ("ablation", P["ablation"], 1, P["ablation_steps"])):
@@ -324,6 +342,217 @@ def bench_train(device, P, gen):
                            overrides=overrides, bev=[cfg.bev_h, cfg.bev_w], img=[cfg.img_h, cfg.img_w])
         print(f"  {preset:<9s}{m['ms']:9.1f} ms/step {flops / 1e9:8.1f} GFLOP {100 * frac:5.1f}% of matmul  batch "
               f"{bs}, BEV {cfg.bev_h}x{cfg.bev_w}, img {cfg.img_h}x{cfg.img_w}{' (reduced)' if overrides else ''}")
+    return res
+
+
+# --------------------------------------------------------------------------- stages
+
+# (stage, what it covers): modules by a regex of their name in the model, functions by (module, name) where the
+# model looks them up. A stage counts only where no other stage is running (the decoder's attention is the decoder's)
+BACKBONE_STAGES = (("image encoder", r"(.*\.)?img_encoder"), ("radar encoder", r"(.*\.)?radar_encoder"),
+                   ("TSA", r".*encoder\.layers\.\d+\.tsa"), ("SCA", r".*encoder\.layers\.\d+\.sca"),
+                   ("RCA", r".*encoder\.layers\.\d+\.rca"), ("MIG (rendering)", r".*encoder\.layers\.\d+\.mig"),
+                   ("latent rendering", r".*encoder\.layers\.\d+\.latent"),
+                   ("FFN", r".*encoder\.layers\.\d+\.ffn"))
+PRETRAIN_STAGES = BACKBONE_STAGES + (
+    ("decoder", r"decoder"), ("targets (thin_points)", (crisp, "thin_points")),
+    ("targets (occupancy_targets)", (losses, "occupancy_targets")), ("L_occ (sparse ray)", (losses, "sparse_ray_loss")),
+    ("L_dense (vidar)", (losses, "vidar_dense_loss")), ("L_dense (bce)", (losses, "dense_occupancy_loss")))
+DOWNSTREAM_STAGES = BACKBONE_STAGES + (
+    ("detect head", r"detector\.head"), ("track / agent query (bev_at)", (e2e, "bev_at")), ("map head", r"map"),
+    ("motion head", r"motion"), ("occupancy head", r"occ"), ("plan head", r"plan"),
+    ("targets", (e2e, "detection_targets")), ("targets", (e2e, "pad_agents")), ("targets", (e2e, "agent_masks")),
+    ("L_det", (e2e, "detection_loss")), ("L_map", (e2e, "map_loss")), ("L_motion", (e2e, "motion_loss")),
+    ("L_occ", (e2e, "occ_loss")), ("L_plan", (e2e, "plan_loss")))
+
+
+class StageClock:
+    """Splits one training step into stages by `clock` (seconds, or FLOPs counted so far). Forward: module
+    pre / post hooks and wrapped functions read the clock around the outermost stage running. Backward:
+    autograd numbers its graph nodes in creation order, so a node belongs to the stage whose forward span of
+    node numbers holds it; hooks on the node read the clock around its backward. Nothing computed changes."""
+
+    def __init__(self, clock):
+        self.clock, self.rows, self.spans, self.owner = clock, {}, [], None
+        self.marker = torch.zeros((), requires_grad=True)
+
+    def seq(self):
+        """The number the next autograd node will get (one past a throwaway node's)."""
+        with torch.enable_grad():
+            return (self.marker + 0).grad_fn._sequence_nr() + 1
+
+    def row(self, stage):
+        return self.rows.setdefault(stage, {"fwd": 0, "bwd": 0, "calls": 0})
+
+    def enter(self, stage, owner):
+        if self.owner is None:
+            self.stage, self.owner, self.s0, self.t0 = stage, owner, self.seq(), self.clock()
+
+    def leave(self, owner):
+        if self.owner is owner:
+            r = self.row(self.stage)
+            r["fwd"] += self.clock() - self.t0
+            r["calls"] += 1
+            self.spans.append((self.s0, self.seq(), self.stage))
+            self.owner = None
+
+    @contextlib.contextmanager
+    def hooked(self, model, stages):
+        handles, patched = [], []
+        for stage, where in stages:
+            if isinstance(where, str):
+                for name, mod in model.named_modules():
+                    if re.fullmatch(where, name):
+                        handles += [mod.register_forward_pre_hook(lambda m, a, s=stage: self.enter(s, m)),
+                                    mod.register_forward_hook(lambda m, a, out: self.leave(m))]
+            else:
+                owner, fname = where
+                patched.append((owner, fname, getattr(owner, fname)))
+                setattr(owner, fname, self.wrapped(stage, patched[-1][2]))
+        try:
+            yield
+        finally:
+            for h in handles:
+                h.remove()
+            for owner, fname, f in reversed(patched):
+                setattr(owner, fname, f)
+
+    def wrapped(self, stage, f):
+        def run(*args, **kwargs):
+            self.enter(stage, run)
+            try:
+                return f(*args, **kwargs)
+            finally:
+                self.leave(run)
+        return run
+
+    def hook_backward(self, loss):
+        """Clock hooks on every node of loss's graph made inside a stage. The parameters' AccumulateGrad nodes
+        carry no creation number (the maximum): they, and the engine's summing of gradients, are "other"."""
+        starts, seen, todo = [s for s, _, _ in self.spans], set(), [loss.grad_fn]
+
+        def pre(grad_outputs):
+            self.t_node = self.clock()
+
+        def post(r):
+            def hook(grad_inputs, grad_outputs):
+                r["bwd"] += self.clock() - self.t_node
+            return hook
+        while todo:
+            node = todo.pop()
+            if node is None or node in seen:
+                continue
+            seen.add(node)
+            todo += [n for n, _ in node.next_functions]
+            nr = node._sequence_nr()
+            i = bisect.bisect_right(starts, nr) - 1
+            if i >= 0 and nr < self.spans[i][1]:
+                node.register_prehook(pre)
+                node.register_hook(post(self.row(self.spans[i][2])))
+
+
+def profiled_step(case, clock, grad_clip=10.0):
+    """training_step of a case, the batch made in the step (data), its stages measured by clock -> (loss,
+    {row: {fwd, bwd, total, calls}}). Rows: data, the stages that ran, optimizer (clip + AdamW), other = the
+    step (data + forward + backward + optimizer) minus the rest, so they sum to "step". The graph walk that
+    hooks the backward runs between forward and backward, outside the step."""
+    sc = StageClock(clock)
+    t0 = clock()
+    batch = case.make_batch()
+    t1 = clock()
+    with sc.hooked(case.model, case.stages):
+        loss = case.forward(batch)["loss"]
+    t2 = clock()
+    sc.hook_backward(loss)
+    t3 = clock()
+    loss.backward()
+    t4 = clock()
+    torch.nn.utils.clip_grad_norm_(case.model.parameters(), grad_clip)
+    case.opt.step()
+    case.opt.zero_grad(set_to_none=True)
+    t5 = clock()
+    rows = {"data": {"total": t1 - t0}}
+    for stage, _ in case.stages:                                        # in the order of the stage list
+        if stage in sc.rows:
+            r = rows[stage] = sc.rows[stage]
+            r["total"] = r["fwd"] + r["bwd"]
+    fwd, bwd = sum(r.get("fwd", 0) for r in rows.values()), sum(r.get("bwd", 0) for r in rows.values())
+    rows["optimizer (clip + AdamW)"] = {"total": t5 - t4}
+    step = (t2 - t0) + (t5 - t3)
+    rows["other"] = {"fwd": t2 - t1 - fwd, "bwd": t4 - t3 - bwd,
+                     "total": step - sum(r["total"] for r in rows.values())}
+    rows["step"] = {"fwd": t2 - t1, "bwd": t4 - t3, "total": step}
+    return loss.detach(), rows
+
+
+class Case:
+    """A model in train mode, its AdamW, how its batch is made, its loss terms forward(batch), its stages."""
+
+    def __init__(self, model, make_batch, forward, stages):
+        self.model, self.make_batch, self.forward, self.stages = model.train(), make_batch, forward, stages
+        self.opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
+
+    def step(self):
+        """An unprofiled step."""
+        return training_step(self.model, self.opt, self.make_batch(), forward=self.forward)["loss"].detach()
+
+
+def pretrain_case(cfg, batch_size, device="cpu"):
+    """crisp.CRISP (fast path) on make_pool's samples as bench_train, the targets built in the step."""
+    pool = make_pool(cfg, 0, batch_size, log=lambda *_: None)
+    torch.manual_seed(0)
+    model = CRISP(cfg).to(device)
+    return Case(model, lambda: to_device(collate(pool), device), model, PRETRAIN_STAGES)
+
+
+def downstream_case(cfg, dc, batch_size, device="cpu"):
+    """e2e.CRISPStack's joint step (downstream.finetune_stack) on SyntheticScenes samples with their maps."""
+    ds = SyntheticScenes(scene_config(cfg, dc.map_hw), seed=0, n_scenes=batch_size)
+    samples = [ds[i] for i in range(batch_size)]
+    torch.manual_seed(0)
+    model = CRISPStack(cfg, CLASSES, dc).to(device)
+    return Case(model, lambda: to_device(detector_collate(samples), device), model.loss, DOWNSTREAM_STAGES)
+
+
+def stage_profile(device, case, steps, rate):
+    """A FLOP-counting profiled step (also the warm-up), an unprofiled step, then `steps` timed profiled steps,
+    the fastest of which is reported: per row ms (forward / backward), FLOPs, fraction of the matmul rate."""
+    with FlopCounterMode(display=False) as fc:
+        _, flops = profiled_step(case, lambda: fc.get_total_flops())
+    plain = device.timed(case.step)[1]
+    timed = min((profiled_step(case, device.clock)[1] for _ in range(steps)), key=lambda r: r["step"]["total"])
+    rows = {}
+    for name, t in timed.items():
+        f = flops[name]
+        rows[name] = {"ms": 1e3 * t["total"], **{f"{k}_ms": 1e3 * t[k] if k in t else None for k in ("fwd", "bwd")},
+                      "flops": int(f["total"]), **{f"{k}_flops": int(f[k]) if k in f else None for k in ("fwd", "bwd")},
+                      "calls": t.get("calls"),
+                      "fraction_of_matmul": f["total"] / t["total"] / rate if t["total"] > 0 else None}
+    return {"step_ms": rows["step"]["ms"], "unprofiled_step_ms": 1e3 * plain, "flops": rows["step"]["flops"],
+            "profiled_steps": steps, "rows": rows}
+
+
+def print_profile(title, res):
+    print(f"\n{title}: {res['step_ms']:.1f} ms profiled (fastest of {res['profiled_steps']}), "
+          f"{res['unprofiled_step_ms']:.1f} ms unprofiled, {res['flops'] / 1e9:.2f} GFLOP\n"
+          f"  {'stage':<30s}{'calls':>6s}{'fwd ms':>9s}{'bwd ms':>9s}{'ms':>9s}{'share':>7s}{'GFLOP':>8s}{'% mm':>7s}")
+    for name, r in res["rows"].items():
+        cols = [f"{r['calls']:6d}" if r["calls"] else f"{'':6s}"]
+        cols += [f"{r[k]:9.1f}" if r[k] is not None else f"{'-':>9s}" for k in ("fwd_ms", "bwd_ms", "ms")]
+        frac = r["fraction_of_matmul"]
+        print(f"  {name:<30s}{''.join(cols)}{100 * r['ms'] / res['step_ms']:6.1f}%{r['flops'] / 1e9:8.2f}"
+              f"{100 * frac if frac is not None else float('nan'):6.1f}%")
+
+
+def bench_stages(device, P, gen):
+    """Stage profiles (see stage_profile) of one `tiny` step at batch 4: pretraining and the joint downstream step."""
+    rate, cfg, dc = device.matmul_rate(), CRISPConfig.preset("tiny"), DownstreamConfig()
+    res = {"matmul_flops_per_s": rate, "batch_size": 4, "preset": "tiny"}
+    for name, make in (("pretrain", lambda: pretrain_case(cfg, 4, device.dev)),
+                       ("downstream", lambda: downstream_case(cfg, dc, 4, device.dev))):
+        res[name] = stage_profile(device, make(), P["stage_steps"], rate)
+        print_profile(f"stage profile, one tiny {name} step at batch 4 (float32 matmul {rate / 1e9:.1f} GFLOP/s)",
+                      res[name])
     return res
 
 
@@ -391,8 +620,8 @@ def bench_paper_step(device, P, gen):
 
 # --------------------------------------------------------------------------- main
 
-SECTIONS = {"msda": bench_msda, "sca": bench_sca, "train": bench_train, "paper": bench_paper,
-            "paper_step": bench_paper_step}
+SECTIONS = {"msda": bench_msda, "sca": bench_sca, "train": bench_train, "stages": bench_stages,
+            "paper": bench_paper, "paper_step": bench_paper_step}
 
 
 def git(*args):                                          # None outside a git checkout
@@ -404,7 +633,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="reduced shapes (< 2 min on 2 CPU cores)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    ap.add_argument("--only", default="msda,sca,train,paper", help="comma-separated: " + ", ".join(SECTIONS))
+    ap.add_argument("--only", default="msda,sca,train,stages,paper", help="comma-separated: " + ", ".join(SECTIONS))
     ap.add_argument("--out", default="bench.json")
     ap.add_argument("--threads", type=int, help="torch CPU threads (default torch's; --quick on a busy CPU: 1)")
     ap.add_argument("--grad_checkpoint", action="store_true", help="paper_step with activation checkpointing")
