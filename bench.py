@@ -548,10 +548,10 @@ def bench_stages(device, P, gen):
     """Stage profiles (see stage_profile) of one `tiny` step at batch 4: pretraining and the joint downstream step."""
     rate, cfg, dc = device.matmul_rate(), CRISPConfig.preset("tiny"), DownstreamConfig()
     res = {"matmul_flops_per_s": rate, "batch_size": 4, "preset": "tiny"}
-    for name, make in (("pretrain", lambda: pretrain_case(cfg, 4, device.dev)),
-                       ("downstream", lambda: downstream_case(cfg, dc, 4, device.dev))):
+    for name, what, make in (("pretrain", "pretraining", lambda: pretrain_case(cfg, 4, device.dev)),
+                             ("downstream", "joint downstream", lambda: downstream_case(cfg, dc, 4, device.dev))):
         res[name] = stage_profile(device, make(), P["stage_steps"], rate)
-        print_profile(f"stage profile, one tiny {name} step at batch 4 (float32 matmul {rate / 1e9:.1f} GFLOP/s)",
+        print_profile(f"stage profile, one tiny {what} step at batch 4 (float32 matmul {rate / 1e9:.1f} GFLOP/s)",
                       res[name])
     return res
 
