@@ -20,8 +20,10 @@ each resample. Under it: the
 constant-velocity motion and occupancy baselines (on each row's own tracks) and the ego-status MLP
 (plan.EgoStatusMLP, same budget). Results: out_dir/downstream[_table].json (per scene, with the commit).
 """
+import glob
 import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -30,20 +32,21 @@ import numpy as np
 import torch
 
 from ablate import TABLE_BUDGET, TableConfig
-from checkpoint import atomic_save, atomic_write_json, load_checkpoint, run_main, write_json
+from checkpoint import (CheckpointError, atomic_save, atomic_write_json, load_checkpoint, run_main, save_checkpoint,
+                        write_json)
 from cli import ABLATION_RECIPE, PAPER_RECIPE, DataConfig, RunConfig, build, positive, setup_run, without
 from cli import parse_args as parse_flags
 from crisp import CRISPConfig
 from data import SyntheticScenes
 from e2e import CRISPStack, DownstreamConfig
 from finetune import class_names_for, detector_collate
-from heads.plan import EgoStatusMLP, plan_loss
+from heads.plan import EGO_SIZE, EgoStatusMLP, ego_template, plan_loss
 from heads.track import tracking_submission
 from parallel import cpu_procs, fork_list_map, fork_map
 from pools import make_pool, nuscenes_source, scene_config
 from rows import local_imports, row_key, set_aside, source_hash, train_row
 from stack_eval import COLUMNS, baselines_on, frame_record, metrics_on, per_scene, summarise, tracking_classes
-from train import CAMERA_ONLY, fit, with_epochs
+from train import CAMERA_ONLY, fit, resume_from, with_epochs
 
 @dataclass
 class StackRunConfig:
@@ -57,6 +60,8 @@ class StackRunConfig:
     seeds: int = 1                   # every row is finetuned at training seeds --seed, --seed + 1, ...
     det_boot: int = 2000             # bootstrap resamples of the differences (every metric recomputed on each)
     plan_metric: str = "uniad"       # planning L2 / collision: "uniad" (value at t) | "stp3" (mean up to t)
+    ckpt_every: int = 0              # also save each finetuning every N steps (0: at the end and on a signal)
+    resume: bool = False             # continue each interrupted finetuning from its checkpoint in out_dir/rows
 
     def check(self, cfg, over=()):
         """Refuse flags that cannot work, before anything is trained or written -> (cfg, notes)."""
@@ -80,18 +85,70 @@ class StackRunConfig:
             raise SystemExit("downstream.py --eval_only needs --init CKPT (a ckpt_stack.pt written by downstream.py)")
         if self.init and not self.eval_only:
             load_checkpoint(self.init, flag="--init")   # a pretraining checkpoint, else a one-line error
+        if self.ckpt_every < 0:
+            raise SystemExit(f"--ckpt_every: expected >= 0 (0: save at the end and on a signal), got {self.ckpt_every}")
+        if self.resume and self.eval_only:
+            raise SystemExit("--resume continues an interrupted finetuning; --eval_only trains nothing")
+        rows_dir = os.path.join(self.run.out_dir, "rows")
+        if self.resume and not glob.glob(os.path.join(rows_dir, "*", "ckpt.pt")) + glob.glob(
+                os.path.join(rows_dir, "*", "records.pt")):
+            raise SystemExit(f"--resume: no finetuning checkpoint or finished row (rows/*/ckpt.pt, rows/*/records.pt) "
+                             f"in {self.run.out_dir} to resume from; drop --resume to start a new run, or pass the "
+                             f"--out_dir of the interrupted run")
+        if self.eval_only:                              # the stack's own config: the model flags are not read
+            ckpt = read_stack(self.init)
+            cfg = CRISPConfig.from_dict(ckpt["config"])
+            ignored = {k: v for k, v in over.items() if getattr(cfg, k) != v}
+            if ignored:
+                notes.append(f"--eval_only: the model config is the stack checkpoint's ({self.init}); ignored model "
+                             "flags (flag vs checkpoint): " + ", ".join(f"--{k} {v} vs {getattr(cfg, k)}"
+                                                                        for k, v in ignored.items()))
+            stored = ckpt["downstream_config"]
+            check_collision_grid(cfg.pc_range, tuple(stored.get("map_hw", stored.get("down_hw", (0, 0)))),
+                                 f"--init {self.init}")
+        else:
+            check_collision_grid(cfg.pc_range, stack_config(cfg, self.data).map_hw,
+                                 "--bev_h / --bev_w" if self.data.data == "nuscenes" else "--pc_range")
         return cfg, notes
+
+
+def check_collision_grid(pc_range, hw, flags):
+    """SystemExit unless planning's collision test can place the ego footprint on the map grid hw over
+    pc_range (plan.ego_template: at least one cell centre inside EGO_SIZE), naming the flags that set the grid
+    and the smallest grid from hw up that works (rows and columns are independent; cells no larger than the
+    footprint, EGO_SIZE[1] m across y and EGO_SIZE[0] m along x, always work)."""
+    def fits(h, w):
+        try:
+            ego_template(pc_range, (h, w))
+            return True
+        except ValueError:
+            return False
+    H, W = int(hw[0]), int(hw[1])
+    if fits(H, W):
+        return
+    x0, y0, _, x1, y1, _ = pc_range
+    cell = f"{(x1 - x0) / max(W, 1):.2f} x {(y1 - y0) / max(H, 1):.2f} m cells"
+    # rows depend on H only, columns on W only: each searched with the other axis fine enough (10^4 cells)
+    fine = 10 ** 4
+    h_ok = next((h for h in range(max(H, 1), max(H, math.ceil((y1 - y0) / EGO_SIZE[1])) + 1) if fits(h, fine)), None)
+    w_ok = next((w for w in range(max(W, 1), max(W, math.ceil((x1 - x0) / EGO_SIZE[0])) + 1) if fits(fine, w)), None)
+    where = (f"the smallest grid from it up that works is {h_ok} x {w_ok}" if h_ok and w_ok else
+             f"the ego footprint lies outside pc_range {pc_range}")
+    raise SystemExit(f"{flags + ': ' if flags else ''}the {H} x {W} map grid over pc_range {pc_range} ({cell}) is too "
+                     f"coarse for planning's collision test: UniAD's {EGO_SIZE[0]} x {EGO_SIZE[1]} m ego footprint "
+                     f"covers no cell centre; {where}")
 
 
 # Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on 120 training scenes
 # (ablate.py's tiny tables pretrain their rows on the same scenes), 8 held-out scenes of 18 keyframes each,
 # 100 bootstrap resamples (each recomputes every metric, tracking's too). A fixed choice, not tuned.
-# (The tracker's scores were picked on the tuning seed 555: e2e.DownstreamConfig.)
-STACK_RECIPE = without(PAPER_RECIPE, "ckpt_every")
+# (The tracker's scores were picked on the tuning seed 555: e2e.DownstreamConfig.) paper / ablation: the
+# recipe's --ckpt_every too.
+STACK_RECIPE = dict(PAPER_RECIPE)
 DOWNSTREAM_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=2e-3, batch_size=4, train_scenes=120, val_scenes=8,
                                   seeds=2, det_boot=100, out_dir="out/downstream"),
                      "paper": dict(STACK_RECIPE, seeds=1, det_boot=100, out_dir="out/downstream_paper"),
-                     "ablation": dict(without(ABLATION_RECIPE, "ckpt_every", "pretrain_interval"), seeds=1,
+                     "ablation": dict(without(ABLATION_RECIPE, "pretrain_interval"), seeds=1,
                                       det_boot=100, out_dir="out/downstream_ablation")}
 
 
@@ -152,18 +209,39 @@ def downstream_pools(cfg, tc, dc, log):
 
 # --------------------------------------------------------------------------- finetuning and inference
 
-def finetune_stack(cfg, tc, dc, pool, init, seed, name, log):
+def finetune_stack(cfg, tc, dc, pool, init, seed, name, log, ckpt=None):
     """CRISPStack finetuned for --steps steps (or --epochs) at training seed `seed` (init: a pretraining
-    checkpoint or "")."""
+    checkpoint or ""), as train.train pretrains: checkpointed to `ckpt` (checkpoint.save_checkpoint: model,
+    optimizer, step, history, RNG states) every --ckpt_every steps, at the end and on SIGTERM / SIGINT;
+    --resume continues from it (train.resume_from; the data position is the step), so a resumed finetuning
+    equals an uninterrupted one. A damaged checkpoint is set aside as *.damaged and the finetuning starts over.
+    -> (model, train seconds, history)."""
     torch.manual_seed(seed)
     model = CRISPStack(cfg, class_names_for(tc.data), dc)
-    if init:
-        load = model.load_pretrained(init)
-        log(f"[{name}] loaded {load['loaded']} backbone tensors from {init}")
     run = with_epochs(replace(tc.run, seed=seed), len(pool), name, log)
     opt = torch.optim.AdamW(model.parameters(), lr=run.lr, weight_decay=run.weight_decay)
-    train_s = fit(model, opt, pool, run, name, detector_collate, loss_fn=model.loss, log=log)
-    return model, train_s
+    start, history = 0, []
+    if ckpt and os.path.exists(ckpt) and not tc.resume:
+        log(f"[{name}] {ckpt}: an interrupted finetuning's checkpoint, replaced (--resume continues it)")
+    elif ckpt and tc.resume and not os.path.exists(ckpt):
+        log(f"[{name}] --resume: no checkpoint {ckpt} (the run stopped before this finetuning); from step 0")
+    elif ckpt and tc.resume:
+        try:
+            start, history = resume_from(ckpt, model, opt, cfg, next(model.parameters()).device, name, log)
+        except CheckpointError as e:                     # the model may be half loaded: build it again
+            log(f"[{name}] {e}: set aside as {ckpt}.damaged, the finetuning starts over")
+            os.replace(ckpt, ckpt + ".damaged")
+            return finetune_stack(cfg, replace(tc, resume=False), dc, pool, init, seed, name, log, ckpt)
+    if init and not start:
+        load = model.load_pretrained(init)
+        log(f"[{name}] loaded {load['loaded']} backbone tensors from {init}")
+
+    def save(step):
+        return save_checkpoint(ckpt, model, opt, step, cfg, tc, history)
+    train_s = fit(model, opt, pool, run, name, detector_collate, loss_fn=model.loss, start=start, history=history,
+                  save=save if ckpt else None, save_every=tc.ckpt_every, saved=(ckpt, start) if start else None,
+                  log=log)
+    return model, train_s, history
 
 
 def train_ego_mlp(run, pool, seed, name, log):
@@ -220,10 +298,8 @@ def save_stack(model, path):
                  "downstream_config": asdict(model.dc), "class_names": list(model.class_names)}, path)
 
 
-def load_stack(path, log=print):
-    """A CRISPStack saved by save_stack (downstream.py writes out_dir/ckpt_stack.pt). Its stored DownstreamConfig
-    is read field by field: a stored field this code lacks is named in the log and ignored (a stack saved with
-    the grid's earlier name down_hw reads it as map_hw)."""
+def read_stack(path):
+    """The dict save_stack wrote at path (weights_only loading), else a SystemExit naming it."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:                               # not a torch file, truncated, ...
@@ -232,6 +308,14 @@ def load_stack(path, log=print):
     if not isinstance(ckpt, dict) or ckpt.get("format") != STACK_FORMAT:
         raise SystemExit(f"--init {path}: expected a stack checkpoint written by downstream.py (format "
                          f"{STACK_FORMAT!r}), got {type(ckpt).__name__} with format {ckpt.get('format') if isinstance(ckpt, dict) else None!r}")
+    return ckpt
+
+
+def load_stack(path, log=print):
+    """A CRISPStack saved by save_stack (downstream.py writes out_dir/ckpt_stack.pt). Its stored DownstreamConfig
+    is read field by field: a stored field this code lacks is named in the log and ignored (a stack saved with
+    the grid's earlier name down_hw reads it as map_hw)."""
+    ckpt = read_stack(path)
     stored = dict(ckpt["downstream_config"])
     if "down_hw" in stored and "map_hw" not in stored:
         stored["map_hw"] = stored.pop("down_hw")
@@ -246,7 +330,9 @@ def load_stack(path, log=print):
 
 def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=False, save_path=None):
     """Finetune + run the held-out scenes (cached under out_dir/rows/<key>) -> per-scene records;
-    save_path: also write the finetuned stack there (save_stack)."""
+    save_path: also write the finetuned stack there (save_stack). The finetuning's checkpoint lives beside the
+    records (rows/<key>/ckpt.pt: a resumed run finds it by the same key) until the records are written. The
+    ego-status MLP (a few seconds) is not checkpointed: a resumed row trains it again, from its seed."""
     run = {k: v for k, v in asdict(tc.run).items() if k not in ("procs", "out_dir", "log_every", "seed")}
     key = source_key(cfg.to_dict(), run, asdict(tc.data), tc.detect_interval, asdict(dc), init and file_sha(init),
                      seed, with_ego_mlp)
@@ -256,7 +342,8 @@ def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=
         if recs is not None:
             log(f"[{name}] cached: {path}")
             return recs
-    model, train_s = finetune_stack(cfg, tc, dc, pool, init, seed, name, log)
+    ckpt = os.path.join(os.path.dirname(path), "ckpt.pt")
+    model = finetune_stack(cfg, tc, dc, pool, init, seed, name, log, ckpt)[0]
     if save_path:
         save_stack(model, save_path)
         log(f"[{name}] stack -> {save_path}")
@@ -265,6 +352,8 @@ def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=
     recs = run_scenes(model, val, groups, 0.5, ego)
     log(f"[{name}] ran {len(groups)} held-out scenes in {time.time() - t0:.1f} s")
     atomic_save(to_stored(recs), path)
+    if os.path.exists(ckpt):                             # the row is finished: its records are its cache
+        os.remove(ckpt)
     return recs
 
 

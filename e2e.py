@@ -147,6 +147,27 @@ def pad_agents(rows, width):
     return out, mask
 
 
+def check_batch(batch):
+    """Every float tensor of a batch finite (stacked fields (B, ...) and per-sample lists alike), else a
+    ValueError naming the field and the sample: a NaN that enters the stack would surface as a head's
+    "expected finite values" naming its own argument, or as a silent NaN loss term (a float map mask)."""
+    def finite(x):
+        if torch.is_tensor(x):
+            return not x.is_floating_point() or bool(torch.isfinite(x).all())
+        return all(finite(v) for v in x) if isinstance(x, (list, tuple)) else True
+    for k, v in batch.items():
+        rows = v if isinstance(v, (list, tuple)) or (torch.is_tensor(v) and v.dim()) else ()
+        for b, r in enumerate(rows):
+            if not finite(r):
+                raise ValueError(f"batch {k}: sample {b}: expected finite values, got NaN or inf")
+
+
+def diverged_terms(bev):
+    """The loss terms of a step whose BEV is not finite: each NaN, with a graph back to the weights."""
+    nan = bev.sum() * float("nan")
+    return {k: nan for k in ("det", "map", "motion", "occ", "plan", "loss")}
+
+
 class CRISPStack(nn.Module):
     """CRISPDetector (backbone + CenterHead) + the map, motion, occupancy and planning heads."""
 
@@ -184,9 +205,15 @@ class CRISPStack(nn.Module):
         return {"feat": feat, "map": map_logits, "motion": mot, "occ": occ_logits, "plan": way}
 
     def loss(self, batch):
-        """Joint loss on ground-truth agents (teacher forcing); returns the terms with "loss" the total."""
+        """Joint loss on ground-truth agents (teacher forcing); returns the terms with "loss" the total. The
+        batch is checked first (check_batch), so a non-finite BEV can only come from diverged weights: then no
+        head runs (their input checks would stop the run, naming a symptom) and every term is NaN, which
+        stops train.fit at its NaN guard, the one place that names the step and the last good checkpoint."""
         pr, dc = self.cfg.pc_range, self.dc
+        check_batch(batch)
         bev = self.detector.crisp.backbone(batch)
+        if not bool(torch.isfinite(bev).all()):
+            return diverged_terms(bev)
         out = {"det": self.detector.loss(batch, self.detector.head(bev))["loss"]}
         boxes, mask = pad_agents(batch["boxes"], (9,))                          # (B, A, 9)
         h = self.run_heads(bev, boxes[..., :2], agent_state(boxes), mask, batch["command"], batch["ego_state"][:, -1])
@@ -221,6 +248,7 @@ class CRISPStack(nn.Module):
         mode_scores (M, K), occ (F, Hm, Wm) int64 instance ids (-1 empty), plan (6, 2)."""
         if len(batch["boxes"]) != 1:
             raise ValueError(f"infer: expected one sample per call (a scene frame by frame), got {len(batch['boxes'])}")
+        check_batch(batch)
         pr = self.cfg.pc_range
         bev = self.detector.crisp.backbone(batch)
         dets = decode(self.detector.head(bev), pr, self.dc.score_thresh, 100, self.class_names)[0]

@@ -131,7 +131,9 @@ def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="mot
         out.update({"mAP": 100 * m["mAP"], "NDS": 100 * m["NDS"]})
         t = evaluate_tracking([[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
                               tracking_classes(class_names)[0])
-        out.update({"AMOTA": 100 * t["AMOTA"], "AMOTP": t["AMOTP"], "Recall": t["RECALL"]})
+        # NaN (no GT of any tracking class, as the devkit gives it) is absent, as a map class that does not occur
+        out.update({k: None if np.isnan(t[src]) else scale * t[src]
+                    for k, src, scale in (("AMOTA", "AMOTA", 100), ("AMOTP", "AMOTP", 1), ("Recall", "RECALL", 1))})
         iou = iou_from_counts(sum(r["map"][0].sum(0) for r in frames), sum(r["map"][1].sum(0) for r in frames))
         out.update({k: (None if iou[k] is None else 100 * iou[k]) for k in ("lanes", "drivable", "divider", "crossing")})
     mo = evaluate_motion([r[motion_key][0] if isinstance(r[motion_key], tuple) else r[motion_key] for r in frames],
