@@ -89,8 +89,8 @@ class StackRunConfig:
             raise SystemExit(f"--ckpt_every: expected >= 0 (0: save at the end and on a signal), got {self.ckpt_every}")
         if self.resume and self.eval_only:
             raise SystemExit("--resume continues an interrupted finetuning; --eval_only trains nothing")
-        rows_dir = os.path.join(self.run.out_dir, "rows")
-        if self.resume and not glob.glob(os.path.join(rows_dir, "*", "ckpt.pt")) + glob.glob(
+        rows_dir = os.path.join(self.run.out_dir, "rows")     # --table: its pretrained rows resume on their own
+        if self.resume and not self.table and not glob.glob(os.path.join(rows_dir, "*", "ckpt.pt")) + glob.glob(
                 os.path.join(rows_dir, "*", "records.pt")):
             raise SystemExit(f"--resume: no finetuning checkpoint or finished row (rows/*/ckpt.pt, rows/*/records.pt) "
                              f"in {self.run.out_dir} to resume from; drop --resume to start a new run, or pass the "

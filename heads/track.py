@@ -479,7 +479,12 @@ def evaluate_tracking(preds, gts, class_names, class_range=None):
     class the devkit's accumulation (_accumulate), 40 recall points, MOTAR / MOTP per point, AMOTA / AMOTP,
     and MOTA, MOTAR, MOTP, RECALL, TP (MATCH events), FP, FN, IDS, FRAG, GT at the best-MOTA point.
     Returns dict(AMOTA, AMOTP, RECALL, MOTAR, MOTA, MOTP: NaN-mean over the classes with GT; TP, FP, FN,
-    IDS, FRAG: NaN-sum, as TrackingMetrics.compute_metric; per_class {name: the same keys + GT})."""
+    IDS, FRAG: NaN-sum, as TrackingMetrics.compute_metric; per_class {name: the same keys + GT}).
+    Undefined as in the devkit (nuscenes-devkit 1.2.0, checked against it): a class with GT and no true
+    positive (every prediction a false positive, or none) reaches no recall point and takes metric_worst
+    (algo.py:180-193): AMOTA 0, AMOTP 2 m, RECALL 0, MOTA 0, FN = its GT count, FP / IDS / FRAG NaN (summed as
+    0); a class without GT is NaN (algo.py:113-115, evaluate.py:185-187) and left out of the means, so with no
+    GT of any class every mean is NaN, however many predictions there are (stack_eval records it as absent)."""
     names = tuple(class_names)
     if not names:
         raise ValueError("class_names: expected at least one class, got none")

@@ -45,8 +45,8 @@ def test_the_flags_that_parsed_and_did_nothing_are_refused():
     for argv in (["--camera_baseline", "false"], ["--evaluate", "false"], ["--img_ckpt", "r50.pth"]):
         with pytest.raises(SystemExit, match=rf"^finetune.py does not use {argv[0]} "):
             finetune.parse_args(["--tiny", *argv])
-    with pytest.raises(SystemExit, match=r"^downstream.py does not use --ckpt_every "):
-        downstream.parse_args(["--tiny", "--ckpt_every", "5"])
+    with pytest.raises(SystemExit, match=r"^downstream.py does not use --stop_at "):
+        downstream.parse_args(["--tiny", "--stop_at", "5"])         # pretraining's
     with pytest.raises(SystemExit, match=r"^train.py does not use --label_fraction "):
         train.parse_args(["--tiny", "--label_fraction", "0.5"])     # finetuning's, and the tables'
     with pytest.raises(SystemExit, match=r"^train.py does not use --step "):
