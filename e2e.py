@@ -178,7 +178,7 @@ class CRISPStack(nn.Module):
         self.detector = CRISPDetector(cfg, class_names=class_names)
         self.map = MapHead(cfg.dim, dc.map_hw, n_classes=len(MAP_CLASSES))
         self.motion = MotionHead(cfg.dim, map_dim=len(MAP_CLASSES))
-        self.occ = OccHead(cfg.dim, dc.map_hw, n_frames=OCC_FRAMES)
+        self.occ = OccHead(cfg.dim, dc.map_hw, n_frames=OCC_FRAMES, motion_dim=self.motion.hidden)
         self.plan = PlanHead(cfg.dim)
 
     def load_pretrained(self, path):
@@ -200,7 +200,7 @@ class CRISPStack(nn.Module):
         feat = bev_at(bev, xy, pr) if feat is None else feat                   # (B, A, C)
         map_logits = self.map(bev)                                              # (B, 4, Hm, Wm)
         mot = self.motion(feat, state, bev, pr, mask, map_probs=torch.sigmoid(map_logits))
-        occ_logits = self.occ(feat, bev, grid_pos(xy, pr))                      # (B, A, F, Hm, Wm)
+        occ_logits = self.occ(feat, bev, grid_pos(xy, pr), mot["query"])        # (B, A, F, Hm, Wm)
         way = self.plan(bev, command, ego_state, feat, mask)                    # (B, 6, 2)
         return {"feat": feat, "map": map_logits, "motion": mot, "occ": occ_logits, "plan": way}
 

@@ -66,13 +66,16 @@ class MotionHead(nn.Module):
     forward(agent_feat (B, A, C), agent_state (B, A, state_dim) with (x, y) first, bev (B, C, H, W), pc_range,
     agent_mask (B, A) bool or None (all real), map_probs (B, map_dim, Hm, Wm) over the same pc_range or None)
     -> dict(traj (B, A, K, T, 2): traj[..., t, :] = (x, y) + sum_{s <= t} offset_s, absolute positions in the
-    current ego frame; logits (B, A, K) mode scores). Padded agents (mask False) get zeros and influence nothing.
+    current ego frame; logits (B, A, K) mode scores; query (B, A, K, hidden): the final mode embeddings, which
+    the occupancy head reads as UniAD's OccFormer reads the motion queries). Padded agents (mask False) get
+    zeros and influence nothing.
     """
 
     def __init__(self, dim, n_modes=N_MODES, steps=MOTION_STEPS, state_dim=8, map_dim=0, hidden=64, heads=4,
                  rounds=2):
         super().__init__()
         self.dim, self.n_modes, self.steps, self.state_dim, self.map_dim = dim, n_modes, steps, state_dim, map_dim
+        self.hidden = hidden
         self.feat_in, self.state_in = nn.Linear(dim, hidden), _mlp(state_dim, hidden, hidden)
         self.agent_attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
         self.norm = nn.LayerNorm(hidden)
@@ -130,7 +133,7 @@ class MotionHead(nn.Module):
             h = h + refine(torch.cat([h, ctx], -1))
             traj = self._traj(h, xy)
         logits = self.score_out(h).squeeze(-1)                                    # (B, A, K)
-        return {"traj": traj * m[..., None, None], "logits": logits * m}
+        return {"traj": traj * m[..., None, None], "logits": logits * m, "query": h * m[..., None]}
 
 
 def _forecast_dists(traj, future):

@@ -131,17 +131,22 @@ class OccHead(nn.Module):
     pixels: conv3x3 on the BEV -> one residual conv3x3 block per frame, each on the last frame's state (as
             OccFormer's future blocks, :215-255) -> bilinear resize to out_hw -> with the pixel's Fourier
             position code, conv1x1 -> pixel embeddings (B, F, hidden, Ho, Wo);
-    agents: MLP of [agent_feat, Fourier code of agent_pos] (UniAD fuses the track query with its position
-            query, :271-283) -> one MLP per frame on that query (temporal_mlps, :221) -> a shared output MLP
-            (query_to_occ_feat, :264) -> embeddings (B, A, F, hidden);
+    agents: MLP of [agent_feat, Fourier code of agent_pos, and with motion_dim the motion query] (UniAD's
+            merge_queries fuses the track query, its position query and the motion head's mode queries, each
+            mode through Linear-LayerNorm-ReLU and max-pooled over the modes, :271-283) -> one MLP per frame on
+            that query (temporal_mlps, :221) -> a shared output MLP (query_to_occ_feat, :264) -> embeddings
+            (B, A, F, hidden);
     mask logit[b, a, f] = <agent embed[b, a, f], pixel embed[b, f]> + bias  (:267, einsum bqc,bchw).
 
-    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2)) -> (B, A, F, Ho, Wo).
+    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2), motion_query (B, A, K,
+    motion_dim) if motion_dim else None) -> (B, A, F, Ho, Wo).
     agent_pos: the agents' centres in grid coordinates (grid_pos). Required: the BEV feature at an agent does
-    not say where the agent is, so without it every agent's mask would be placed alike.
+    not say where the agent is, so without it every agent's mask would be placed alike. motion_query: the
+    motion head's final mode embeddings (MotionHead's "query"): what the agent will do, which the future
+    frames' masks need.
     """
 
-    def __init__(self, dim, out_hw, n_frames=OCC_FRAMES, hidden=32, n_freq=5):
+    def __init__(self, dim, out_hw, n_frames=OCC_FRAMES, hidden=32, n_freq=5, motion_dim=0):
         super().__init__()
         if len(out_hw) != 2 or min(out_hw) < 1 or n_frames < 1:
             raise ValueError(f"OccHead: expected out_hw (Ho, Wo) >= 1 and n_frames >= 1, got {out_hw}, {n_frames}")
@@ -149,7 +154,10 @@ class OccHead(nn.Module):
         self.base = _conv_bn_relu(dim, hidden)
         self.blocks = nn.ModuleList([_conv_bn_relu(hidden, hidden) for _ in range(n_frames)])
         self.pixel = nn.Conv2d(hidden + 4 * n_freq, hidden, 1)
-        self.query = _mlp(dim + 4 * n_freq, hidden, hidden)
+        self.motion_dim = motion_dim
+        if motion_dim:
+            self.mode_fuser = nn.Sequential(nn.Linear(motion_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(True))
+        self.query = _mlp(dim + 4 * n_freq + (hidden if motion_dim else 0), hidden, hidden)
         self.temporal = nn.ModuleList([_mlp(hidden, hidden, hidden) for _ in range(n_frames)])
         self.embed = _mlp(hidden, hidden, hidden)
         self.bias = nn.Parameter(torch.tensor(MASK_BIAS))
@@ -159,7 +167,7 @@ class OccHead(nn.Module):
         self.register_buffer("pix_code", fourier(torch.stack([xs, ys], -1), n_freq).permute(2, 0, 1),
                              persistent=False)                                     # (4 n_freq, Ho, Wo)
 
-    def forward(self, agent_feat, bev, agent_pos):
+    def forward(self, agent_feat, bev, agent_pos, motion_query=None):
         B, A = agent_feat.shape[:2]
         if bev.dim() != 4 or bev.shape[1] != self.dim or agent_feat.shape != (bev.shape[0], A, self.dim):
             raise ValueError(f"OccHead: expected agent_feat (B, A, {self.dim}) and bev (B, {self.dim}, H, W), got "
@@ -167,6 +175,11 @@ class OccHead(nn.Module):
         if not torch.is_tensor(agent_pos) or agent_pos.shape != (B, A, 2):
             raise ValueError(f"OccHead: expected agent_pos (B, A, 2) = ({B}, {A}, 2), got "
                              f"{tuple(agent_pos.shape) if torch.is_tensor(agent_pos) else type(agent_pos).__name__}")
+        if (motion_query is None) != (self.motion_dim == 0) or (motion_query is not None and (
+                motion_query.dim() != 4 or motion_query.shape[:2] != (B, A) or motion_query.shape[3] != self.motion_dim)):
+            raise ValueError(f"OccHead: motion_dim = {self.motion_dim}: expected motion_query "
+                             f"{'None' if self.motion_dim == 0 else f'({B}, {A}, K, {self.motion_dim})'}, got "
+                             f"{None if motion_query is None else tuple(motion_query.shape)}")
         state, states = self.base(bev), []
         for block in self.blocks:
             state = state + block(state)                                           # (B, hidden, H, W)
@@ -175,7 +188,10 @@ class OccHead(nn.Module):
         s = F.interpolate(s, size=self.out_hw, mode="bilinear", align_corners=False)
         code = self.pix_code.to(s.dtype).expand(len(s), -1, -1, -1)
         pix = self.pixel(torch.cat([s, code], 1)).unflatten(0, (B, self.n_frames))  # (B, F, hidden, Ho, Wo)
-        q = self.query(torch.cat([agent_feat, fourier(agent_pos.to(agent_feat.dtype), self.n_freq)], -1))
+        parts = [agent_feat, fourier(agent_pos.to(agent_feat.dtype), self.n_freq)]
+        if motion_query is not None:                                               # max over the K modes
+            parts.append(self.mode_fuser(motion_query.to(agent_feat.dtype)).amax(2))
+        q = self.query(torch.cat(parts, -1))
         q = torch.stack([self.embed(t(q)) for t in self.temporal], 2)              # (B, A, F, hidden)
         return torch.einsum("bafc,bfchw->bafhw", q, pix) + self.bias               # (B, A, F, Ho, Wo)
 

@@ -133,12 +133,13 @@ def test_occ_head_same_feature_at_two_positions_gives_masks_at_both():
 
 def test_occ_head_each_input_changes_its_agent_or_sample_only():
     torch.manual_seed(0)
-    head = OccHead(C, MAP_HW, hidden=8).eval()
+    head = OccHead(C, MAP_HW, hidden=8, motion_dim=6).eval()
     feat, bev = rand(2, 3, C), rand(2, C, *BEV_HW, seed=1)
     pos = grid_pos(rand(2, 3, 2, seed=2) * 5, PC)
-    base = head(feat, bev, pos)
-    for name, i in (("feat", 0), ("pos", 2)):
-        args = [feat.clone(), bev, pos.clone()]
+    mq = rand(2, 3, 4, 6, seed=3)                               # 4 modes of the motion head's queries
+    base = head(feat, bev, pos, mq)
+    for name, i in (("feat", 0), ("pos", 2), ("motion_query", 3)):
+        args = [feat.clone(), bev, pos.clone(), mq.clone()]
         args[i][1, 1] += 0.3
         d = changed(head(*args), base)
         keep = torch.ones(2, 3, dtype=torch.bool)
@@ -150,13 +151,17 @@ def test_occ_head_each_input_changes_its_agent_or_sample_only():
     r, c = 6, 4
     bev2 = bev.clone()
     bev2[0, :, r, c] += 3.0
-    d = changed(head(feat, bev2, pos), base)
+    d = changed(head(feat, bev2, pos, mq), base)
     assert not d[1].any()
     for f in range(OCC_FRAMES):
         rows, cols = np.nonzero(d[0, :, f].any(0).numpy())
         rc, cc = (r + 0.5) * 2 - 0.5, (c + 0.5) * 2 - 0.5
         assert d[0, :, f, round(rc), round(cc)].all()
         assert np.abs(rows - rc).max() <= 2 * (f + 3) + 1 and np.abs(cols - cc).max() <= 2 * (f + 3) + 1, f
+    with pytest.raises(ValueError, match="motion_query"):
+        head(feat, bev, pos)                                    # motion_dim set: the motion query is required
+    with pytest.raises(ValueError, match="motion_query"):
+        OccHead(C, MAP_HW, hidden=8)(feat, bev, pos, mq)        # and refused without motion_dim
 
 
 # --------------------------------------------------------------------------- MotionHead: agent_feat, agent_state,
@@ -381,14 +386,15 @@ def test_stack_each_input_reaches_only_the_heads_that_read_it(stack):
     base = run(stack, x)
     agents = ("traj", "scores", "occ")
     # input edit -> the outputs that change (of sample 1 only). With the features given, the position xy only
-    # places the occupancy masks: motion reads its (x, y) from the state
-    cases = {"state": (lambda x: x["state"][1, 0].add_(0.5), {"traj", "scores"}),
+    # places the occupancy masks: motion reads its (x, y) from the state; occupancy reads the motion queries
+    # (UniAD's OccFormer), so whatever moves motion moves the masks too
+    cases = {"state": (lambda x: x["state"][1, 0].add_(0.5), {"traj", "scores", "occ"}),
              "xy": (lambda x: x["xy"][1, 0].add_(1.6), {"occ"}),
              "feat": (lambda x: x["feat"][1, 0].add_(0.5), {"traj", "scores", "occ", "plan"}),
              "command": (lambda x: x["command"].__setitem__(1, 1), {"plan"}),
              "ego_state": (lambda x: x["ego_state"][1].add_(0.5), {"plan"}),
              "bev": (lambda x: x["bev"][1].add_(0.5), {"map", "traj", "scores", "occ", "plan"}),
-             "mask": (lambda x: x["mask"].__setitem__((1, 0), False), {"traj", "scores", "plan"})}
+             "mask": (lambda x: x["mask"].__setitem__((1, 0), False), {"traj", "scores", "occ", "plan"})}
     for name, (edit, outputs) in cases.items():
         x2 = {k: v.clone() for k, v in x.items()}
         edit(x2)
@@ -398,7 +404,8 @@ def test_stack_each_input_reaches_only_the_heads_that_read_it(stack):
             assert bool(v[1].any()) == (k in outputs), (name, k)
             if k in agents and k in outputs and name in ("state", "xy", "feat"):
                 assert v[1, 0], (name, k)                       # the changed agent itself
-                assert k != "occ" or not v[1, 1:].any(), name   # masks do not interact
+                # a position moves its own masks only (the agents interact in motion, not through xy)
+                assert k != "occ" or name != "xy" or not v[1, 1:].any(), name
     # a padded agent's feature, position and state change no real agent's output
     x2 = {k: v.clone() for k, v in x.items()}
     x2["feat"][~MASK], x2["xy"][~MASK], x2["state"][~MASK] = 9.0, 5.0, -9.0
@@ -415,14 +422,15 @@ def test_stack_each_input_reaches_only_the_heads_that_read_it(stack):
 
 
 def test_stack_motion_reads_the_map_heads_probabilities(stack):
-    """The map head's output reaches the motion head (as probabilities) and nothing else."""
+    """The map head's output reaches the motion head (as probabilities), and through its queries the
+    occupancy masks, and nothing else."""
     model = copy.deepcopy(stack)
     x = stack_inputs()
     base = run(model, x)
     with torch.no_grad():
         model.map.out.bias[MAP_LAYERS.index("divider")] += 2.0
     d = stack_changes(model, x, base)
-    assert d["map"].all() and d["scores"][MASK].all() and not d["occ"].any() and not d["plan"].any()
+    assert d["map"].all() and d["scores"][MASK].all() and d["occ"][MASK].all() and not d["plan"].any()
 
 
 # the stack's two entry points, loss (training) and infer (a scene frame by frame), on a given BEV
