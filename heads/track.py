@@ -250,6 +250,24 @@ def _lsap(cost):
     return np.arange(nr), col4row
 
 
+def _assign(d, valid):
+    """motmetrics' min-cost assignment of (2) in _mot_update: d (G, P), valid = its finite entries -> (rows,
+    cols) in ascending row order, invalid pairs included (the caller drops them). Where no two candidates
+    compete (at most one valid entry per row and per column, as for well separated objects), every valid pair
+    is in the assignment: leaving one out would pair its row or column through an expensive edge instead, which
+    costs more than any finite distance. So the pairs are read off directly, the same pairs in the same order."""
+    if (valid.sum(1) <= 1).all() and (valid.sum(0) <= 1).all():
+        return np.nonzero(valid)
+    G, P = d.shape
+    if valid.all():
+        cost = d
+    elif valid.any():
+        cost = np.where(valid, d, 2 * min(G, P) * (np.abs(d[valid]).max() + 1) + 1)
+    else:
+        cost = np.zeros_like(d)
+    return _lsap(cost)
+
+
 def _mot_update(oids, hids, d, pairs):
     """One frame of motmetrics 1.4.0 MOTAccumulator.update (mot.py), d (G, P) with NaN = may not pair.
     pairs: the accumulator's object -> hypothesis map of the scene, updated in place.
@@ -270,13 +288,7 @@ def _mot_update(oids, hids, d, pairs):
         d = d.copy()
         d[o_done], d[:, h_done] = np.nan, np.nan
         valid = np.isfinite(d)
-        if valid.all():
-            cost = d
-        elif valid.any():
-            cost = np.where(valid, d, 2 * min(G, P) * (np.abs(d[valid]).max() + 1) + 1)
-        else:
-            cost = np.zeros_like(d)
-        for i, j in zip(*_lsap(cost)):
+        for i, j in zip(*_assign(d, valid)):
             if valid[i, j]:
                 ev.append(("SWITCH" if oids[i] in pairs and pairs[oids[i]] != hids[j] else "MATCH", i, j))
                 pairs[oids[i]] = hids[j]

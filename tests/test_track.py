@@ -314,3 +314,54 @@ def test_lsap_is_min_cost_against_brute_force():
         else:
             best = min(sum(m[p[j], j] for j in range(c)) for p in itertools.permutations(range(r), c))
         assert m[rows, cols].sum() == pytest.approx(best)
+
+
+def general_assign(d, valid):
+    """_assign without its read-off path: always the min-cost solver on the expensive-edge cost."""
+    G, P = d.shape
+    cost = d if valid.all() else (np.where(valid, d, 2 * min(G, P) * (np.abs(d[valid]).max() + 1) + 1)
+                                  if valid.any() else np.zeros_like(d))
+    return track._lsap(cost)
+
+
+def test_assign_reads_off_uncontested_pairs_as_the_solver_pairs_them():
+    """Where no two candidates compete, _assign's pairs are the solver's valid pairs, in the same order; and
+    the whole tracking evaluation of random scenes (contested and not) is identical without the read-off."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        G, P = (int(v) for v in rng.integers(1, 7, 2))
+        d = rng.random((G, P)) * 2
+        keep = np.zeros((G, P), bool)
+        for i, j in zip(rng.permutation(G)[:min(G, P)], rng.permutation(P)[:min(G, P)]):
+            keep[i, j] = rng.random() < 0.7
+        d[~keep] = np.nan
+        valid = np.isfinite(d)
+        fast, slow = track._assign(d, valid), general_assign(d, valid)
+        want = [(i, j) for i, j in zip(*slow) if valid[i, j]]
+        assert [(int(i), int(j)) for i, j in zip(*fast) if valid[i, j]] == want
+        assert len(want) == valid.sum()
+    # random scenes with crowded and sparse frames: every metric equal with and without the read-off
+    preds, gts = [], []
+    for s in range(4):
+        P, Gs = [], []
+        for f in range(8):
+            n = int(rng.integers(0, 6))
+            g = rng.random((n, 2)) * (3 if s % 2 else 40)            # crowded (3 m) or sparse (40 m)
+            p = np.concatenate([g + rng.normal(0, 0.8, g.shape), rng.random((int(rng.integers(0, 3)), 2)) * 40])
+            Gs.append({"boxes": torch.tensor(g), "labels": torch.zeros(n, dtype=torch.int64),
+                       "track_ids": torch.arange(n)})
+            P.append({"boxes": torch.tensor(p), "scores": torch.tensor(rng.random(len(p))),
+                      "labels": torch.zeros(len(p), dtype=torch.int64),
+                      "track_ids": torch.tensor(rng.permutation(10)[:len(p)])})
+        preds.append(P)
+        gts.append(Gs)
+    fast = evaluate_tracking(preds, gts, ["car"])
+    orig = track._assign
+    try:
+        track._assign = general_assign
+        slow = evaluate_tracking(preds, gts, ["car"])
+    finally:
+        track._assign = orig
+    assert fast["per_class"]["car"]["GT"] > 20 and fast["per_class"]["car"]["IDS"] + fast["per_class"]["car"]["TP"] > 0
+    for k, v in slow["per_class"]["car"].items():
+        assert (np.isnan(v) and np.isnan(fast["per_class"]["car"][k])) or fast["per_class"]["car"][k] == v, k
