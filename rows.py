@@ -2,13 +2,13 @@
 seed with a table's budget (ablate.TableConfig), its forecasts scored and its backbone finetuned for
 detection; it lives in out_dir/rows/<row_key> and is trained once, by whichever program asks first.
 
-    local_imports, source_hash   the repository files a program imports, and a hash of their source
+    ROW_SOURCES                  the repository files a row's numbers depend on (sources.local_imports)
     row_key                      everything a row's numbers depend on, its code included
     train_row                    train.train for one row; an interrupted row resumes
     read_row, write_row          a finished row: row.json (written last) and det_preds.pt
-    set_aside                    a damaged cache entry named in the log and renamed *.damaged
+
+A damaged entry is set aside (sources.set_aside) and recomputed.
 """
-import ast
 import hashlib
 import json
 import os
@@ -18,46 +18,12 @@ import torch
 
 from checkpoint import CheckpointError, atomic_save, atomic_write_json
 from pools import scene_config
+from sources import local_imports, set_aside, source_hash
 from train import train
-
-SOURCE_DIR = os.path.dirname(os.path.abspath(__file__))
-
-
-def local_imports(start, root=SOURCE_DIR):
-    """The repository files that `start` imports, directly or through each other (itself included), as paths
-    relative to root (a head is "heads/track.py"), sorted: every file whose code a row's numbers can depend on,
-    so that a new or moved module cannot be left out by hand."""
-    def files_of(node):                                # the candidate files of one import statement
-        if isinstance(node, ast.Import):
-            return [a.name.replace(".", "/") + ".py" for a in node.names]
-        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            base = node.module.replace(".", "/")
-            return [base + ".py"] + [f"{base}/{a.name}.py" for a in node.names]   # `from heads import track`
-        return []
-    seen, todo = set(), [start]
-    while todo:
-        name = todo.pop()
-        if name in seen:
-            continue
-        seen.add(name)
-        with open(os.path.join(root, name)) as f:
-            tree = ast.parse(f.read())
-        todo += [p for n in ast.walk(tree) for p in files_of(n) if os.path.isfile(os.path.join(root, p))]
-    return tuple(sorted(seen))
-
 
 # the files whose code a row's numbers depend on: ablate.py's rows (this file among them) and everything they
 # run: model, data, world, training, finetuning
 ROW_SOURCES = local_imports("ablate.py")
-
-
-def source_hash(files=ROW_SOURCES):
-    """sha1 over the source of `files` (in SOURCE_DIR): a row trained by other code gets another key."""
-    h = hashlib.sha1()
-    for name in files:
-        with open(os.path.join(SOURCE_DIR, name), "rb") as f:
-            h.update(name.encode() + b"\0" + f.read())
-    return h.hexdigest()
 
 
 def row_key(cfg, tab, seed, render_history):
@@ -69,9 +35,9 @@ def row_key(cfg, tab, seed, render_history):
                                             "grad_clip", "grad_accum", "device", "bf16")}
     pre = {k: getattr(tab.pre, k) for k in ("pretrain_interval", "lidar_sweeps", "img_ckpt", "img_ckpt_style")}
     world = asdict(scene_config(replace(cfg, history=render_history)))
-    blob = json.dumps({"code": source_hash(), "cfg": cfg.to_dict(), "world": world, "run": run, "pre": pre,
-                       "data": asdict(tab.data), "det": asdict(tab.det), "det_steps": tab.det_steps, "seed": seed,
-                       "base_seed": tab.run.seed, "render_history": render_history,
+    blob = json.dumps({"code": source_hash(ROW_SOURCES), "cfg": cfg.to_dict(), "world": world, "run": run,
+                       "pre": pre, "data": asdict(tab.data), "det": asdict(tab.det), "det_steps": tab.det_steps,
+                       "seed": seed, "base_seed": tab.run.seed, "render_history": render_history,
                        "dtype": str(torch.get_default_dtype()), "torch": torch.__version__}, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
@@ -108,16 +74,6 @@ def read_row(row_dir, tag, log):
     except Exception as e:                                # JSONDecodeError, EOFError, RuntimeError, OSError, ...
         set_aside(row_dir, files, e, tag, log)
         return None
-
-
-def set_aside(entry, files, err, tag, log):
-    """A damaged cache entry (the error `err` reading it): named in the log, its `files` renamed *.damaged so
-    that the row is recomputed and the bad copy kept for a look."""
-    log(f"[{tag}] damaged cache entry {entry} ({type(err).__name__}: {(str(err).splitlines() or [''])[0]}): "
-        f"set aside as *.damaged, the row is recomputed")
-    for f in files:
-        if os.path.exists(f):
-            os.replace(f, f + ".damaged")
 
 
 def write_row(row_dir, res, dets):

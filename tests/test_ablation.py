@@ -14,6 +14,7 @@ import torch
 import ablate
 import finetune
 import rows
+import sources
 import train
 from ablate import TABLES, with_history
 from crisp import CRISP, CRISPConfig
@@ -367,8 +368,8 @@ def test_the_row_key_covers_the_code_the_world_and_the_label_fraction(tmp_path, 
     import shutil
     for f in rows.ROW_SOURCES:
         (tmp_path / f).parent.mkdir(exist_ok=True)
-        shutil.copy(os.path.join(rows.SOURCE_DIR, f), tmp_path / f)
-    monkeypatch.setattr(rows, "SOURCE_DIR", str(tmp_path))
+        shutil.copy(os.path.join(sources.SOURCE_DIR, f), tmp_path / f)
+    monkeypatch.setattr(sources, "SOURCE_DIR", str(tmp_path))
     cfg = CRISPConfig.preset("tiny", **SMALL)
     tc = table_args(["--tiny", "--table", "tsa"])[2]
     half = replace(tc, det=replace(tc.det, label_fraction=0.5))
