@@ -39,8 +39,8 @@ from e2e import CRISPStack, DownstreamConfig
 from finetune import class_names_for, detector_collate
 from heads.plan import EgoStatusMLP, plan_loss
 from heads.track import tracking_submission
-from parallel import cpu_procs, fork_list_map, fork_map
-from pools import make_pool, nuscenes_source, scene_config
+from parallel import cpu_procs, fork_map
+from pools import make_pool, nuscenes_source, render, scene_config
 from rows import local_imports, row_key, set_aside, source_hash, train_row
 from stack_eval import (ALPHA, COLUMNS, PRIMARY, baselines_on, frame_record, head_checks, map_prior, map_prior_metrics,
                         metrics_on, per_scene, summarise, tracking_classes)
@@ -134,7 +134,8 @@ def downstream_pools(cfg, tc, dc, log):
     """(train pool, held-out samples, scene groups). Synthetic: the training pool is ablate.py's pool (one
     keyframe of each of train_scenes scenes, seed --seed) with map_masks on dc.map_hw; held out: every
     keyframe (SyntheticScenes stride 1, one LiDAR frame, no future) of val_scenes scenes of --val_seed,
-    groups[s] = scene s's sample indices in time order."""
+    groups[s] = scene s's sample indices in time order. Both rendered once, cached in out_dir/scenes
+    (pools.render)."""
     data = tc.data
     if data.data == "nuscenes":                          # every val keyframe, each scene in time order
         from nuscenes_splits import nuscenes_pool
@@ -146,16 +147,14 @@ def downstream_pools(cfg, tc, dc, log):
         pos = {d: p for p, d in enumerate(val.indices)}  # reader index -> pool position
         groups = [[pos[i] for i in val.dataset.scene_samples(s) if i in pos] for s in range(val.dataset.n_scenes)]
         return pool, val, [g for g in groups if g]
-    t0 = time.time()
     sc = scene_config(cfg, dc.map_hw)
     ds = SyntheticScenes(sc, seed=tc.run.seed, n_scenes=data.train_scenes)
     procs = cpu_procs(tc.run, data.train_scenes // 8)
-    pool = fork_list_map(ds.__getitem__, list(range(len(ds))), procs, "render")
+    pool = render(ds, procs, tc.run.out_dir, log, f"{len(ds)} training samples (seed {tc.run.seed})")
     vds = SyntheticScenes(replace(sc, n_future=1), seed=data.val_seed, n_scenes=data.val_scenes, stride=1)
-    val = fork_list_map(vds.__getitem__, list(range(len(vds))), procs, "render")
     groups = [vds.scene_samples(s) for s in range(data.val_scenes)]
-    log(f"rendered {len(pool)} training samples and {len(val)} held-out samples ({data.val_scenes} scenes x "
-        f"{len(groups[0])} keyframes) in {time.time() - t0:.1f} s")
+    val = render(vds, procs, tc.run.out_dir, log, f"{len(vds)} held-out samples ({data.val_scenes} scenes x "
+                 f"{len(groups[0])} keyframes, seed {data.val_seed})")
     return pool, val, groups
 
 

@@ -2,19 +2,26 @@
 nuScenes samples, the targets each sample keeps once built, the batch of a step.
 
     scene_config    a model config's synthetic world; its map grid is named here, once
+    render          every sample of a SyntheticScenes, rendered once and cached in out_dir/scenes/<scene_key>.pt
     make_pool       n synthetic samples rendered once, or a split of nuScenes read lazily
     TrainCollate    collate + the model's sample-only training targets, built once per sample
     batch_indices   the global batch of a step, a pure function of (seed, step)
 """
+import hashlib
+import json
+import os
 import time
 from dataclasses import asdict, replace
 from types import SimpleNamespace
 
+import numpy as np
 import torch
 
+from checkpoint import atomic_save
 from crisp import CRISPConfig
 from data import SceneConfig, SyntheticScenes, collate
-from parallel import cpu_procs, fork_list_map
+from parallel import cpu_procs, dist_info, fork_list_map
+from sources import from_stored, local_imports, set_aside, source_hash, to_stored
 
 # the CRISPConfig fields that shape the data (scene_config, the nuScenes reader), not only the model
 DATA_FIELDS = ("pc_range", "history", "n_future", "n_future_eval", "n_cam", "img_h", "img_w", "n_sweeps",
@@ -30,6 +37,54 @@ def scene_config(cfg: CRISPConfig, map_hw=None):
                        map_hw=tuple(map_hw) if map_hw is not None else (cfg.bev_h, cfg.bev_w))
 
 
+# the files whose code the rendered samples depend on: data.py and the world it renders (world.py, roads.py,
+# profiles.py, road_users.py, raycast.py, targets.py)
+RENDER_SOURCES = local_imports("data.py")
+
+
+def scene_key(ds):
+    """Everything the samples of SyntheticScenes ds depend on: its seed, scene count and stride, its whole
+    world config, the code that renders it (RENDER_SOURCES) and the numpy and torch versions."""
+    blob = json.dumps({"code": source_hash(RENDER_SOURCES), "world": asdict(ds.cfg), "seed": ds.seed,
+                       "n_scenes": ds.n_scenes, "stride": ds.stride, "numpy": np.__version__,
+                       "torch": torch.__version__}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def read_scenes(path, ds):
+    """The samples of ds cached at path; a file that is not ds's samples raises (weights_only loading refuses
+    code and objects; a list of another length, or of other samples, is refused here)."""
+    samples = from_stored(torch.load(path, map_location="cpu", weights_only=True))
+    want = [ds.seed * 2 ** 32 + i for i in range(len(ds))]          # each sample's scene_seed
+    if not (type(samples) is list and all(type(x) is dict for x in samples)
+            and [x.get("scene_seed") for x in samples] == want):
+        raise ValueError(f"expected the {len(ds)} samples of seed {ds.seed}, got {type(samples).__name__} "
+                         f"of {len(samples) if isinstance(samples, (list, dict)) else '?'} entries")
+    return samples
+
+
+def render(ds, procs, out_dir, log, what):
+    """Every sample of SyntheticScenes ds, in order: read from out_dir/scenes/<scene_key(ds)>.pt where a run
+    rendered them before, else rendered in `procs` forked processes (numpy rendering is single-threaded) and
+    written there (by rank 0). Reading runs no code: a damaged or foreign file (truncated, holding code or
+    objects, other samples) is named in the log, set aside as *.damaged and rendered again. out_dir None: no
+    cache. what: the samples, for the log."""
+    path = os.path.join(out_dir, "scenes", scene_key(ds) + ".pt") if out_dir else None
+    if path and os.path.exists(path):
+        try:
+            samples = read_scenes(path, ds)
+            log(f"scenes: cached {path} ({what})")
+            return samples
+        except Exception as e:                           # UnpicklingError, EOFError, RuntimeError, ValueError, ...
+            set_aside(path, [path], e, "scenes", log)
+    t0 = time.time()
+    samples = fork_list_map(ds.__getitem__, list(range(len(ds))), procs, "render")
+    if path and dist_info()[0] == 0:                     # one writer: the ranks would share path.tmp
+        atomic_save(to_stored(samples), path)
+    log(f"scenes: rendered {what} in {time.time() - t0:.1f} s" + (f" -> {path}" if path else ""))
+    return samples
+
+
 def nuscenes_source(data, interval=1, lidar_sweeps=0):
     """What nuscenes_pool reads of a run: the data source (a DataConfig) and this pool's sampling, every
     interval-th train sample with lidar_sweeps LiDAR sweeps in its targets."""
@@ -41,7 +96,8 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=1, lidar
     """Render `n` synthetic samples once (shared by every model trained in this run): one keyframe window
     from each of n independent scenes (SyntheticScenes stride 0: scene i at its (i mod 13)-th sample keyframe
     with the tiny config, so the pool cycles through the scenes' phases and stays as diverse as n worlds).
-    tc: the program's config (tc.run: how many processes render; tc.data: with --data nuscenes the keyframes
+    tc: the program's config (tc.run: how many processes render, and out_dir: the rendered samples are cached
+    in out_dir/scenes, see render; without tc nothing is cached; tc.data: with --data nuscenes the keyframes
     of the split instead, read lazily; val: at most n, evenly spaced; train: every `interval`-th, with
     lidar_sweeps LiDAR sweeps in the targets). maps=True: the samples carry map_masks on the model's BEV grid
     (pretraining and detection need none)."""
@@ -51,13 +107,10 @@ def make_pool(cfg, seed, n, log=print, tc=None, split="train", interval=1, lidar
                              maps=maps)
     if tc is not None and tc.data.data != "synthetic":
         raise ValueError(f"data: expected 'synthetic' or 'nuscenes', got {tc.data.data!r}")
-    t0 = time.time()
     sc = scene_config(cfg)
     ds = SyntheticScenes(sc if maps else replace(sc, map_hw=None), seed=seed, n_scenes=n)
-    # numpy rendering is single-threaded: share the scenes out to forked processes on a CPU
-    pool = fork_list_map(ds.__getitem__, list(range(n)), cpu_procs(tc.run, n // 8) if tc is not None else 1, "render")
-    log(f"rendered {n} synthetic samples (one keyframe of each of {n} scenes, seed {seed}) in {time.time() - t0:.1f} s")
-    return pool
+    return render(ds, cpu_procs(tc.run, n // 8) if tc is not None else 1, tc.run.out_dir if tc is not None else None,
+                  log, f"{n} synthetic samples (one keyframe of each of {n} scenes, seed {seed})")
 
 
 def to_device(batch, device):

@@ -636,12 +636,12 @@ def test_prebuilt_training_targets_give_the_same_losses():
     assert torch.equal(other(cached(samples))["loss"], other(collate(samples))["loss"])
 
 
-def test_rendering_and_evaluation_in_processes_equal_one_process():
+def test_rendering_and_evaluation_in_processes_equal_one_process(tmp_path):
     """make_pool and evaluate share their work out to forked processes on a CPU: same samples, same
     per-scene scores in scene order, same figure example, as in one process."""
     from dataclasses import replace as dc_replace
     cfg = small_cfg(n_future_eval=2)
-    tc = train_mod.PretrainConfig(run=RunConfig(procs=2))
+    tc = train_mod.PretrainConfig(run=RunConfig(procs=2, out_dir=str(tmp_path)))   # an empty scene cache
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
