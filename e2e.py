@@ -131,6 +131,16 @@ class DownstreamConfig:
     miss_score: float = 0.25
 
 
+def occupancy_path(xy, mot):
+    """Where each agent is in the occupancy frames 0 .. OCC_FRAMES - 1 (now, then every MOTION_DT): its centre
+    xy (B, A, 2), then the motion head's highest-scoring mode -> (B, A, OCC_FRAMES, 2), detached (the
+    occupancy loss does not train motion through it)."""
+    best = mot["logits"].argmax(-1)                                                 # (B, A)
+    traj = mot["traj"].detach()                                                     # (B, A, K, T, 2)
+    path = traj.gather(2, best[..., None, None, None].expand(-1, -1, 1, *traj.shape[3:]))[:, :, 0]   # (B, A, T, 2)
+    return torch.cat([xy[:, :, None], path[:, :, :OCC_FRAMES - 1]], 2)
+
+
 def pad_agents(rows, width):
     """list of B tensors (K_b, *width) -> (B, A, *width) zero-padded, mask (B, A) bool; A = max(1, max K_b)
     (one padded agent when no sample has any, so the heads see a non-empty set)."""
@@ -200,7 +210,7 @@ class CRISPStack(nn.Module):
         feat = bev_at(bev, xy, pr) if feat is None else feat                   # (B, A, C)
         map_logits = self.map(bev)                                              # (B, 4, Hm, Wm)
         mot = self.motion(feat, state, bev, pr, mask, map_probs=torch.sigmoid(map_logits))
-        occ_logits = self.occ(feat, bev, grid_pos(xy, pr), mot["query"])        # (B, A, F, Hm, Wm)
+        occ_logits = self.occ(feat, bev, grid_pos(occupancy_path(xy, mot), pr), mot["query"])  # (B, A, F, Hm, Wm)
         way = self.plan(bev, command, ego_state, feat, mask)                    # (B, 6, 2)
         return {"feat": feat, "map": map_logits, "motion": mot, "occ": occ_logits, "plan": way}
 

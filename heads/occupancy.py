@@ -138,12 +138,14 @@ class OccHead(nn.Module):
             (B, A, F, hidden);
     mask logit[b, a, f] = <agent embed[b, a, f], pixel embed[b, f]> + bias  (:267, einsum bqc,bchw).
 
-    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2), motion_query (B, A, K,
-    motion_dim) if motion_dim else None) -> (B, A, F, Ho, Wo).
-    agent_pos: the agents' centres in grid coordinates (grid_pos). Required: the BEV feature at an agent does
-    not say where the agent is, so without it every agent's mask would be placed alike. motion_query: the
-    motion head's final mode embeddings (MotionHead's "query"): what the agent will do, which the future
-    frames' masks need.
+    forward(agent_feat (B, A, dim), bev (B, dim, H, W), agent_pos (B, A, 2) or per frame (B, A, F, 2),
+    motion_query (B, A, K, motion_dim) if motion_dim else None) -> (B, A, F, Ho, Wo).
+    agent_pos: the agents' centres in grid coordinates (grid_pos), now (B, A, 2: the same in every frame) or
+    in each frame (B, A, F, 2: CRISPStack passes the motion head's best mode). Required: the BEV feature at an
+    agent does not say where the agent is, so without it every agent's mask would be placed alike. The query
+    reads frame 0's; frame f's embedding adds a linear map of frame f's Fourier code (frame_pos, zero at
+    initialisation: the head starts static). motion_query: the motion head's final mode embeddings
+    (MotionHead's "query"): what the agent will do, which the future frames' masks need.
     """
 
     def __init__(self, dim, out_hw, n_frames=OCC_FRAMES, hidden=32, n_freq=5, motion_dim=0):
@@ -158,6 +160,9 @@ class OccHead(nn.Module):
         if motion_dim:
             self.mode_fuser = nn.Sequential(nn.Linear(motion_dim, hidden), nn.LayerNorm(hidden), nn.ReLU(True))
         self.query = _mlp(dim + 4 * n_freq + (hidden if motion_dim else 0), hidden, hidden)
+        self.frame_pos = nn.Linear(4 * n_freq, hidden)
+        nn.init.zeros_(self.frame_pos.weight)
+        nn.init.zeros_(self.frame_pos.bias)
         self.temporal = nn.ModuleList([_mlp(hidden, hidden, hidden) for _ in range(n_frames)])
         self.embed = _mlp(hidden, hidden, hidden)
         self.bias = nn.Parameter(torch.tensor(MASK_BIAS))
@@ -172,8 +177,11 @@ class OccHead(nn.Module):
         if bev.dim() != 4 or bev.shape[1] != self.dim or agent_feat.shape != (bev.shape[0], A, self.dim):
             raise ValueError(f"OccHead: expected agent_feat (B, A, {self.dim}) and bev (B, {self.dim}, H, W), got "
                              f"{tuple(agent_feat.shape)} and {tuple(bev.shape)}")
-        if not torch.is_tensor(agent_pos) or agent_pos.shape != (B, A, 2):
-            raise ValueError(f"OccHead: expected agent_pos (B, A, 2) = ({B}, {A}, 2), got "
+        if torch.is_tensor(agent_pos) and agent_pos.shape == (B, A, 2):
+            agent_pos = agent_pos[:, :, None].expand(B, A, self.n_frames, 2)
+        if not torch.is_tensor(agent_pos) or agent_pos.shape != (B, A, self.n_frames, 2):
+            raise ValueError(f"OccHead: expected agent_pos (B, A, 2) = ({B}, {A}, 2) or per frame ({B}, {A}, "
+                             f"{self.n_frames}, 2), got "
                              f"{tuple(agent_pos.shape) if torch.is_tensor(agent_pos) else type(agent_pos).__name__}")
         if (motion_query is None) != (self.motion_dim == 0) or (motion_query is not None and (
                 motion_query.dim() != 4 or motion_query.shape[:2] != (B, A) or motion_query.shape[3] != self.motion_dim)):
@@ -188,11 +196,13 @@ class OccHead(nn.Module):
         s = F.interpolate(s, size=self.out_hw, mode="bilinear", align_corners=False)
         code = self.pix_code.to(s.dtype).expand(len(s), -1, -1, -1)
         pix = self.pixel(torch.cat([s, code], 1)).unflatten(0, (B, self.n_frames))  # (B, F, hidden, Ho, Wo)
-        parts = [agent_feat, fourier(agent_pos.to(agent_feat.dtype), self.n_freq)]
+        pos_code = fourier(agent_pos.to(agent_feat.dtype), self.n_freq)            # (B, A, F, 4 n_freq)
+        parts = [agent_feat, pos_code[:, :, 0]]
         if motion_query is not None:                                               # max over the K modes
             parts.append(self.mode_fuser(motion_query.to(agent_feat.dtype)).amax(2))
         q = self.query(torch.cat(parts, -1))
-        q = torch.stack([self.embed(t(q)) for t in self.temporal], 2)              # (B, A, F, hidden)
+        at = self.frame_pos(pos_code)                                              # (B, A, F, hidden)
+        q = torch.stack([self.embed(t(q) + at[:, :, f]) for f, t in enumerate(self.temporal)], 2)   # (B, A, F, hid)
         return torch.einsum("bafc,bfchw->bafhw", q, pix) + self.bias               # (B, A, F, Ho, Wo)
 
 

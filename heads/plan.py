@@ -111,12 +111,15 @@ class PlanHead(nn.Module):
         # the ego query: [ego state embedding, command embedding] -> Linear-LayerNorm-ReLU (UniAD's mlp_fuser)
         ego = self.ego_embed(ego_state.to(bev.dtype))                                    # (B, hidden)
         q = self.fuser(torch.cat([ego, self.navi_embed(command)], -1))[:, None]          # (B, 1, hidden)
+        # pre-norm residual layers: the ego query itself reaches the regression unnormalised, so the head can
+        # plan from the ego state as the ego-status MLP does and add what the BEV and the agents say
         for i, attn in enumerate(self.bev_attn):
-            q = self.norms[3 * i](q + attn(q, tokens, tokens, need_weights=False)[0])
+            h = self.norms[3 * i](q)
+            q = q + attn(h, tokens, tokens, need_weights=False)[0]
             if agent_feat is not None:
-                q = self.norms[3 * i + 1](q + self.agent_attn[i](q, agents, agents, key_padding_mask=pad,
-                                                                 need_weights=False)[0])
-            q = self.norms[3 * i + 2](q + self.ffn[i](q))
+                h = self.norms[3 * i + 1](q)
+                q = q + self.agent_attn[i](h, agents, agents, key_padding_mask=pad, need_weights=False)[0]
+            q = q + self.ffn[i](self.norms[3 * i + 2](q))
         # UniAD planning_head.py:190-191: per-step offsets, cumulated into waypoints
         return torch.cumsum(self.reg(q[:, 0]).view(B, self.steps, 2), dim=1)          # (B, steps, 2)
 

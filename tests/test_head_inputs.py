@@ -519,3 +519,24 @@ def test_stack_infer_places_occupancy_at_the_tracks_and_plans_from_ego_state_and
     # the heads read the features the tracks carry (not the BEV at the box again)
     out3 = model.infer(batch, FixedTracker(tracker.boxes, feats + rand(2, C, seed=7)), np.eye(4), 0.5)
     assert not torch.equal(out3["traj"], out["traj"]) and not torch.equal(out3["plan"], out["plan"])
+
+
+def test_occ_head_per_frame_positions_move_their_frame_only():
+    """agent_pos (B, A, 2) is the same position in every frame; a position given per frame moves that frame's
+    mask of that agent and nothing else (frame_pos random here: it starts at zero)."""
+    torch.manual_seed(1)
+    head = OccHead(C, MAP_HW, hidden=8, motion_dim=6).eval()
+    with torch.no_grad():
+        head.frame_pos.weight.normal_()
+    feat, bev, mq = rand(2, 3, C), rand(2, C, *BEV_HW, seed=1), rand(2, 3, 4, 6, seed=3)
+    pos = grid_pos(rand(2, 3, 2, seed=2) * 5, PC)
+    per_frame = pos[:, :, None].expand(2, 3, OCC_FRAMES, 2).clone()
+    base = head(feat, bev, per_frame, mq)
+    assert torch.equal(head(feat, bev, pos, mq), base)
+    per_frame[1, 2, 3] += 0.2
+    d = changed(head(feat, bev, per_frame, mq), base)
+    want = torch.zeros(2, 3, OCC_FRAMES, dtype=torch.bool)
+    want[1, 2, 3] = True
+    assert torch.equal(d.flatten(3).any(-1), want)
+    with pytest.raises(ValueError, match="agent_pos"):
+        head(feat, bev, per_frame[:, :, :2], mq)
