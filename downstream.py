@@ -3,8 +3,9 @@
     python downstream.py --tiny --init out/tiny/ckpt.pt       # finetune the stack (e2e.CRISPStack) from a
                                                               # pretraining checkpoint, evaluate, print the table
     python downstream.py --tiny                               # the same from scratch
-    python downstream.py --tiny --table downstream --seeds 2  # the paper's Tables III-VIII in miniature: rows
-                                                              # scratch / camera-only (ViDAR) / CRISP
+    python downstream.py --tiny --table downstream            # the paper's Tables III-VIII in miniature: its four
+                                                              # rows, camera-only / camera-radar x scratch /
+                                                              # pretrained (ViDAR / CRISP), at 3 training seeds
     python downstream.py --ablation --data nuscenes --dataroot /data/nuscenes --table downstream   # at scale
 
 The stack is finetuned with train.fit (AdamW, warm-up + cosine, the NaN guard) on the training pool, then
@@ -14,11 +15,14 @@ tracked agents) and scored with the official definitions (stack_eval.py): detect
 stp3: ST-P3's mean up to t). The flags are StackRunConfig's (below) and CRISPConfig's.
 --table downstream: the pretrained rows are ablate.py's rows (its config at the same preset, the same key in
 the same cache, rows.py: out/ablation/rows), every row is finetuned with the same heads, budget and data at
-each of --seeds training seeds, and the table shows mean +- std and each row's paired difference from the
-row above with a 95% percentile bootstrap over held-out scenes and seeds jointly, every metric recomputed on
-each resample. Under it: the
-constant-velocity motion and occupancy baselines (on each row's own tracks) and the ego-status MLP
-(plan.EgoStatusMLP, same budget). Results: out_dir/downstream[_table].json (per scene, with the commit).
+each of --seeds training seeds, and the table shows mean +- std and the paired differences of the two
+pretraining steps (ViDAR - camera-only scratch, CRISP - camera-radar scratch; their primary columns, one per
+task, tested together with Holm-Bonferroni) and of radar (exploratory), each with the seed-and-scene t
+interval (stats.seed_scene_interval) and a percentile bootstrap over held-out scenes and seeds jointly, every
+metric recomputed on each resample. Under it: the trivial baselines per seed (constant-velocity motion and
+occupancy on each row's own tracks, the ego-status MLP at the same budget, the map prior) and, for each
+camera-radar row, whether each head beats its baseline. Results: out_dir/downstream[_table].json (per scene,
+with the commit).
 """
 import glob
 import hashlib
@@ -140,14 +144,15 @@ def check_collision_grid(pc_range, hw, flags):
                      f"covers no cell centre; {where}")
 
 
-# Budget per preset (flags override). tiny: 100 finetuning steps x batch 4 at lr 2e-3 on 120 training scenes
-# (ablate.py's tiny tables pretrain their rows on the same scenes), 8 held-out scenes of 18 keyframes each,
-# 100 bootstrap resamples (each recomputes every metric, tracking's too). A fixed choice, not tuned.
-# (The tracker's scores were picked on the tuning seed 555: e2e.DownstreamConfig.) paper / ablation: the
-# recipe's --ckpt_every too.
+# Budget per preset (flags override). tiny: 300 finetuning steps x batch 4 at lr 2e-3 on 120 training scenes
+# (ablate.py's tiny tables pretrain their rows on the same scenes), 3 training seeds, 8 held-out scenes of 18
+# keyframes each, 100 bootstrap resamples (each recomputes every metric, tracking's too). The steps and the
+# planning weight (e2e.DownstreamConfig.w_plan) were picked on the tuning seed 555 with its own held-out scenes
+# (val seed 555), as were the tracker's scores (docs/downstream.md). paper / ablation: the recipe's
+# --ckpt_every too.
 STACK_RECIPE = dict(PAPER_RECIPE)
-DOWNSTREAM_BUDGET = {"tiny": dict(steps=100, warmup=10, lr=2e-3, batch_size=4, train_scenes=120, val_scenes=8,
-                                  seeds=2, det_boot=100, out_dir="out/downstream"),
+DOWNSTREAM_BUDGET = {"tiny": dict(steps=300, warmup=30, lr=2e-3, batch_size=4, train_scenes=120, val_scenes=8,
+                                  seeds=3, det_boot=100, out_dir="out/downstream"),
                      "paper": dict(STACK_RECIPE, seeds=1, det_boot=100, out_dir="out/downstream_paper"),
                      "ablation": dict(without(ABLATION_RECIPE, "pretrain_interval"), seeds=1,
                                       det_boot=100, out_dir="out/downstream_ablation")}
