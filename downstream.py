@@ -48,7 +48,8 @@ from heads.plan import EGO_SIZE, EgoStatusMLP, ego_template, plan_loss
 from heads.track import tracking_submission
 from parallel import cpu_procs, fork_map
 from pools import make_pool, nuscenes_source, render, scene_config
-from rows import local_imports, row_key, set_aside, source_hash, train_row
+from rows import row_key, train_row
+from sources import from_stored, local_imports, set_aside, source_hash, to_stored
 from stack_eval import (ALPHA, COLUMNS, PRIMARY, baselines_on, frame_record, head_checks, map_prior, map_prior_metrics,
                         metrics_on, per_scene, summarise, tracking_classes)
 from train import CAMERA_ONLY, fit, resume_from, with_epochs
@@ -368,30 +369,6 @@ def run_one(cfg, tc, dc, pool, val, groups, init, seed, name, log, with_ego_mlp=
     if os.path.exists(ckpt):                             # the row is finished: its records are its cache
         os.remove(ckpt)
     return recs
-
-
-# the records' numpy arrays (map IoU counts) as {NDARRAY: tensor}: torch.load(weights_only=True) reads tensors,
-# not arrays, and reading a cache must run no code
-NDARRAY = "numpy.ndarray"
-
-
-def to_stored(x):
-    """records -> the same with every numpy array a {NDARRAY: tensor} (from_stored inverts it)."""
-    if isinstance(x, np.ndarray):
-        return {NDARRAY: torch.from_numpy(x.copy())}
-    if isinstance(x, dict):
-        return {k: to_stored(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(to_stored(v) for v in x)
-    return x
-
-
-def from_stored(x):
-    if isinstance(x, dict):
-        return x[NDARRAY].numpy() if set(x) == {NDARRAY} else {k: from_stored(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return type(x)(from_stored(v) for v in x)
-    return x
 
 
 def read_records(path, name, log):
