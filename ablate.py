@@ -43,7 +43,7 @@ from heads.nuscenes_eval import DetectionMatches
 from parallel import cpu_procs, fork_list_map, fork_map
 from pools import DATA_FIELDS, make_pool
 from rows import read_row, row_key, train_row, write_row
-from stats import bootstrap_draws, holm, mean_std, paired_summary, percentile_interval, seed_scene_interval
+from stats import bootstrap_draws, holm_resolve, mean_std, paired_summary, percentile_interval, seed_scene_interval
 from train import CAMERA_ONLY, PretrainSetup
 
 # The paper's ablation tables (Sec. 4.4), row name -> CRISPConfig switches on top of the preset. Rows run
@@ -268,7 +268,7 @@ def table_pools(cfg, tab, rows, log):
 def summarise(rows, out_rows, preds, gts, cols, horizons, tab, class_names):
     """Per row: mean +- std over seeds of the paper's columns (and mAVE_zero beside mAVE), and the paired
     difference from the row above, both intervals per column (stats.paired_summary, detection_step); then
-    resolve() marks the primary columns."""
+    stats.holm_resolve marks the primary columns."""
     names = list(rows)
     for name in names:
         per = out_rows[name]["seeds"]
@@ -294,21 +294,7 @@ def summarise(rows, out_rows, preds, gts, cols, horizons, tab, class_names):
                 diff[f"{metric.upper()}@{horizons[k]:g}s"] = paired_summary(a, b, seed=j)
         diff.update(detection_step(full, res, draws, j - 1, j))
         out_rows[names[j]]["diff_vs_previous"] = diff
-    resolve([out_rows[n]["diff_vs_previous"] for n in names[1:]])
-
-
-def resolve(diffs, primary=PRIMARY, alpha=ALPHA):
-    """Holm-Bonferroni over every primary test of a table (each step's primary columns): a primary entry
-    gets role "primary", p_holm and resolved (p_holm <= alpha); every other entry role "exploratory"
-    (its p uncorrected, never called resolved). diffs: per step, {column: dict with p}."""
-    tests = [(d, k) for d in diffs for k in d if k in primary]
-    rejected, adjusted = holm([d[k]["p"] for d, k in tests], alpha)
-    for d in diffs:
-        for e in d.values():
-            e["role"] = "exploratory"
-    for (d, k), r, p in zip(tests, rejected, adjusted):
-        d[k].update(role="primary", p_holm=p, resolved=r)
-    return len([1 for d, k in tests if d[k]["p"] is not None])
+    holm_resolve([out_rows[n]["diff_vs_previous"] for n in names[1:]], PRIMARY, ALPHA)
 
 
 def check_row_flags(rows, over, log):

@@ -6,6 +6,7 @@ Detection: the nuScenes devkit (heads/nuscenes_eval.py); tracking: the devkit's 
 (heads/track.py); map IoU, motion, occupancy, planning: UniAD's (heads/mapseg.py, motion.py, occupancy.py,
 plan.py).
 """
+import operator
 import time
 
 import numpy as np
@@ -20,7 +21,7 @@ from heads.plan import plan_counts, plan_from_counts
 from heads.track import TRACKING_RANGE, evaluate_tracking
 from parallel import fork_list_map
 from road_users import CLASSES
-from stats import bootstrap_draws, holm, mean_std, percentile_interval, seed_scene_interval
+from stats import bootstrap_draws, holm_resolve, mean_std, percentile_interval, seed_scene_interval
 from targets import nuscenes_name, vehicle_labels
 
 # columns: (task, name, +1 higher is better / -1 lower is better)
@@ -183,27 +184,27 @@ def map_prior_metrics(prior, val_masks):
                                                                                      "crossing")}
 
 
-# what a learned head must beat on each camera-radar row: (name, head column, baseline key, sense);
-# sense +1: head >= baseline, -1: head < baseline; "crossing": the IoU itself above CROSSING_FLOOR
-HEAD_CHECKS = (("planner below the ego-status MLP", "L2 avg", "ego-MLP L2 avg", -1),
-               ("occupancy IoU-n at or above constant velocity", "IoU-n", "CV IoU-n", 1),
-               ("occupancy VPQ-n at or above constant velocity", "VPQ-n", "CV VPQ-n", 1),
-               ("motion below constant velocity", "minADE", "CV minADE", -1),
-               ("crossing IoU above 0", "crossing", None, 1),
-               ("lanes above the map prior", "lanes", "map prior lanes", 1),
-               ("divider above the map prior", "divider", "map prior divider", 1))
+# what a learned head must beat on each camera-radar row: (name, head column, baseline key or None for the
+# fixed CROSSING_FLOOR, holds(head, baseline))
+HEAD_CHECKS = (("planner below the ego-status MLP", "L2 avg", "ego-MLP L2 avg", operator.lt),
+               ("occupancy IoU-n at or above constant velocity", "IoU-n", "CV IoU-n", operator.ge),
+               ("occupancy VPQ-n at or above constant velocity", "VPQ-n", "CV VPQ-n", operator.ge),
+               ("motion below constant velocity", "minADE", "CV minADE", operator.lt),
+               ("crossing IoU above 1%", "crossing", None, operator.gt),
+               ("lanes above the map prior", "lanes", "map prior lanes", operator.gt),
+               ("divider above the map prior", "divider", "map prior divider", operator.gt))
 CROSSING_FLOOR = 1.0             # percent: "clearly above 0" (a single predicted cell gives about 0.1)
 
 
 def head_checks(per_seed, baselines):
     """Each HEAD_CHECKS entry on one row: per_seed / baselines: per training seed, the row's metrics and its
-    baselines -> [dict(check, head, baseline: per-seed values, holds: per seed, passed: on every seed)]."""
+    baselines -> [dict(check, head, baseline: per-seed values, holds: per seed, passed: on every seed)]; an
+    absent value never holds."""
     out = []
-    for name, col, base, sense in HEAD_CHECKS:
+    for name, col, base, holds_for in HEAD_CHECKS:
         h = [m[col] for m in per_seed]
         b = [CROSSING_FLOOR if base is None else bl[base] for bl in baselines]
-        holds = [x is not None and y is not None and (x >= y if sense > 0 and base else x > y if sense > 0 else x < y)
-                 for x, y in zip(h, b)]
+        holds = [x is not None and y is not None and bool(holds_for(x, y)) for x, y in zip(h, b)]
         out.append({"check": name, "column": col, "head": h, "baseline": b, "holds": holds, "passed": all(holds)})
     return out
 
@@ -262,7 +263,7 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
             e = paired_entry(d_full, d_res, [draws[j][0] for j in ok], n_scenes)
             diff[k] = e
         out[b].setdefault("diff", {})[a] = diff
-    resolve_primary([out[b]["diff"][a] for a, b in primary_pairs])
+    holm_resolve([out[b]["diff"][a] for a, b in primary_pairs], PRIMARY, ALPHA)
     return out
 
 
@@ -276,13 +277,3 @@ def paired_entry(d_full, d_res, drawn_seeds, n_scenes):
     e["bootstrap"] = list(percentile_interval([d_res[n, si].mean() for n, si in enumerate(drawn_seeds)]))
     e.update(role="exploratory", resolved=False)
     return e
-
-
-def resolve_primary(diffs, primary=PRIMARY, alpha=ALPHA):
-    """One family: the primary columns of each difference in diffs ({column: paired_entry}); each gets role
-    "primary", its Holm-adjusted p and resolved (p_holm <= alpha). Every other entry stays exploratory."""
-    tests = [d[k] for d in diffs for k in primary if d.get(k)]
-    rejected, adjusted = holm([e["p"] for e in tests], alpha)
-    for e, r, p in zip(tests, rejected, adjusted):
-        e.update(role="primary", p_holm=p, resolved=bool(r))
-    return tests

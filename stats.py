@@ -182,3 +182,19 @@ def holm(pvalues, alpha=0.05):
         running = max(running, min(1.0, (m - rank) * pvalues[i]))
         adjusted[i] = running
     return [a is not None and a <= alpha for a in adjusted], adjusted
+
+
+def holm_resolve(diffs, primary, alpha=0.05):
+    """Holm-Bonferroni over every primary test of a table. diffs: one dict per step, {column: entry with its
+    p, or None}. Every entry gets role "exploratory" (its p uncorrected, never called resolved); the primary
+    columns of every step, pooled into one family, get role "primary", p_holm and resolved (p_holm <= alpha).
+    -> the number of tests made (entries whose p is not None)."""
+    tests = [d[k] for d in diffs for k in primary if d.get(k) is not None]
+    for d in diffs:
+        for e in d.values():
+            if e is not None:
+                e["role"] = "exploratory"
+    rejected, adjusted = holm([e["p"] for e in tests], alpha)
+    for e, r, p in zip(tests, rejected, adjusted):
+        e.update(role="primary", p_holm=p, resolved=bool(r))
+    return sum(e["p"] is not None for e in tests)

@@ -20,6 +20,7 @@ from ablate import TABLES, with_history
 from crisp import CRISP, CRISPConfig
 from data import SyntheticScenes, collate
 from pools import scene_config
+from stats import holm_resolve
 
 SMALL = dict(bev_h=8, bev_w=10, dim=16, heads=2, layers=2, ffn_dim=32, mig_groups=4, radar_pfn_dim=8,
              img_h=16, img_w=32, occ_bins=4, n_future=1, w_tau=[1.0, 1.0], n_future_eval=2)
@@ -343,12 +344,12 @@ def test_the_detection_seed_and_scene_interval_is_its_formula():
 
 
 def test_holm_resolves_the_primary_columns_of_a_table_and_only_them():
-    """resolve() pools every step's primary columns into one Holm family: with 2 steps x 2 primary tests at
+    """stats.holm_resolve pools every step's primary columns into one Holm family: with 2 steps x 2 primary tests at
     p = 0.01, 0.03 (step 1) and 0.2, 0.012 (step 2), Holm rejects 0.01 (<= 0.05 / 4) and 0.012 (<= 0.05 / 3),
     not 0.03 (> 0.05 / 2), nor 0.2 after it; an exploratory column at p = 0.0001 is labelled, never resolved."""
     steps = [{"CD@1s": {"p": 0.01}, "mAP": {"p": 0.03}, "AEE@1s": {"p": 0.0001}},
              {"CD@1s": {"p": 0.2}, "mAP": {"p": 0.012}, "AEE@1s": {"p": 0.5}}]
-    assert ablate.resolve(steps) == 4
+    assert holm_resolve(steps, ablate.PRIMARY) == 4
     assert [steps[0]["CD@1s"]["resolved"], steps[0]["mAP"]["resolved"], steps[1]["CD@1s"]["resolved"],
             steps[1]["mAP"]["resolved"]] == [True, False, False, True]
     assert steps[0]["mAP"]["p_holm"] == pytest.approx(0.06) and steps[1]["CD@1s"]["p_holm"] == pytest.approx(0.2)

@@ -174,7 +174,8 @@ def test_head_checks_per_seed():
 
 def test_paired_entry_and_holm_over_the_primaries():
     """paired_entry against the seed-and-scene t interval written out (float64), the bootstrap over drawn
-    seeds; resolve_primary: Holm over the primary columns of every step, the others exploratory."""
+    seeds; stats.holm_resolve with the table's PRIMARY: Holm over the primary columns of every step, the others
+    exploratory."""
     from stats import t_quantile
     rng = np.random.default_rng(1)
     d_full, d_res = np.array([1.0, 1.6, 0.7]), rng.normal(1.0, 0.4, (50, 3))
@@ -192,8 +193,9 @@ def test_paired_entry_and_holm_over_the_primaries():
         for v in d.values():
             if v:
                 v.update(role="exploratory", resolved=False)
-    tests = stack_eval.resolve_primary(steps)
-    assert len(tests) == 4 and steps[0]["NDS"]["role"] == "exploratory" and not steps[0]["NDS"]["resolved"]
+    from stats import holm_resolve
+    assert holm_resolve(steps, stack_eval.PRIMARY) == 3     # the tests made: L2 avg's p is None
+    assert steps[0]["NDS"]["role"] == "exploratory" and not steps[0]["NDS"]["resolved"]
     # Holm over the three p-values made (None is not counted): 0.001 x 3, 0.02 x 2, 0.04 x 1
     assert steps[0]["mAP"]["p_holm"] == pytest.approx(0.003) and steps[0]["mAP"]["resolved"]
     assert steps[1]["mAP"]["p_holm"] == pytest.approx(0.04) and steps[1]["mAP"]["resolved"]
