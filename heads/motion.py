@@ -3,7 +3,8 @@ UniAD's motion metrics (minADE, minFDE, MR, EPA) exactly as its evaluation code 
 
     agents (tracker / detector boxes + their BEV features) --> MotionHead --> K trajectories of 12 steps (6 s at
     2 Hz) per agent, absolute (x, y) in the current ego frame, and K mode logits
-    --> motion_loss (training) / evaluate_motion (UniAD's three tables)
+    --> motion_loss (training) / evaluate_motion (UniAD's three tables; MotionMatches: the same on any
+        resample of the samples)
 
 Frames and units as data.py: current ego frame, x forward, y left, metres; boxes (.., 9) = x, y, z, l, w, h, yaw,
 vx, vy. UniAD's code and line numbers cited below are OpenDriveLab/UniAD @dd161b2 under projects/mmdet3d_plugin/.
@@ -357,6 +358,60 @@ def _filtered(preds, gts, groups, group_range):
     return P_, G_
 
 
+class MotionMatches:
+    """evaluate_motion in two steps: the per-sample work (the range filter, each sample's matching _match and its
+    matches' forecast_errors, per group and matching) once, at construction; then metrics(indices) pools any list
+    of those samples (a bootstrap resample; a sample drawn twice counts twice, in the list's order) into the recall
+    curve (_curve) and EPA. metrics() is evaluate_motion(preds, gts, ...); its docstring says what is computed."""
+
+    def __init__(self, preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_range=None):
+        self.groups = dict(MOTION_GROUPS if groups is None else groups)
+        P_, G_ = _filtered(preds, gts, self.groups, group_range)
+        self.n = len(G_)
+        self.variants = {"standard": (dist_th, None), "motion_map": (MOTION_MAP_DIST_TH, TRAJ_DIST_TH),
+                         "epa": (dist_th, TRAJ_DIST_TH)}
+        self.n_gt = {name: [int(np.isin(g["labels"], labs).sum()) for g in G_] for name, labs in self.groups.items()}
+        # matches[group][variant][i]: sample i's (scores (P_g,), tp (P_g,) bool, errors (3, P_g): minADE, minFDE,
+        # miss of each TP, 0 for a FP)
+        self.matches = {name: {v: [] for v in self.variants} for name in self.groups}
+        for name, labs in self.groups.items():
+            for v, (cth, fth) in self.variants.items():
+                for p, g in zip(P_, G_):
+                    pi, match = _match(p, g, np.isin(p["labels"], labs), np.isin(g["labels"], labs), cth, fth)
+                    ok, e = match >= 0, np.zeros((3, len(pi)))
+                    e[:, ok] = forecast_errors(p["traj"][pi[ok]], g["future"][match[ok]],
+                                               g["future_valid"][match[ok]], miss_th)
+                    self.matches[name][v].append((p["scores"][pi], ok, e))
+
+    def metrics(self, indices=None):
+        """The metrics of evaluate_motion on the samples `indices` (default all, in order)."""
+        idx = list(range(self.n) if indices is None else indices)
+        if not idx or any(not isinstance(i, (int, np.integer)) or not 0 <= i < self.n for i in idx):
+            raise ValueError(f"indices: expected at least one integer sample index in [0, {self.n}), got {idx}")
+        out = {v: {} for v in self.variants}
+        for name in self.groups:
+            n_gt = sum(self.n_gt[name][i] for i in idx)
+            res = {}
+            for v in self.variants:
+                per = [self.matches[name][v][i] for i in idx]
+                scores, tp = np.concatenate([m[0] for m in per]), np.concatenate([m[1] for m in per])
+                errs = np.concatenate([m[2] for m in per], 1)
+                curve = _curve(scores, tp, dict(zip(("minADE", "minFDE", "MR"), errs)), n_gt) if n_gt else {}
+                res[v] = dict(curve, n_gt=n_gt, n_match=int(tp.sum()), n_fp=int((~tp).sum()))
+            if n_gt == 0:
+                for v in self.variants:
+                    out[v][name] = None
+                continue
+            # eval_utils.py:671-672: a detection matching without any match returns 0 FP
+            det_fp = res["standard"]["n_fp"] if res["standard"]["n_match"] else 0
+            # nuscenes_eval_motion.py:666: EPA = (forecast hits - 0.5 detection FP) / (N_GT + 1e-5)
+            epa = (res["epa"]["n_match"] - EPA_FP_WEIGHT * det_fp) / (n_gt + 1e-5)
+            for v in self.variants:
+                out[v][name] = {"minADE": res[v]["minADE"], "minFDE": res[v]["minFDE"], "MR": res[v]["MR"],
+                                "EPA": float(epa), "n_gt": n_gt, "n_match": res[v]["n_match"], "n_fp": res[v]["n_fp"]}
+        return out
+
+
 def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_range=None):
     """UniAD's motion metrics (datasets/eval_utils/nuscenes_eval_motion.py MotionEval, eval_utils.py accumulate /
     accumulate_motion, metric_utils.py), per class group.
@@ -385,34 +440,4 @@ def evaluate_motion(preds, gts, groups=None, dist_th=2.0, miss_th=2.0, group_ran
     prints; "motion_map" and "epa" admit only matches whose forecast already has FDE < 2 m, so their minADE /
     minFDE / MR average over the good forecasts alone and flatter a poor forecaster. Returns dict(standard={group: dict(minADE, minFDE, MR, EPA, n_gt,
     n_match, n_fp)}, motion_map=..., epa=...); a group without GT is None."""
-    groups = dict(MOTION_GROUPS if groups is None else groups)
-    P_, G_ = _filtered(preds, gts, groups, group_range)
-    variants = {"standard": (dist_th, None), "motion_map": (MOTION_MAP_DIST_TH, TRAJ_DIST_TH),
-                "epa": (dist_th, TRAJ_DIST_TH)}
-    out = {v: {} for v in variants}
-    for name, labs in groups.items():
-        n_gt = sum(int(np.isin(g["labels"], labs).sum()) for g in G_)
-        res = {}
-        for v, (cth, fth) in variants.items():
-            scores, tp, errs = [], [], []
-            for p, g in zip(P_, G_):
-                pi, match = _match(p, g, np.isin(p["labels"], labs), np.isin(g["labels"], labs), cth, fth)
-                ok, e = match >= 0, np.zeros((3, len(pi)))
-                e[:, ok] = forecast_errors(p["traj"][pi[ok]], g["future"][match[ok]], g["future_valid"][match[ok]],
-                                           miss_th)
-                scores.append(p["scores"][pi]), tp.append(ok), errs.append(e)
-            scores, tp, errs = np.concatenate(scores), np.concatenate(tp), np.concatenate(errs, 1)
-            curve = _curve(scores, tp, dict(zip(("minADE", "minFDE", "MR"), errs)), n_gt) if n_gt else {}
-            res[v] = dict(curve, n_gt=n_gt, n_match=int(tp.sum()), n_fp=int((~tp).sum()))
-        if n_gt == 0:
-            for v in variants:
-                out[v][name] = None
-            continue
-        # eval_utils.py:671-672: a detection matching without any match returns 0 FP
-        det_fp = res["standard"]["n_fp"] if res["standard"]["n_match"] else 0
-        # nuscenes_eval_motion.py:666: EPA = (forecast hits - 0.5 detection FP) / (N_GT + 1e-5)
-        epa = (res["epa"]["n_match"] - EPA_FP_WEIGHT * det_fp) / (n_gt + 1e-5)
-        for v in variants:
-            out[v][name] = {"minADE": res[v]["minADE"], "minFDE": res[v]["minFDE"], "MR": res[v]["MR"],
-                            "EPA": float(epa), "n_gt": n_gt, "n_match": res[v]["n_match"], "n_fp": res[v]["n_fp"]}
-    return out
+    return MotionMatches(preds, gts, groups, dist_th, miss_th, group_range).metrics()

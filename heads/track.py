@@ -12,7 +12,8 @@ its class within a per-class distance. Births, misses and deaths follow UniAD's 
         --> Tracker.step --> boxes, scores, labels, track_ids, feats (the agent features for the heads
                              downstream), det_index
 Frames and units as detect.py: ego frame x forward, y left, z up; metres, radians, m/s (absolute velocity
-rotated into the ego frame). Entry points: `Tracker`, `track_scene`, `evaluate_tracking`, `tracking_submission`.
+rotated into the ego frame). Entry points: `Tracker`, `track_scene`, `evaluate_tracking` (`TrackingScenes`:
+the same on any resample of its scenes), `tracking_submission`.
 """
 import math
 from bisect import bisect
@@ -392,43 +393,49 @@ def _scene(pred, gt, si, n_classes, rng):
     return _interpolate(P, times), _interpolate(G, times)
 
 
-def _accumulate(scenes, c, thr):
-    """TrackingEvaluation.accumulate_threshold (algo.py:211-298) for class c at score threshold thr (None:
-    every prediction; then the scores of the MATCH events are collected, algo.py:277-282): per scene a fresh
-    accumulator, frames without GT and predictions skipped, centre distances >= 2 m may not pair.
-    -> dict(MATCH, SWITCH, MISS, FP counts, D = distances of MATCH and SWITCH, FRAG, scores)."""
+def _accumulate(P, G, c, thr):
+    """TrackingEvaluation.accumulate_threshold (algo.py:211-298) of ONE scene's frames P, G for class c at score
+    threshold thr (None: every prediction): the devkit's accumulator is fresh per scene, frames without GT and
+    predictions are skipped, centre distances >= 2 m may not pair; the scores of the MATCH events are collected
+    (the devkit reads them at thr None, algo.py:277-282). -> dict(MATCH, SWITCH, MISS, FP counts, D = distances
+    of MATCH and SWITCH, FRAG, scores)."""
     n = {"MATCH": 0, "SWITCH": 0, "MISS": 0, "FP": 0}
     D, scores, frag = [], [], 0
-    for P, G in scenes:
-        pairs, missed = {}, {}
-        for (pxy, plab, pid, ps), (gxy, glab, gid, _) in zip(P, G):
-            pm = (plab == c) & (ps >= thr) if thr is not None else plab == c
-            gm = glab == c
-            if not pm.any() and not gm.any():
-                continue
-            d = np.linalg.norm(gxy[gm][:, None] - pxy[pm][None], axis=-1)             # (G_c, P_c)
-            d[d >= DIST_TH_TP] = np.nan
-            ev = _mot_update(gid[gm], pid[pm], d, pairs)
-            for typ, i, j in ev:
-                n[typ] += 1
-                if typ in ("MATCH", "SWITCH"):
-                    D.append(d[i, j])
-                if typ != "FP":
-                    missed.setdefault(int(gid[gm][i]), []).append(typ == "MISS")
-            if thr is None:
-                scores += [ps[pm][j] for typ, _, j in ev if typ == "MATCH"]
-        # FRAG (metrics.py:182-203): per GT track, the runs of misses between its first and last non-miss
-        for m in missed.values():
-            hit = np.flatnonzero(~np.array(m))
-            if len(hit):
-                span = np.array(m[hit[0]:hit[-1] + 1], int)
-                frag += int((np.diff(span) == 1).sum())
-    return dict(n, D=np.array(D), FRAG=frag, scores=np.array(scores))
+    pairs, missed = {}, {}
+    for (pxy, plab, pid, ps), (gxy, glab, gid, _) in zip(P, G):
+        pm = (plab == c) & (ps >= thr) if thr is not None else plab == c
+        gm = glab == c
+        if not pm.any() and not gm.any():
+            continue
+        d = np.linalg.norm(gxy[gm][:, None] - pxy[pm][None], axis=-1)                 # (G_c, P_c)
+        d[d >= DIST_TH_TP] = np.nan
+        ev = _mot_update(gid[gm], pid[pm], d, pairs)
+        for typ, i, j in ev:
+            n[typ] += 1
+            if typ in ("MATCH", "SWITCH"):
+                D.append(d[i, j])
+            if typ != "FP":
+                missed.setdefault(int(gid[gm][i]), []).append(typ == "MISS")
+        scores += [ps[pm][j] for typ, _, j in ev if typ == "MATCH"]
+    # FRAG (metrics.py:182-203): per GT track, the runs of misses between its first and last non-miss
+    for m in missed.values():
+        hit = np.flatnonzero(~np.array(m))
+        if len(hit):
+            span = np.array(m[hit[0]:hit[-1] + 1], int)
+            frag += int((np.diff(span) == 1).sum())
+    return dict(n, D=np.array(D, np.float64), FRAG=frag, scores=np.array(scores, np.float64))
 
 
-def _at(scenes, c, thr, n_gt):
-    """The devkit's per-threshold metrics (metrics.py, motmetrics.metrics) of class c at threshold thr."""
-    a = _accumulate(scenes, c, thr)
+def _pooled(accs):
+    """Scenes' accumulations as the devkit's one pass over them: counts and FRAG summed, D and scores
+    concatenated in scene order."""
+    out = {k: sum(a[k] for a in accs) for k in ("MATCH", "SWITCH", "MISS", "FP", "FRAG")}
+    return dict(out, D=np.concatenate([a["D"] for a in accs]), scores=np.concatenate([a["scores"] for a in accs]))
+
+
+def _at(a, n_gt):
+    """The devkit's per-threshold metrics (metrics.py, motmetrics.metrics) of one class from its accumulation a
+    at that threshold (_pooled) and its GT count."""
     tp, ids, fp, fn = a["MATCH"], a["SWITCH"], a["FP"], a["MISS"]
     # MOTAR as coded (metrics.py:127-134): with r = TP / P, (IDS + FP + FN - (1 - r) P) / (r P) = FP / TP,
     # so MOTAR = max(0, 1 - FP / TP) and id switches cancel; undefined (NaN) without a MATCH
@@ -441,39 +448,88 @@ def _at(scenes, c, thr, n_gt):
             "TP": tp, "FP": fp, "FN": fn, "IDS": ids, "FRAG": a["FRAG"], "GT": n_gt}
 
 
-def _class_metrics(scenes, c):
-    """TrackingEvaluation.accumulate + TrackingEval.evaluate for one class. No GT: every metric NaN (the
-    devkit then leaves the class out of the means and sums)."""
-    n_gt = sum(int((lab == c).sum()) for _, G in scenes for _, lab, _, _ in G)
-    keys = ("AMOTA", "AMOTP", "MOTAR", "MOTA", "MOTP", "RECALL", "TP", "FP", "FN", "IDS", "FRAG", "GT")
-    if n_gt == 0:
-        return {k: float("nan") for k in keys}
-    # recall points (algo.py:300-343): match scores sorted high to low reach recall k / n_gt; the threshold
-    # for recall r in linspace(0.1, 1, 40) is np.interp there; a point above the highest recall is unreached
-    s = np.sort(_accumulate(scenes, c, None)["scores"])[::-1]
-    r_pts = np.linspace(MIN_RECALL, 1, N_THRESHOLDS).round(12)
-    if len(s):
-        rec = np.arange(1, len(s) + 1) / n_gt
-        thr = np.interp(r_pts, rec, s, right=0)
-        thr[r_pts > rec.max()] = np.nan
-    else:
-        thr = np.full(N_THRESHOLDS, np.nan)
-    cache, rows = {}, []
-    for t in thr[::-1]:                                         # the devkit's order: highest recall first
-        if not np.isnan(t) and t not in cache:                  # a repeated threshold is computed once
-            cache[t] = _at(scenes, c, t, n_gt)
-        rows.append(None if np.isnan(t) else cache[t])
-    if not cache:                                               # nothing matched: metric_worst everywhere
-        rows = [{**WORST, "FN": n_gt, "GT": n_gt, "FP": np.nan, "IDS": np.nan, "FRAG": np.nan}] * N_THRESHOLDS
-    col = {k: np.array([np.nan if r is None else r[k] for r in rows], np.float64) for k in keys[2:]}
-    best = int(np.nanargmax(col["MOTA"]))                       # evaluate.py:164-178: first (highest recall) best MOTA
-    out = {k: float(v[best]) for k, v in col.items()}
-    # AMOTA / AMOTP (evaluate.py:181-193): mean over the 40 points, an unreached point (or an undefined
-    # MOTAR / MOTP) counts as metric_worst (MOTAR 0, MOTP 2 m); NaN only if every point is NaN
-    for k, src in (("AMOTA", "MOTAR"), ("AMOTP", "MOTP")):
-        v = col[src]
-        out[k] = float("nan") if np.isnan(v).all() else float(np.mean(np.where(np.isnan(v), WORST[src], v)))
-    return {k: out[k] for k in keys}
+class TrackingScenes:
+    """evaluate_tracking in two steps: each scene's preparation (_scene: the devkit's filters, track scores,
+    interpolation) once, at construction; then metrics(scene_indices) scores any list of those scenes (a
+    bootstrap resample; a scene drawn twice counts twice). metrics() is evaluate_tracking(preds, gts).
+    The devkit accumulates each scene afresh, so a scene's events at threshold thr depend only on which of its
+    class-c predictions score >= thr; those sets are nested, so on how many do. Each scene's accumulation is
+    kept per (scene, class, that count): exact for any threshold and any resample. The thresholds themselves
+    come from the resample's pooled match scores, per call."""
+
+    def __init__(self, preds, gts, class_names, class_range=None):
+        self.class_names = tuple(class_names)
+        if not self.class_names:
+            raise ValueError("class_names: expected at least one class, got none")
+        if len(preds) != len(gts) or not gts:
+            raise ValueError(f"preds and gts: expected the same number (>= 1) of scenes, got {len(preds)} and "
+                             f"{len(gts)}")
+        C = len(self.class_names)
+        rng = class_ranges(self.class_names, TRACKING_RANGE, class_range, "tracking evaluation")
+        self.scenes = [_scene(p, g, i, C, rng) for i, (p, g) in enumerate(zip(preds, gts))]
+        self.n = len(self.scenes)
+        # per scene and class: its class-c prediction scores in every frame (interpolated boxes too), sorted
+        self.scores = [[np.sort(np.concatenate([ps[lab == c] for _, lab, _, ps in P])) for c in range(C)]
+                       for P, _ in self.scenes]
+        self.n_gt = [[sum(int((lab == c).sum()) for _, lab, _, _ in G) for c in range(C)] for _, G in self.scenes]
+        self.memo = {}                          # (scene, class, count of its class-c scores >= thr) -> _accumulate
+
+    def _scene_at(self, i, c, thr):
+        s = self.scores[i][c]
+        k = len(s) if thr is None else len(s) - int(np.searchsorted(s, thr, "left"))     # scores >= thr
+        a = self.memo.get((i, c, k))
+        if a is None:
+            a = self.memo[i, c, k] = _accumulate(*self.scenes[i], c, thr)
+        return a
+
+    def _class_metrics(self, idx, c):
+        """TrackingEvaluation.accumulate + TrackingEval.evaluate for class c on the scenes idx. No GT: every
+        metric NaN (the devkit then leaves the class out of the means and sums)."""
+        n_gt = sum(self.n_gt[i][c] for i in idx)
+        keys = ("AMOTA", "AMOTP", "MOTAR", "MOTA", "MOTP", "RECALL", "TP", "FP", "FN", "IDS", "FRAG", "GT")
+        if n_gt == 0:
+            return {k: float("nan") for k in keys}
+        # recall points (algo.py:300-343): match scores sorted high to low reach recall k / n_gt; the threshold
+        # for recall r in linspace(0.1, 1, 40) is np.interp there; a point above the highest recall is unreached
+        s = np.sort(np.concatenate([self._scene_at(i, c, None)["scores"] for i in idx]))[::-1]
+        r_pts = np.linspace(MIN_RECALL, 1, N_THRESHOLDS).round(12)
+        if len(s):
+            rec = np.arange(1, len(s) + 1) / n_gt
+            thr = np.interp(r_pts, rec, s, right=0)
+            thr[r_pts > rec.max()] = np.nan
+        else:
+            thr = np.full(N_THRESHOLDS, np.nan)
+        cache, rows = {}, []
+        for t in thr[::-1]:                                         # the devkit's order: highest recall first
+            if not np.isnan(t) and t not in cache:                  # a repeated threshold is computed once
+                cache[t] = _at(_pooled([self._scene_at(i, c, t) for i in idx]), n_gt)
+            rows.append(None if np.isnan(t) else cache[t])
+        if not cache:                                               # nothing matched: metric_worst everywhere
+            rows = [{**WORST, "FN": n_gt, "GT": n_gt, "FP": np.nan, "IDS": np.nan, "FRAG": np.nan}] * N_THRESHOLDS
+        col = {k: np.array([np.nan if r is None else r[k] for r in rows], np.float64) for k in keys[2:]}
+        best = int(np.nanargmax(col["MOTA"]))      # evaluate.py:164-178: the first (highest recall) best MOTA
+        out = {k: float(v[best]) for k, v in col.items()}
+        # AMOTA / AMOTP (evaluate.py:181-193): mean over the 40 points, an unreached point (or an undefined
+        # MOTAR / MOTP) counts as metric_worst (MOTAR 0, MOTP 2 m); NaN only if every point is NaN
+        for k, src in (("AMOTA", "MOTAR"), ("AMOTP", "MOTP")):
+            v = col[src]
+            out[k] = float("nan") if np.isnan(v).all() else float(np.mean(np.where(np.isnan(v), WORST[src], v)))
+        return {k: out[k] for k in keys}
+
+    def metrics(self, scene_indices=None):
+        """The metrics of evaluate_tracking on the scenes scene_indices (default all, in order)."""
+        idx = list(range(self.n) if scene_indices is None else scene_indices)
+        if not idx or any(not isinstance(i, (int, np.integer)) or not 0 <= i < self.n for i in idx):
+            raise ValueError(f"scene_indices: expected at least one integer scene index in [0, {self.n}), got {idx}")
+        names = self.class_names
+        per_class = {n: self._class_metrics(idx, c) for c, n in enumerate(names)}
+        res = {}
+        for k in ("AMOTA", "AMOTP", "RECALL", "MOTAR", "MOTA", "MOTP") + SUMMED:
+            v = np.array([per_class[n][k] for n in names])
+            mean = float(np.nanmean(v)) if (~np.isnan(v)).any() else float("nan")
+            res[k] = float(np.nansum(v)) if k in SUMMED else mean
+        res["per_class"] = per_class
+        return res
 
 
 def evaluate_tracking(preds, gts, class_names, class_range=None):
@@ -497,20 +553,7 @@ def evaluate_tracking(preds, gts, class_names, class_range=None):
     (algo.py:180-193): AMOTA 0, AMOTP 2 m, RECALL 0, MOTA 0, FN = its GT count, FP / IDS / FRAG NaN (summed as
     0); a class without GT is NaN (algo.py:113-115, evaluate.py:185-187) and left out of the means, so with no
     GT of any class every mean is NaN, however many predictions there are (stack_eval records it as absent)."""
-    names = tuple(class_names)
-    if not names:
-        raise ValueError("class_names: expected at least one class, got none")
-    if len(preds) != len(gts) or not gts:
-        raise ValueError(f"preds and gts: expected the same number (>= 1) of scenes, got {len(preds)} and {len(gts)}")
-    rng = class_ranges(names, TRACKING_RANGE, class_range, "tracking evaluation")
-    scenes = [_scene(p, g, i, len(names), rng) for i, (p, g) in enumerate(zip(preds, gts))]
-    per_class = {n: _class_metrics(scenes, c) for c, n in enumerate(names)}
-    res = {}
-    for k in ("AMOTA", "AMOTP", "RECALL", "MOTAR", "MOTA", "MOTP") + SUMMED:
-        v = np.array([per_class[n][k] for n in names])
-        res[k] = float(np.nansum(v)) if k in SUMMED else (float(np.nanmean(v)) if (~np.isnan(v)).any() else float("nan"))
-    res["per_class"] = per_class
-    return res
+    return TrackingScenes(preds, gts, class_names, class_range).metrics()
 
 
 def tracking_submission(preds, sample_tokens, ego_to_global, class_names, meta):
