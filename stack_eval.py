@@ -14,11 +14,11 @@ import torch
 
 from e2e import motion_groups
 from heads.mapseg import MAP_THRESH, iou_from_counts, map_iou_per_sample
-from heads.motion import cv_forecast, evaluate_motion
+from heads.motion import MotionMatches, cv_forecast, evaluate_motion
 from heads.nuscenes_eval import DetectionMatches
 from heads.occupancy import OCC_FRAMES, cv_occupancy, instance_map, near_region, occ_counts, occ_from_counts
 from heads.plan import plan_counts, plan_from_counts
-from heads.track import TRACKING_RANGE, evaluate_tracking
+from heads.track import TRACKING_RANGE, TrackingScenes, evaluate_tracking
 from parallel import fork_list_map
 from road_users import CLASSES
 from stats import bootstrap_draws, holm_resolve, mean_std, percentile_interval, seed_scene_interval
@@ -125,24 +125,29 @@ def _cat_counts(items):
 
 
 def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="motion", occ_key="occ", plan_key="plan",
-               det=None):
+               det=None, track=None, motion=None):
     """Every column on a list of scenes' records (a resample may repeat a scene) -> {column: value}; each
-    metric is computed from the pooled records, as the official code pools its validation set. det: the
-    detection metrics when known (a resample: DetectionMatches of the row, computed once, on its frames)."""
+    metric is computed from the pooled records, as the official code pools its validation set. det, track,
+    motion: the results of evaluate_detections, evaluate_tracking and evaluate_motion (on motion_key's
+    predictions) on these scenes when known (a resample: StackMatches.metrics, the row's per-frame and per-scene
+    work done once)."""
     frames = [r for sc in scenes for r in sc]
     out = {}
     if "det" in frames[0]:
-        m = det or DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names).metrics()
+        m = det if det is not None else DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames],
+                                                         class_names).metrics()
         out.update({"mAP": 100 * m["mAP"], "NDS": 100 * m["NDS"]})
-        t = evaluate_tracking([[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
-                              tracking_classes(class_names)[0])
+        t = track if track is not None else evaluate_tracking(
+            [[r["track"][0] for r in sc] for sc in scenes], [[r["track"][1] for r in sc] for sc in scenes],
+            tracking_classes(class_names)[0])
         # NaN (no GT of any tracking class, as the devkit gives it) is absent, as a map class that does not occur
         out.update({k: None if np.isnan(t[src]) else scale * t[src]
                     for k, src, scale in (("AMOTA", "AMOTA", 100), ("AMOTP", "AMOTP", 1), ("Recall", "RECALL", 1))})
         iou = iou_from_counts(sum(r["map"][0].sum(0) for r in frames), sum(r["map"][1].sum(0) for r in frames))
         out.update({k: (None if iou[k] is None else 100 * iou[k]) for k in ("lanes", "drivable", "divider", "crossing")})
-    mo = evaluate_motion([r[motion_key][0] if isinstance(r[motion_key], tuple) else r[motion_key] for r in frames],
-                         [r["motion"][1] for r in frames], motion_groups(class_names))["standard"][MOTION_GROUP]
+    if motion is None:
+        motion = evaluate_motion(*motion_inputs(frames, motion_key), motion_groups(class_names))
+    mo = motion["standard"][MOTION_GROUP]
     out.update({k: (None if mo is None else mo[k]) for k in ("minADE", "minFDE", "MR", "EPA")})
     for region, suffix in (("near", "n"), ("far", "f")):
         c = _sum_counts([r[occ_key][region] for r in frames if r[occ_key] is not None])
@@ -152,6 +157,34 @@ def metrics_on(scenes, plan_metric="uniad", class_names=CLASSES, motion_key="mot
     out.update({"L2@1s": p["L2_1s"], "L2@2s": p["L2_2s"], "L2@3s": p["L2_3s"], "L2 avg": p["L2_avg"],
                 "Col@1s": p["col_1s"], "Col@2s": p["col_2s"], "Col@3s": p["col_3s"], "Col avg": p["col_avg"]})
     return out
+
+
+def motion_inputs(frames, motion_key="motion"):
+    """The motion metric's (preds, gts) of a list of frame records: the predictions of motion_key (the head's or
+    the constant-velocity baseline's), the GT of "motion"."""
+    return ([r[motion_key][0] if isinstance(r[motion_key], tuple) else r[motion_key] for r in frames],
+            [r["motion"][1] for r in frames])
+
+
+class StackMatches:
+    """metrics_on's detection, tracking and motion work on a list of scenes' records done once (DetectionMatches
+    over its frames, TrackingScenes over its scenes, MotionMatches over its frames); metrics(scene_indices) ->
+    metrics_on's det, track and motion arguments for the scenes scene_indices (a scene drawn twice counts twice),
+    the same numbers as metrics_on recomputes on those scenes' records."""
+
+    def __init__(self, scenes, class_names=CLASSES):
+        frames = [r for sc in scenes for r in sc]
+        self.det = DetectionMatches([r["det"][0] for r in frames], [r["det"][1] for r in frames], class_names)
+        self.track = TrackingScenes([[r["track"][0] for r in sc] for sc in scenes],
+                                    [[r["track"][1] for r in sc] for sc in scenes], tracking_classes(class_names)[0])
+        self.motion = MotionMatches(*motion_inputs(frames), motion_groups(class_names))
+        self.first = np.cumsum([0] + [len(sc) for sc in scenes])             # each scene's first frame
+
+    def metrics(self, scene_indices):
+        idx = list(scene_indices)
+        frames = [i for c in idx for i in range(self.first[c], self.first[c + 1])]
+        return {"det": self.det.metrics(frames), "track": self.track.metrics(idx),
+                "motion": self.motion.metrics(frames)}
 
 
 def baselines_on(scenes, plan_metric, class_names=CLASSES):
@@ -229,7 +262,13 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
     the percentile bootstrap over seeds and scenes jointly, every metric recomputed on each resample. The
     PRIMARY columns of primary_pairs are one family: Holm-Bonferroni at ALPHA; only they can be resolved."""
     names = [c[1] for c in COLUMNS]
-    full = {r: [metrics_on(records[r, s], plan_metric, class_names) for s in seeds] for r in rows}
+    # each row's and seed's per-frame and per-scene metric work once; the table on all scenes and each resample
+    # pool it
+    pre = {(r, s): StackMatches(records[r, s], class_names) for r in rows for s in seeds}
+
+    def on_scenes(r, s, scenes):                         # row r, seed s on the scenes `scenes` (indices)
+        return metrics_on([records[r, s][c] for c in scenes], plan_metric, class_names, **pre[r, s].metrics(scenes))
+    full = {r: [on_scenes(r, s, range(len(records[r, s]))) for s in seeds] for r in rows}
     out = {r: {"mean_std": {k: mean_std([m[k] for m in full[r] if m[k] is not None]) if any(
         m[k] is not None for m in full[r]) else None for k in names}, "per_seed": full[r]} for r in rows}
     if pairs is None:
@@ -238,15 +277,9 @@ def summarise(records, rows, seeds, n_boot, plan_metric, log, class_names=CLASSE
         return out
     n_scenes = len(records[rows[0], seeds[0]])
     draws = bootstrap_draws(len(seeds), n_scenes, n_boot, 0)
-    # each row's and seed's detection matches once; a resample pools the frames of its scenes
-    matches = {k: DetectionMatches([r["det"][0] for sc in v for r in sc], [r["det"][1] for sc in v for r in sc],
-                                   class_names) for k, v in records.items()}
-    first = np.cumsum([0] + [len(sc) for sc in records[rows[0], seeds[0]]])
 
     def on(draw):                                        # every seed on the resample's scenes
-        frames = [i for c in draw[1] for i in range(first[c], first[c + 1])]
-        return {r: [metrics_on([records[r, s][c] for c in draw[1]], plan_metric, class_names,
-                               det=matches[r, s].metrics(frames)) for s in seeds] for r in rows}
+        return {r: [on_scenes(r, s, draw[1]) for s in seeds] for r in rows}
     t0 = time.time()
     res = fork_list_map(on, draws, 2, "bootstrap")
     log(f"bootstrap: {n_boot} resamples of seeds and scenes in {time.time() - t0:.1f} s")
