@@ -145,7 +145,7 @@ def records():
 
 def test_summarise_resamples_are_metrics_on_afresh(records, monkeypatch):
     """summarise's table and each bootstrap resample (its per-row, per-seed metrics on the drawn scenes, in their
-    order, repeats included) equal metrics_on recomputed from the records."""
+    order, repeats included) equal metrics_on recomputed from the records, its tracking without any memo."""
     seen = []
 
     def serial(fn, items, procs, name="job"):              # the resamples in this process, their results kept
@@ -154,10 +154,16 @@ def test_summarise_resamples_are_metrics_on_afresh(records, monkeypatch):
         return out
     monkeypatch.setattr(stack_eval, "fork_list_map", serial)
     rows, seeds = ["a", "b"], [0, 1]
-    summ = stack_eval.summarise(records, rows, seeds, 10, "uniad", log=lambda *_: None)
+    summ = stack_eval.summarise(records, rows, seeds, 6, "uniad", log=lambda *_: None)
+
+    def devkit_tracking(preds, gts, names):                # afresh: each scene accumulated at every threshold
+        ts = TrackingScenes(preds, gts, names)
+        ts.memo = Forgetful()
+        return ts.metrics()
+    monkeypatch.setattr(stack_eval, "evaluate_tracking", devkit_tracking)
     for r in rows:
         assert same(summ[r]["per_seed"], [stack_eval.metrics_on(records[r, s]) for s in seeds])
-    assert len(seen) == 10
+    assert len(seen) == 6
     assert any(len(set(d[1].tolist())) < len(d[1]) for d, _ in seen)          # a scene drawn twice
     assert any(list(d[1]) != sorted(d[1]) for d, _ in seen)                   # scenes out of order
     for draw, res in seen:
