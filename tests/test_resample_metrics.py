@@ -51,9 +51,11 @@ def tracking_scene(rng, n_classes=4):
         pi = np.flatnonzero(rng.random(n) < 0.8)
         n_fp = int(rng.integers(0, 3))
         plab = np.where(rng.random(len(pi)) < 0.9, lab[pi], rng.integers(0, n_classes, len(pi)))
-        preds.append({"boxes": np.concatenate([xy[pi] + rng.normal(0, 0.7, (len(pi), 2)), rng.uniform(-30, 30, (n_fp, 2))]),
+        near = xy[pi] + rng.normal(0, 0.7, (len(pi), 2))
+        ids = 10 * pi + (rng.random(len(pi)) < 0.15)
+        preds.append({"boxes": np.concatenate([near, rng.uniform(-30, 30, (n_fp, 2))]),
                       "labels": np.concatenate([plab, rng.integers(0, n_classes, n_fp)]),
-                      "track_ids": np.concatenate([10 * pi + (rng.random(len(pi)) < 0.15), 1000 + 10 * f + np.arange(n_fp)]),
+                      "track_ids": np.concatenate([ids, 1000 + 10 * f + np.arange(n_fp)]),
                       "scores": rng.random(len(pi) + n_fp).round(1)})
     return preds, gts
 
@@ -100,7 +102,8 @@ def test_motion_matches_score_any_resample_as_evaluate_motion_does():
     matched = 0
     for seed in range(8):
         rng = np.random.default_rng(seed)
-        samples = [random_scene(rng, int(rng.integers(1, 9)), int(rng.integers(0, 12))) for _ in range(int(rng.integers(2, 7)))]
+        samples = [random_scene(rng, int(rng.integers(1, 9)), int(rng.integers(0, 12)))
+                   for _ in range(int(rng.integers(2, 7)))]
         P, G = [s[0] for s in samples], [s[1] for s in samples]
         mm = MotionMatches(P, G)
         for idx in resamples(rng, len(samples)):
