@@ -70,7 +70,7 @@ def resamples(rng, n):
 def test_tracking_scenes_score_any_resample_as_evaluate_tracking_does():
     names = ("car", "truck", "pedestrian", "cyclist")
     counts, switches, partial = set(), 0, 0
-    for seed in range(12):
+    for seed in range(8):
         rng = np.random.default_rng(seed)
         scenes = [tracking_scene(rng) for _ in range(int(rng.integers(2, 6)))]
         P, G = [s[0] for s in scenes], [s[1] for s in scenes]
@@ -87,7 +87,7 @@ def test_tracking_scenes_score_any_resample_as_evaluate_tracking_does():
         counts |= {(seed,) + k[:2] for k in ts.memo if sum(j[:2] == k[:2] for j in ts.memo) > 1}
     # not degenerate: id switches, AMOTA strictly inside (0, 1), and a scene's class accumulated at several
     # numbers of kept predictions (a memo keyed on the scene and class alone would be wrong there)
-    assert switches >= 10 and partial >= 20 and len(counts) >= 10
+    assert switches >= 15 and partial >= 30 and len(counts) >= 40
 
 
 def test_tracking_scenes_refuse_bad_indices():
