@@ -302,22 +302,22 @@ class CRISP(nn.Module):
     def sample_targets(self, sample):
         """(thinned LiDAR points per frame, occupancy targets (T+1, Z, H, W) for dense_loss "bce", else None)
         of one sample: a function of the sample and target_key() only, so they can be built once per sample
-        (train.py does)."""
+        (train.py does, with pools.TrainCollate)."""
         cfg, n = self.cfg, self.cfg.n_future + 1
         return pretrain_targets(sample["lidar_points"][:n], sample["lidar_origin"][:n], cfg.pc_range,
                                 (cfg.occ_bins, *cfg.bev_hw), cfg.target_thin, cfg.dense_loss == "bce")
 
     def forward(self, batch):
-        """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "target_lidar" / "target_occ"
-        when its "target_key" is this model's, else builds the targets. The "vidar" L_dense draws Gumbel
-        noise in train mode, per sample (its scene_seed) from a key of the global RNG (losses.py:
+        """Pretraining loss terms, Eq. (18). Uses the batch's prebuilt "targets" (sample_targets per sample,
+        pools.TrainCollate) when its "target_key" is this model's, else builds the targets. The "vidar" L_dense
+        draws Gumbel noise in train mode, per sample (its scene_seed) from a key of the global RNG (losses.py:
         sample_generators), and none in eval mode, where, like dropout, it is off."""
         cfg = self.cfg
         self._check_lidar(batch, cfg.n_future)
         logits = self.occupancy(batch, cfg.n_future)
         occ = None
         if batch.get("target_key") == self.target_key():
-            lidar, occ = batch["target_lidar"], batch["target_occ"]
+            lidar, occ = [t[0] for t in batch["targets"]], [t[1] for t in batch["targets"]]
         else:
             lidar = [[thin_points(p, cfg.target_thin) for p in pts[:cfg.n_future + 1]] for pts in batch["lidar_points"]]
         return pretrain_loss(logits, lidar, batch["lidar_origin"][:, :cfg.n_future + 1], cfg.pc_range,

@@ -117,30 +117,34 @@ def to_device(batch, device):
     def move(x):
         if torch.is_tensor(x):
             return x.to(device, non_blocking=True)
-        if isinstance(x, list):
-            return [move(v) for v in x]
+        if isinstance(x, (list, tuple)):
+            return type(x)(move(v) for v in x)
+        if isinstance(x, dict):
+            return {k: move(v) for k, v in x.items()}
         return x
-    return {k: move(v) for k, v in batch.items()}
+    return move(batch)
 
 
 class TrainCollate:
-    """collate + the model's sample-only training targets (thinned LiDAR, occupancy targets of Eq. (18)),
-    built the first time a sample is drawn and kept in the sample (a pool of dicts keeps them for the
-    run; worker processes and lazily read datasets rebuild them): ray traversal once per sample, not
-    every step. Same values as building them in the step."""
+    """collate_fn + the model's sample-only training targets, built the first time a sample is drawn and kept
+    in the sample (a pool of dicts keeps them for the run; worker processes and lazily read datasets rebuild
+    them): work that depends on the sample alone (the pretraining's ray traversal, the stack's heat maps and
+    occupancy masks) once per sample, not every step. The model names what its targets depend on
+    (model.target_key()) and builds them (model.sample_targets(sample)); its loss reads batch["targets"]
+    (one entry per sample) when batch["target_key"] is its key. Same values as building them in the step.
+    The targets are built from the whole sample, before collate_fn drops what the model must not see."""
 
-    def __init__(self, model):
-        self.model = model
+    def __init__(self, model, collate_fn=collate):
+        self.model, self.collate_fn = model, collate_fn
 
     def __call__(self, samples):
         key = self.model.target_key()
         for s in samples:
             if s.get("_target_key") != key:
                 s["_targets"], s["_target_key"] = self.model.sample_targets(s), key
-        batch = collate(samples)
+        batch = self.collate_fn(samples)
         batch["target_key"] = key
-        batch["target_lidar"] = [s["_targets"][0] for s in samples]
-        batch["target_occ"] = [s["_targets"][1] for s in samples]
+        batch["targets"] = [s["_targets"] for s in samples]
         return batch
 
 
