@@ -47,7 +47,7 @@ from finetune import class_names_for, detector_collate
 from heads.plan import EGO_SIZE, EgoStatusMLP, ego_template, plan_loss
 from heads.track import tracking_submission
 from parallel import cpu_procs, fork_map
-from pools import make_pool, nuscenes_source, render, scene_config
+from pools import TrainCollate, make_pool, nuscenes_source, render, scene_config
 from rows import row_key, train_row
 from sources import from_stored, local_imports, set_aside, source_hash, to_stored
 from stack_eval import (ALPHA, COLUMNS, PRIMARY, baselines_on, frame_record, head_checks, map_prior, map_prior_metrics,
@@ -252,9 +252,9 @@ def finetune_stack(cfg, tc, dc, pool, init, seed, name, log, ckpt=None):
 
     def save(step):
         return save_checkpoint(ckpt, model, opt, step, cfg, tc, history)
-    train_s = fit(model, opt, pool, run, name, detector_collate, loss_fn=model.loss, start=start, history=history,
-                  save=save if ckpt else None, save_every=tc.ckpt_every, saved=(ckpt, start) if start else None,
-                  log=log)
+    train_s = fit(model, opt, pool, run, name, TrainCollate(model, detector_collate), loss_fn=model.loss, start=start,
+                  history=history, save=save if ckpt else None, save_every=tc.ckpt_every,
+                  saved=(ckpt, start) if start else None, log=log)
     return model, train_s, history
 
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 
 from crisp import CRISP, CRISPConfig
-from heads.detect import CenterHead, attribute_mask, bev_at, decode, detection_loss, detection_targets
+from heads.detect import CenterHead, attribute_mask, bev_at, concat_targets, decode, detection_loss, detection_targets
 from heads.track import CENTERPOINT_DIST, Tracker
 from heads.mapseg import MapHead, decode_map, map_loss
 from heads.motion import MotionHead, agent_state, motion_loss
@@ -214,17 +214,53 @@ class CRISPStack(nn.Module):
         way = self.plan(bev, command, ego_state, feat, mask)                    # (B, 6, 2)
         return {"feat": feat, "map": map_logits, "motion": mot, "occ": occ_logits, "plan": way}
 
+    def target_key(self):
+        """What sample_targets depends on besides the sample: the detection grid and classes, the occupancy
+        grid and frames (the code's constants, as min_radius, go with the code)."""
+        cfg = self.cfg
+        return ("CRISPStack", tuple(cfg.pc_range), cfg.bev_h, cfg.bev_w, self.class_names, tuple(self.dc.map_hw),
+                OCC_FRAMES)
+
+    def sample_targets(self, sample):
+        """The joint loss's targets that depend on one sample alone (its GT agents), a function of the sample
+        and target_key(): dict(det = its detection_targets (a batch of one), occ = bool (K, OCC_FRAMES, Hm, Wm)
+        each GT agent's occupancy masks, by its instance id, in the order of its boxes (pad_agents' order)).
+        pools.TrainCollate builds them once per sample; loss builds them in the step otherwise."""
+        cfg, boxes = self.cfg, sample["boxes"]
+        att = sample.get("attributes")
+        det = detection_targets([boxes], [sample["labels"]], cfg.pc_range, (cfg.bev_h, cfg.bev_w),
+                                self.detector.head.n_classes, attributes=None if att is None else [att])
+        occ = torch.zeros((0, OCC_FRAMES, *self.dc.map_hw), dtype=torch.bool, device=boxes.device)
+        if len(boxes):                                  # rasterised in numpy: from CPU copies
+            occ_boxes = [torch.as_tensor(b).cpu() for b in sample["occ_boxes"][:OCC_FRAMES]]
+            occ_ids = [torch.as_tensor(i).cpu() for i in sample["occ_ids"][:OCC_FRAMES]]
+            m = agent_masks(occ_boxes, occ_ids, torch.as_tensor(sample["track_ids"]).cpu(), cfg.pc_range,
+                            self.dc.map_hw)                     # (K, F, Hm, Wm)
+            occ = torch.as_tensor(m, device=boxes.device)
+        return {"det": det, "occ": occ}
+
+    def batch_targets(self, batch):
+        """The batch's sample_targets: prebuilt (batch["targets"] when batch["target_key"] is this stack's),
+        else built here from the batch's per-sample fields."""
+        if batch.get("target_key") == self.target_key():
+            return batch["targets"]
+        fields = [k for k in ("boxes", "labels", "attributes", "track_ids", "occ_boxes", "occ_ids") if k in batch]
+        return [self.sample_targets({k: batch[k][b] for k in fields}) for b in range(len(batch["boxes"]))]
+
     def loss(self, batch):
         """Joint loss on ground-truth agents (teacher forcing); returns the terms with "loss" the total. The
         batch is checked first (check_batch), so a non-finite BEV can only come from diverged weights: then no
         head runs (their input checks would stop the run, naming a symptom) and every term is NaN, which
-        stops train.fit at its NaN guard, the one place that names the step and the last good checkpoint."""
-        pr, dc = self.cfg.pc_range, self.dc
+        stops train.fit at its NaN guard, the one place that names the step and the last good checkpoint.
+        The sample-only targets come from batch_targets (built once per sample by pools.TrainCollate)."""
+        dc = self.dc
         check_batch(batch)
         bev = self.detector.crisp.backbone(batch)
         if not bool(torch.isfinite(bev).all()):
             return diverged_terms(bev)
-        out = {"det": self.detector.loss(batch, self.detector.head(bev))["loss"]}
+        targets = self.batch_targets(batch)
+        det = concat_targets([t["det"] for t in targets])
+        out = {"det": detection_loss(self.detector.head(bev), det)["loss"]}
         boxes, mask = pad_agents(batch["boxes"], (9,))                          # (B, A, 9)
         h = self.run_heads(bev, boxes[..., :2], agent_state(boxes), mask, batch["command"], batch["ego_state"][:, -1])
         map_logits, mot, occ_logits, way = h["map"], h["motion"], h["occ"], h["plan"]
@@ -234,15 +270,10 @@ class CRISPStack(nn.Module):
         out["motion"] = motion_loss(mot, fut, fut_ok, mask)["loss"]
         # occupancy targets: each GT vehicle's footprint in frames 0..4, by its instance id
         labels, _ = pad_agents(batch["labels"], ())
-        ids, _ = pad_agents(batch["track_ids"], ())
         veh = mask & torch.isin(labels, torch.tensor(self.vehicles, device=labels.device))
-        tgt = torch.zeros(occ_logits.shape, dtype=torch.bool, device=bev.device)
-        for b in range(len(batch["boxes"])):
-            a = int(mask[b].sum())
-            if a:
-                m = agent_masks(batch["occ_boxes"][b][:OCC_FRAMES], batch["occ_ids"][b][:OCC_FRAMES], ids[b, :a],
-                                pr, dc.map_hw)
-                tgt[b, :a] = torch.as_tensor(m, device=bev.device)
+        tgt = torch.zeros(occ_logits.shape, dtype=torch.bool, device=bev.device)   # (B, A, F, Hm, Wm)
+        for b, t in enumerate(targets):
+            tgt[b, :len(t["occ"])] = t["occ"]
         out["occ"] = occ_loss(occ_logits, tgt, veh, batch["occ_valid"][:, :OCC_FRAMES])["loss"]
         out["plan"] = plan_loss(way, batch["ego_future"], batch["ego_future_valid"])["loss"]
         out["loss"] = (out["det"] + dc.w_map * out["map"] + dc.w_motion * out["motion"] + dc.w_occ * out["occ"]

@@ -150,6 +150,20 @@ def detection_targets(boxes, labels, pc_range, bev_hw, n_classes, min_radius=1, 
     return out
 
 
+def concat_targets(targets):
+    """detection_targets of several batches (e.g. one sample each, built once per sample) -> those of their
+    concatenation, as detection_targets builds them in one call: heat maps concatenated, the per-object rows
+    padded to the largest M with detection_targets' padding (attr -1, every other field 0 / False)."""
+    if not targets:
+        raise ValueError("concat_targets: expected at least one batch of detection targets")
+    M = max(t["ind"].shape[1] for t in targets)
+
+    def pad(v, fill):                                                   # (B_i, M_i, ...) -> (B_i, M, ...)
+        return torch.cat([v, v.new_full((v.shape[0], M - v.shape[1]) + v.shape[2:], fill)], 1)
+    return {k: torch.cat([t[k] if k == "heatmap" else pad(t[k], -1 if k == "attr" else 0) for t in targets])
+            for k in targets[0]}
+
+
 # --------------------------------------------------------------------------- loss
 
 def gaussian_focal_loss(logits, target, alpha=2.0, beta=4.0):
