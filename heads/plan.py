@@ -50,8 +50,12 @@ class PlanHead(nn.Module):
     :51,166) and fused the same way. It attends over the BEV cells (UniAD: a 3-layer transformer decoder over
     the BEV plus its positional encoding, :63-64,173-188) and, when given, over the agents (UniAD reaches them
     through its motion queries); an MLP gives steps x 2 offsets that are cumulated (:190-191). A learned null
-    agent is always attendable, so a sample without agents is well defined. EgoStatusMLP below reads the same
-    ego state and command without the sensors: the shortcut baseline.
+    agent is always attendable, so a sample without agents is well defined.
+    The offsets are the ego-status path (EgoStatusMLP's form, on the same ego state and command) plus the
+    correction that the query regresses after reading the sensors; the correction's last layer starts at
+    zero, so the planner starts as the ego-status shortcut and the BEV and the agents add what they can. UniAD
+    has no such path: its ego query carries the CAN bus state inside a 256-d feature (docs/differences.md).
+    EgoStatusMLP below reads the same ego state and command without the sensors: the shortcut baseline.
 
     forward(bev (B, dim, H, W), command (B,) int64, ego_state (B, state_dim), agent_feat (B, A, dim) or None,
     agent_mask (B, A) bool or None (all real)) -> waypoints (B, steps, 2)."""
@@ -76,6 +80,9 @@ class PlanHead(nn.Module):
                                  for _ in range(layers))
         self.norms = nn.ModuleList(nn.LayerNorm(hidden) for _ in range(3 * layers))
         self.reg = _mlp(hidden, hidden, steps * 2)
+        nn.init.zeros_(self.reg[-1].weight)                # the correction starts at zero
+        nn.init.zeros_(self.reg[-1].bias)
+        self.ego_path = EgoStatusMLP(state_dim, steps, n_commands, hidden)
 
     def forward(self, bev, command, ego_state, agent_feat=None, agent_mask=None):
         if bev.dim() != 4 or bev.shape[1] != self.dim:
@@ -120,8 +127,10 @@ class PlanHead(nn.Module):
                 h = self.norms[3 * i + 1](q)
                 q = q + self.agent_attn[i](h, agents, agents, key_padding_mask=pad, need_weights=False)[0]
             q = q + self.ffn[i](self.norms[3 * i + 2](q))
-        # UniAD planning_head.py:190-191: per-step offsets, cumulated into waypoints
-        return torch.cumsum(self.reg(q[:, 0]).view(B, self.steps, 2), dim=1)          # (B, steps, 2)
+        # offsets = the ego-status path + the sensors' correction; UniAD planning_head.py:190-191: per-step
+        # offsets, cumulated into waypoints
+        off = self.ego_path.offsets(ego_state.to(bev.dtype), command) + self.reg(q[:, 0]).view(B, self.steps, 2)
+        return torch.cumsum(off, dim=1)                                                 # (B, steps, 2)
 
 
 class EgoStatusMLP(nn.Module):
@@ -138,13 +147,16 @@ class EgoStatusMLP(nn.Module):
         self.navi_embed = nn.Embedding(n_commands, hidden)
         self.reg = nn.Sequential(nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, steps * 2))
 
-    def forward(self, ego_state, command):
+    def offsets(self, ego_state, command):
+        """The per-step offsets (B, steps, 2) that forward cumulates (PlanHead's ego-status path)."""
         if ego_state.dim() != 2 or ego_state.shape[1] != self.state_dim:
             raise ValueError(f"ego_state: expected (B, {self.state_dim}), got {tuple(ego_state.shape)}")
         _check_finite("ego_state", ego_state)
         _check_command(command, ego_state.shape[0], self.n_commands)
-        off = self.reg(self.inp(ego_state) + self.navi_embed(command))
-        return torch.cumsum(off.view(-1, self.steps, 2), dim=1)                       # (B, steps, 2)
+        return self.reg(self.inp(ego_state) + self.navi_embed(command)).view(-1, self.steps, 2)
+
+    def forward(self, ego_state, command):
+        return torch.cumsum(self.offsets(ego_state, command), dim=1)                 # (B, steps, 2)
 
 
 def _check_traj(pred, gt, valid):

@@ -256,6 +256,8 @@ def test_motion_head_reads_bev_and_map_at_the_trajectory_ends_only():
 def test_plan_head_each_input_changes_its_sample_only():
     torch.manual_seed(0)
     head = PlanHead(C, hidden=32).eval()
+    with torch.no_grad():                           # the sensors' correction starts at zero; a trained one is not
+        head.reg[-1].weight.normal_(0, 0.3)
     bev, cmd, ego, feat = rand(2, C, *BEV_HW), torch.tensor([0, 2]), rand(2, 5, seed=1), rand(2, 3, C, seed=2)
     base = head(bev, cmd, ego, feat, MASK)
     edits = {"bev": lambda a: a[0][1, :, 3, 7].add_(1.0),                  # one BEV cell
@@ -345,7 +347,10 @@ CFG = CRISPConfig.preset("tiny", dim=C, bev_h=BEV_HW[0], bev_w=BEV_HW[1], pc_ran
 @pytest.fixture(scope="module")
 def stack():
     torch.manual_seed(0)
-    return CRISPStack(CFG, CLASSES, DownstreamConfig(map_hw=MAP_HW)).eval()
+    s = CRISPStack(CFG, CLASSES, DownstreamConfig(map_hw=MAP_HW)).eval()
+    with torch.no_grad():                           # the planner's sensor correction starts at zero; a trained one is not
+        s.plan.reg[-1].weight.normal_(0, 0.3)
+    return s
 
 
 def stack_inputs():

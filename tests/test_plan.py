@@ -205,9 +205,30 @@ def head_inputs(B=2, C=16, A=5):
 EGO = torch.tensor([[8.0, 0.1, 0.5, 0.0, 0.02], [3.0, -0.2, -1.0, 0.3, -0.1]])   # (vx, vy, ax, ay, yaw_rate)
 
 
-def test_plan_head_shapes_padding_command_and_gradients():
+def trained_like(head):
+    """The head with a non-zero sensor correction (it starts at zero; a trained one is not)."""
+    with torch.no_grad():
+        head.reg[-1].weight.normal_(0, 0.3)
+    return head
+
+
+def test_plan_head_starts_as_its_ego_status_path():
+    """At initialisation the correction is zero: the plan is the ego-status path's, whatever the BEV and the
+    agents; the gradient still reaches the correction's last layer, so training can move it."""
     torch.manual_seed(0)
     head = plan.PlanHead(16, steps=6, hidden=32).eval()
+    bev, agents, mask = head_inputs()
+    cmd = torch.tensor([0, 2])
+    out = head(bev, cmd, EGO, agents, mask)
+    assert torch.equal(out, head.ego_path(EGO, cmd))
+    assert torch.equal(head(bev * 3 + 1, cmd, EGO, agents * -2, mask), out)
+    out.square().sum().backward()
+    assert head.reg[-1].weight.grad.abs().sum() > 0 and head.ego_path.inp.weight.grad.abs().sum() > 0
+
+
+def test_plan_head_shapes_padding_command_and_gradients():
+    torch.manual_seed(0)
+    head = trained_like(plan.PlanHead(16, steps=6, hidden=32).eval())
     bev, agents, mask = head_inputs()
     cmd = torch.tensor([0, 2])
     out = head(bev, cmd, EGO, agents, mask)
@@ -250,12 +271,18 @@ def test_plan_head_reads_the_ego_state():
 
 
 def test_heads_cumulate_offsets():
-    # with the last layer's weights zeroed, its bias is the per-step offset: the waypoints are its cumsum
-    for model, args in ((plan.PlanHead(16, hidden=32), (head_inputs()[0], torch.tensor([0, 1]), EGO)),
+    # with the last layers' weights zeroed, their biases are the per-step offset: the waypoints are its cumsum
+    # (PlanHead: the ego-status path's offset + the correction's, here split between the two)
+    head = plan.PlanHead(16, hidden=32)
+    for model, args in ((head, (head_inputs()[0], torch.tensor([0, 1]), EGO)),
                         (plan.EgoStatusMLP(), (torch.randn(2, 5), torch.tensor([0, 1])))):
         with torch.no_grad():
             model.reg[-1].weight.zero_()
             model.reg[-1].bias.copy_(torch.tensor([1.0, -0.5] * 6))
+            if model is head:
+                model.reg[-1].bias.sub_(torch.tensor([0.25, 0.5] * 6))
+                model.ego_path.reg[-1].weight.zero_()
+                model.ego_path.reg[-1].bias.copy_(torch.tensor([0.25, 0.5] * 6))
         out = model(*args)
         expect = torch.stack([torch.arange(1, 7) * 1.0, torch.arange(1, 7) * -0.5], -1)
         assert torch.allclose(out, expect.expand(2, 6, 2))
