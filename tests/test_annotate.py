@@ -167,7 +167,7 @@ def test_the_page_references_no_remote_resource(built):
 
 def test_an_equation_no_code_computes_stops_the_build_naming_it(tmp_path):
     for rel in [p.relative_to(ROOT) for p in [*ROOT.glob("*.py"), *ROOT.glob("heads/*.py"), *ROOT.glob("tests/*.py")]] \
-            + [Path("docs/differences.md"), Path("docs/annotate.py")]:
+            + [Path("docs/differences.md"), Path("docs/annotate.py"), Path("docs/annotate_source.py")]:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / rel, tmp_path / rel)
     eq_refs = load_annotate().eq_refs
